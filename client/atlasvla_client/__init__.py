@@ -1,0 +1,69 @@
+"""atlasvla-client: the thin client of the AtlasVLA policy service (no torch).
+
+Public names are imported lazily on first attribute access, so ``import atlasvla_client`` costs
+nothing (not even grpc) until something is used::
+
+    from atlasvla_client import PolicyClient, ActionChunkExecutor
+    from atlasvla_client._proto import policy_pb2, policy_pb2_grpc   # generated stubs
+
+Modules: ``errors`` (ContractError, PolicyError, ExecutorError), ``tensors`` (Tensor / Matrix4x4
+codecs and validators), ``images`` (Image codecs), ``contract`` (intrinsics / proprio / depth
+validators), ``client`` (PolicyClient, AsyncPolicyClient), ``executor`` (ActionChunkExecutor),
+``cli`` (the ``atlasvla-client`` command).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Dict, List
+
+__version__ = "0.1.0"
+
+_EXPORTS: Dict[str, str] = {
+    # errors
+    "AtlasVLAClientError": "errors",
+    "ContractError": "errors",
+    "PolicyError": "errors",
+    "ExecutorError": "errors",
+    # tensors
+    "numpy_to_tensor": "tensors",
+    "tensor_to_numpy": "tensors",
+    "matrix_to_proto": "tensors",
+    "proto_to_matrix": "tensors",
+    "check_rigid": "tensors",
+    # images
+    "encode_image": "images",
+    "decode_image": "images",
+    # contract
+    "intrinsics_to_proto": "contract",
+    "check_intrinsics": "contract",
+    "check_proprio": "contract",
+    "decode_depth": "contract",
+    # client
+    "PolicyClient": "client",
+    "AsyncPolicyClient": "client",
+    "StreamSession": "client",
+    "AsyncStreamSession": "client",
+    "Episode": "client",
+    "StepResult": "client",
+    "EpisodeSummary": "client",
+    "parse_step_response": "client",
+    "decode_world_state": "client",
+    # executor
+    "ActionChunkExecutor": "executor",
+}
+
+__all__: List[str] = sorted(_EXPORTS) + ["__version__"]
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'atlasvla_client' has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"atlasvla_client.{module}"), name)
+    globals()[name] = value  # cache
+    return value
+
+
+def __dir__() -> List[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
