@@ -1,0 +1,176 @@
+"""Episode store: one entry per live episode, owned by the caller's identity, reaped when idle.
+
+All methods run on the server's event loop thread (no locking needed beyond the per-episode
+``asyncio.Lock`` that serialises an episode's steps).
+"""
+from __future__ import annotations
+
+import asyncio
+import secrets
+import time
+from array import array
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Any, Callable, Optional
+
+import grpc
+import numpy as np
+
+from .errors import ServiceError, not_found, permission_denied
+
+__all__ = ["Episode", "EpisodeStore", "latency_summary"]
+
+
+@dataclass(eq=False)
+class Episode:
+    episode_id: str
+    owner: str                    # identity that started it (token's robot id, mTLS subject, or "anonymous")
+    robot_id: str                 # caller's label (== owner when token auth is on)
+    instruction: str
+    hw: tuple[int, int]           # (height, width) of the frames, from the intrinsics
+    spec: Any                     # atlasvla.model.policy.EpisodeSpec
+    state: Any                    # PolicyState of batch 1, after the last committed step
+    created: float                # monotonic seconds
+    created_wall: float           # Unix seconds
+    last_seen: float              # monotonic seconds of the last call
+    next_step: int = 0            # the step_index the next new step must carry
+    last_response: Any = None     # StepResponse of step next_step - 1 (idempotent replay)
+    world_tokens: int = 0
+    world_capacity: int = 1
+    latencies_ms: array = field(default_factory=lambda: array("d"))
+    busy: int = 0                 # calls in progress (the reaper never takes a busy episode)
+    lock: asyncio.Lock = field(default_factory=asyncio.Lock)
+
+    @property
+    def steps(self) -> int:
+        return self.next_step
+
+
+def latency_summary(values_ms) -> dict[str, float]:
+    if len(values_ms) == 0:
+        return dict(p50_ms=0.0, p90_ms=0.0, p99_ms=0.0, mean_ms=0.0, max_ms=0.0)
+    a = np.asarray(values_ms, dtype=np.float64)
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return dict(p50_ms=float(p50), p90_ms=float(p90), p99_ms=float(p99), mean_ms=float(a.mean()), max_ms=float(a.max()))
+
+
+class EpisodeStore:
+    """Live episodes by id, a capacity cap, and a bounded memory of expired ids."""
+
+    def __init__(
+        self,
+        max_episodes: int,
+        idle_timeout_s: float,
+        *,
+        remember_expired: int = 10000,
+        clock: Callable[[], float] = time.monotonic,
+        on_change: Optional[Callable[["EpisodeStore"], None]] = None,
+    ) -> None:
+        self.max_episodes = int(max_episodes)
+        self.idle_timeout_s = float(idle_timeout_s)
+        self.remember_expired = int(remember_expired)
+        self.clock = clock
+        self.on_change = on_change
+        self._episodes: dict[str, Episode] = {}
+        self._expired: OrderedDict[str, float] = OrderedDict()  # id -> idle seconds at expiry
+        self._ended: OrderedDict[str, None] = OrderedDict()
+        self._reserved = 0
+
+    # -- capacity ------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self._episodes)
+
+    def __contains__(self, episode_id: str) -> bool:
+        return episode_id in self._episodes
+
+    def episodes(self) -> list[Episode]:
+        return list(self._episodes.values())
+
+    def reserve(self) -> None:
+        """Claim a slot for an episode being created; RESOURCE_EXHAUSTED when full."""
+        if len(self._episodes) + self._reserved >= self.max_episodes:
+            raise ServiceError(
+                grpc.StatusCode.RESOURCE_EXHAUSTED,
+                f"server holds its maximum of {self.max_episodes} episodes; end one or retry later",
+            )
+        self._reserved += 1
+
+    def release_reservation(self) -> None:
+        self._reserved = max(0, self._reserved - 1)
+
+    @staticmethod
+    def new_id() -> str:
+        return "ep_" + secrets.token_urlsafe(18)  # 144 random bits
+
+    def add(self, episode: Episode) -> None:
+        """Insert an episode created under a reservation (which it consumes)."""
+        self.release_reservation()
+        self._episodes[episode.episode_id] = episode
+        self._changed()
+
+    # -- lookup --------------------------------------------------------------------------------
+    def get(self, episode_id: str, identity: str) -> Episode:
+        """The live episode, touched; NOT_FOUND (saying why) or PERMISSION_DENIED otherwise."""
+        if not episode_id:
+            raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, "episode_id: missing")
+        ep = self._episodes.get(episode_id)
+        if ep is None:
+            if episode_id in self._expired:
+                raise not_found(
+                    f"episode {episode_id} expired after idle timeout "
+                    f"({self.idle_timeout_s:g} s without a call); start a new episode"
+                )
+            if episode_id in self._ended:
+                raise not_found(f"episode {episode_id} has ended")
+            raise not_found(f"episode {episode_id} not found")
+        if ep.owner != identity:
+            raise permission_denied(f"episode {episode_id} belongs to another robot")
+        ep.last_seen = self.clock()
+        return ep
+
+    def remove(self, episode_id: str) -> Optional[Episode]:
+        ep = self._episodes.pop(episode_id, None)
+        if ep is not None:
+            self._remember(self._ended, episode_id, None)
+            self._changed()
+        return ep
+
+    # -- expiry --------------------------------------------------------------------------------
+    def reap(self) -> list[Episode]:
+        """Drop every idle, non-busy episode past the timeout; returns them."""
+        now = self.clock()
+        gone = []
+        for ep in list(self._episodes.values()):
+            idle = now - ep.last_seen
+            if ep.busy == 0 and not ep.lock.locked() and idle > self.idle_timeout_s:
+                del self._episodes[ep.episode_id]
+                self._remember(self._expired, ep.episode_id, idle)
+                gone.append(ep)
+        if gone:
+            self._changed()
+        return gone
+
+    def _remember(self, od: OrderedDict, key: str, value: Any) -> None:
+        if self.remember_expired <= 0:
+            return
+        od[key] = value
+        od.move_to_end(key)
+        while len(od) > self.remember_expired:
+            od.popitem(last=False)
+
+    # -- stats ---------------------------------------------------------------------------------
+    def world_stats(self) -> tuple[float, int]:
+        """(mean occupancy ratio, total occupied slots) over live episodes."""
+        eps = self._episodes.values()
+        if not eps:
+            return 0.0, 0
+        tokens = sum(e.world_tokens for e in eps)
+        ratio = sum(e.world_tokens / max(1, e.world_capacity) for e in eps) / len(self._episodes)
+        return float(ratio), int(tokens)
+
+    def _changed(self) -> None:
+        if self.on_change is not None:
+            self.on_change(self)
+
+    def touch_stats(self) -> None:
+        self._changed()

@@ -1,0 +1,89 @@
+"""Prometheus metrics of the policy service, on their own registry (served at ``/metrics``)."""
+from __future__ import annotations
+
+import logging
+from typing import Optional
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+
+__all__ = ["ServiceMetrics"]
+
+log = logging.getLogger("atlasvla.server.metrics")
+
+# Seconds: 0.5 ms .. 10 s (step latency of the tiny preset on CPU is tens of ms; the paper preset ~100 ms+).
+_LATENCY_BUCKETS = (
+    0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075,
+    0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0,
+)
+_BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64)
+
+
+class ServiceMetrics:
+    """All service metrics; one instance per server (each on a fresh registry, so tests can run many)."""
+
+    def __init__(self, registry: Optional[CollectorRegistry] = None) -> None:
+        self.registry = registry or CollectorRegistry(auto_describe=True)
+        r = self.registry
+        self.step_latency = Histogram(
+            "atlasvla_step_latency_seconds",
+            "Server-side step latency, request received to response ready (replays excluded)",
+            buckets=_LATENCY_BUCKETS, registry=r,
+        )
+        self.step_queue = Histogram(
+            "atlasvla_step_queue_seconds",
+            "Time a step waited for a batch slot / the inference worker",
+            buckets=_LATENCY_BUCKETS, registry=r,
+        )
+        self.step_model = Histogram(
+            "atlasvla_step_model_seconds",
+            "Batched forward pass (memory update + action sampling) that served the step",
+            buckets=_LATENCY_BUCKETS, registry=r,
+        )
+        self.step_preprocess = Histogram(
+            "atlasvla_step_preprocess_seconds",
+            "Decoding and validation of the step request on the server",
+            buckets=_LATENCY_BUCKETS, registry=r,
+        )
+        self.batch_size = Histogram(
+            "atlasvla_batch_size", "Episodes stepped together per forward pass", buckets=_BATCH_BUCKETS, registry=r
+        )
+        self.steps = Counter("atlasvla_steps_total", "Steps served (replays excluded)", registry=r)
+        self.replays = Counter("atlasvla_step_replays_total", "Retried step_index answered from the store", registry=r)
+        self.episodes_started = Counter("atlasvla_episodes_started_total", "Episodes started", registry=r)
+        self.episodes_ended = Counter("atlasvla_episodes_ended_total", "Episodes ended by EndEpisode", registry=r)
+        self.episodes_expired = Counter(
+            "atlasvla_episodes_expired_total", "Episodes reaped after the idle timeout", registry=r
+        )
+        self.errors = Counter("atlasvla_errors_total", "Failed calls by gRPC status code", ["code"], registry=r)
+        self.active_episodes = Gauge("atlasvla_active_episodes", "Episodes currently held", registry=r)
+        self.world_occupancy = Gauge(
+            "atlasvla_world_memory_occupancy",
+            "Mean world-memory occupancy over active episodes (occupied slots / capacity, 0..1)",
+            registry=r,
+        )
+        self.world_tokens = Gauge(
+            "atlasvla_world_memory_tokens", "Occupied world-memory slots summed over active episodes", registry=r
+        )
+        self.serving = Gauge("atlasvla_serving", "1 when the model is loaded and the server is not draining", registry=r)
+        self._http = None
+
+    def error(self, code) -> None:
+        self.errors.labels(code=getattr(code, "name", str(code))).inc()
+
+    def start_http(self, port: int, host: str) -> Optional[int]:
+        """Serve ``/metrics`` on ``host:port`` (0 = a free port); returns the bound port, None if disabled."""
+        if port < 0:
+            return None
+        httpd, _thread = start_http_server(port, addr=host, registry=self.registry)
+        self._http = httpd
+        bound = int(httpd.server_port)
+        return bound
+
+    def stop_http(self) -> None:
+        if self._http is not None:
+            try:
+                self._http.shutdown()
+                self._http.server_close()
+            except Exception:  # pragma: no cover
+                log.debug("metrics server shutdown failed", exc_info=True)
+            self._http = None

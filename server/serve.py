@@ -1,0 +1,85 @@
+"""``atlasvla serve``: run the policy service until SIGTERM / SIGINT, then drain.
+
+Prints one line ``atlasvla serve: listening on HOST:PORT`` (and ``metrics on http://...``) to stdout once the
+ports are bound (useful with ``--port 0``), and ``atlasvla serve: ready`` once the model is loaded.
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+
+from .settings import ServerSettings, add_settings_arguments, settings_from_args
+
+__all__ = ["add_arguments", "run", "serve"]
+
+log = logging.getLogger("atlasvla.server")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_settings_arguments(parser)
+
+
+def _configure_logging(level: str) -> None:
+    logging.basicConfig(
+        level=getattr(logging, str(level).upper(), logging.INFO),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+
+
+async def serve(settings: ServerSettings) -> int:
+    from .service import PolicyServer
+
+    server = PolicyServer(settings)
+    await server.start()
+    print(f"atlasvla serve: listening on {server.address}", flush=True)
+    if server.metrics_port:
+        print(f"atlasvla serve: metrics on http://{settings.metrics_host or settings.host}:{server.metrics_port}/metrics",
+              flush=True)
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+
+    def _on_signal(signame: str) -> None:
+        if not stop.is_set():
+            log.info("%s received: draining", signame)
+            print(f"atlasvla serve: {signame} received, draining", flush=True)
+        stop.set()
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        try:
+            loop.add_signal_handler(sig, _on_signal, sig.name)
+        except (NotImplementedError, RuntimeError):  # pragma: no cover - non-unix
+            signal.signal(sig, lambda *_: loop.call_soon_threadsafe(_on_signal, "signal"))
+
+    ready = asyncio.ensure_future(server.wait_ready())
+    stopping = asyncio.ensure_future(stop.wait())
+    await asyncio.wait((ready, stopping), return_when=asyncio.FIRST_COMPLETED)
+    if ready.done():
+        if ready.exception() is not None:
+            log.error("%s", ready.exception())
+            await server.drain(grace=0)
+            return 1
+        print("atlasvla serve: ready", flush=True)
+    await stopping
+    await server.drain()
+    print("atlasvla serve: stopped", flush=True)
+    return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        settings = settings_from_args(args)
+    except Exception as exc:  # pydantic ValidationError / ValueError: a usage error, no traceback
+        print(f"atlasvla serve: invalid settings: {exc}", file=sys.stderr)
+        return 2
+    _configure_logging(settings.log_level)
+    try:
+        import uvloop  # type: ignore[import-not-found]
+    except ImportError:  # pragma: no cover - windows
+        uvloop = None
+    if uvloop is not None:
+        return int(uvloop.run(serve(settings)))
+    return int(asyncio.run(serve(settings)))

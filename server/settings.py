@@ -1,0 +1,122 @@
+"""Server settings: command-line flags over ``ATLASVLA_*`` environment variables over defaults.
+
+Every field can be set as an environment variable with the ``ATLASVLA_`` prefix (``ATLASVLA_PORT=50051``,
+``ATLASVLA_MAX_BATCH=8``, ``ATLASVLA_TLS_CERT=/certs/tls.crt`` ...) or as the matching ``atlasvla serve`` flag
+(``--port``, ``--max-batch``, ``--tls-cert``); a flag given on the command line wins over the environment.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any, Optional
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+__all__ = ["ServerSettings", "load_auth_tokens", "add_settings_arguments", "settings_from_args"]
+
+MiB = 1024 * 1024
+
+
+class ServerSettings(BaseSettings):
+    """All knobs of ``atlasvla serve``. Times in seconds unless the name ends in ``_ms``."""
+
+    model_config = SettingsConfigDict(env_prefix="ATLASVLA_", extra="ignore", frozen=True)
+
+    host: str = Field("127.0.0.1", description="address to bind (0.0.0.0 in containers)")
+    port: int = Field(50051, ge=0, le=65535, description="gRPC port; 0 picks a free port (printed and logged)")
+    metrics_port: int = Field(
+        9464, ge=-1, le=65535, description="Prometheus /metrics port; 0 picks a free port, -1 disables"
+    )
+    metrics_host: Optional[str] = Field(None, description="address for /metrics (default: same as --host)")
+    checkpoint: Optional[str] = Field(None, description="checkpoint directory (safetensors + json)")
+    preset: Optional[str] = Field(None, description="serve an untrained preset instead of a checkpoint, e.g. tiny")
+    seed: int = Field(0, description="init seed for --preset")
+    max_episodes: int = Field(64, ge=1, description="concurrent episodes held at most (RESOURCE_EXHAUSTED beyond)")
+    episode_idle_timeout_s: float = Field(300.0, gt=0, description="an episode without a call expires after this")
+    max_batch: int = Field(8, ge=1, description="episodes stepped together in one forward pass at most")
+    max_batch_wait_ms: float = Field(
+        5.0, ge=0, description="longest time the first step of a batch waits for more episodes"
+    )
+    threads: int = Field(2, ge=1, description="torch intra-op threads of the inference worker")
+    tls_cert: Optional[str] = Field(None, description="PEM server certificate (enables TLS)")
+    tls_key: Optional[str] = Field(None, description="PEM private key of --tls-cert")
+    tls_client_ca: Optional[str] = Field(None, description="PEM CA bundle: require client certs signed by it (mTLS)")
+    auth_tokens_file: Optional[str] = Field(
+        None, description='bearer tokens: JSON {"token": "robot_id"} or lines "token robot_id"'
+    )
+    max_message_bytes: int = Field(8 * MiB, ge=1024, description="largest accepted request, bytes")
+    drain_grace_s: float = Field(30.0, ge=0, description="on SIGTERM: longest wait for in-flight calls")
+    drain_delay_s: float = Field(
+        0.0, ge=0, description="on SIGTERM: keep serving existing episodes (health NOT_SERVING) this long first"
+    )
+    expired_ids_remembered: int = Field(10000, ge=0, description="expired episode ids kept to answer 'expired'")
+    log_level: str = Field("INFO", description="DEBUG, INFO, WARNING, ERROR")
+
+    @model_validator(mode="after")
+    def _check(self) -> "ServerSettings":
+        if self.checkpoint and self.preset:
+            raise ValueError("give either --checkpoint or --preset, not both")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ValueError("--tls-cert and --tls-key go together")
+        if self.tls_client_ca and not self.tls_cert:
+            raise ValueError("--tls-client-ca (mTLS) needs --tls-cert and --tls-key")
+        return self
+
+    @property
+    def tls(self) -> bool:
+        return bool(self.tls_cert)
+
+
+def load_auth_tokens(path: str | os.PathLike[str]) -> dict[str, str]:
+    """Read a tokens file: a JSON object ``{"token": "robot_id", ...}`` or text lines ``token robot_id``.
+
+    Blank lines and ``#`` comments are ignored in the text form. Raises ``ValueError`` on a malformed file.
+    """
+    text = Path(path).read_text(encoding="utf-8")
+    stripped = text.strip()
+    tokens: dict[str, str] = {}
+    if stripped.startswith("{"):
+        data = json.loads(stripped)
+        if not isinstance(data, dict):
+            raise ValueError(f"{path}: expected a JSON object token -> robot id")
+        for token, robot in data.items():
+            if not isinstance(token, str) or not isinstance(robot, str) or not token or not robot:
+                raise ValueError(f"{path}: tokens and robot ids must be non-empty strings")
+            tokens[token] = robot
+    else:
+        for n, line in enumerate(text.splitlines(), 1):
+            line = line.split("#", 1)[0].strip()
+            if not line:
+                continue
+            parts = line.split()
+            if len(parts) != 2:
+                raise ValueError(f"{path}:{n}: expected 'token robot_id'")
+            tokens[parts[0]] = parts[1]
+    if not tokens:
+        raise ValueError(f"{path}: no tokens")
+    return tokens
+
+
+def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per settings field (``--max-batch`` for ``max_batch``); defaults come from env / the model."""
+    for name, field in ServerSettings.model_fields.items():
+        flag = "--" + name.replace("_", "-")
+        env = "ATLASVLA_" + name.upper()
+        default = field.default
+        annotation = field.annotation
+        kind: Any = str
+        if annotation in (int, Optional[int]):
+            kind = int
+        elif annotation in (float, Optional[float]):
+            kind = float
+        help_text = f"{field.description} [env {env}; default {default}]"
+        parser.add_argument(flag, dest=name, type=kind, default=None, help=help_text)
+
+
+def settings_from_args(args: argparse.Namespace, **overrides: Any) -> ServerSettings:
+    values = {name: getattr(args, name) for name in ServerSettings.model_fields if getattr(args, name, None) is not None}
+    values.update(overrides)
+    return ServerSettings(**values)

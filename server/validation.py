@@ -1,0 +1,169 @@
+"""Request validation: everything a request carries is checked here, before anything touches the model.
+
+Every failure is a ``ServiceError(INVALID_ARGUMENT, "<field>: <reason>")`` naming the field, and nothing
+about the episode changes, so the caller can fix the request and carry on. The tensor / matrix checks
+are the client's wire-contract validators (``atlasvla_client.tensors``, ``atlasvla_client.images``):
+the server imports the contract, never the reverse.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from atlasvla_client._proto import policy_pb2
+from atlasvla_client.errors import ContractError
+from atlasvla_client.contract import check_intrinsics, check_proprio
+from atlasvla_client.images import decode_image
+from atlasvla_client.tensors import proto_to_matrix, tensor_to_numpy
+
+from .errors import ServiceError, invalid
+
+
+__all__ = [
+    "ValidatedStart",
+    "ValidatedStep",
+    "validate_start",
+    "validate_step",
+    "check_message_size",
+    "decode_wrist_image",
+    "RIGID_TOL",
+    "MAX_IMAGE_SIDE",
+]
+
+#: Pose rigidity tolerance (max |R^T R - I|, |det R - 1|, last-row deviation). Loose enough for
+#: float32 poses from simulators, tight enough to reject scaled or sheared matrices.
+RIGID_TOL = 1e-3
+#: Largest accepted frame side in pixels (intrinsics and decoded images).
+MAX_IMAGE_SIDE = 4096
+MAX_INSTRUCTION_CHARS = 2000
+MAX_JOINTS = 64
+
+
+@dataclass(frozen=True)
+class ValidatedStart:
+    instruction: str
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    hand_to_camera: np.ndarray  # float64 [4, 4]
+    seed: int
+    robot_id: str
+
+
+@dataclass(frozen=True)
+class ValidatedStep:
+    rgb: np.ndarray              # uint8 [H, W, 3] RGB
+    depth: Optional[np.ndarray]  # float32 [H, W] metres (0 = missing) or None
+    ee_pose: np.ndarray          # float64 [4, 4]
+    gripper: float
+
+
+def _wrap(exc: ContractError) -> ServiceError:
+    return invalid(exc.field, exc.message)
+
+
+def validate_start(req: policy_pb2.StartEpisodeRequest) -> ValidatedStart:
+    instruction = req.instruction.strip()
+    if not instruction:
+        raise invalid("instruction", "must be a non-empty natural-language task")
+    if len(instruction) > MAX_INSTRUCTION_CHARS:
+        raise invalid("instruction", f"{len(instruction)} characters, over the limit of {MAX_INSTRUCTION_CHARS}")
+    if not req.HasField("intrinsics"):
+        raise invalid("intrinsics", "missing (fx, fy, cx, cy, width, height of the wrist camera)")
+    try:
+        fx, fy, cx, cy, width, height = check_intrinsics(req.intrinsics, max_side=MAX_IMAGE_SIDE)
+    except ContractError as exc:
+        raise _wrap(exc) from None
+    if not req.HasField("hand_to_camera"):
+        raise invalid("hand_to_camera", "missing (4x4 camera pose in the end-effector frame)")
+    try:
+        T = proto_to_matrix(req.hand_to_camera, field="hand_to_camera", rigid=True, tol=RIGID_TOL)
+    except ContractError as exc:
+        raise _wrap(exc) from None
+    return ValidatedStart(
+        instruction=instruction,
+        fx=float(fx),
+        fy=float(fy),
+        cx=float(cx),
+        cy=float(cy),
+        width=int(width),
+        height=int(height),
+        hand_to_camera=T,
+        seed=int(req.seed),
+        robot_id=req.robot_id,
+    )
+
+
+def check_message_size(req: policy_pb2.StepRequest, limit: int) -> None:
+    """Reject a request over ``limit`` bytes, naming its largest field (the transport limit is higher)."""
+    size = req.ByteSize()
+    if size <= limit:
+        return
+    candidates = []
+    if req.HasField("wrist_rgb"):
+        which = req.wrist_rgb.WhichOneof("data") or "wrist_rgb"
+        candidates.append((req.wrist_rgb.ByteSize(), f"wrist_rgb.{which}" if which != "wrist_rgb" else which))
+    if req.HasField("depth"):
+        candidates.append((req.depth.ByteSize(), "depth"))
+    if req.HasField("proprio"):
+        candidates.append((req.proprio.ByteSize(), "proprio"))
+    field = max(candidates)[1] if candidates else "request"
+    raise invalid(field, f"request is {size} bytes, over the server limit of {limit} bytes (max_message_bytes)")
+
+
+# --- images ----------------------------------------------------------------------------------------
+
+
+def decode_wrist_image(img: policy_pb2.Image, hw: tuple[int, int], field: str = "wrist_rgb") -> np.ndarray:
+    """Decode and check a wrist frame: uint8 [H, W, 3] RGB of exactly the episode's size.
+
+    The client's decoder checks the header size before decoding (no decompression bombs), rejects
+    truncated JPEG, non-RGB PNG and malformed raw tensors, naming ``wrist_rgb.<encoding>``.
+    """
+    return decode_image(img, field=field, expected_hw=hw)
+
+
+# --- steps -----------------------------------------------------------------------------------------
+
+
+def validate_step(req: policy_pb2.StepRequest, hw: tuple[int, int]) -> ValidatedStep:
+    """Decode and check one step's payload for an episode whose frames are ``hw`` = (height, width)."""
+    H, W = hw
+    try:
+        if not req.HasField("wrist_rgb"):
+            raise ContractError("wrist_rgb", "missing (wrist camera frame: jpeg, png or raw)")
+        if not req.HasField("proprio"):
+            raise ContractError("proprio", "missing (ee_pose and gripper)")
+        ee, g, _joints = check_proprio(req.proprio, tol=RIGID_TOL, max_joints=MAX_JOINTS)
+        if not math.isfinite(req.timestamp):
+            raise ContractError("timestamp", "must be finite")
+        depth = None
+        if req.HasField("depth"):
+            d = tensor_to_numpy(
+                req.depth,
+                field="depth",
+                allowed_dtypes=("float32", "uint16"),
+                shape=(H, W),
+                finite=True,
+            )
+            if d.dtype == np.uint16:
+                depth = d.astype(np.float32) * np.float32(1e-3)  # millimetres -> metres
+            else:
+                depth = np.array(d, dtype=np.float32)  # writable copy, detached from the message buffer
+            # Non-positive = missing reading (confidence 0). NaN / inf are rejected above (the issue's
+            # contract: "NaN/inf in pose or depth -> INVALID_ARGUMENT"), stricter than the client's
+            # decode_depth, which maps NaN to missing.
+            np.maximum(depth, 0.0, out=depth)
+        rgb = decode_wrist_image(req.wrist_rgb, (H, W))
+    except ContractError as exc:
+        raise _wrap(exc) from None
+    if not rgb.flags.writeable or not rgb.flags.c_contiguous:
+        rgb = np.array(rgb, dtype=np.uint8, order="C")
+    return ValidatedStep(rgb=rgb, depth=depth, ee_pose=ee, gripper=g)
+
