@@ -1,0 +1,170 @@
+"""Backbone over [instruction tokens, visual tokens, world-state tokens, proprio token, intent queries]
+(Sec. 3.3, Eq. 6): Z_ego = Softmax(Q_ego K^T / sqrt(d)) V, read at the intent-query positions.
+
+`tiny`: a bidirectional pre-norm transformer with a built-in byte-level tokenizer.
+`paper`: a LLaMA-2-7B-shaped decoder (OpenVLA). Its parameter names follow the Hugging Face LLaMA
+layout (`layers.N.self_attn.q_proj.weight`, ...), so a local safetensors folder of LLaMA weights maps
+onto it by name with `load_llama_weights`.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .layers import EncoderBlock
+
+BOS, EOS, PAD = 256, 257, 258
+
+
+def tokenize(texts: list[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Byte-level tokenizer: UTF-8 bytes + BOS/EOS, padded -> (ids int64 [B, L], mask bool [B, L])."""
+    ids = torch.full((len(texts), max_len), PAD, dtype=torch.long)
+    for i, t in enumerate(texts):
+        b = [BOS] + list(t.encode("utf-8"))[: max_len - 2] + [EOS]
+        ids[i, : len(b)] = torch.tensor(b)
+    return ids, ids != PAD
+
+
+class TinyBackbone(nn.Module):
+    def __init__(self, cfg) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.embed = nn.Embedding(cfg.vocab_size, d)
+        self.text_pos = nn.Parameter(torch.randn(1, cfg.max_text_tokens, d) * 0.02)
+        self.vis_pos = nn.Parameter(torch.randn(1, cfg.tokens_per_frame, d) * 0.02)
+        self.type_emb = nn.Parameter(torch.randn(5, d) * 0.02)   # text, visual, world, proprio, query
+        self.blocks = nn.ModuleList([EncoderBlock(d, cfg.backbone_heads, cfg.backbone_ffn_mult)
+                                     for _ in range(cfg.backbone_depth)])
+        self.norm = nn.LayerNorm(d)
+
+    def forward(self, text_ids: torch.Tensor, text_mask: torch.Tensor, visual: torch.Tensor,
+                world: torch.Tensor | None, proprio: torch.Tensor | None, queries: torch.Tensor) -> torch.Tensor:
+        """text_ids [B, Lt], visual [B, P, d], world [B, P, d] | None, proprio [B, 1, d] | None,
+        queries [B, N, d] -> Z_ego [B, N, d]."""
+        B = visual.shape[0]
+        parts = [self.embed(text_ids) + self.text_pos[:, : text_ids.shape[1]] + self.type_emb[0],
+                 visual + self.vis_pos + self.type_emb[1]]
+        masks = [text_mask, torch.ones(B, visual.shape[1], dtype=torch.bool, device=visual.device)]
+        if world is not None:
+            parts.append(world + self.type_emb[2])
+            masks.append(torch.ones(B, world.shape[1], dtype=torch.bool, device=visual.device))
+        if proprio is not None:
+            parts.append(proprio + self.type_emb[3])
+            masks.append(torch.ones(B, 1, dtype=torch.bool, device=visual.device))
+        parts.append(queries + self.type_emb[4])
+        masks.append(torch.ones(B, queries.shape[1], dtype=torch.bool, device=visual.device))
+        x, mask = torch.cat(parts, 1), torch.cat(masks, 1)
+        for b in self.blocks:
+            x = b(x, mask)
+        return self.norm(x[:, -queries.shape[1]:])
+
+
+# ---- paper backbone: LLaMA-2 decoder -------------------------------------------------------------
+
+class RMSNorm(nn.Module):
+    def __init__(self, dim: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(dim))
+        self.eps = eps
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.weight * x * torch.rsqrt(x.pow(2).mean(-1, keepdim=True) + self.eps)
+
+
+def _rope(x: torch.Tensor, pos: torch.Tensor, theta: float = 10000.0) -> torch.Tensor:
+    d = x.shape[-1]
+    inv = 1.0 / theta ** (torch.arange(0, d, 2, device=x.device, dtype=torch.float32) / d)
+    ang = pos[:, None].float() * inv[None]                        # [L, d/2]
+    cos, sin = torch.cat([ang.cos()] * 2, -1), torch.cat([ang.sin()] * 2, -1)
+    x1, x2 = x[..., : d // 2], x[..., d // 2:]
+    return x * cos + torch.cat([-x2, x1], -1) * sin
+
+
+class LlamaAttention(nn.Module):
+    def __init__(self, d: int, heads: int) -> None:
+        super().__init__()
+        self.h = heads
+        self.q_proj, self.k_proj = nn.Linear(d, d, bias=False), nn.Linear(d, d, bias=False)
+        self.v_proj, self.o_proj = nn.Linear(d, d, bias=False), nn.Linear(d, d, bias=False)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        B, L, D = x.shape
+        pos = torch.arange(L, device=x.device)
+        q, k, v = (p(x).view(B, L, self.h, D // self.h).transpose(1, 2) for p in (self.q_proj, self.k_proj, self.v_proj))
+        q, k = _rope(q, pos), _rope(k, pos)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        return self.o_proj(y.transpose(1, 2).reshape(B, L, D))
+
+
+class LlamaMLP(nn.Module):
+    def __init__(self, d: int, hidden: int) -> None:
+        super().__init__()
+        self.gate_proj = nn.Linear(d, hidden, bias=False)
+        self.up_proj = nn.Linear(d, hidden, bias=False)
+        self.down_proj = nn.Linear(hidden, d, bias=False)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.down_proj(F.silu(self.gate_proj(x)) * self.up_proj(x))
+
+
+class LlamaLayer(nn.Module):
+    def __init__(self, d: int, heads: int, hidden: int) -> None:
+        super().__init__()
+        self.input_layernorm, self.self_attn = RMSNorm(d), LlamaAttention(d, heads)
+        self.post_attention_layernorm, self.mlp = RMSNorm(d), LlamaMLP(d, hidden)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        x = x + self.self_attn(self.input_layernorm(x), mask)
+        return x + self.mlp(self.post_attention_layernorm(x))
+
+
+class LlamaBackbone(nn.Module):
+    """Decoder-only LLaMA-2 (causal). The intent queries come last, so they attend to every token."""
+
+    def __init__(self, cfg) -> None:
+        super().__init__()
+        d = cfg.d_model
+        hidden = int(round(d * cfg.backbone_ffn_mult))
+        self.embed_tokens = nn.Embedding(cfg.vocab_size, d)
+        self.layers = nn.ModuleList([LlamaLayer(d, cfg.backbone_heads, hidden) for _ in range(cfg.backbone_depth)])
+        self.norm = RMSNorm(d)
+
+    def forward(self, text_ids, text_mask, visual, world, proprio, queries) -> torch.Tensor:
+        parts = [self.embed_tokens(text_ids), visual] + [p for p in (world, proprio) if p is not None] + [queries]
+        x = torch.cat(parts, 1)
+        B, L, _ = x.shape
+        pad = torch.cat([text_mask, torch.ones(B, L - text_mask.shape[1], dtype=torch.bool, device=x.device)], 1)
+        causal = torch.ones(L, L, dtype=torch.bool, device=x.device).tril()
+        mask = causal[None, None] & pad[:, None, None, :]
+        for layer in self.layers:
+            x = layer(x, mask)
+        return self.norm(x[:, -queries.shape[1]:])
+
+
+def load_llama_weights(module: LlamaBackbone, folder: str | Path) -> None:
+    """Load Hugging Face-layout LLaMA weights (`model.safetensors` or sharded with an index JSON)
+    from a local folder into `module` by name. Strict: every tensor must be present with its shape."""
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    index = folder / "model.safetensors.index.json"
+    files = sorted(set(json.loads(index.read_text())["weight_map"].values())) if index.exists() else ["model.safetensors"]
+    state: dict[str, torch.Tensor] = {}
+    for f in files:
+        for k, v in load_file(str(folder / f)).items():
+            if k.startswith("model."):
+                state[k[len("model."):]] = v
+    own = module.state_dict()
+    missing = sorted(set(own) - set(state))
+    bad = [k for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    if missing or bad:
+        raise ValueError(f"LLaMA weights in {folder} do not fit: missing {missing[:5]}, wrong shape {bad[:5]}")
+    module.load_state_dict({k: state[k] for k in own}, strict=True)
+
+
+def build_backbone(cfg) -> nn.Module:
+    return TinyBackbone(cfg) if cfg.backbone == "transformer" else LlamaBackbone(cfg)

@@ -1,0 +1,86 @@
+"""Checkpoints: a folder with safetensors weights + JSON config + JSON normalisation stats.
+
+    CKPT/model.safetensors     weights (tensors only: no pickle, nothing executable)
+    CKPT/config.json           AtlasConfig fields
+    CKPT/normalization.json    action q01 / q99
+    CKPT/meta.json             free-form training record (command, data seed, final loss, ...)
+
+Loading validates the config and that every tensor is present with the exact shape and nothing else
+is there; anything else is refused with a `CheckpointError`.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from .config import AtlasConfig, ConfigError
+from .normalize import ActionStats
+
+WEIGHTS, CONFIG, NORM, META = "model.safetensors", "config.json", "normalization.json", "meta.json"
+
+
+class CheckpointError(ValueError):
+    """The folder is not a valid AtlasVLA checkpoint."""
+
+
+def save_checkpoint(folder: str | Path, model: torch.nn.Module, cfg: AtlasConfig, stats: ActionStats,
+                    meta: dict[str, Any] | None = None) -> Path:
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    tmp = folder / (WEIGHTS + ".tmp")
+    save_file(state, str(tmp), metadata={"format": "atlasvla", "preset": cfg.preset})
+    tmp.replace(folder / WEIGHTS)
+    (folder / CONFIG).write_text(cfg.to_json() + "\n")
+    (folder / NORM).write_text(json.dumps(stats.to_dict(), indent=2) + "\n")
+    if meta is not None:
+        (folder / META).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
+    return folder
+
+
+def read_config(folder: str | Path) -> tuple[AtlasConfig, ActionStats]:
+    folder = Path(folder)
+    for name in (WEIGHTS, CONFIG, NORM):
+        if not (folder / name).is_file():
+            raise CheckpointError(f"{folder} is not a checkpoint: missing {name}")
+    try:
+        cfg = AtlasConfig.from_dict(json.loads((folder / CONFIG).read_text()))
+        stats = ActionStats.from_dict(json.loads((folder / NORM).read_text()))
+    except (json.JSONDecodeError, ConfigError, ValueError) as e:
+        raise CheckpointError(f"{folder}: {e}") from e
+    return cfg, stats
+
+
+def load_weights(folder: str | Path, model: torch.nn.Module) -> str:
+    """Strictly load weights into `model`; returns the checkpoint id (sha256 prefix of the weights)."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(folder) / WEIGHTS
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: unreadable weights: {e}") from e
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    extra = sorted(set(state) - set(own))
+    wrong = [f"{k}: {tuple(state[k].shape)} != {tuple(own[k].shape)}"
+             for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    if missing or extra or wrong:
+        raise CheckpointError(f"{path} does not match the config: missing {missing[:5]}, "
+                              f"unexpected {extra[:5]}, wrong shapes {wrong[:5]}")
+    bad_dtype = [k for k in own if state[k].dtype != own[k].dtype]
+    if bad_dtype:
+        raise CheckpointError(f"{path}: wrong dtypes for {bad_dtype[:5]}")
+    model.load_state_dict(state, strict=True)
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]

@@ -1,0 +1,193 @@
+"""One frozen, validated configuration for the AtlasVLA network, with named presets.
+
+Defaults follow the paper's Appendix (Table "Training and model hyperparameters"):
+chunk 16, DDIM 10 steps, CFG 1.5, condition dropout 0.1, world capacity 2048, voxel 0.025 m,
+2 ego-retrieval layers, 4 world-retrieval layers, 4 ego-working tokens; ego bank length 16
+(Appendix ablation "Memory length").
+
+Values the paper leaves open are our choices and say so below (window W, decay lambda, sizes
+of the `tiny` preset).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+# Ablation switches of the paper's Table "Ablation" (plus "w/o world conditioning in the DiT").
+ABLATIONS: tuple[str, ...] = (
+    "world",          # w/o persistent world memory (no world tokens anywhere, C_world = null)
+    "ego",            # w/o ego-working memory (bank disabled: C_ego retrieves from the current Z_ego only)
+    "world_update",   # w/o spatio-temporal update: naive accumulation (no voxel fusion, no window, FIFO)
+    "spatial_pe",     # w/o E_spatial in Eq. 3
+    "temporal_pe",    # w/o E_temporal in Eq. 3 and Eq. 7
+    "world_cond",     # w/o world-context attention in the DiT (world memory still built)
+)
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, of the wrong type, or out of range."""
+
+
+@dataclass(frozen=True)
+class AtlasConfig:
+    preset: str = "tiny"
+
+    # --- observation -----------------------------------------------------------------------
+    image_size: int = 128            # model input, square, pixels (frames of any size are resized)
+    patch_size: int = 16             # ViT patch, pixels; tokens per frame = (image_size / patch_size)^2
+    vision: str = "vit"              # "vit" (trained from scratch) | "dinov2_siglip" (paper, local weights)
+    vision_dim: int = 128
+    vision_depth: int = 4
+    vision_heads: int = 4
+    depth_min_m: float = 0.02        # sensor depth outside [min, max] gets confidence 0
+    depth_max_m: float = 3.0
+
+    # --- language / backbone (Eq. 6) -------------------------------------------------------
+    backbone: str = "transformer"    # "transformer" (tiny, byte tokenizer) | "llama2" (paper, local weights)
+    d_model: int = 128
+    backbone_depth: int = 4
+    backbone_heads: int = 4
+    backbone_ffn_mult: float = 4.0
+    vocab_size: int = 259            # 256 bytes + BOS, EOS, PAD
+    max_text_tokens: int = 48
+    use_proprio_token: bool = True   # S_t enters the backbone as one token (pose + gripper)
+
+    # --- persistent world memory (Eq. 2-5) -------------------------------------------------
+    world_capacity: int = 2048       # tokens per episode (Appendix)
+    voxel_size: float = 0.025        # metres (Appendix)
+    world_window: int = 100          # sliding window W, environment steps (not given in the paper: ours)
+    world_decay: float = 0.98        # lambda in W_t = lambda W_{t-1} + w_t (Eq. 5; value is ours)
+    pe_fourier_bands: int = 8        # Fourier bands of the 3D position fed to E_spatial
+    pe_max_steps: int = 4096         # period scale of the sinusoidal step features fed to E_temporal
+
+    # --- ego-working memory (Eq. 6-8) ------------------------------------------------------
+    ego_queries: int = 4             # N intent queries (Appendix)
+    ego_len: int = 16                # bank length L (Appendix ablation)
+    ego_retrieval_layers: int = 2    # Eq. 8 (Appendix)
+    world_retrieval_layers: int = 4  # Eq. 9 (Appendix)
+    retrieval_heads: int = 4
+
+    # --- action expert (Eq. 10-11) ---------------------------------------------------------
+    chunk_len: int = 16              # k (Appendix)
+    action_dim: int = 7              # 6-DoF end-effector delta + gripper
+    dit_dim: int = 128
+    dit_depth: int = 4
+    dit_heads: int = 4
+    dit_ffn_mult: float = 4.0
+    train_timesteps: int = 100       # K of the forward process (cosine schedule)
+    ddim_steps: int = 10             # Appendix
+    cfg_scale: float = 1.5           # Appendix
+    cond_dropout: float = 0.1        # Appendix, each condition independently
+    depth_loss_weight: float = 0.1   # auxiliary loss of the learned depth head against sensor depth
+
+    # --- ablations (inference and training) ------------------------------------------------
+    no_world: bool = False
+    no_ego: bool = False
+    no_world_update: bool = False
+    no_spatial_pe: bool = False
+    no_temporal_pe: bool = False
+    no_world_cond: bool = False
+
+    def __post_init__(self) -> None:
+        _validate(self)
+
+    # ---------------------------------------------------------------------------------------
+    @property
+    def tokens_per_frame(self) -> int:
+        return (self.image_size // self.patch_size) ** 2
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // self.patch_size
+
+    def ablations(self) -> list[str]:
+        return [a for a in ABLATIONS if getattr(self, "no_" + a)]
+
+    def with_ablations(self, names: list[str] | tuple[str, ...]) -> "AtlasConfig":
+        unknown = [n for n in names if n not in ABLATIONS]
+        if unknown:
+            raise ConfigError(f"unknown ablation(s) {unknown}; choose from {list(ABLATIONS)}")
+        return self.replace(**{"no_" + n: True for n in names})
+
+    def replace(self, **changes: Any) -> "AtlasConfig":
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "AtlasConfig":
+        if not isinstance(data, dict):
+            raise ConfigError("config must be a JSON object")
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise ConfigError(f"unknown config field(s): {unknown}")
+        kwargs: dict[str, Any] = {}
+        for k, v in data.items():
+            expected = type(getattr(cls(), k))
+            if expected is float and isinstance(v, int) and not isinstance(v, bool):
+                v = float(v)
+            if not isinstance(v, expected) or (expected is int and isinstance(v, bool)):
+                raise ConfigError(f"config field {k!r} must be {expected.__name__}, got {type(v).__name__}")
+            kwargs[k] = v
+        return cls(**kwargs)
+
+
+def _validate(c: AtlasConfig) -> None:
+    def need(cond: bool, msg: str) -> None:
+        if not cond:
+            raise ConfigError(msg)
+
+    need(c.image_size > 0 and c.patch_size > 0 and c.image_size % c.patch_size == 0,
+         f"image_size ({c.image_size}) must be a positive multiple of patch_size ({c.patch_size})")
+    need(c.vision in ("vit", "dinov2_siglip"), f"vision must be 'vit' or 'dinov2_siglip', got {c.vision!r}")
+    need(c.backbone in ("transformer", "llama2"), f"backbone must be 'transformer' or 'llama2', got {c.backbone!r}")
+    for name in ("vision_dim", "d_model", "dit_dim"):
+        need(getattr(c, name) > 0, f"{name} must be > 0")
+    for dim, heads in (("vision_dim", "vision_heads"), ("d_model", "backbone_heads"),
+                       ("d_model", "retrieval_heads"), ("dit_dim", "dit_heads")):
+        need(getattr(c, heads) > 0 and getattr(c, dim) % getattr(c, heads) == 0,
+             f"{dim} ({getattr(c, dim)}) must be divisible by {heads} ({getattr(c, heads)})")
+    need(c.world_capacity >= c.tokens_per_frame,
+         f"world_capacity ({c.world_capacity}) must hold at least one frame ({c.tokens_per_frame} tokens)")
+    need(c.voxel_size > 0, "voxel_size must be > 0 metres")
+    need(c.world_window >= 1, "world_window must be >= 1 step")
+    need(0.0 < c.world_decay <= 1.0, "world_decay (lambda) must be in (0, 1]")
+    need(c.ego_queries >= 1 and c.ego_len >= 2, "need ego_queries >= 1 and ego_len >= 2")
+    need(c.chunk_len >= 1 and c.action_dim == 7, "chunk_len >= 1 and action_dim == 7 (6-DoF + gripper)")
+    need(c.ddim_steps >= 1 and c.train_timesteps >= c.ddim_steps, "need 1 <= ddim_steps <= train_timesteps")
+    need(c.cfg_scale >= 0.0, "cfg_scale must be >= 0")
+    need(0.0 <= c.cond_dropout < 1.0, "cond_dropout must be in [0, 1)")
+    need(0.0 < c.depth_min_m < c.depth_max_m, "need 0 < depth_min_m < depth_max_m")
+    need(c.max_text_tokens >= 2 and c.vocab_size >= 259, "max_text_tokens >= 2 and vocab_size >= 259")
+
+
+def _tiny() -> AtlasConfig:
+    return AtlasConfig(preset="tiny")
+
+
+def _paper() -> AtlasConfig:
+    # DINOv2 + SigLIP at 224 with patch 14 -> 16 x 16 = 256 patches; LLaMA-2 7B (OpenVLA) backbone;
+    # a DiT of ~300M parameters (d=1024, 14 blocks of self + ego + world attention + FFN).
+    return AtlasConfig(
+        preset="paper", image_size=224, patch_size=14, vision="dinov2_siglip", vision_dim=2176,
+        vision_depth=24, vision_heads=16, backbone="llama2", d_model=4096, backbone_depth=32,
+        backbone_heads=32, backbone_ffn_mult=11008 / 4096, vocab_size=32064, max_text_tokens=64,
+        retrieval_heads=32, dit_dim=1024, dit_depth=14, dit_heads=16, world_capacity=2048,
+    )
+
+
+PRESETS = {"tiny": _tiny, "paper": _paper}
+
+
+def get_preset(name: str, **overrides: Any) -> AtlasConfig:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    cfg = PRESETS[name]()
+    return cfg.replace(**overrides) if overrides else cfg

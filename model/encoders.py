@@ -1,0 +1,76 @@
+"""Vision encoder (patch tokens X_t) and depth estimator (D_t, c_t) for one wrist frame.
+
+`tiny`: a small ViT trained from scratch, and a learned depth head on its tokens that predicts a
+(4 x 4 sub-pixel) depth map and confidence per patch.
+`paper`: DINOv2 ViT-L/14 and SigLIP so400m/14 patch features concatenated (256 patches at 224),
+frozen. Their architecture is defined here in plain PyTorch so sizes can be counted on the meta
+device; loading their published weights from a local folder is NOT built yet (see README).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from .layers import EncoderBlock
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+class ViT(nn.Module):
+    """Patch embedding + learned positions + pre-norm blocks: img [B,3,S,S] in [0,1] -> [B, P, dim]."""
+
+    def __init__(self, image_size: int, patch: int, dim: int, depth: int, heads: int, mult: float = 4.0) -> None:
+        super().__init__()
+        self.patch = nn.Conv2d(3, dim, kernel_size=patch, stride=patch)
+        n = (image_size // patch) ** 2
+        self.pos = nn.Parameter(torch.randn(1, n, dim) * 0.02)
+        self.blocks = nn.ModuleList([EncoderBlock(dim, heads, mult) for _ in range(depth)])
+        self.norm = nn.LayerNorm(dim)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        x = self.patch((img - self.mean) / self.std).flatten(2).transpose(1, 2) + self.pos
+        for b in self.blocks:
+            x = b(x)
+        return self.norm(x)
+
+
+class DualViT(nn.Module):
+    """Paper encoder: DINOv2 ViT-L/14 (1024-d, 24 blocks) ++ SigLIP so400m/14 (1152-d, 27 blocks)
+    -> [B, 256, 2176] at 224. Frozen in the paper."""
+
+    def __init__(self, image_size: int = 224, patch: int = 14) -> None:
+        super().__init__()
+        self.dino = ViT(image_size, patch, 1024, 24, 16, 4.0)
+        self.siglip = ViT(image_size, patch, 1152, 27, 16, 4304 / 1152)
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.dino(img), self.siglip(img)], dim=-1)
+
+
+class DepthHead(nn.Module):
+    """Learned monocular depth for frames sent without sensor depth.
+
+    tokens [B, P, dim] -> (depth [B, g*s, g*s] metres, confidence [B, g*s, g*s] in (0, 1)) with
+    s = 4 sub-pixels per patch side; patch-level values then come from `geometry.patch_depth`.
+    """
+
+    def __init__(self, dim: int, grid: int, sub: int = 4) -> None:
+        super().__init__()
+        self.grid, self.sub = grid, sub
+        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 2 * sub * sub))
+
+    def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        B, P, _ = tokens.shape
+        g, s = self.grid, self.sub
+        y = self.mlp(tokens).view(B, g, g, 2, s, s).permute(0, 3, 1, 4, 2, 5).reshape(B, 2, g * s, g * s)
+        log_depth, conf_logit = y[:, 0], y[:, 1]
+        return torch.exp(log_depth.clamp(-6.0, 3.0)) * 0.5, torch.sigmoid(conf_logit)
+
+
+def build_vision(cfg) -> nn.Module:
+    if cfg.vision == "vit":
+        return ViT(cfg.image_size, cfg.patch_size, cfg.vision_dim, cfg.vision_depth, cfg.vision_heads)
+    return DualViT(cfg.image_size, cfg.patch_size)

@@ -1,0 +1,90 @@
+"""Transformer building blocks shared by the encoders, the backbone, the retrievals and the DiT."""
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class Attention(nn.Module):
+    """Multi-head attention; self-attention when `context` is None.
+
+    mask: bool [B, Lk] (True = key may be attended) or None.
+    """
+
+    def __init__(self, dim: int, heads: int, context_dim: int | None = None) -> None:
+        super().__init__()
+        self.heads = heads
+        cdim = context_dim or dim
+        self.q = nn.Linear(dim, dim)
+        self.k = nn.Linear(cdim, dim)
+        self.v = nn.Linear(cdim, dim)
+        self.out = nn.Linear(dim, dim)
+
+    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
+                mask: torch.Tensor | None = None) -> torch.Tensor:
+        ctx = x if context is None else context
+        B, Lq, D = x.shape
+        Lk = ctx.shape[1]
+        h = self.heads
+        q = self.q(x).view(B, Lq, h, D // h).transpose(1, 2)
+        k = self.k(ctx).view(B, Lk, h, D // h).transpose(1, 2)
+        v = self.v(ctx).view(B, Lk, h, D // h).transpose(1, 2)
+        attn_mask = None if mask is None else mask[:, None, None, :]
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
+        return self.out(y.transpose(1, 2).reshape(B, Lq, D))
+
+
+class FeedForward(nn.Module):
+    def __init__(self, dim: int, mult: float = 4.0) -> None:
+        super().__init__()
+        hidden = int(dim * mult)
+        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class EncoderBlock(nn.Module):
+    """Pre-norm transformer block: x + SelfAttn(LN x), x + FFN(LN x)."""
+
+    def __init__(self, dim: int, heads: int, mult: float = 4.0) -> None:
+        super().__init__()
+        self.n1, self.attn = nn.LayerNorm(dim), Attention(dim, heads)
+        self.n2, self.ffn = nn.LayerNorm(dim), FeedForward(dim, mult)
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.n1(x), mask=mask)
+        return x + self.ffn(self.n2(x))
+
+
+class CrossBlock(nn.Module):
+    """Query tokens read a context: x + CrossAttn(LN x, ctx), then x + FFN(LN x); a final AddNorm
+    as in Eq. 9's AddNorm(FFN(IntentAttn(.)))."""
+
+    def __init__(self, dim: int, heads: int, mult: float = 4.0) -> None:
+        super().__init__()
+        self.nq, self.nc, self.attn = nn.LayerNorm(dim), nn.LayerNorm(dim), Attention(dim, heads)
+        self.n2, self.ffn = nn.LayerNorm(dim), FeedForward(dim, mult)
+        self.norm_out = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.attn(self.nq(x), self.nc(ctx), mask)
+        return self.norm_out(x + self.ffn(self.n2(x)))
+
+
+def sinusoidal(x: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.Tensor:
+    """Sinusoidal features of a scalar per element: x [...] -> [..., dim]."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=torch.float32, device=x.device) / half)
+    args = x.float()[..., None] * freqs
+    return torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+
+
+def fourier3d(p: torch.Tensor, bands: int, scale: float = 1.0) -> torch.Tensor:
+    """NeRF-style Fourier features of 3D points p [..., 3] (metres) -> [..., 3 + 6*bands]."""
+    freqs = (2.0 ** torch.arange(bands, dtype=p.dtype, device=p.device)) * math.pi / scale
+    a = p[..., None] * freqs                                                   # [..., 3, bands]
+    return torch.cat([p, torch.sin(a).flatten(-2), torch.cos(a).flatten(-2)], dim=-1)

@@ -1,0 +1,214 @@
+"""The AtlasVLA network: one observation step (Eq. 2-9) and the conditioned denoiser (Eq. 10-11).
+
+Per-episode state (`MemoryState`) is explicit data passed in and returned, never a module attribute,
+so B episodes at different steps run as one batch and the same code path trains (teacher forcing
+through a clip that starts at the episode's first frame) and infers.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .backbone import build_backbone
+from .config import AtlasConfig
+from .dit import ActionDenoiser
+from .ego_memory import EgoBank, consolidate, empty_ego_bank
+from .encoders import DepthHead, build_vision
+from .geometry import back_project, camera_extrinsics, patch_centres, patch_depth, sensor_confidence
+from .layers import fourier3d, sinusoidal
+from .retrieval import MemoryRetrieval
+from .scheduler import DDIMScheduler
+from .world_memory import WorldMemory, empty_world_memory, update_world_memory
+
+
+@dataclass
+class MemoryState:
+    world: WorldMemory   # persistent world state memory M_t
+    ego: EgoBank         # ego-working memory bank M_ego_t
+
+    def detach(self) -> "MemoryState":
+        return MemoryState(self.world.detach(), self.ego.detach())
+
+    def select(self, idx) -> "MemoryState":
+        return MemoryState(self.world.select(idx), self.ego.select(idx))
+
+    @staticmethod
+    def cat(items: list["MemoryState"]) -> "MemoryState":
+        return MemoryState(WorldMemory.cat([m.world for m in items]), EgoBank.cat([m.ego for m in items]))
+
+
+@dataclass
+class StepBatch:
+    """One observation per episode, already at model resolution S (see policy.preprocess)."""
+    image: torch.Tensor        # float [B, 3, S, S] in [0, 1], RGB
+    depth: torch.Tensor        # float [B, S, S] metres along the optical axis (0 where missing / not sent)
+    has_depth: torch.Tensor    # bool [B]  sensor depth was sent (else the learned depth head is used)
+    K: torch.Tensor            # float [B, 3, 3] intrinsics at resolution S
+    hand_to_camera: torch.Tensor  # float [B, 4, 4] T_h2e
+    ee_pose: torch.Tensor      # float [B, 4, 4] psi(S_t), base frame
+    gripper: torch.Tensor      # float [B] in [0, 1]
+    step: torch.Tensor         # int64 [B] environment step t
+    text_ids: torch.Tensor     # int64 [B, Lt]
+    text_mask: torch.Tensor    # bool [B, Lt]
+
+
+@dataclass
+class Conditions:
+    ego: torch.Tensor          # C_ego   [B, N, d]
+    world: torch.Tensor        # C_world [B, N, d]
+
+
+class AtlasVLA(nn.Module):
+    def __init__(self, cfg: AtlasConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.d_model
+        self.vision = build_vision(cfg)
+        self.vis_proj = nn.Linear(cfg.vision_dim, d)                        # X_t -> m_t features
+        self.depth_head = DepthHead(cfg.vision_dim, cfg.grid)
+        pe_in = 3 + 6 * cfg.pe_fourier_bands
+        self.e_spatial = nn.Sequential(nn.Linear(pe_in, d), nn.GELU(), nn.Linear(d, d))    # E_spatial (MLP)
+        self.e_temporal = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))       # E_temporal (MLP)
+        self.proprio = nn.Sequential(nn.Linear(10, d), nn.GELU(), nn.Linear(d, d))
+        self.backbone = build_backbone(cfg)
+        self.q_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)                  # Q_ego [N, d]
+        self.ego_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.ego_retrieval_layers)     # Eq. 8
+        self.world_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.world_retrieval_layers)  # Eq. 9
+        self.null_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)      # learned null conditions
+        self.null_world = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)
+        self.denoiser = ActionDenoiser(cfg.action_dim, cfg.chunk_len, d, cfg.dit_dim, cfg.dit_depth,
+                                       cfg.dit_heads, cfg.dit_ffn_mult, world_cond=not cfg.no_world_cond)
+        self.scheduler = DDIMScheduler(cfg.train_timesteps)
+        self.register_buffer("uv", patch_centres(cfg.grid, cfg.patch_size), persistent=False)
+
+    # ---- state -------------------------------------------------------------------------------
+    def empty_memory(self, batch: int, device: torch.device | str = "cpu") -> MemoryState:
+        c = self.cfg
+        return MemoryState(
+            world=empty_world_memory(batch, c.world_capacity, c.d_model, device=device),
+            ego=empty_ego_bank(batch, c.ego_len, c.ego_queries, c.d_model, device=device),
+        )
+
+    def temporal(self, step: torch.Tensor) -> torch.Tensor:
+        """E_temporal(t): step [B] -> [B, d]; zero under the w/o temporal PE ablation."""
+        e = self.e_temporal(sinusoidal(step.float(), self.cfg.d_model, float(self.cfg.pe_max_steps)))
+        return e * 0.0 if self.cfg.no_temporal_pe else e
+
+    # ---- one observation step: Eq. 2-9 ------------------------------------------------------------
+    def observe(self, mem: MemoryState, b: StepBatch, active: torch.Tensor | None = None
+                ) -> tuple[Conditions, MemoryState, dict[str, torch.Tensor]]:
+        c = self.cfg
+        B = b.image.shape[0]
+        X = self.vision(b.image)                                              # X_t [B, P, Dv]
+        m = self.vis_proj(X)                                                  # m_t features [B, P, d]
+
+        # depth D_t and confidence c_t per patch: sensor if sent, else the learned head
+        d_pred, c_pred = self.depth_head(X)                                   # [B, g*4, g*4]
+        pd_est, pc_est = patch_depth(d_pred, c_pred, 4)                       # [B, P]
+        conf_px = sensor_confidence(b.depth, c.depth_min_m, c.depth_max_m)
+        pd_sen, pc_sen = patch_depth(b.depth, conf_px, c.patch_size)
+        hd = b.has_depth[:, None]
+        pdepth = torch.where(hd, pd_sen, pd_est)
+        pconf = torch.where(hd, pc_sen, pc_est)
+        aux = {}
+        if self.training:
+            aux["depth_loss"] = self._depth_loss(d_pred, b.depth, conf_px, b.has_depth)
+
+        T_ex = camera_extrinsics(b.ee_pose, b.hand_to_camera)                # T_ex = psi(S_t) T_h2e
+        pts = back_project(self.uv, pdepth, b.K, T_ex)                        # P_t [B, P, 3] (Eq. 2)
+        e_t = self.temporal(b.step)                                           # [B, d]
+        m_hat = m + e_t[:, None, :]                                           # Eq. 3
+        if not c.no_spatial_pe:
+            m_hat = m_hat + self.e_spatial(fourier3d(pts, c.pe_fourier_bands))
+
+        world = mem.world
+        if not c.no_world:                                                    # Eq. 4-5
+            world = update_world_memory(world, m_hat, pts, pconf, b.step, voxel_size=c.voxel_size,
+                                        decay=c.world_decay, window=c.world_window,
+                                        naive=c.no_world_update, active=active)
+
+        prop = None
+        if c.use_proprio_token:
+            R = b.ee_pose[:, :3, :3]
+            s = torch.cat([b.ee_pose[:, :3, 3], R[:, :, 0], R[:, :, 1], b.gripper[:, None]], -1)
+            prop = self.proprio(s.float())[:, None, :]
+        q = self.q_ego[None].expand(B, -1, -1)
+        z_ego = self.backbone(b.text_ids, b.text_mask, m, None if c.no_world else m_hat, prop, q)   # Eq. 6
+
+        entry = z_ego + e_t[:, None, :]
+        if c.no_ego:                                                          # w/o ego memory: no bank
+            ego = mem.ego
+            c_ego = self.ego_retrieval(z_ego, entry, torch.ones(entry.shape[:2], dtype=torch.bool, device=entry.device))
+        else:
+            ego = consolidate(mem.ego, entry, b.step, active)                # Eq. 7
+            L, N = ego.length, c.ego_queries
+            c_ego = self.ego_retrieval(z_ego, ego.entries.flatten(1, 2),
+                                       ego.valid()[:, :, None].expand(B, L, N).reshape(B, L * N))  # Eq. 8
+        if c.no_world:
+            c_world = self.null_world[None].expand(B, -1, -1)
+        else:
+            c_world = self.world_retrieval(c_ego, world.feat, world.occupied())                    # Eq. 9
+        return Conditions(c_ego, c_world), MemoryState(world, ego), aux
+
+    def _depth_loss(self, d_pred, depth, conf_px, has_depth) -> torch.Tensor:
+        """L1 of log-depth of the learned head against sensor depth (where sent and valid)."""
+        s = depth.shape[-1] // d_pred.shape[-1]
+        num = F.avg_pool2d((depth * conf_px).unsqueeze(1), s)[:, 0]
+        den = F.avg_pool2d(conf_px.unsqueeze(1), s)[:, 0]
+        valid = (den > 0.5) & has_depth[:, None, None]
+        if not valid.any():
+            return d_pred.sum() * 0.0
+        target = num / den.clamp_min(1e-6)
+        return (d_pred.clamp_min(1e-3).log() - target.clamp_min(1e-3).log()).abs()[valid].mean()
+
+    # ---- action expert ---------------------------------------------------------------------------
+    def null_conditions(self, B: int) -> Conditions:
+        return Conditions(self.null_ego[None].expand(B, -1, -1), self.null_world[None].expand(B, -1, -1))
+
+    def diffusion_loss(self, cond: Conditions, actions: torch.Tensor, generator: torch.Generator | None = None
+                       ) -> torch.Tensor:
+        """L_act = E || eps - eps_theta(a_k, k, C_ego, C_world) ||^2 with condition dropout (Appendix).
+        actions [B, T, A] normalised to [-1, 1]."""
+        B = actions.shape[0]
+        dev = actions.device
+        p = self.cfg.cond_dropout
+        drop_e = (torch.rand(B, generator=generator) < p).to(dev)[:, None, None]
+        drop_w = (torch.rand(B, generator=generator) < p).to(dev)[:, None, None]
+        null = self.null_conditions(B)
+        c_ego = torch.where(drop_e, null.ego, cond.ego)
+        c_world = torch.where(drop_w, null.world, cond.world)
+        k = self.scheduler.sample_timesteps(B, generator, dev)
+        eps = torch.randn(actions.shape, generator=generator).to(dev)
+        a_k = self.scheduler.add_noise(actions, eps, k)
+        return F.mse_loss(self.denoiser(a_k, k, c_ego, c_world), eps)
+
+    @torch.no_grad()
+    def sample(self, cond: Conditions, noise: torch.Tensor, steps: int | None = None,
+               cfg_scale: float | None = None) -> torch.Tensor:
+        """DDIM + classifier-free guidance: eps = eps_u + s (eps_c - eps_u); s = 1 is the conditional
+        branch alone. noise [B, T, A] -> normalised actions [B, T, A]."""
+        steps = self.cfg.ddim_steps if steps is None else steps
+        s = self.cfg.cfg_scale if cfg_scale is None else cfg_scale
+        B = noise.shape[0]
+        sched = DDIMScheduler(self.cfg.train_timesteps)
+        sched.set_timesteps(steps)
+        guided = s != 1.0
+        if guided:
+            null = self.null_conditions(B)
+            c_ego = torch.cat([cond.ego, null.ego])
+            c_world = torch.cat([cond.world, null.world])
+        else:
+            c_ego, c_world = cond.ego, cond.world
+        a = noise
+        for k in sched.timesteps.tolist():
+            kk = torch.full((c_ego.shape[0],), k, dtype=torch.long, device=noise.device)
+            x = torch.cat([a, a]) if guided else a
+            eps = self.denoiser(x, kk, c_ego, c_world)
+            if guided:
+                e_c, e_u = eps.chunk(2)
+                eps = e_u + s * (e_c - e_u)
+            a = sched.step(eps, k, a)
+        return a

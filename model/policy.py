@@ -1,0 +1,255 @@
+"""The policy object: explicit per-episode state, batched stepping, checkpoints.
+
+    policy = AtlasPolicy.from_checkpoint(path)            # or .from_preset("tiny") / .default()
+    state = policy.new_state([EpisodeSpec(...), ...])     # B fresh episodes
+    out = policy.step(state, [Observation(...), ...])     # one observation per episode (own step each)
+    out.actions                                            # float32 [B, 16, 7], unnormalised
+    state = out.state
+
+`step` is pure with respect to `state` (it returns a new one). Diffusion noise is drawn from a
+generator seeded by (episode seed, step), so an episode gets the same actions whether it is stepped
+alone or batched with others.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .backbone import tokenize
+from .checkpoint import CheckpointError, load_weights, read_config, save_checkpoint
+from .config import AtlasConfig, get_preset
+from .network import AtlasVLA, MemoryState, StepBatch
+from .normalize import ACTION_NAMES, ActionStats
+from .world_memory import voxel_centres
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "tiny-pick-place"
+
+__all__ = ["AtlasPolicy", "EpisodeSpec", "Observation", "PolicyState", "StepOutput", "CheckpointError",
+           "DEFAULT_CHECKPOINT"]
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    """Per-episode constants, fixed at StartEpisode."""
+    instruction: str
+    fx: float                   # intrinsics of the frames as sent, pixels
+    fy: float
+    cx: float
+    cy: float
+    width: int                  # pixels
+    height: int
+    hand_to_camera: np.ndarray  # [4, 4] T_h2e: camera pose in the end-effector frame, metres
+    seed: int = 0
+
+
+@dataclass
+class Observation:
+    rgb: np.ndarray                  # uint8 [H, W, 3], RGB, H x W = the spec's height x width
+    ee_pose: np.ndarray              # float [4, 4] end-effector pose, base frame, metres
+    gripper: float                   # [0, 1], 0 open
+    step: int                        # environment step t (0 = first frame)
+    depth: np.ndarray | None = None  # float32 [H, W] metres, 0 / nan = missing; None = estimate it
+
+
+@dataclass
+class PolicyState:
+    memory: MemoryState
+    text_ids: torch.Tensor       # int64 [B, Lt]
+    text_mask: torch.Tensor      # bool [B, Lt]
+    K: torch.Tensor              # float64 [B, 3, 3] intrinsics of the frames as sent
+    size: torch.Tensor           # int64 [B, 2] (width, height) of the frames as sent
+    hand_to_camera: torch.Tensor  # float32 [B, 4, 4]
+    seed: torch.Tensor           # int64 [B]
+    step: torch.Tensor           # int64 [B] last step observed, -1 before the first
+
+    @property
+    def batch_size(self) -> int:
+        return self.seed.shape[0]
+
+    @staticmethod
+    def stack(states: list["PolicyState"]) -> "PolicyState":
+        kw = {}
+        for f in fields(PolicyState):
+            vals = [getattr(s, f.name) for s in states]
+            kw[f.name] = MemoryState.cat(vals) if f.name == "memory" else torch.cat(vals)
+        return PolicyState(**kw)
+
+    def select(self, idx) -> "PolicyState":
+        return PolicyState(**{f.name: getattr(self, f.name).select(idx) if f.name == "memory"
+                              else getattr(self, f.name)[idx] for f in fields(self)})
+
+    def unstack(self) -> list["PolicyState"]:
+        return [self.select(slice(i, i + 1)) for i in range(self.batch_size)]
+
+    def detach(self) -> "PolicyState":
+        s = self.select(slice(None))
+        s.memory = self.memory.detach()
+        return s
+
+
+@dataclass
+class StepOutput:
+    actions: np.ndarray          # float32 [B, chunk, 7]
+    state: PolicyState
+    world_tokens: np.ndarray     # int64 [B]
+    world_anchored: np.ndarray   # int64 [B]
+    ego_entries: np.ndarray      # int64 [B]
+    preprocess_ms: float
+    model_ms: float
+
+
+def noise_for(seed: int, step: int, shape: tuple[int, ...]) -> torch.Tensor:
+    """Initial DDIM noise of one episode's step, independent of batching."""
+    g = torch.Generator().manual_seed((int(seed) * 1_000_003 + int(step) * 7919) % (2 ** 63 - 1))
+    return torch.randn(shape, generator=g)
+
+
+def preprocess(cfg: AtlasConfig, state: PolicyState, obs: list[Observation], device) -> StepBatch:
+    """Resize frames (and depth, nearest) to the model's S x S and scale intrinsics to match."""
+    import cv2
+
+    S = cfg.image_size
+    B = len(obs)
+    imgs = np.empty((B, S, S, 3), np.uint8)
+    depth = np.zeros((B, S, S), np.float32)
+    has = np.zeros(B, bool)
+    Ks = state.K.clone()
+    for i, o in enumerate(obs):
+        H, W = o.rgb.shape[:2]
+        imgs[i] = o.rgb if (H, W) == (S, S) else cv2.resize(o.rgb, (S, S), interpolation=cv2.INTER_AREA)
+        if o.depth is not None:
+            d = np.nan_to_num(o.depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
+            depth[i] = d if (H, W) == (S, S) else cv2.resize(d, (S, S), interpolation=cv2.INTER_NEAREST)
+            has[i] = True
+        sx, sy = S / W, S / H
+        Ks[i, 0] *= sx
+        Ks[i, 1] *= sy
+    return StepBatch(
+        image=torch.from_numpy(imgs).to(device).permute(0, 3, 1, 2).float().div_(255.0),
+        depth=torch.from_numpy(depth).to(device),
+        has_depth=torch.from_numpy(has).to(device),
+        K=Ks.float().to(device),
+        hand_to_camera=state.hand_to_camera.to(device),
+        ee_pose=torch.from_numpy(np.stack([np.asarray(o.ee_pose, np.float32) for o in obs])).to(device),
+        gripper=torch.tensor([float(o.gripper) for o in obs], dtype=torch.float32, device=device),
+        step=torch.tensor([int(o.step) for o in obs], dtype=torch.long, device=device),
+        text_ids=state.text_ids.to(device), text_mask=state.text_mask.to(device),
+    )
+
+
+class AtlasPolicy:
+    def __init__(self, model: AtlasVLA, stats: ActionStats, checkpoint_id: str, device: str = "cpu") -> None:
+        self.model = model.to(device).eval()
+        self.config: AtlasConfig = model.cfg
+        self.stats = stats
+        self.checkpoint_id = checkpoint_id
+        self.device = torch.device(device)
+
+    # ---- construction --------------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, cfg: AtlasConfig, stats: ActionStats | None = None, seed: int = 0,
+                    device: str = "cpu") -> "AtlasPolicy":
+        torch.manual_seed(seed)
+        return cls(AtlasVLA(cfg), stats or ActionStats.default(), f"untrained:{cfg.preset}:{seed}", device)
+
+    @classmethod
+    def from_preset(cls, name: str = "tiny", seed: int = 0, device: str = "cpu", **overrides) -> "AtlasPolicy":
+        return cls.from_config(get_preset(name, **overrides), seed=seed, device=device)
+
+    @classmethod
+    def from_checkpoint(cls, folder: str | Path, device: str = "cpu",
+                        ablations: list[str] | tuple[str, ...] = ()) -> "AtlasPolicy":
+        cfg, stats = read_config(folder)
+        if ablations:
+            cfg = cfg.with_ablations(list(ablations))
+        model = AtlasVLA(cfg)
+        ckpt_id = load_weights(folder, model)
+        return cls(model, stats, ckpt_id, device)
+
+    @classmethod
+    def default(cls, device: str = "cpu") -> "AtlasPolicy":
+        """The bundled trained checkpoint if present, else an untrained `tiny`."""
+        if (DEFAULT_CHECKPOINT / "model.safetensors").is_file():
+            return cls.from_checkpoint(DEFAULT_CHECKPOINT, device)
+        return cls.from_preset("tiny", device=device)
+
+    def save(self, folder: str | Path, meta: dict | None = None) -> Path:
+        return save_checkpoint(folder, self.model, self.config, self.stats, meta)
+
+    # ---- description -----------------------------------------------------------------------------
+    def action_space(self) -> dict:
+        return {
+            "names": list(ACTION_NAMES), "mode": "delta_ee", "frame": "base", "rotation": "rotation_vector",
+            "gripper": "0=open,1=close (binary)", "low": list(self.stats.q01), "high": list(self.stats.q99),
+        }
+
+    # ---- state -----------------------------------------------------------------------------------
+    def new_state(self, specs: list[EpisodeSpec]) -> PolicyState:
+        B = len(specs)
+        ids, mask = tokenize([s.instruction for s in specs], self.config.max_text_tokens)
+        K = torch.zeros(B, 3, 3, dtype=torch.float64)
+        for i, s in enumerate(specs):
+            K[i] = torch.tensor([[s.fx, 0, s.cx], [0, s.fy, s.cy], [0, 0, 1]], dtype=torch.float64)
+        return PolicyState(
+            memory=self.model.empty_memory(B, self.device),
+            text_ids=ids.to(self.device), text_mask=mask.to(self.device), K=K,
+            size=torch.tensor([[s.width, s.height] for s in specs], dtype=torch.long),
+            hand_to_camera=torch.from_numpy(np.stack([np.asarray(s.hand_to_camera, np.float32) for s in specs])).to(self.device),
+            seed=torch.tensor([int(s.seed) for s in specs], dtype=torch.long),
+            step=torch.full((B,), -1, dtype=torch.long),
+        )
+
+    def reset_slot(self, state: PolicyState, i: int, spec: EpisodeSpec) -> PolicyState:
+        """A new episode in slot i of a batched state; other slots untouched."""
+        parts = state.unstack()
+        parts[i] = self.new_state([spec])
+        return PolicyState.stack(parts)
+
+    # ---- stepping --------------------------------------------------------------------------------
+    @torch.no_grad()
+    def step(self, state: PolicyState, obs: list[Observation]) -> StepOutput:
+        if len(obs) != state.batch_size:
+            raise ValueError(f"got {len(obs)} observations for {state.batch_size} episodes")
+        t0 = time.perf_counter()
+        batch = preprocess(self.config, state, obs, self.device)
+        t1 = time.perf_counter()
+        cond, mem, _ = self.model.observe(state.memory, batch)
+        c = self.config
+        noise = torch.stack([noise_for(int(state.seed[i]), int(o.step), (c.chunk_len, c.action_dim))
+                             for i, o in enumerate(obs)]).to(self.device)
+        a = self.model.sample(cond, noise)
+        actions = self.stats.unnormalize(a.cpu().numpy())
+        t2 = time.perf_counter()
+        new = PolicyState(memory=mem, text_ids=state.text_ids, text_mask=state.text_mask, K=state.K,
+                          size=state.size, hand_to_camera=state.hand_to_camera, seed=state.seed,
+                          step=batch.step.cpu())
+        return StepOutput(
+            actions=actions.astype(np.float32), state=new,
+            world_tokens=mem.world.num_tokens().cpu().numpy().astype(np.int64),
+            world_anchored=(mem.world.anchored & mem.world.occupied()).sum(1).cpu().numpy().astype(np.int64),
+            ego_entries=mem.ego.filled().cpu().numpy().astype(np.int64),
+            preprocess_ms=(t1 - t0) * 1e3, model_ms=(t2 - t1) * 1e3,
+        )
+
+    def world_map(self, state: PolicyState, i: int = 0) -> dict:
+        """Episode i's world memory as drawable arrays (voxel centres, base frame)."""
+        w = state.memory.world
+        occ = w.key[i] >= 0
+        keys = w.key[i][occ]
+        if self.config.no_world_update:   # naive accumulation: entries are tokens, not voxels
+            centres = w.centroid[i][occ].float()
+        else:
+            centres = voxel_centres(keys, self.config.voxel_size)
+        return {
+            "centers": centres.cpu().numpy().astype(np.float32),
+            "centroids": w.centroid[i][occ].float().cpu().numpy(),
+            "weights": w.weight[i][occ].float().cpu().numpy(),
+            "last_seen": w.last_seen[i][occ].cpu().numpy().astype(np.int64),
+            "anchored": w.anchored[i][occ].cpu().numpy().astype(bool),
+            "voxel_size": float(self.config.voxel_size),
+            "capacity": int(self.config.world_capacity),
+        }

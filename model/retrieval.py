@@ -1,0 +1,31 @@
+"""Dual-path retrieval (Sec. 3.4).
+
+Eq. 8  C_ego_t   = CrossAttn(Z_ego_t, M_ego_t, M_ego_t)                        (2 layers)
+Eq. 9  C_world_t = AddNorm(FFN(IntentAttn(C_ego_t, M_t, M_t)))                (4 layers)
+
+A learned null token is always prepended to the keys, so attention stays defined while a memory is
+still empty (no NaN from an all-masked row).
+"""
+from __future__ import annotations
+
+import torch
+import torch.nn as nn
+
+from .layers import CrossBlock
+
+
+class MemoryRetrieval(nn.Module):
+    def __init__(self, dim: int, heads: int, layers: int) -> None:
+        super().__init__()
+        self.null = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
+        self.blocks = nn.ModuleList([CrossBlock(dim, heads) for _ in range(layers)])
+
+    def forward(self, queries: torch.Tensor, memory: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """queries [B, Nq, D], memory [B, M, D], valid bool [B, M] -> [B, Nq, D]."""
+        B = queries.shape[0]
+        mem = torch.cat([self.null.expand(B, -1, -1), memory], 1)
+        mask = torch.cat([torch.ones(B, 1, dtype=torch.bool, device=valid.device), valid], 1)
+        x = queries
+        for blk in self.blocks:
+            x = blk(x, mem, mask)
+        return x
