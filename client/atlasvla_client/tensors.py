@@ -109,7 +109,7 @@ def numpy_to_tensor(
     else:
         code = numpy_to_dtype(arr.dtype)
     le = DTYPE_TO_NUMPY[code]
-    arr = np.ascontiguousarray(arr, dtype=le)  # byte-swaps on big-endian hosts, C order
+    arr = np.asarray(arr, dtype=le, order="C")  # byte-swaps non-LE input, C order; keeps 0-d shape
     msg = out if out is not None else policy_pb2.Tensor()
     msg.Clear()
     msg.dtype = code
