@@ -425,3 +425,24 @@ def test_cli_smoke_and_info(fake, capsys) -> None:
     fake.unavailable["GetServerInfo"] = 10
     assert main(["info", "--target", fake.target, "--retries", "0"]) == 1
     assert "UNAVAILABLE" in capsys.readouterr().err
+
+
+# ---- configuration ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"image_encoding": "webp"}, {"jpeg_quality": 0}, {"timeout_s": 0}, {"retries": -1}, {"token": "a\nb"}, {"token": ""}],
+)
+def test_constructor_validation(kwargs: dict) -> None:
+    with pytest.raises(ValueError):
+        PolicyClient("127.0.0.1:1", **kwargs)
+
+
+def test_max_message_bytes_enforced_client_side(fake) -> None:
+    big = np.zeros((256, 256, 3), np.uint8)  # 196 KB raw
+    with _client(fake, image_encoding="raw", max_message_bytes=64 * 1024, retries=0) as c:
+        with pytest.raises(PolicyError) as ei:
+            c.step("ep", 0, big, **_step_kwargs())
+    assert ei.value.code == grpc.StatusCode.RESOURCE_EXHAUSTED
+    assert fake.calls.get("Step", 0) == 0
