@@ -1,0 +1,154 @@
+"""Teacher-forced training through episode clips, on the same code path as inference.
+
+A clip starts at an episode's first frame (the anchored frame) and runs T steps; memory state is
+carried from step to step exactly as the policy does online (`AtlasVLA.observe`), and the diffusion
+loss of every step's action chunk is averaged. Long clips may be cut into truncated-BPTT segments:
+the memory carries on, detached, from one segment to the next.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .backbone import tokenize
+from .config import AtlasConfig
+from .network import AtlasVLA, StepBatch
+from .normalize import ActionStats
+
+
+@dataclass
+class EpisodeArrays:
+    """One demonstration, as recorded (any frame size)."""
+    rgb: np.ndarray            # uint8 [T, H, W, 3]
+    depth: np.ndarray | None   # float32 [T, H, W] metres, or None
+    ee_pose: np.ndarray        # float [T, 4, 4] base frame
+    gripper: np.ndarray        # float [T] in [0, 1]
+    actions: np.ndarray        # float [T, 7] DELTA_EE + gripper command
+    intrinsics: tuple[float, float, float, float, int, int]   # fx, fy, cx, cy, width, height
+    hand_to_camera: np.ndarray  # [4, 4]
+    instruction: str
+
+
+@dataclass
+class ClipBatch:
+    """B clips x T steps at model resolution S (tensors, ready for `clip_loss`)."""
+    image: torch.Tensor        # uint8 [B, T, 3, S, S]
+    depth: torch.Tensor        # float [B, T, S, S]
+    has_depth: torch.Tensor    # bool [B]
+    K: torch.Tensor            # float [B, 3, 3] at S
+    hand_to_camera: torch.Tensor  # [B, 4, 4]
+    ee_pose: torch.Tensor      # [B, T, 4, 4]
+    gripper: torch.Tensor      # [B, T]
+    targets: torch.Tensor      # float [B, T, chunk, 7] normalised action chunks
+    active: torch.Tensor       # bool [B, T] step exists in that episode
+    text_ids: torch.Tensor
+    text_mask: torch.Tensor
+
+
+def chunk_targets(actions: np.ndarray, chunk: int) -> np.ndarray:
+    """[T, 7] -> [T, chunk, 7]: chunk at t = actions[t : t+chunk]; past the end, hold still
+    (zero pose delta) with the last gripper command."""
+    T = actions.shape[0]
+    pad = np.zeros((chunk, 7), actions.dtype)
+    pad[:, 6] = actions[-1, 6]
+    ext = np.concatenate([actions, pad])
+    idx = np.arange(T)[:, None] + np.arange(chunk)[None]
+    return ext[idx]
+
+
+def prepare_episode(ep: EpisodeArrays, cfg: AtlasConfig, stats: ActionStats) -> dict[str, np.ndarray]:
+    """Resize once to the model resolution and normalise the action chunks."""
+    import cv2
+
+    S = cfg.image_size
+    T, H, W = ep.rgb.shape[:3]
+    rgb = ep.rgb if (H, W) == (S, S) else np.stack([cv2.resize(f, (S, S), interpolation=cv2.INTER_AREA) for f in ep.rgb])
+    depth = None
+    if ep.depth is not None:
+        d = np.nan_to_num(ep.depth.astype(np.float32))
+        depth = d if (H, W) == (S, S) else np.stack([cv2.resize(f, (S, S), interpolation=cv2.INTER_NEAREST) for f in d])
+    fx, fy, cx, cy, w, h = ep.intrinsics
+    sx, sy = S / w, S / h
+    K = np.array([[fx * sx, 0, cx * sx], [0, fy * sy, cy * sy], [0, 0, 1]], np.float32)
+    return {
+        "rgb": rgb.transpose(0, 3, 1, 2).copy(), "depth": depth, "K": K,
+        "hand_to_camera": np.asarray(ep.hand_to_camera, np.float32),
+        "ee_pose": np.asarray(ep.ee_pose, np.float32), "gripper": np.asarray(ep.gripper, np.float32),
+        "targets": stats.normalize(chunk_targets(np.asarray(ep.actions, np.float32), cfg.chunk_len)),
+        "instruction": ep.instruction,
+    }
+
+
+def collate_clips(prepared: list[dict], T: int, cfg: AtlasConfig, start: int = 0) -> ClipBatch:
+    """Clips of T steps starting at step `start` (0 = the first, anchored frame)."""
+    B = len(prepared)
+    S = cfg.image_size
+    img = torch.zeros(B, T, 3, S, S, dtype=torch.uint8)
+    depth = torch.zeros(B, T, S, S)
+    pose = torch.eye(4).repeat(B, T, 1, 1)
+    grip = torch.zeros(B, T)
+    tgt = torch.zeros(B, T, cfg.chunk_len, 7)
+    active = torch.zeros(B, T, dtype=torch.bool)
+    has = torch.zeros(B, dtype=torch.bool)
+    for i, p in enumerate(prepared):
+        n = max(0, min(T, p["rgb"].shape[0] - start))
+        sl = slice(start, start + n)
+        img[i, :n] = torch.from_numpy(p["rgb"][sl])
+        if p["depth"] is not None:
+            depth[i, :n] = torch.from_numpy(p["depth"][sl])
+            has[i] = True
+        pose[i, :n] = torch.from_numpy(p["ee_pose"][sl])
+        grip[i, :n] = torch.from_numpy(p["gripper"][sl])
+        tgt[i, :n] = torch.from_numpy(p["targets"][sl])
+        active[i, :n] = True
+    ids, mask = tokenize([p["instruction"] for p in prepared], cfg.max_text_tokens)
+    return ClipBatch(img, depth, has, torch.from_numpy(np.stack([p["K"] for p in prepared])),
+                     torch.from_numpy(np.stack([p["hand_to_camera"] for p in prepared])),
+                     pose, grip, tgt, active, ids, mask)
+
+
+def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | None = None,
+              tbptt: int | None = None, backward: bool = False, step_offset: int = 0,
+              memory=None) -> tuple[float, dict[str, float], object]:
+    """Run the clip step by step with carried memory. Returns (mean loss, parts, final memory).
+
+    With backward=True, gradients are accumulated segment by segment (truncated BPTT every `tbptt`
+    steps, memory detached between segments) so a long clip fits in memory.
+    """
+    cfg = model.cfg
+    dev = next(model.parameters()).device
+    B, T = clip.active.shape
+    mem = model.empty_memory(B, dev) if memory is None else memory
+    seg = tbptt or T
+    total, parts_sum, n_steps = 0.0, {"diffusion": 0.0, "depth": 0.0}, 0
+    n_active = clip.active.sum().clamp_min(1).item()
+    for s0 in range(0, T, seg):
+        seg_loss = torch.zeros((), device=dev)
+        for t in range(s0, min(T, s0 + seg)):
+            act = clip.active[:, t].to(dev)
+            if not act.any():
+                continue
+            b = StepBatch(
+                image=clip.image[:, t].to(dev).float() / 255.0, depth=clip.depth[:, t].to(dev),
+                has_depth=clip.has_depth.to(dev), K=clip.K.to(dev), hand_to_camera=clip.hand_to_camera.to(dev),
+                ee_pose=clip.ee_pose[:, t].to(dev), gripper=clip.gripper[:, t].to(dev),
+                step=torch.full((B,), t + step_offset, dtype=torch.long, device=dev),
+                text_ids=clip.text_ids.to(dev), text_mask=clip.text_mask.to(dev),
+            )
+            cond, mem, aux = model.observe(mem, b, active=act)
+            idx = act.nonzero()[:, 0]
+            sub = type(cond)(cond.ego[idx], cond.world[idx])
+            l_diff = model.diffusion_loss(sub, clip.targets[:, t].to(dev)[idx], generator)
+            l_depth = aux.get("depth_loss", torch.zeros((), device=dev))
+            frac = idx.numel() / n_active
+            seg_loss = seg_loss + (l_diff + cfg.depth_loss_weight * l_depth) * frac
+            parts_sum["diffusion"] += float(l_diff) * frac
+            parts_sum["depth"] += float(l_depth) * frac
+            n_steps += 1
+        if backward and seg_loss.requires_grad:
+            seg_loss.backward()
+        total += float(seg_loss)
+        mem = mem.detach() if backward else mem
+    return total, parts_sum, mem

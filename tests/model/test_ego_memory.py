@@ -1,0 +1,58 @@
+"""Eq. 6-8: intent queries, ego bank consolidation, retrieval over an empty memory."""
+import pytest
+import torch
+
+from atlasvla.model.ego_memory import consolidate, empty_ego_bank
+from atlasvla.model.retrieval import MemoryRetrieval
+
+
+def test_bank_appends_until_full_in_time_order():
+    bank = empty_ego_bank(1, 4, 1, 2)
+    for t in range(3):
+        bank = consolidate(bank, torch.full((1, 1, 2), float(t)), torch.tensor([t]))
+    assert bank.filled().item() == 3
+    assert bank.entries[0, :3, 0, 0].tolist() == [0.0, 1.0, 2.0]
+    assert bank.count[0].tolist() == [1, 1, 1, 0]
+
+
+def test_full_bank_merges_the_most_similar_adjacent_pair_weighted_by_counts():
+    bank = empty_ego_bank(1, 3, 1, 2)
+    e = [torch.tensor([1.0, 0.0]), torch.tensor([0.0, 1.0]), torch.tensor([0.1, 1.0])]
+    for t, x in enumerate(e):
+        bank = consolidate(bank, x.view(1, 1, 2), torch.tensor([t]))
+    # 4th entry far from the last: the most similar adjacent pair is (1, 2)
+    bank = consolidate(bank, torch.tensor([[[-1.0, 0.0]]]), torch.tensor([3]))
+    assert bank.count[0].tolist() == [1, 2, 1]
+    assert torch.allclose(bank.entries[0, 1, 0], torch.tensor([0.05, 1.0]))
+    assert bank.time[0].tolist() == pytest.approx([0, 1.5, 3])
+    # the merged entry (count 2) now outweighs a new similar one 2:1
+    bank = consolidate(bank, torch.tensor([[[-0.9, 0.1]]]), torch.tensor([4]))   # merges with the last
+    bank = consolidate(bank, torch.tensor([[[0.0, 1.0]]]), torch.tensor([5]))    # similar to entry 1
+    assert bank.count.sum().item() == 6                                          # every step accounted for
+
+
+def test_bank_length_is_bounded_and_counts_sum_to_steps():
+    torch.manual_seed(0)
+    bank = empty_ego_bank(3, 16, 4, 8)
+    for t in range(100):
+        bank = consolidate(bank, torch.randn(3, 4, 8), torch.full((3,), t))
+    assert (bank.filled() == 16).all()
+    assert torch.allclose(bank.count.sum(1), torch.full((3,), 100.0))
+    assert (bank.time[:, 1:] > bank.time[:, :-1]).all()                          # time order kept
+
+
+def test_retrieval_over_an_empty_memory_is_defined():
+    r = MemoryRetrieval(8, 2, 2)
+    out = r(torch.randn(2, 4, 8), torch.randn(2, 5, 8), torch.zeros(2, 5, dtype=torch.bool))
+    assert torch.isfinite(out).all()
+
+
+def test_retrieval_ignores_masked_memory_entries():
+    torch.manual_seed(0)
+    r = MemoryRetrieval(8, 2, 1).eval()
+    q, mem = torch.randn(1, 4, 8), torch.randn(1, 5, 8)
+    valid = torch.tensor([[True, True, False, False, False]])
+    a = r(q, mem, valid)
+    mem2 = mem.clone()
+    mem2[0, 2:] = 100.0
+    assert torch.allclose(a, r(q, mem2, valid))

@@ -1,0 +1,178 @@
+"""Policy-level behaviour: explicit state, batching, checkpoints, ablations, sizes."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from atlasvla.model.checkpoint import CheckpointError
+from atlasvla.model.config import ABLATIONS, ConfigError, get_preset
+from atlasvla.model.info import describe
+from atlasvla.model.policy import AtlasPolicy, PolicyState
+
+from .conftest import make_obs, make_spec
+
+
+def _run(policy, specs, frames):
+    state = policy.new_state(specs)
+    outs = []
+    for obs in frames:
+        out = policy.step(state, obs)
+        state = out.state
+        outs.append(out)
+    return outs, state
+
+
+def test_batched_episodes_never_mix_state():
+    p = AtlasPolicy.from_preset("tiny")
+    rng = np.random.default_rng(0)
+    a_frames = [make_obs(rng, t) for t in range(6)]
+    b_frames = [make_obs(rng, t) for t in range(6)]
+    c_frames = [make_obs(rng, t, depth=False) for t in range(6)]
+    alone, st_alone = _run(p, [make_spec(1)], [[a] for a in a_frames])
+    with_b, st_b = _run(p, [make_spec(1), make_spec(2)], [[a, b] for a, b in zip(a_frames, b_frames)])
+    with_c, st_c = _run(p, [make_spec(1), make_spec(3)], [[a, c] for a, c in zip(a_frames, c_frames)])
+    for x, y, z in zip(alone, with_b, with_c):
+        np.testing.assert_allclose(x.actions[0], y.actions[0], atol=1e-4)
+        np.testing.assert_allclose(x.actions[0], z.actions[0], atol=1e-4)
+    # another episode's frames cannot change this episode's memory
+    torch.testing.assert_close(st_alone.memory.world.feat[0], st_b.memory.world.feat[0], atol=1e-4, rtol=1e-4)
+    assert torch.equal(st_b.memory.world.key[0], st_c.memory.world.key[0])
+    assert not torch.equal(st_b.memory.world.key[1], st_c.memory.world.key[1])
+
+
+def test_stack_and_unstack_round_trip_states():
+    p = AtlasPolicy.from_preset("tiny")
+    rng = np.random.default_rng(1)
+    st = p.new_state([make_spec(1), make_spec(2)])
+    st = p.step(st, [make_obs(rng, 0), make_obs(rng, 0)]).state
+    parts = st.unstack()
+    again = PolicyState.stack(parts)
+    assert torch.equal(again.memory.world.key, st.memory.world.key)
+    assert torch.equal(again.memory.ego.entries, st.memory.ego.entries)
+
+
+def test_reset_slot_starts_a_fresh_episode_without_touching_others():
+    p = AtlasPolicy.from_preset("tiny")
+    rng = np.random.default_rng(2)
+    st = p.new_state([make_spec(1), make_spec(2)])
+    st = p.step(st, [make_obs(rng, 0), make_obs(rng, 0)]).state
+    st2 = p.reset_slot(st, 1, make_spec(5))
+    assert st2.memory.world.num_tokens()[1] == 0 and st2.memory.ego.filled()[1] == 0
+    assert torch.equal(st2.memory.world.key[0], st.memory.world.key[0])
+
+
+def test_actions_have_chunk_shape_and_binary_gripper():
+    p = AtlasPolicy.from_preset("tiny")
+    out = p.step(p.new_state([make_spec()]), [make_obs(np.random.default_rng(0), 0)])
+    assert out.actions.shape == (1, 16, 7) and out.actions.dtype == np.float32
+    assert set(np.unique(out.actions[..., 6]).tolist()) <= {0.0, 1.0}
+    assert out.world_tokens[0] > 0 and out.world_anchored[0] == out.world_tokens[0] and out.ego_entries[0] == 1
+
+
+def test_frames_of_another_size_are_resized_with_matching_intrinsics():
+    p = AtlasPolicy.from_preset("tiny")
+    rng = np.random.default_rng(0)
+    out = p.step(p.new_state([make_spec(size=224)]), [make_obs(rng, 0, size=224)])
+    assert out.actions.shape == (1, 16, 7)
+    m = p.world_map(out.state, 0)
+    assert m["centers"].shape[1] == 3 and len(m["centers"]) == out.world_tokens[0]
+    # every point lies roughly 0.25-0.4 m in front of the camera (below the gripper)
+    assert (m["centroids"][:, 2] < 0.35 - 0.2).all()
+
+
+def test_checkpoint_round_trip_gives_identical_actions(tmp_path):
+    p = AtlasPolicy.from_preset("tiny", seed=3)
+    rng = np.random.default_rng(0)
+    frames = [[make_obs(rng, t)] for t in range(3)]
+    p.save(tmp_path / "ck", meta={"note": "test"})
+    q = AtlasPolicy.from_checkpoint(tmp_path / "ck")
+    a, _ = _run(p, [make_spec(4)], frames)
+    b, _ = _run(q, [make_spec(4)], frames)
+    for x, y in zip(a, b):
+        assert np.array_equal(x.actions, y.actions)
+    assert q.checkpoint_id and not q.checkpoint_id.startswith("untrained")
+
+
+def test_checkpoint_loading_refuses_mismatched_or_foreign_files(tmp_path):
+    p = AtlasPolicy.from_preset("tiny")
+    ck = p.save(tmp_path / "ck")
+    cfg = json.loads((ck / "config.json").read_text())
+    cfg["d_model"] = 64                                  # weights no longer fit
+    (ck / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="does not match"):
+        AtlasPolicy.from_checkpoint(ck)
+    cfg["d_model"] = 128
+    cfg["bogus"] = 1
+    (ck / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="unknown config field"):
+        AtlasPolicy.from_checkpoint(ck)
+    del cfg["bogus"]
+    (ck / "config.json").write_text(json.dumps(cfg))
+    import pickle
+    (ck / "model.safetensors").write_bytes(pickle.dumps({"x": 1}))   # a pickle is never unpickled
+    with pytest.raises(CheckpointError, match="unreadable"):
+        AtlasPolicy.from_checkpoint(ck)
+    with pytest.raises(CheckpointError, match="missing"):
+        AtlasPolicy.from_checkpoint(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize("ablation", ABLATIONS)
+def test_each_ablation_switch_changes_the_computation(ablation):
+    rng = np.random.default_rng(0)
+    frames = [[make_obs(rng, t)] for t in range(3)]
+    full = AtlasPolicy.from_preset("tiny", seed=0)
+    abl = AtlasPolicy(type(full.model)(full.config.with_ablations([ablation])), full.stats, "x")
+    abl.model.load_state_dict(full.model.state_dict())
+    a, sa = _run(full, [make_spec(0)], frames)
+    b, sb = _run(abl, [make_spec(0)], frames)
+    assert abl.config.ablations() == [ablation]
+    assert not np.allclose(a[-1].actions, b[-1].actions, atol=1e-6)
+    if ablation == "world":
+        assert sb.memory.world.num_tokens()[0] == 0
+    if ablation == "ego":
+        assert sb.memory.ego.filled()[0] == 0
+    if ablation == "world_update":
+        assert sb.memory.world.num_tokens()[0] == 3 * full.config.tokens_per_frame
+
+
+def test_config_validation_rejects_bad_values():
+    with pytest.raises(ConfigError):
+        get_preset("tiny", image_size=100)
+    with pytest.raises(ConfigError):
+        get_preset("tiny", world_decay=0.0)
+    with pytest.raises(ConfigError):
+        get_preset("tiny", world_capacity=10)
+    with pytest.raises(ConfigError):
+        get_preset("huge")
+    with pytest.raises(ConfigError):
+        get_preset("tiny").with_ablations(["nonsense"])
+    with pytest.raises(Exception):
+        get_preset("tiny").image_size = 3                # frozen
+
+
+def test_paper_preset_is_counted_on_the_meta_device_with_a_300m_dit():
+    info = describe("paper")
+    assert info["counted_on"] == "meta"
+    assert 250e6 < info["parameters"]["action_dit"] < 350e6
+    assert 6.0e9 < info["parameters"]["backbone"] < 7.2e9             # LLaMA-2 7B-shaped
+    assert info["tokens_per_frame"] == 256
+    tiny = describe("tiny")
+    assert tiny["parameters"]["total"] < 20e6
+
+
+def test_llama_weights_load_by_name_from_a_local_folder(tmp_path):
+    from safetensors.torch import save_file
+
+    from atlasvla.model.backbone import LlamaBackbone, load_llama_weights
+    cfg = get_preset("tiny", backbone="llama2", d_model=64, backbone_heads=4, backbone_depth=2, retrieval_heads=4)
+    torch.manual_seed(0)
+    src = LlamaBackbone(cfg)
+    save_file({"model." + k: v.contiguous() for k, v in src.state_dict().items()}, str(tmp_path / "model.safetensors"))
+    dst = LlamaBackbone(cfg)
+    load_llama_weights(dst, tmp_path)
+    for k, v in src.state_dict().items():
+        assert torch.equal(v, dst.state_dict()[k])
+    save_file({"model.norm.weight": torch.ones(64)}, str(tmp_path / "model.safetensors"))
+    with pytest.raises(ValueError, match="missing"):
+        load_llama_weights(dst, tmp_path)
