@@ -30,7 +30,7 @@ from atlasvla_client._proto import policy_pb2, policy_pb2_grpc
 from atlasvla_client.contract import check_proprio, intrinsics_to_proto
 from atlasvla_client.errors import ContractError, PolicyError
 from atlasvla_client.images import ENCODINGS, encode_image
-from atlasvla_client.tensors import check_rigid, matrix_to_proto, numpy_to_tensor, tensor_to_numpy
+from atlasvla_client.tensors import DEFAULT_RIGID_TOL, check_rigid, matrix_to_proto, numpy_to_tensor, tensor_to_numpy
 
 __all__ = [
     "PolicyClient",
@@ -259,6 +259,7 @@ class _ClientBase:
         image_encoding: str = "jpeg",
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         validate: bool = True,
+        rigid_tol: float = DEFAULT_RIGID_TOL,
     ) -> None:
         """
         Args:
@@ -278,6 +279,7 @@ class _ClientBase:
             image_encoding: how numpy frames are sent: ``"jpeg"``, ``"png"`` or ``"raw"``.
             max_message_bytes: channel send / receive limit, bytes.
             validate: check poses / gripper / intrinsics client-side before sending (fail fast).
+            rigid_tol: tolerance of the client-side pose rigidity check (see ``check_rigid``).
         """
         if image_encoding not in ENCODINGS:
             raise ValueError(f"image_encoding must be one of {ENCODINGS}, got {image_encoding!r}")
@@ -300,6 +302,7 @@ class _ClientBase:
         self.image_encoding = image_encoding
         self.max_message_bytes = int(max_message_bytes)
         self.validate = bool(validate)
+        self.rigid_tol = float(rigid_tol)
         self._metadata: Tuple[Tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
         root = _read_pem(tls_root_cert, "tls_root_cert")
         cert = _read_pem(tls_client_cert, "tls_client_cert")
@@ -339,7 +342,7 @@ class _ClientBase:
         req = policy_pb2.StartEpisodeRequest(instruction=instruction, robot_id=robot_id, seed=int(seed))
         intrinsics_to_proto(intrinsics, out=req.intrinsics)
         if self.validate:
-            check_rigid(hand_to_camera, field="hand_to_camera")
+            check_rigid(hand_to_camera, field="hand_to_camera", tol=self.rigid_tol)
         matrix_to_proto(hand_to_camera, out=req.hand_to_camera)
         return req
 
@@ -392,7 +395,7 @@ class _ClientBase:
         req.proprio.gripper = float(gripper)
         req.proprio.joint_positions.extend(float(q) for q in joint_positions)
         if self.validate:
-            check_proprio(req.proprio)
+            check_proprio(req.proprio, tol=self.rigid_tol)
         return req
 
 

@@ -49,8 +49,9 @@ NUMPY_TO_DTYPE: Mapping[str, int] = {dt.kind + str(dt.itemsize): code for code, 
 DTypeLike = Union[int, str, np.dtype, type]
 
 #: Default tolerance of :func:`check_rigid`: max abs deviation of R^T R from I, of det(R) from 1 and
-#: of the last row from (0, 0, 0, 1). Loose enough for float32 poses from simulators.
-DEFAULT_RIGID_TOL = 1e-4
+#: of the last row from (0, 0, 0, 1). Loose enough for float32 poses from simulators (and the same
+#: as the server's ``RIGID_TOL``, so client-side checks never reject what the server accepts).
+DEFAULT_RIGID_TOL = 1e-3
 
 
 def numpy_to_dtype(dtype: DTypeLike) -> int:

@@ -270,11 +270,15 @@ def test_rigid_rejects_shear_and_bad_last_row() -> None:
 
 def test_rigid_tolerance_is_configurable() -> None:
     R = np.eye(3)
-    R[0, 0] = 1.0 + 5e-4
+    R[0, 0] = 1.0 + 2e-4  # |R^T R - I| = 4e-4
     T = _pose(R)
+    check_rigid(T, field="x")  # within the default 1e-3
     with pytest.raises(ContractError):
-        check_rigid(T, field="x")
-    check_rigid(T, field="x", tol=1e-2)
+        check_rigid(T, field="x", tol=1e-4)
+    R[0, 0] = 1.0 + 5e-3
+    with pytest.raises(ContractError):
+        check_rigid(_pose(R), field="x")
+    check_rigid(_pose(R), field="x", tol=2e-2)
 
 
 def test_rigid_rejects_wrong_shape_and_nan() -> None:
