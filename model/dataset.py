@@ -206,6 +206,7 @@ def write_episode(path: str, *, wrist_rgb, depth, ee_pose, gripper, joints, acti
                 ds.attrs[k] = intr[k]
             f.create_dataset("hand_to_camera", data=T_h2e)
             f.attrs["complete"] = True
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         try:
@@ -214,6 +215,12 @@ def write_episode(path: str, *, wrist_rgb, depth, ee_pose, gripper, joints, acti
             pass
         raise
     return path
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def _json_default(o):
@@ -365,6 +372,7 @@ def write_index(directory: str) -> dict:
     fd, tmp = tempfile.mkstemp(prefix="." + INDEX_NAME + ".", suffix=".tmp", dir=directory)
     with os.fdopen(fd, "w") as fh:
         json.dump(index, fh, indent=1)
+    os.chmod(tmp, 0o666 & ~_umask())
     os.replace(tmp, os.path.join(directory, INDEX_NAME))
     return index
 

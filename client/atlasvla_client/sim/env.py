@@ -28,14 +28,52 @@ Every env owns its own pybullet physics client (``p.DIRECT``), so several can li
 """
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
+import os
+import sys
 import time
 from dataclasses import dataclass
 from typing import Any, Optional, Union
 
 import numpy as np
-import pybullet as p
+
+
+def _c_fflush() -> None:
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).fflush(None)
+    except Exception:
+        pass
+
+
+@contextlib.contextmanager
+def _quiet_c_stdout():
+    """Silence what pybullet's C code prints ("pybullet build time" on stderr, "argv[0]=" on stdout)."""
+    saved = []
+    try:
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+                fd = stream.fileno()
+            except (AttributeError, OSError, ValueError):  # replaced / captured stream: leave it
+                continue
+            saved.append((fd, os.dup(fd)))
+        with open(os.devnull, "w") as devnull:
+            for fd, _ in saved:
+                os.dup2(devnull.fileno(), fd)
+        yield
+    finally:
+        _c_fflush()
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
+with _quiet_c_stdout():
+    import pybullet as p
 import pybullet_data
 from pybullet_utils import bullet_client
 
@@ -171,7 +209,8 @@ class PandaTabletopEnv:
         self.objects: dict[str, int] = {}
         self._proj = p.computeProjectionMatrixFOV(self._fov, w / h, self._near, self._far)
 
-        self._p = bullet_client.BulletClient(connection_mode=p.DIRECT)
+        with _quiet_c_stdout():
+            self._p = bullet_client.BulletClient(connection_mode=p.DIRECT)
         self._p.setAdditionalSearchPath(pybullet_data.getDataPath())
         self._built = False
         self._closed = False

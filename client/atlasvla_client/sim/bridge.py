@@ -1,0 +1,184 @@
+"""Closed-loop episodes: simulator <-> policy (a gRPC :class:`~atlasvla_client.client.PolicyClient`
+or any object with the same interface, e.g. an in-process policy adapter).
+
+Protocol per episode::
+
+    StartEpisode(instruction, env.intrinsics, env.hand_to_camera, robot_id, seed)
+    open StreamSteps
+    for t = 0, 1, ...:                       # every control step
+        StepRequest(step_index=t, wrist rgb, depth, ee_pose, gripper, joints) -> chunk of 16 actions
+        if executor.needs_inference(t): executor.add_chunk(chunk)     # else the frame only feeds memory
+        env.step(executor.action_for(t))
+        stop on task success, irrecoverable failure, or max_steps
+    EndEpisode(success)
+
+The service contract numbers steps by environment step and requires every step in order
+(``step_index`` 0, 1, 2, ...), so a frame goes to the policy at EVERY control step: the policy's
+memory sees every frame, and the executor decides which chunk's actions run (open loop: a fresh
+chunk every ``open_loop_steps`` steps). A duck-typed session may offer
+``observe(step_index, rgb, *, ee_pose, gripper, depth, joint_positions)`` (memory update without
+sampling actions); when present it is used for the steps that need no new chunk.
+
+Client interface used (duck-typed):
+
+* ``client.start_episode(instruction, intrinsics, hand_to_camera, robot_id=..., seed=...)`` -> object
+  with ``.episode_id``
+* ``client.stream(episode_id)`` -> session with ``step(step_index, rgb, *, ee_pose, gripper, depth,
+  joint_positions)`` and optionally ``close()``; without ``stream`` the unary
+  ``client.step(episode_id, step_index, rgb, ...)`` is used
+* step results carry ``.actions`` float [N, 7] and ``.action_steps`` (or ``.step_indices``) int [N],
+  optionally ``.timing["total_ms"]``
+* ``client.end_episode(episode_id, success=...)``
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, List, Optional
+
+import numpy as np
+
+from .video import compose_frame, save_video
+
+log = logging.getLogger(__name__)
+
+__all__ = ["EpisodeResult", "run_episode"]
+
+
+@dataclass
+class EpisodeResult:
+    """Outcome of one closed-loop episode.
+
+    ``latencies``: client-measured round trip of every policy call, milliseconds.
+    ``server_latencies``: the server's ``timing.total_ms`` per call when reported.
+    ``frames``: composed wrist | third-person RGB frames (only with ``record=True``).
+    """
+
+    success: bool
+    steps: int
+    latencies: List[float] = field(default_factory=list)
+    frames: List[np.ndarray] = field(default_factory=list)
+    server_latencies: List[float] = field(default_factory=list)
+    inference_steps: List[int] = field(default_factory=list)
+    instruction: str = ""
+    task: str = ""
+    seed: int = 0
+    episode_id: str = ""
+    failed_early: bool = False
+    video_path: Optional[str] = None
+    summary: Any = None
+    wall_s: float = 0.0
+
+    def latency_percentiles(self) -> dict:
+        if not self.latencies:
+            return {}
+        a = np.asarray(self.latencies)
+        return dict(p50_ms=float(np.percentile(a, 50)), p90_ms=float(np.percentile(a, 90)),
+                    p99_ms=float(np.percentile(a, 99)), mean_ms=float(a.mean()), max_ms=float(a.max()))
+
+
+def _chunk_of(result: Any):
+    steps = getattr(result, "action_steps", None)
+    if steps is None:
+        steps = getattr(result, "step_indices")
+    return np.asarray(steps), np.asarray(result.actions, dtype=np.float64)
+
+
+def _default_executor():
+    from atlasvla_client.executor import ActionChunkExecutor
+
+    return ActionChunkExecutor(mode="open_loop", open_loop_steps=8)
+
+
+def run_episode(client: Any, env: Any, task: Any, seed: int, executor: Any = None,
+                max_steps: Optional[int] = None, record: bool = False, *,
+                video_path: Optional[str] = None, fps: float = 10.0, send_depth: bool = True,
+                robot_id: str = "sim", policy_seed: Optional[int] = None,
+                stop_on_failure: bool = True,
+                on_step: Optional[Callable[[int, dict, np.ndarray], None]] = None) -> EpisodeResult:
+    """Run one closed-loop episode of ``task`` (name or Task) in ``env`` against ``client``.
+
+    Args:
+        client: PolicyClient or duck-typed equivalent (see module docstring).
+        env: a :class:`~atlasvla_client.sim.env.PandaTabletopEnv` (with wrist rendering on).
+        task: task name or :class:`~atlasvla_client.sim.tasks.Task` instance.
+        seed: layout seed (the env reset); ``policy_seed`` (default: ``seed``) seeds the server's noise.
+        executor: ActionChunkExecutor (or equivalent); default open loop, 8 steps per chunk.
+        max_steps: step limit; default the task's ``max_steps``.
+        record: keep composed wrist | third-person frames in ``result.frames``.
+        video_path: with ``record``, also write them as MP4/GIF (``save_video``).
+        send_depth: send the rendered depth (float32 metres) with every frame.
+        stop_on_failure: end early once the task reports an irrecoverable failure.
+        on_step: ``on_step(t, obs, action)`` before every env step.
+    """
+    if not getattr(env, "render_wrist_enabled", True):
+        raise ValueError("run_episode needs an env that renders the wrist camera (render_wrist=True)")
+    t_start = time.perf_counter()
+    executor = _default_executor() if executor is None else executor
+    executor.reset()
+    obs = env.reset(seed, task=task)
+    task_obj = env.task
+    limit = int(max_steps if max_steps is not None else task_obj.max_steps)
+    result = EpisodeResult(success=bool(obs["success"]), steps=0, instruction=env.instruction,
+                           task=getattr(task_obj, "name", str(task)), seed=int(seed))
+
+    ep = client.start_episode(env.instruction, env.intrinsics.as_dict(), env.hand_to_camera,
+                              robot_id=robot_id, seed=int(seed if policy_seed is None else policy_seed))
+    result.episode_id = str(ep.episode_id)
+    session = client.stream(ep.episode_id) if hasattr(client, "stream") else None
+    if session is not None:
+        step_fn = session.step
+    else:
+        def step_fn(step_index, rgb, **kw):
+            return client.step(ep.episode_id, step_index, rgb, **kw)
+    observe_fn = getattr(session, "observe", None)
+
+    if record:
+        result.frames.append(compose_frame(obs["rgb"], env.third_person_rgb()))
+    try:
+        t = 0
+        while not result.success and t < limit:
+            kwargs = dict(ee_pose=obs["ee_pose"], gripper=float(obs["gripper"]),
+                          depth=obs["depth"] if send_depth else None,
+                          joint_positions=[float(q) for q in obs["joints"]])
+            need = executor.needs_inference(t)
+            t0 = time.perf_counter()
+            if need or observe_fn is None:
+                res = step_fn(t, obs["rgb"], **kwargs)
+            else:
+                res = observe_fn(t, obs["rgb"], **kwargs)
+            result.latencies.append((time.perf_counter() - t0) * 1e3)
+            timing = getattr(res, "timing", None)
+            if isinstance(timing, dict) and "total_ms" in timing:
+                result.server_latencies.append(float(timing["total_ms"]))
+            if need:
+                steps, actions = _chunk_of(res)
+                executor.add_chunk(steps, actions)
+                result.inference_steps.append(t)
+            action = np.asarray(executor.action_for(t), dtype=np.float64)
+            if on_step is not None:
+                on_step(t, obs, action)
+            obs = env.step(action)
+            t += 1
+            result.steps = t
+            if record:
+                result.frames.append(compose_frame(obs["rgb"], env.third_person_rgb()))
+            result.success = bool(obs["success"])
+            if stop_on_failure and not result.success and task_obj.failed(env):
+                result.failed_early = True
+                break
+    finally:
+        if session is not None and hasattr(session, "close"):
+            try:
+                session.close()
+            except Exception:  # the episode outcome matters more than a half-closed stream
+                log.exception("closing the stream session failed")
+        try:
+            result.summary = client.end_episode(ep.episode_id, success=result.success)
+        except Exception:
+            log.exception("EndEpisode failed for %s", ep.episode_id)
+    if record and video_path:
+        result.video_path = save_video(video_path, result.frames, fps=fps)
+    result.wall_s = time.perf_counter() - t_start
+    return result

@@ -1,0 +1,206 @@
+"""``atlasvla collect``: scripted-expert demonstrations in the pybullet simulator -> HDF5 episodes.
+
+    atlasvla collect --task pick-place --episodes 200 --out data/pick-place --seed 0 --workers 2 \\
+        --image-size 128
+
+Episode ``i`` is written to ``OUT/episode_{i:06d}.h5`` (schema: :mod:`atlasvla.model.dataset`) from
+layout seed ``seed + i``. Only successful demonstrations are kept by default: when the expert fails
+on a seed, episode ``i`` is retried with seed ``seed + i + k * 1000003`` (k = 1..``--retries``); the
+file records the seed actually used. ``--keep-failures`` writes the first attempt whatever its
+outcome (the ``success`` attribute tells). Resumable: an episode whose file exists and is complete
+is skipped, files are written to a temporary name and renamed into place, and stale temporary files
+of an interrupted run are removed at start. ``OUT/index.json`` is rebuilt at the end.
+
+Workers are separate processes (multiprocessing, spawn context), each with its own simulator.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from typing import Any, Dict, List, Optional
+
+import numpy as np
+
+from atlasvla.model.dataset import episode_path, is_complete, write_episode, write_index
+
+SEED_STRIDE = 1_000_003
+
+__all__ = ["add_arguments", "run", "collect", "collect_episode"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--task", required=True,
+                        help="task name: pick-place, pick-place-order, return-to-start")
+    parser.add_argument("--episodes", type=int, required=True, help="number of episodes (indices 0..N-1)")
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--seed", type=int, default=0, help="base seed: episode i uses seed + i (default 0)")
+    parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
+    parser.add_argument("--image-size", type=int, default=224, choices=(224, 128),
+                        help="wrist image size in pixels, square (default 224)")
+    parser.add_argument("--max-steps", type=int, default=None, help="step limit (default: the task's)")
+    parser.add_argument("--keep-failures", action="store_true",
+                        help="write failed expert episodes too (success attribute false) instead of retrying")
+    parser.add_argument("--retries", type=int, default=5,
+                        help="other seeds to try for an episode whose expert failed (default 5)")
+    parser.add_argument("--depth-format", choices=("uint16", "float32"), default="uint16",
+                        help="on-disk depth: uint16 millimetres (default) or float32 metres")
+    parser.add_argument("--no-noise", action="store_true", help="deterministic nominal expert (no noise)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def collect_episode(env, task: str, index: int, seed: int, out: str, *, max_steps: Optional[int] = None,
+                    keep_failures: bool = False, retries: int = 5, depth_format: str = "uint16",
+                    noise: bool = True) -> Dict[str, Any]:
+    """Roll out the expert for episode ``index`` (retrying other seeds on failure unless
+    ``keep_failures``), write it, and return a summary dict."""
+    from atlasvla_client.sim.expert import run_expert_episode
+
+    path = episode_path(out, index)
+    t0 = time.perf_counter()
+    attempts: List[Dict[str, Any]] = []
+    for attempt in range(retries + 1 if not keep_failures else 1):
+        s = int(seed + index + attempt * SEED_STRIDE)
+        buf: Dict[str, list] = {k: [] for k in ("rgb", "depth", "ee_pose", "gripper", "joints", "actions")}
+
+        def record(obs, action):
+            buf["rgb"].append(obs["rgb"])
+            buf["depth"].append(obs["depth"])
+            buf["ee_pose"].append(obs["ee_pose"])
+            buf["gripper"].append(obs["gripper"])
+            buf["joints"].append(obs["joints"])
+            buf["actions"].append(action)
+
+        success, steps, _ = run_expert_episode(env, task, s, max_steps=max_steps, noise=noise, on_step=record)
+        attempts.append(dict(seed=s, success=bool(success), steps=int(steps)))
+        if (success or keep_failures) and steps > 0:
+            frame_times = env.render_times
+            write_episode(
+                path, wrist_rgb=np.stack(buf["rgb"]), depth=np.stack(buf["depth"]),
+                ee_pose=np.stack(buf["ee_pose"]), gripper=np.asarray(buf["gripper"]),
+                joints=np.stack(buf["joints"]), actions=np.stack(buf["actions"]),
+                intrinsics=env.intrinsics, hand_to_camera=env.hand_to_camera,
+                instruction=env.instruction, task=task, seed=s, success=success,
+                control_dt=env.control_dt, source="scripted-expert", depth_format=depth_format,
+                metadata=dict(index=index, attempts=attempts, noise=noise,
+                              max_translation_step=env.max_translation_step,
+                              max_rotation_step=env.max_rotation_step,
+                              render_mean_s=float(np.mean(frame_times)) if frame_times else None))
+            return dict(index=index, written=True, success=bool(success), seed=s, steps=int(steps),
+                        attempts=attempts, seconds=time.perf_counter() - t0)
+    return dict(index=index, written=False, success=False, seed=None, steps=0, attempts=attempts,
+                seconds=time.perf_counter() - t0)
+
+
+# -- worker processes (module-level so the spawn context can import them) ----------------------------
+_WORKER: Dict[str, Any] = {}
+
+
+def _worker_init(task: str, image_size: int, options: dict) -> None:
+    from atlasvla_client.sim.env import PandaTabletopEnv
+
+    _WORKER["env"] = PandaTabletopEnv(task, image_size=image_size, on_slow_render="warn")
+    _WORKER["task"] = task
+    _WORKER["options"] = options
+
+
+def _worker_run(job: tuple) -> Dict[str, Any]:
+    index, seed, out = job
+    try:
+        return collect_episode(_WORKER["env"], _WORKER["task"], index, seed, out, **_WORKER["options"])
+    except Exception as exc:  # report, don't kill the pool
+        return dict(index=index, written=False, success=False, error=f"{type(exc).__name__}: {exc}",
+                    attempts=[], steps=0, seconds=0.0)
+
+
+def _remove_stale_temp(out: str) -> int:
+    n = 0
+    for name in os.listdir(out):
+        if name.startswith(".episode_") and name.endswith(".tmp"):
+            try:
+                os.unlink(os.path.join(out, name))
+                n += 1
+            except FileNotFoundError:
+                pass
+    return n
+
+
+def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1, image_size: int = 224,
+            max_steps: Optional[int] = None, keep_failures: bool = False, retries: int = 5,
+            depth_format: str = "uint16", noise: bool = True, progress: bool = True) -> Dict[str, Any]:
+    """Collect episodes ``0..episodes-1`` into ``out`` (skipping complete ones); returns a summary."""
+    from atlasvla_client.sim.tasks import task_names
+
+    if task not in task_names():
+        raise ValueError(f"unknown task {task!r}; known: {', '.join(task_names())}")
+    if episodes < 0 or workers < 1:
+        raise ValueError("--episodes must be >= 0 and --workers >= 1")
+    os.makedirs(out, exist_ok=True)
+    stale = _remove_stale_temp(out)
+    todo = [i for i in range(episodes) if not is_complete(episode_path(out, i))]
+    skipped = episodes - len(todo)
+    options = dict(max_steps=max_steps, keep_failures=keep_failures, retries=retries,
+                   depth_format=depth_format, noise=noise)
+    jobs = [(i, seed, out) for i in todo]
+    results: List[Dict[str, Any]] = []
+    t0 = time.perf_counter()
+    bar = None
+    if progress and jobs:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc=f"collect {task}", unit="ep", dynamic_ncols=True)
+    try:
+        if not jobs:
+            pass
+        elif workers == 1 or len(jobs) == 1:
+            _worker_init(task, image_size, options)
+            try:
+                for job in jobs:
+                    results.append(_worker_run(job))
+                    if bar is not None:
+                        bar.update(1)
+            finally:
+                _WORKER.pop("env").close()
+        else:
+            import multiprocessing as mp
+
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init,
+                          initargs=(task, image_size, options)) as pool:
+                for r in pool.imap_unordered(_worker_run, jobs):
+                    results.append(r)
+                    if bar is not None:
+                        bar.update(1)
+                        ok = sum(x["written"] for x in results)
+                        bar.set_postfix(written=ok, failed=len(results) - ok)
+    finally:
+        if bar is not None:
+            bar.close()
+    index = write_index(out)
+    attempts = [a for r in results for a in r["attempts"]]
+    summary = dict(
+        task=task, out=out, requested=episodes, skipped_existing=skipped, removed_temp=stale,
+        written=sum(r["written"] for r in results),
+        not_written=sorted(r["index"] for r in results if not r["written"]),
+        errors={r["index"]: r["error"] for r in results if "error" in r},
+        expert_attempts=len(attempts),
+        expert_success_rate=(sum(a["success"] for a in attempts) / len(attempts)) if attempts else None,
+        mean_steps=float(np.mean([r["steps"] for r in results if r["written"]])) if any(
+            r["written"] for r in results) else None,
+        seconds=time.perf_counter() - t0, index_episodes=index["num_episodes"])
+    return summary
+
+
+def run(args: argparse.Namespace) -> int:
+    summary = collect(args.task, args.episodes, args.out, seed=args.seed, workers=args.workers,
+                      image_size=args.image_size, max_steps=args.max_steps,
+                      keep_failures=args.keep_failures, retries=args.retries,
+                      depth_format=args.depth_format, noise=not args.no_noise,
+                      progress=not args.no_progress)
+    print(json.dumps(summary, indent=1, default=str))
+    if summary["errors"]:
+        print(f"error: {len(summary['errors'])} episodes raised", file=sys.stderr)
+        return 1
+    return 0 if not summary["not_written"] else 3
