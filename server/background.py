@@ -15,9 +15,11 @@ __all__ = ["BackgroundServer"]
 
 
 class BackgroundServer:
-    def __init__(self, settings: ServerSettings, *, policy: Any = None, use_uvloop: bool = True) -> None:
+    def __init__(self, settings: ServerSettings, *, policy: Any = None, loader: Any = None,
+                 use_uvloop: bool = True) -> None:
         self.settings = settings
         self._policy = policy
+        self._loader = loader
         self._use_uvloop = use_uvloop
         self.loop: Optional[asyncio.AbstractEventLoop] = None
         self.server = None
@@ -52,7 +54,7 @@ class BackgroundServer:
         from .service import PolicyServer
 
         async def boot() -> None:
-            self.server = PolicyServer(self.settings, policy=self._policy)
+            self.server = PolicyServer(self.settings, policy=self._policy, loader=self._loader)
             await self.server.start()
 
         try:

@@ -405,6 +405,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                 ep.last_response = resp
                 ep.world_tokens = res.world_tokens
                 ep.latencies_ms.append(resp.timing.total_ms)
+                self.store.touch_stats()  # occupancy gauges
                 m = self.metrics
                 m.steps.inc()
                 m.step_latency.observe(resp.timing.total_ms / 1000.0)

@@ -1,0 +1,211 @@
+"""Operations: /metrics, health while loading and draining, reflection, SIGTERM drain, settings."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+
+import grpc
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from atlasvla_client._proto import policy_pb2 as pb
+from server_helpers import families, make_settings, metric_samples, rpc_error, start_request, step_request, stub_for
+
+SERVING = health_pb2.HealthCheckResponse.SERVING
+NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
+
+
+def health_status(channel, service: str = "") -> int:
+    return health_pb2_grpc.HealthStub(channel).Check(health_pb2.HealthCheckRequest(service=service), timeout=5).status
+
+
+def scrape(port: int) -> str:
+    with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=5) as r:
+        return r.read().decode()
+
+
+def test_metrics_histograms_move(server):
+    assert server.metrics_port
+    before = metric_samples(scrape(server.metrics_port))
+    stub, ch = stub_for(server.target)
+    eid = stub.StartEpisode(start_request(70)).episode_id
+    for i in range(3):
+        stub.Step(step_request(eid, i, 70))
+    stub.Step(step_request(eid, 2, 70))  # a replay: not a new latency sample
+    rpc_error(stub.Step, step_request(eid, 9, 70))
+    rpc_error(stub.Step, step_request("ep_missing", 0, 70))
+    text = scrape(server.metrics_port)
+    after = metric_samples(text)
+    fams = families(text)
+    for name in ("atlasvla_step_latency_seconds", "atlasvla_step_queue_seconds", "atlasvla_step_model_seconds",
+                 "atlasvla_batch_size"):
+        assert fams[name].type == "histogram", name
+    for name in ("atlasvla_episodes_started", "atlasvla_episodes_ended", "atlasvla_episodes_expired",
+                 "atlasvla_errors"):
+        assert fams[name].type == "counter", name
+    for name in ("atlasvla_active_episodes", "atlasvla_world_memory_occupancy"):
+        assert fams[name].type == "gauge", name
+
+    def delta(sample, labels=()):
+        key = (sample, frozenset(labels))
+        return after.get(key, 0.0) - before.get(key, 0.0)
+
+    for h in ("atlasvla_step_latency_seconds", "atlasvla_step_queue_seconds", "atlasvla_step_model_seconds"):
+        assert delta(h + "_count") == 3, h
+        assert delta(h + "_sum") > 0 or h == "atlasvla_step_queue_seconds"
+        assert delta(h + "_bucket", {("le", "+Inf")}) == 3
+    assert delta("atlasvla_batch_size_count") >= 3
+    assert delta("atlasvla_step_replays_total") == 1
+    assert delta("atlasvla_episodes_started_total") == 1
+    assert delta("atlasvla_errors_total", {("code", "FAILED_PRECONDITION")}) == 1
+    assert delta("atlasvla_errors_total", {("code", "NOT_FOUND")}) == 1
+    assert after[("atlasvla_active_episodes", frozenset())] >= 1
+    assert 0 < after[("atlasvla_world_memory_occupancy", frozenset())] <= 1
+    stub.EndEpisode(pb.EndEpisodeRequest(episode_id=eid))
+    after2 = metric_samples(scrape(server.metrics_port))
+    assert after2[("atlasvla_episodes_ended_total", frozenset())] - before.get(
+        ("atlasvla_episodes_ended_total", frozenset()), 0.0) == 1
+    assert after2[("atlasvla_active_episodes", frozenset())] == after[("atlasvla_active_episodes", frozenset())] - 1
+    ch.close()
+
+
+def test_health_and_reflection(server):
+    stub, ch = stub_for(server.target)
+    assert health_status(ch) == SERVING
+    assert health_status(ch, "atlasvla.v1.PolicyService") == SERVING
+    from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+    rstub = reflection_pb2_grpc.ServerReflectionStub(ch)
+    resp = next(rstub.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")])))
+    names = {s.name for s in resp.list_services_response.service}
+    assert {"atlasvla.v1.PolicyService", "grpc.health.v1.Health"} <= names
+    ch.close()
+
+
+def test_not_serving_while_loading(policy):
+    from atlasvla.server.background import BackgroundServer
+
+    gate = threading.Event()
+
+    def slow_loader():
+        gate.wait(30)
+        return policy
+
+    srv = BackgroundServer(make_settings(), loader=slow_loader).start(wait_ready=False)
+    try:
+        stub, ch = stub_for(srv.target)
+        assert health_status(ch) == NOT_SERVING
+        err = rpc_error(stub.StartEpisode, start_request(71))
+        assert err.code() == grpc.StatusCode.UNAVAILABLE and "loading" in err.details()
+        gate.set()
+        srv.run_coro(srv.server.wait_ready(), 30)
+        assert health_status(ch) == SERVING
+        eid = stub.StartEpisode(start_request(71)).episode_id
+        assert stub.Step(step_request(eid, 0, 71)).step_index == 0
+        ch.close()
+    finally:
+        gate.set()
+        srv.stop()
+
+
+def test_drain_in_process(make_server):
+    srv = make_server(drain_delay_s=1.0)
+    stub, ch = stub_for(srv.target)
+    eid = stub.StartEpisode(start_request(72)).episode_id
+    stub.Step(step_request(eid, 0, 72))
+    fut = __import__("asyncio").run_coroutine_threadsafe(srv.server.drain(grace=5.0), srv.loop)
+    time.sleep(0.2)
+    assert health_status(ch) == NOT_SERVING
+    err = rpc_error(stub.StartEpisode, start_request(73))
+    assert err.code() == grpc.StatusCode.UNAVAILABLE and "draining" in err.details()
+    assert stub.Step(step_request(eid, 1, 72)).step_index == 1  # live episodes finish their work
+    fut.result(30)
+    err = rpc_error(stub.Step, step_request(eid, 2, 72), timeout=5)
+    assert err.code() == grpc.StatusCode.UNAVAILABLE
+    ch.close()
+
+
+def _read_until(proc, needle: str, timeout: float, lines: list) -> str:
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            if proc.poll() is not None:
+                break
+            continue
+        lines.append(line)
+        if needle in line:
+            return line
+    raise AssertionError(f"never saw {needle!r}; stdout so far: {''.join(lines)}")
+
+
+def test_sigterm_drains_and_exits(tmp_path):
+    env = dict(os.environ, ATLASVLA_LOG_LEVEL="INFO", ATLASVLA_MAX_EPISODES="4")
+    cmd = [sys.executable, "-m", "atlasvla.server.cli", "serve", "--preset", "tiny", "--port", "0",
+           "--metrics-port", "-1", "--drain-delay-s", "1.0", "--drain-grace-s", "10"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(tmp_path / "stderr.log", "w"), text=True,
+                            env=env)
+    lines: list = []
+    try:
+        line = _read_until(proc, "listening on", 60, lines)
+        target = line.strip().rsplit(" ", 1)[-1]
+        _read_until(proc, "ready", 60, lines)
+        stub, ch = stub_for(target)
+        info = stub.GetServerInfo(pb.GetServerInfoRequest())
+        assert info.max_episodes == 4  # from the environment
+        eid = stub.StartEpisode(start_request(80)).episode_id
+        stub.Step(step_request(eid, 0, 80))
+        result = {}
+
+        def in_flight():
+            try:
+                result["resp"] = stub.Step(step_request(eid, 1, 80), timeout=30)
+            except grpc.RpcError as exc:
+                result["err"] = exc
+
+        t = threading.Thread(target=in_flight)
+        t.start()
+        time.sleep(0.005)
+        proc.send_signal(signal.SIGTERM)
+        t.join(30)
+        assert "resp" in result, result.get("err")
+        assert result["resp"].step_index == 1  # the in-flight step finished
+        time.sleep(0.1)
+        assert health_status(ch) == NOT_SERVING
+        err = rpc_error(stub.StartEpisode, start_request(81))
+        assert err.code() == grpc.StatusCode.UNAVAILABLE
+        assert proc.wait(30) == 0
+        rest = proc.stdout.read()
+        assert "stopped" in rest
+        ch.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+    log = (tmp_path / "stderr.log").read_text()
+    assert "draining" in log and "Traceback" not in log
+
+
+def test_settings_flags_over_env(monkeypatch):
+    import argparse
+
+    from atlasvla.server.serve import add_arguments
+    from atlasvla.server.settings import settings_from_args
+
+    monkeypatch.setenv("ATLASVLA_PORT", "6000")
+    monkeypatch.setenv("ATLASVLA_MAX_BATCH", "4")
+    monkeypatch.setenv("ATLASVLA_HOST", "0.0.0.0")
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    s = settings_from_args(p.parse_args(["--port", "7000", "--preset", "tiny", "--max-batch-wait-ms", "2.5"]))
+    assert s.port == 7000 and s.max_batch == 4 and s.host == "0.0.0.0"
+    assert s.preset == "tiny" and s.max_batch_wait_ms == 2.5 and s.threads == 2
+    with pytest.raises(Exception):
+        settings_from_args(p.parse_args(["--preset", "tiny", "--checkpoint", "/x"]))
+    with pytest.raises(Exception):
+        settings_from_args(p.parse_args(["--tls-cert", "a.pem"]))
