@@ -77,7 +77,7 @@ with _quiet_c_stdout():
 import pybullet_data
 from pybullet_utils import bullet_client
 
-from .geometry import invert_pose, matrix_to_quat, pose_matrix, quat_to_matrix, rot_x, so3_exp
+from .geometry import invert_pose, matrix_to_quat, pose_matrix, quat_to_matrix, rot_x, so3_exp, so3_log
 
 log = logging.getLogger(__name__)
 
@@ -211,6 +211,9 @@ class PandaTabletopEnv:
 
         with _quiet_c_stdout():
             self._p = bullet_client.BulletClient(connection_mode=p.DIRECT)
+            self._kin = bullet_client.BulletClient(connection_mode=p.DIRECT)   # kinematics only
+        self._kin.setAdditionalSearchPath(pybullet_data.getDataPath())
+        self._kin_robot = self._kin.loadURDF("franka_panda/panda.urdf", [0, 0, 0], useFixedBase=True)
         self._p.setAdditionalSearchPath(pybullet_data.getDataPath())
         self._built = False
         self._closed = False
@@ -321,13 +324,30 @@ class PandaTabletopEnv:
         w = sum(s[0] for s in self._p.getJointStates(self._robot, FINGER_JOINTS))
         return float(np.clip(1.0 - w / (2 * FINGER_MAX), 0.0, 1.0))
 
-    def _ik(self, pos, R, rest=None) -> np.ndarray:
-        rest = list(self.joint_positions()) + [FINGER_MAX, FINGER_MAX] if rest is None else rest
-        q = self._p.calculateInverseKinematics(
-            self._robot, EE_LINK, list(map(float, pos)), list(map(float, matrix_to_quat(R))),
-            lowerLimits=self._ll, upperLimits=self._ul, jointRanges=self._jr,
-            restPoses=list(rest), maxNumIterations=100, residualThreshold=1e-5)
-        return np.array(q[:7])
+    def _ik(self, pos, R, q_start=None) -> np.ndarray:
+        """Joint angles putting the EE at (pos, R). pybullet's solver converges only when restarted
+        from its own answer, so it runs on a kinematic copy of the arm (a second physics client)
+        until the pose error is below 0.1 mm / 1 mrad; the null space leans towards HOME_JOINTS."""
+        K = self._kin
+        q = self.joint_positions() if q_start is None else np.asarray(q_start, dtype=np.float64)
+        target_pos = list(map(float, pos))
+        target_quat = list(map(float, matrix_to_quat(R)))
+        rest = list(HOME_JOINTS) + [FINGER_MAX, FINGER_MAX]
+        for _ in range(6):
+            for j, v in zip(ARM_JOINTS, q):
+                K.resetJointState(self._kin_robot, j, float(v))
+            sol = K.calculateInverseKinematics(
+                self._kin_robot, EE_LINK, target_pos, target_quat, lowerLimits=self._ll,
+                upperLimits=self._ul, jointRanges=self._jr, restPoses=rest, maxNumIterations=10,
+                residualThreshold=1e-6)
+            q = np.clip(np.array(sol[:7]), self._ll[:7], self._ul[:7])
+            for j, v in zip(ARM_JOINTS, q):
+                K.resetJointState(self._kin_robot, j, float(v))
+            ls = K.getLinkState(self._kin_robot, EE_LINK, computeForwardKinematics=True)
+            if (np.linalg.norm(np.array(ls[4]) - pos) < 1e-4
+                    and np.linalg.norm(so3_log(quat_to_matrix(ls[5]) @ np.asarray(R).T)) < 1e-3):
+                break
+        return q
 
     def set_joint_positions(self, q, fingers: float = FINGER_MAX) -> None:
         for j, v in zip(ARM_JOINTS, q):
@@ -337,15 +357,9 @@ class PandaTabletopEnv:
         self._apply_arm(np.asarray(q, dtype=np.float64))
         self._apply_gripper(0.0)
 
-    def teleport_ee(self, pos, R=DOWN, iterations: int = 20) -> None:
-        """Place the arm (kinematically) so the end effector is at ``pos`` with rotation ``R``."""
-        q = np.array(HOME_JOINTS)
-        self.set_joint_positions(q)
-        for _ in range(iterations):
-            q = self._ik(pos, R, rest=list(HOME_JOINTS) + [FINGER_MAX, FINGER_MAX])
-            self.set_joint_positions(q)
-            if np.linalg.norm(self.ee_pose()[:3, 3] - pos) < 1e-4:
-                break
+    def teleport_ee(self, pos, R=DOWN) -> None:
+        """Place the arm (kinematically, zero velocity) so the EE is at ``pos`` with rotation ``R``."""
+        self.set_joint_positions(self._ik(pos, R, q_start=HOME_JOINTS))
 
     def _apply_arm(self, q) -> None:
         self._p.setJointMotorControlArray(
@@ -488,10 +502,11 @@ class PandaTabletopEnv:
     def close(self) -> None:
         if not self._closed:
             self._closed = True
-            try:
-                self._p.disconnect()
-            except Exception:  # already gone
-                pass
+            for client in (self._p, self._kin):
+                try:
+                    client.disconnect()
+                except Exception:  # already gone
+                    pass
 
     def __enter__(self):
         return self
