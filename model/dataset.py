@@ -243,8 +243,10 @@ def _check_header(f: h5py.File, path: str) -> None:
     if _attr_str(f.attrs.get("format", "")) != FORMAT:
         raise DatasetError(f"{path}: not an AtlasVLA episode file (format attribute missing)")
     version = f.attrs.get("schema_version")
-    if version is None or int(version) != SCHEMA_VERSION:
-        raise DatasetError(f"{path}: schema version {version!r}, this reader supports {SCHEMA_VERSION}")
+    if version is None:
+        raise DatasetError(f"{path}: no schema_version attribute")
+    if int(version) != SCHEMA_VERSION:
+        raise DatasetError(f"{path}: schema version {int(version)}, this reader supports {SCHEMA_VERSION}")
     if not bool(f.attrs.get("complete", False)):
         raise DatasetError(f"{path}: incomplete episode (the write was interrupted)")
 
