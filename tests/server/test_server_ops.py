@@ -209,3 +209,30 @@ def test_settings_flags_over_env(monkeypatch):
         settings_from_args(p.parse_args(["--preset", "tiny", "--checkpoint", "/x"]))
     with pytest.raises(Exception):
         settings_from_args(p.parse_args(["--tls-cert", "a.pem"]))
+
+
+def test_deploy_files_match_the_metrics():
+    """The Grafana dashboard and the scrape config refer only to metrics and ports the server has."""
+    import json
+    import re
+    from pathlib import Path
+
+    from atlasvla.server.metrics import ServiceMetrics
+    from atlasvla.server.settings import ServerSettings
+
+    root = Path(__file__).resolve().parents[2]
+    dash = json.loads((root / "deploy/grafana/dashboards/atlasvla.json").read_text())
+    exprs = [t["expr"] for p in dash["panels"] for t in p.get("targets", [])]
+    used = {re.sub(r"_(bucket|sum|count)$", "", m) for e in exprs for m in re.findall(r"atlasvla_[a-z_]+", e)}
+    m = ServiceMetrics()
+    known = set()
+    for fam in m.registry.collect():
+        known.add(fam.name)
+        if fam.type == "counter":
+            known.add(fam.name + "_total")  # labelled counters have no samples before first use
+        known.update(s.name for s in fam.samples)
+    assert used and used <= known, used - known
+    port = ServerSettings.model_fields["metrics_port"].default
+    assert f":{port}" in (root / "deploy/prometheus/prometheus.yml").read_text()
+    assert f"ATLASVLA_METRICS_PORT: \"{port}\"" in (root / "deploy/k8s/atlasvla.yaml").read_text()
+    assert f"EXPOSE 50051 {port}" in (root / "Dockerfile").read_text()
