@@ -1,0 +1,24 @@
+"""The simulator bridge ships in the torch-free client; dataset/collect import no torch either."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+MODULES = ["atlasvla_client.sim", "atlasvla_client.sim.env", "atlasvla_client.sim.tasks",
+           "atlasvla_client.sim.expert", "atlasvla_client.sim.bridge", "atlasvla_client.sim.video",
+           "atlasvla_client.sim.geometry", "atlasvla_client.sim.bench",
+           "atlasvla.model.dataset", "atlasvla.model.collect"]
+
+SCRIPT = """
+import importlib, json, sys
+for m in json.loads(sys.argv[1]):
+    importlib.import_module(m)
+print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'torchvision', 'transformers'))))
+"""
+
+
+def test_sim_and_dataset_imports_do_not_pull_torch():
+    out = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(MODULES)], check=True, capture_output=True,
+                         text=True, timeout=120)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == []
