@@ -174,7 +174,7 @@ class Batcher:
 
             self._state_cls = PolicyState
         except BaseException as exc:  # reported to the server, which exits
-            log.exception("loading the policy failed")
+            log.debug("loading the policy failed", exc_info=True)
             self.load_error = exc
             self.loaded.set()
             self._drain_failed(exc)

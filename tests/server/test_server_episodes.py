@@ -101,19 +101,19 @@ def test_stream_continues_an_episode_started_unary(server):
 
 
 def test_eight_concurrent_episodes_equal_sequential(make_server, policy):
+    """On one server with batching on: 8 episodes run one after another, then the same 8 concurrently
+    (one stream each, batched together) give the same actions."""
     n_eps, n_steps = 8, 3
-    seq_srv = make_server(max_batch=1)
-    stub, ch = stub_for(seq_srv.target)
+    srv = make_server(max_batch=8, max_batch_wait_ms=50.0)
+    stub, ch = stub_for(srv.target)
     instructions = [f"task {k}: stack block {k} on the plate" for k in range(n_eps)]
     sequential = []
     for k in range(n_eps):
-        _, rs = run_unary(stub, seed=100 + k, steps=n_steps, instruction=instructions[k])
+        eid, rs = run_unary(stub, seed=100 + k, steps=n_steps, instruction=instructions[k])
+        stub.EndEpisode(pb.EndEpisodeRequest(episode_id=eid))
         assert all(r.timing.batch_size == 1 for r in rs)
         sequential.append([actions_of(r) for r in rs])
-    ch.close()
 
-    bat_srv = make_server(max_batch=8, max_batch_wait_ms=50.0)
-    stub, ch = stub_for(bat_srv.target)
     results: dict[int, list] = {}
     errors: list[BaseException] = []
     barrier = threading.Barrier(n_eps)
@@ -283,3 +283,29 @@ def test_client_disconnect_mid_stream_leaves_episode_usable(server):
     rs = list(stub.StreamSteps(iter([step_request(eid, 2, 30), step_request(eid, 3, 30)])))
     assert [r.step_index for r in rs] == [2, 3]
     ch.close()
+
+
+def test_with_the_client_library(make_server, tmp_path):
+    """The thin client (atlasvla_client.PolicyClient) against the real server, token auth on."""
+    from atlasvla_client import PolicyClient
+
+    from server_helpers import H, W, depth_map, ee_pose, frame
+
+    tokens = tmp_path / "tokens.txt"
+    tokens.write_text("tok-1 arm-1\n")
+    srv = make_server(auth_tokens_file=str(tokens))
+    with PolicyClient(srv.target, token="tok-1") as client:
+        assert client.server_info().chunk_length == 16
+        h2c = np.eye(4)
+        ep = client.start_episode("open the drawer", dict(fx=60.0, fy=60.0, cx=W / 2, cy=H / 2, width=W, height=H),
+                                  h2c, seed=9)
+        first = ep.step(0, frame(9, 0), ee_pose=ee_pose(0), gripper=0.0, depth=depth_map(9, 0))
+        assert first.actions.shape == (16, 7) and list(first.action_steps) == list(range(16))
+        with ep.stream() as session:
+            for i in range(1, 4):
+                r = session.step(i, frame(9, i), ee_pose=ee_pose(i), gripper=0.0, depth=depth_map(9, i))
+                assert r.step_index == i and not r.replayed
+        world = ep.world_state()
+        assert len(world["centers"]) == r.memory["world_tokens"]
+        summary = ep.end(success=False)
+        assert summary.steps == 4 and summary.success is False

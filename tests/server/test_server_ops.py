@@ -236,3 +236,12 @@ def test_deploy_files_match_the_metrics():
     assert f":{port}" in (root / "deploy/prometheus/prometheus.yml").read_text()
     assert f"ATLASVLA_METRICS_PORT: \"{port}\"" in (root / "deploy/k8s/atlasvla.yaml").read_text()
     assert f"EXPOSE 50051 {port}" in (root / "Dockerfile").read_text()
+
+
+def test_bad_checkpoint_exits_with_a_clear_error(tmp_path):
+    cmd = [sys.executable, "-m", "atlasvla.server.cli", "serve", "--checkpoint", str(tmp_path / "missing"),
+           "--port", "0", "--metrics-port", "-1"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1
+    assert "could not load the policy" in proc.stderr
+    assert "listening on" in proc.stdout  # ports were bound; health said NOT_SERVING meanwhile

@@ -1,0 +1,307 @@
+"""Service benchmark: gRPC streaming overhead vs in-process stepping, and batching throughput.
+
+    python benchmarks/bench_service.py                    # tiny preset, 224x224 JPEG frames, loopback
+    python benchmarks/bench_service.py --steps 200 --json out/bench_service.json
+
+Measures, with the server in its own process (``atlasvla serve`` on 127.0.0.1, port 0):
+
+1. latency: one episode over ``StreamSteps``: client round-trip p50/p99 per step, against
+   ``policy.step`` called in-process on the same (already decoded) frames. The difference is the
+   gRPC + JPEG decode + validation + batcher overhead (target: <= 3 ms at p50);
+2. throughput: 1, 4 and 8 concurrent episodes (one stream each, closed loop) in steps/s, with batching
+   on (``--max-batch 8``) and off (``--max-batch 1``) (target: >= 2.5x at 8 episodes).
+
+Prints a table and a JSON document (also written to ``--json`` if given).
+"""
+from __future__ import annotations
+
+import argparse
+import asyncio
+import gc
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from typing import Optional
+
+import numpy as np
+
+from atlasvla_client._proto import policy_pb2 as pb
+from atlasvla_client._proto import policy_pb2_grpc as pbg
+from atlasvla_client.images import encode_image
+
+SIZE = 224
+
+
+# --- inputs ---------------------------------------------------------------------------------------
+
+def make_frames(n: int, seed: int = 0) -> list[np.ndarray]:
+    """Smooth synthetic scenes (blobs on a gradient) so the JPEGs have realistic sizes."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:SIZE, 0:SIZE].astype(np.float32)
+    frames = []
+    for _ in range(n):
+        img = np.zeros((SIZE, SIZE, 3), np.float32)
+        img += (xx / SIZE)[..., None] * rng.uniform(40, 120, 3)
+        for _ in range(6):
+            cx, cy, r = rng.uniform(0, SIZE), rng.uniform(0, SIZE), rng.uniform(10, 50)
+            mask = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * r * r))
+            img += mask[..., None] * rng.uniform(0, 200, 3)
+        img += rng.normal(0, 4, img.shape)
+        frames.append(np.clip(img, 0, 255).astype(np.uint8))
+    return frames
+
+
+def pose(step: int) -> np.ndarray:
+    T = np.diag([1.0, -1.0, -1.0, 1.0])
+    T[:3, 3] = [0.45 + 0.002 * step, 0.0, 0.35 - 0.001 * step]
+    return T
+
+
+def intrinsics() -> pb.Intrinsics:
+    return pb.Intrinsics(fx=200.0, fy=200.0, cx=SIZE / 2, cy=SIZE / 2, width=SIZE, height=SIZE)
+
+
+def h2c() -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = [0.0, 0.06, 0.03]
+    return T
+
+
+def start_request(seed: int) -> pb.StartEpisodeRequest:
+    return pb.StartEpisodeRequest(instruction="put the red cube in the bowl", intrinsics=intrinsics(),
+                                  hand_to_camera=pb.Matrix4x4(values=h2c().reshape(-1).tolist()), seed=seed)
+
+
+def step_requests(jpegs: list[bytes], n: int) -> list[pb.StepRequest]:
+    """Step payloads without an episode id (filled in per episode)."""
+    reqs = []
+    for i in range(n):
+        r = pb.StepRequest(step_index=i)
+        r.wrist_rgb.jpeg = jpegs[i % len(jpegs)]
+        r.proprio.ee_pose.values.extend(pose(i).reshape(-1).tolist())
+        r.proprio.gripper = 0.0
+        reqs.append(r)
+    return reqs
+
+
+def pct(values, q) -> float:
+    return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if len(values) else float("nan")
+
+
+# --- in-process baseline --------------------------------------------------------------------------
+
+def bench_in_process(frames_rgb: list[np.ndarray], steps: int, warmup: int, threads: int) -> dict:
+    import torch
+
+    from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation
+
+    torch.set_num_threads(threads)
+    policy = AtlasPolicy.from_preset("tiny", seed=0)
+    spec = EpisodeSpec(instruction="put the red cube in the bowl", fx=200.0, fy=200.0, cx=SIZE / 2, cy=SIZE / 2,
+                       width=SIZE, height=SIZE, hand_to_camera=h2c(), seed=0)
+    state = policy.new_state([spec])
+    times = []
+    for i in range(warmup + steps):
+        obs = Observation(rgb=frames_rgb[i % len(frames_rgb)], ee_pose=pose(i), gripper=0.0, step=i, depth=None)
+        t0 = time.perf_counter()
+        out = policy.step(state, [obs])
+        dt = time.perf_counter() - t0
+        state = out.state
+        if i >= warmup:
+            times.append(dt * 1e3)
+    info = dict(preset=policy.config.preset, image_size=policy.config.image_size, checkpoint_id=policy.checkpoint_id)
+    del policy, state, out
+    gc.collect()
+    return dict(p50_ms=pct(times, 50), p99_ms=pct(times, 99), mean_ms=float(np.mean(times)), n=len(times), **info)
+
+
+# --- server process -------------------------------------------------------------------------------
+
+class ServerProcess:
+    def __init__(self, max_batch: int, max_wait_ms: float, threads: int) -> None:
+        cmd = [sys.executable, "-m", "atlasvla.server.cli", "serve", "--preset", "tiny", "--host", "127.0.0.1",
+               "--port", "0", "--metrics-port", "-1", "--max-batch", str(max_batch), "--max-batch-wait-ms",
+               str(max_wait_ms), "--threads", str(threads), "--max-episodes", "64", "--log-level", "WARNING",
+               "--drain-grace-s", "2"]
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        self.target: Optional[str] = None
+        deadline = time.time() + 120
+        while time.time() < deadline:
+            line = self.proc.stdout.readline()
+            if not line:
+                if self.proc.poll() is not None:
+                    raise RuntimeError("server exited during start-up")
+                continue
+            if "listening on" in line:
+                self.target = line.strip().rsplit(" ", 1)[-1]
+            if line.strip().endswith("ready"):
+                return
+        raise RuntimeError("server did not become ready")
+
+    def close(self) -> None:
+        self.proc.terminate()
+        try:
+            self.proc.wait(30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+async def _episode_stream(stub, seed: int, reqs: list[pb.StepRequest], rtts: Optional[list], server_t: Optional[list],
+                          start_evt: Optional[asyncio.Event] = None, after_first: Optional[asyncio.Barrier] = None):
+    eid = (await stub.StartEpisode(start_request(seed))).episode_id
+    call = stub.StreamSteps()
+    t_first_done = None
+    for i, base in enumerate(reqs):
+        req = pb.StepRequest()
+        req.CopyFrom(base)
+        req.episode_id = eid
+        t0 = time.perf_counter()
+        await call.write(req)
+        resp = await call.read()
+        dt = (time.perf_counter() - t0) * 1e3
+        if rtts is not None:
+            rtts.append(dt)
+        if server_t is not None:
+            server_t.append((resp.timing.queue_ms, resp.timing.preprocess_ms, resp.timing.model_ms,
+                             resp.timing.total_ms, resp.timing.batch_size))
+        if i == 0 and after_first is not None:
+            await after_first.wait()  # all episodes warmed up: start the clock together
+            t_first_done = time.perf_counter()
+    await call.done_writing()
+    await stub.EndEpisode(pb.EndEpisodeRequest(episode_id=eid))
+    return t_first_done
+
+
+async def bench_latency(target: str, reqs: list[pb.StepRequest], warmup: int) -> dict:
+    import grpc
+
+    async with grpc.aio.insecure_channel(target) as ch:
+        stub = pbg.PolicyServiceStub(ch)
+        rtts: list = []
+        server_t: list = []
+        await _episode_stream(stub, 1, reqs, rtts, server_t)
+    rtts, server_t = rtts[warmup:], server_t[warmup:]
+    st = np.asarray(server_t)
+    # paired, per step: round trip minus the server's forward time for that same step. Insensitive to
+    # model-time noise; an upper bound on the overhead (it also counts the model's own resize/normalise).
+    paired = np.asarray(rtts) - st[:, 2]
+    return dict(
+        p50_ms=pct(rtts, 50), p99_ms=pct(rtts, 99), mean_ms=float(np.mean(rtts)), n=len(rtts),
+        paired_overhead_p50_ms=pct(paired, 50), paired_overhead_p99_ms=pct(paired, 99),
+        server_queue_p50_ms=pct(st[:, 0], 50), server_preprocess_p50_ms=pct(st[:, 1], 50),
+        server_model_p50_ms=pct(st[:, 2], 50), server_total_p50_ms=pct(st[:, 3], 50),
+    )
+
+
+async def bench_throughput(target: str, reqs: list[pb.StepRequest], episodes: int) -> dict:
+    import grpc
+
+    async with grpc.aio.insecure_channel(target) as ch:
+        stub = pbg.PolicyServiceStub(ch)
+        barrier = asyncio.Barrier(episodes)
+        server_t: list = []
+        t0s = await asyncio.gather(*[
+            _episode_stream(stub, 100 + k, reqs, None, server_t, after_first=barrier) for k in range(episodes)
+        ])
+        t_end = time.perf_counter()
+    t_start = min(t0s)
+    timed_steps = episodes * (len(reqs) - 1)
+    wall = t_end - t_start
+    batch = [b for (_, _, _, _, b) in server_t]
+    return dict(episodes=episodes, steps=timed_steps, wall_s=wall, steps_per_s=timed_steps / wall,
+                mean_batch=float(np.mean(batch)), max_batch=int(np.max(batch)))
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", type=int, default=100, help="timed steps of the latency episode")
+    ap.add_argument("--warmup", type=int, default=5)
+    ap.add_argument("--throughput-steps", type=int, default=16, help="steps per episode in the throughput runs")
+    ap.add_argument("--episodes", default="1,4,8", help="concurrent episodes to measure")
+    ap.add_argument("--max-batch", type=int, default=8, help="batching-on setting")
+    ap.add_argument("--max-batch-wait-ms", type=float, default=5.0)
+    ap.add_argument("--threads", type=int, default=2, help="torch threads (server and in-process)")
+    ap.add_argument("--jpeg-quality", type=int, default=90)
+    ap.add_argument("--json", default=None, help="also write the JSON result here")
+    args = ap.parse_args(argv)
+
+    frames = make_frames(16)
+    jpegs = [encode_image(f, "jpeg", quality=args.jpeg_quality).jpeg for f in frames]
+    # the in-process baseline gets exactly the pixels the server decodes
+    from atlasvla_client.images import decode_image
+
+    decoded = [decode_image(pb.Image(jpeg=j), expected_hw=(SIZE, SIZE)) for j in jpegs]
+    n_lat = args.warmup + args.steps
+    lat_reqs = step_requests(jpegs, n_lat)
+    thr_reqs = step_requests(jpegs, args.throughput_steps + 1)
+    counts = [int(x) for x in args.episodes.split(",") if x.strip()]
+
+    result: dict = dict(
+        benchmark="bench_service", frame=f"{SIZE}x{SIZE} JPEG q{args.jpeg_quality}",
+        mean_jpeg_bytes=int(np.mean([len(j) for j in jpegs])), threads=args.threads,
+        max_batch_wait_ms=args.max_batch_wait_ms, cpu_count=os.cpu_count(), python=platform.python_version(),
+    )
+    print(f"in-process policy.step x{n_lat} ...", file=sys.stderr, flush=True)
+    result["in_process"] = bench_in_process(decoded, args.steps, args.warmup, args.threads)
+
+    throughput: dict = {}
+    for label, mb in (("batching_on", args.max_batch), ("batching_off", 1)):
+        srv = ServerProcess(mb, args.max_batch_wait_ms, args.threads)
+        try:
+            if label == "batching_on":
+                print("stream latency ...", file=sys.stderr, flush=True)
+                result["stream"] = asyncio.run(bench_latency(srv.target, lat_reqs, args.warmup))
+            for n in counts:
+                print(f"throughput {label} x{n} ...", file=sys.stderr, flush=True)
+                throughput.setdefault(label, {})[str(n)] = asyncio.run(bench_throughput(srv.target, thr_reqs, n))
+        finally:
+            srv.close()
+    result["throughput"] = throughput
+    result["overhead_p50_ms"] = result["stream"]["p50_ms"] - result["in_process"]["p50_ms"]
+    result["overhead_p99_ms"] = result["stream"]["p99_ms"] - result["in_process"]["p99_ms"]
+    result["speedup"] = {
+        str(n): throughput["batching_on"][str(n)]["steps_per_s"] / throughput["batching_off"][str(n)]["steps_per_s"]
+        for n in counts
+    }
+    result["targets"] = dict(
+        overhead_p50_le_3ms=result["overhead_p50_ms"] <= 3.0,
+        paired_overhead_p50_le_3ms=result["stream"]["paired_overhead_p50_ms"] <= 3.0,
+        speedup_at_8_ge_2_5x=(result["speedup"].get("8", 0.0) >= 2.5) if "8" in result["speedup"] else None,
+    )
+
+    ip, st = result["in_process"], result["stream"]
+    print()
+    print(f"AtlasVLA service benchmark: tiny preset (model input {ip['image_size']}), {result['frame']} "
+          f"(~{result['mean_jpeg_bytes']} B), loopback, {args.threads} torch threads, {os.cpu_count()} CPUs")
+    print(f"{'latency (1 episode)':<34}{'p50 ms':>10}{'p99 ms':>10}")
+    print(f"{'in-process policy.step':<34}{ip['p50_ms']:>10.2f}{ip['p99_ms']:>10.2f}")
+    print(f"{'StreamSteps round trip':<34}{st['p50_ms']:>10.2f}{st['p99_ms']:>10.2f}")
+    print(f"{'overhead (stream - in-process)':<34}{result['overhead_p50_ms']:>10.2f}{result['overhead_p99_ms']:>10.2f}"
+          f"   target p50 <= 3 ms: {'met' if result['targets']['overhead_p50_le_3ms'] else 'NOT met'}")
+    print(f"{'paired overhead (rtt - model)':<34}{st['paired_overhead_p50_ms']:>10.2f}{st['paired_overhead_p99_ms']:>10.2f}")
+    print(f"  server side p50: queue {st['server_queue_p50_ms']:.2f} ms, preprocess {st['server_preprocess_p50_ms']:.2f}"
+          f" ms, model {st['server_model_p50_ms']:.2f} ms, total {st['server_total_p50_ms']:.2f} ms")
+    print()
+    print(f"{'throughput (steps/s)':<22}" + "".join(f"{f'{n} ep':>12}" for n in counts))
+    for label in ("batching_off", "batching_on"):
+        row = throughput[label]
+        print(f"{label.replace('_', ' '):<22}" + "".join(f"{row[str(n)]['steps_per_s']:>12.1f}" for n in counts))
+    print(f"{'mean batch (on)':<22}" + "".join(f"{throughput['batching_on'][str(n)]['mean_batch']:>12.2f}" for n in counts))
+    print(f"{'speedup':<22}" + "".join(f"{result['speedup'][str(n)]:>11.2f}x" for n in counts)
+          + (f"   target >= 2.5x at 8: {'met' if result['targets']['speedup_at_8_ge_2_5x'] else 'NOT met'}"
+             if "8" in result["speedup"] else ""))
+    print()
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            f.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
