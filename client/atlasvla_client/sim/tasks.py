@@ -166,11 +166,12 @@ class ReturnToStart(Task):
 
     def _layout(self, env, rng):
         side = float(rng.choice([-1.0, 1.0]))
-        cube_xy = np.array([rng.uniform(0.40, 0.62), side * rng.uniform(0.12, 0.28)])
+        cube_xy = np.array([rng.uniform(0.42, 0.60), side * rng.uniform(0.10, 0.22)])
         color = str(rng.choice(sorted(COLORS)))
         env.add_cube("cube", cube_xy, yaw=rng.uniform(-math.pi / 4, math.pi / 4), color=COLORS[color])
-        start = self._start_arm(env, rng, center=(0.42, -side * 0.08, 0.36),
-                                jitter=(0.06, 0.07, 0.06))
+        # a random start on the far side of the cube, high enough that the cube is in the first view
+        start = self._start_arm(env, rng, center=(0.44, -side * 0.03, 0.42),
+                                jitter=(0.04, 0.04, 0.04))
         self.instruction = f"pick up the {color} cube and bring it back to where you started"
         self.info = dict(cube_color=color, targets=["cube"], start_position=start)
 
