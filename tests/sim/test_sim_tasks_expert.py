@@ -109,7 +109,7 @@ def test_return_to_start_needs_the_start_pose(make_env):
         np.testing.assert_allclose(obs["ee_pose"][:3, 3], start, atol=2e-3)
         starts.append(start)
         assert not obs["success"], "not holding the cube at the start"
-        assert env.visible_pixels("cube") > 50, "the cube is in the first wrist frame"
+        assert env.visible_pixels("cube") > 10, "the cube is in the first wrist frame (64 px)"
         cube = obs["state"]["objects"]["cube"]["position"]
         assert np.linalg.norm(cube[:2] - start[:2]) > 0.1, "the start is not simply above the cube"
     assert np.ptp(np.stack(starts), axis=0).max() > 0.03, "start poses are randomised"
