@@ -215,7 +215,7 @@ class PandaTabletopEnv:
         self._kin.setAdditionalSearchPath(pybullet_data.getDataPath())
         self._kin_robot = self._kin.loadURDF("franka_panda/panda.urdf", [0, 0, 0], useFixedBase=True)
         self._p.setAdditionalSearchPath(pybullet_data.getDataPath())
-        self._built = False
+        self._gripper_cmd = 0.0
         self._closed = False
 
     # ------------------------------------------------------------------ properties
@@ -267,7 +267,6 @@ class PandaTabletopEnv:
         self._jr = [u - l for l, u in zip(self._ll, self._ul)]
         for f in FINGER_JOINTS:
             P.changeDynamics(self._robot, f, lateralFriction=2.0, spinningFriction=0.01)
-        self._built = True
 
     def add_cube(self, name: str, xy, yaw: float = 0.0, color=(0.9, 0.1, 0.1, 1.0),
                  size: float = 0.05) -> int:
@@ -379,12 +378,12 @@ class PandaTabletopEnv:
 
         if self._closed:
             raise RuntimeError("env is closed")
-        self.objects = {}
-        self._build()   # a fresh world each episode: nothing leaks from the previous one
         task = task if task is not None else self._default_task
         if task is None:
             raise ValueError("no task: pass task= to reset() or to the constructor")
         self.task = make_task(task) if isinstance(task, str) else task
+        self.objects = {}
+        self._build()   # a fresh world each episode: nothing leaks from the previous one
         self.seed = int(seed)
         self.rng = np.random.default_rng(self.seed)
         self.step_count = 0
