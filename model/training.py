@@ -144,11 +144,11 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
             l_depth = aux.get("depth_loss", torch.zeros((), device=dev))
             frac = idx.numel() / n_active
             seg_loss = seg_loss + (l_diff + cfg.depth_loss_weight * l_depth) * frac
-            parts_sum["diffusion"] += float(l_diff) * frac
-            parts_sum["depth"] += float(l_depth) * frac
+            parts_sum["diffusion"] += l_diff.item() * frac
+            parts_sum["depth"] += l_depth.item() * frac
             n_steps += 1
         if backward and seg_loss.requires_grad:
             seg_loss.backward()
-        total += float(seg_loss)
+        total += seg_loss.item()
         mem = mem.detach() if backward else mem
     return total, parts_sum, mem

@@ -1,0 +1,58 @@
+"""The whole model learns from a tiny synthetic sequence, through the same code path as inference."""
+import numpy as np
+import torch
+
+from atlasvla.model.config import get_preset
+from atlasvla.model.network import AtlasVLA
+from atlasvla.model.normalize import ActionStats
+from atlasvla.model.training import EpisodeArrays, chunk_targets, clip_loss, collate_clips, prepare_episode
+
+
+def synthetic_episode(seed: int, T: int = 12, size: int = 64) -> EpisodeArrays:
+    rng = np.random.default_rng(seed)
+    rgb = np.zeros((T, size, size, 3), np.uint8)
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, :3] = np.diag([1.0, -1.0, -1.0])
+    actions = np.zeros((T, 7), np.float32)
+    for t in range(T):
+        x = 8 + (t * 2) % (size - 16)
+        rgb[t, 20:30, x:x + 8] = [200, 30, 30]                     # a moving red blob
+        pose[t, :3, 3] = [0.4 + 0.01 * t, 0.0, 0.3]
+        actions[t] = [0.01, 0.005 * np.sin(t / 3 + seed), -0.004, 0, 0, 0.02 * (t > T // 2), float(t > T // 2)]
+    depth = np.full((T, size, size), 0.3, np.float32)
+    f = size / 2 / np.tan(np.radians(30))
+    return EpisodeArrays(rgb, depth, pose, (pose[:, 0, 0] * 0 + (np.arange(T) > T // 2)).astype(np.float32),
+                         actions, (f, f, size / 2, size / 2, size, size), np.eye(4), "push the red block")
+
+
+def test_chunk_targets_hold_still_past_the_end():
+    a = np.arange(14, dtype=np.float32).reshape(2, 7)
+    c = chunk_targets(a, 4)
+    assert c.shape == (2, 4, 7)
+    assert np.array_equal(c[1, 0], a[1]) and np.all(c[1, 1:, :6] == 0) and np.all(c[1, 1:, 6] == a[1, 6])
+
+
+def test_overfitting_a_tiny_sequence_drives_the_loss_down_and_every_path_learns():
+    torch.manual_seed(0)
+    cfg = get_preset("tiny", image_size=64, ego_len=4, world_capacity=256)   # clip of 12 > L = 4: the bank consolidates
+    model = AtlasVLA(cfg).train()
+    eps = [synthetic_episode(s) for s in range(2)]
+    stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
+    batch = collate_clips([prepare_episode(e, cfg, stats) for e in eps], 12, cfg)
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    losses = []
+    for it in range(30):
+        opt.zero_grad()
+        loss, parts, mem = clip_loss(model, batch, generator=g, tbptt=6, backward=True)
+        if it == 0:
+            grads = {n: (p.grad.abs().sum().item() if p.grad is not None else 0.0) for n, p in model.named_parameters()}
+            for prefix in ("vision.", "world_retrieval.", "ego_retrieval.", "backbone.", "e_spatial.",
+                           "e_temporal.", "q_ego", "denoiser.blocks.0.world_attn.q", "denoiser.blocks.0.ego_attn.k",
+                           "depth_head."):
+                assert sum(v for n, v in grads.items() if n.startswith(prefix)) > 0, prefix
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        losses.append(loss)
+    assert (mem.ego.count.sum(1) == 12).all() and (mem.ego.filled() == 4).all()
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5]), losses
