@@ -276,7 +276,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
             while True:
                 read = asyncio.ensure_future(context.read())
                 done, _ = await asyncio.wait((read, closing), return_when=asyncio.FIRST_COMPLETED)
-                if read not in done:
+                if closing in done:  # draining: the previous step was answered; take no more
                     read.cancel()
                     self.metrics.error(grpc.StatusCode.UNAVAILABLE)
                     await context.abort(grpc.StatusCode.UNAVAILABLE, "server is draining; stream closed")

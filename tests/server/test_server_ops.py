@@ -114,17 +114,30 @@ def test_not_serving_while_loading(policy):
 
 
 def test_drain_in_process(make_server):
+    import queue
+
     srv = make_server(drain_delay_s=1.0)
     stub, ch = stub_for(srv.target)
     eid = stub.StartEpisode(start_request(72)).episode_id
     stub.Step(step_request(eid, 0, 72))
+    sid = stub.StartEpisode(start_request(74)).episode_id
+    q: "queue.Queue" = queue.Queue()
+    stream = stub.StreamSteps(iter(q.get, None))
+    q.put(step_request(sid, 0, 74))
+    assert next(stream).step_index == 0
     fut = __import__("asyncio").run_coroutine_threadsafe(srv.server.drain(grace=5.0), srv.loop)
     time.sleep(0.2)
     assert health_status(ch) == NOT_SERVING
     err = rpc_error(stub.StartEpisode, start_request(73))
     assert err.code() == grpc.StatusCode.UNAVAILABLE and "draining" in err.details()
     assert stub.Step(step_request(eid, 1, 72)).step_index == 1  # live episodes finish their work
+    q.put(step_request(sid, 1, 74))
+    assert next(stream).step_index == 1  # open streams too, until the drain delay is over
     fut.result(30)
+    with pytest.raises(grpc.RpcError) as ei:
+        next(stream)
+    assert ei.value.code() == grpc.StatusCode.UNAVAILABLE and "draining" in ei.value.details()
+    q.put(None)
     err = rpc_error(stub.Step, step_request(eid, 2, 72), timeout=5)
     assert err.code() == grpc.StatusCode.UNAVAILABLE
     ch.close()
