@@ -46,6 +46,9 @@ async def serve(settings: ServerSettings) -> int:
         if not stop.is_set():
             log.info("%s received: draining", signame)
             print(f"atlasvla serve: {signame} received, draining", flush=True)
+        else:  # a second signal: skip the drain delay
+            log.info("%s received again: ending the drain delay", signame)
+            server.skip_drain_delay()
         stop.set()
 
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -479,6 +479,7 @@ class PolicyServer:
         self._tasks: list[asyncio.Task] = []
         self._ready = asyncio.Event()
         self._stopped = asyncio.Event()
+        self._skip_delay = asyncio.Event()
         self.load_error: Optional[BaseException] = None
 
     @property
@@ -590,7 +591,10 @@ class PolicyServer:
             self.metrics.serving.set(0)
             await self.health.enter_graceful_shutdown()
             if delay > 0:
-                await asyncio.sleep(delay)
+                try:
+                    await asyncio.wait_for(self._skip_delay.wait(), delay)
+                except asyncio.TimeoutError:
+                    pass
             self.servicer.streams_closing.set()
             await self.server.stop(grace)
             for t in self._tasks:
@@ -601,6 +605,10 @@ class PolicyServer:
             self._stopped.set()
         else:
             await self._stopped.wait()
+
+    def skip_drain_delay(self) -> None:
+        """End the drain delay now (a second SIGTERM / SIGINT does this)."""
+        self._skip_delay.set()
 
     async def wait_stopped(self) -> None:
         await self._stopped.wait()

@@ -113,10 +113,11 @@ def test_not_serving_while_loading(policy):
         srv.stop()
 
 
-def test_drain_in_process(make_server):
+def test_drain_in_process(make_server, policy):
+    import asyncio
     import queue
 
-    srv = make_server(drain_delay_s=1.0)
+    srv = make_server(drain_delay_s=60.0)  # ended below with skip_drain_delay (timing-independent)
     stub, ch = stub_for(srv.target)
     eid = stub.StartEpisode(start_request(72)).episode_id
     stub.Step(step_request(eid, 0, 72))
@@ -125,7 +126,7 @@ def test_drain_in_process(make_server):
     stream = stub.StreamSteps(iter(q.get, None))
     q.put(step_request(sid, 0, 74))
     assert next(stream).step_index == 0
-    fut = __import__("asyncio").run_coroutine_threadsafe(srv.server.drain(grace=5.0), srv.loop)
+    fut = asyncio.run_coroutine_threadsafe(srv.server.drain(grace=30.0), srv.loop)
     time.sleep(0.2)
     assert health_status(ch) == NOT_SERVING
     err = rpc_error(stub.StartEpisode, start_request(73))
@@ -133,12 +134,36 @@ def test_drain_in_process(make_server):
     assert stub.Step(step_request(eid, 1, 72)).step_index == 1  # live episodes finish their work
     q.put(step_request(sid, 1, 74))
     assert next(stream).step_index == 1  # open streams too, until the drain delay is over
+
+    # hold the (real) model inside a step, then end the delay: the drain must wait for that step
+    entered, release = threading.Event(), threading.Event()
+    real_step = policy.step
+
+    def gated_step(state, obs):
+        entered.set()
+        release.wait(30)
+        return real_step(state, obs)
+
+    policy.step = gated_step
+    result = {}
+    try:
+        t = threading.Thread(target=lambda: result.setdefault("r", stub.Step(step_request(eid, 2, 72), timeout=60)))
+        t.start()
+        assert entered.wait(30)
+        srv.loop.call_soon_threadsafe(srv.server.skip_drain_delay)
+        with pytest.raises(grpc.RpcError) as ei:
+            next(stream)  # idle streams are closed
+        assert ei.value.code() == grpc.StatusCode.UNAVAILABLE and "draining" in ei.value.details()
+        time.sleep(0.3)
+        assert not fut.done()  # still waiting for the in-flight step
+    finally:
+        release.set()
+        del policy.step
+    t.join(60)
+    assert result["r"].step_index == 2  # the in-flight step completed
     fut.result(30)
-    with pytest.raises(grpc.RpcError) as ei:
-        next(stream)
-    assert ei.value.code() == grpc.StatusCode.UNAVAILABLE and "draining" in ei.value.details()
     q.put(None)
-    err = rpc_error(stub.Step, step_request(eid, 2, 72), timeout=5)
+    err = rpc_error(stub.Step, step_request(eid, 3, 72), timeout=5)
     assert err.code() == grpc.StatusCode.UNAVAILABLE
     ch.close()
 
@@ -160,7 +185,7 @@ def _read_until(proc, needle: str, timeout: float, lines: list) -> str:
 def test_sigterm_drains_and_exits(tmp_path):
     env = dict(os.environ, ATLASVLA_LOG_LEVEL="INFO", ATLASVLA_MAX_EPISODES="4")
     cmd = [sys.executable, "-m", "atlasvla.server.cli", "serve", "--preset", "tiny", "--port", "0",
-           "--metrics-port", "-1", "--drain-delay-s", "1.0", "--drain-grace-s", "10"]
+           "--metrics-port", "-1", "--drain-delay-s", "30", "--drain-grace-s", "30"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(tmp_path / "stderr.log", "w"), text=True,
                             env=env)
     lines: list = []
@@ -185,13 +210,14 @@ def test_sigterm_drains_and_exits(tmp_path):
         t.start()
         time.sleep(0.005)
         proc.send_signal(signal.SIGTERM)
-        t.join(30)
-        assert "resp" in result, result.get("err")
-        assert result["resp"].step_index == 1  # the in-flight step finished
-        time.sleep(0.1)
-        assert health_status(ch) == NOT_SERVING
+        time.sleep(0.2)
+        assert health_status(ch) == NOT_SERVING  # at once, while live episodes still finish
         err = rpc_error(stub.StartEpisode, start_request(81))
         assert err.code() == grpc.StatusCode.UNAVAILABLE
+        t.join(60)
+        assert "resp" in result, result.get("err")
+        assert result["resp"].step_index == 1  # the in-flight step finished
+        proc.send_signal(signal.SIGTERM)  # a second SIGTERM ends the drain delay early
         assert proc.wait(30) == 0
         rest = proc.stdout.read()
         assert "stopped" in rest
