@@ -227,6 +227,8 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--jpeg-quality", type=int, default=90)
     ap.add_argument("--json", default=None, help="also write the JSON result here")
     args = ap.parse_args(argv)
+    # same OpenMP policy as `atlasvla serve` (see atlasvla.server.serve._quiet_openmp), before torch loads
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
     frames = make_frames(16)
     jpegs = [encode_image(f, "jpeg", quality=args.jpeg_quality).jpeg for f in frames]
@@ -243,6 +245,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         benchmark="bench_service", frame=f"{SIZE}x{SIZE} JPEG q{args.jpeg_quality}",
         mean_jpeg_bytes=int(np.mean([len(j) for j in jpegs])), threads=args.threads,
         max_batch_wait_ms=args.max_batch_wait_ms, cpu_count=os.cpu_count(), python=platform.python_version(),
+        omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"), load_avg_start=list(os.getloadavg()),
     )
     print(f"in-process policy.step x{n_lat} ...", file=sys.stderr, flush=True)
     result["in_process"] = bench_in_process(decoded, args.steps, args.warmup, args.threads)
@@ -260,6 +263,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         finally:
             srv.close()
     result["throughput"] = throughput
+    result["load_avg_end"] = list(os.getloadavg())
     result["overhead_p50_ms"] = result["stream"]["p50_ms"] - result["in_process"]["p50_ms"]
     result["overhead_p99_ms"] = result["stream"]["p99_ms"] - result["in_process"]["p99_ms"]
     result["speedup"] = {

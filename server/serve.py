@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
+import os
 import signal
 import sys
 
@@ -72,7 +73,17 @@ async def serve(settings: ServerSettings) -> int:
     return 0
 
 
+def _quiet_openmp() -> None:
+    """Make idle OpenMP (torch intra-op) threads sleep instead of spin, unless the user chose otherwise.
+
+    Must run before torch is imported. Measured on a 2-core VM shared with other jobs: with the default
+    (spinning) policy a tiny-preset step at 2 threads stalled for ~6.5 s at a time; PASSIVE kept it at ~60 ms.
+    """
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
 def run(args: argparse.Namespace) -> int:
+    _quiet_openmp()
     try:
         settings = settings_from_args(args)
     except Exception as exc:  # pydantic ValidationError / ValueError: a usage error, no traceback
