@@ -153,6 +153,17 @@ class AtlasVLA(nn.Module):
             c_world = self.world_retrieval(c_ego, world.feat, world.occupied())                    # Eq. 9
         return Conditions(c_ego, c_world), MemoryState(world, ego), aux
 
+    def forward(self, mem: MemoryState, b: StepBatch, active: torch.Tensor, targets: torch.Tensor,
+                generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, MemoryState]:
+        """One teacher-forced training step (what DistributedDataParallel wraps):
+        observe, then the diffusion loss on the active episodes' target chunks [B, T, A].
+        Returns (diffusion loss, depth loss, new memory)."""
+        cond, new_mem, aux = self.observe(mem, b, active=active)
+        idx = active.nonzero()[:, 0]
+        l_diff = self.diffusion_loss(Conditions(cond.ego[idx], cond.world[idx]), targets[idx], generator)
+        l_depth = aux.get("depth_loss", l_diff * 0.0)
+        return l_diff, l_depth, new_mem
+
     def _depth_loss(self, d_pred, depth, conf_px, has_depth) -> torch.Tensor:
         """L1 of log-depth of the learned head against sensor depth (where sent and valid)."""
         s = depth.shape[-1] // d_pred.shape[-1]

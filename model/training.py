@@ -111,19 +111,34 @@ def collate_clips(prepared: list[dict], T: int, cfg: AtlasConfig, start: int = 0
 
 def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | None = None,
               tbptt: int | None = None, backward: bool = False, step_offset: int = 0,
-              memory=None) -> tuple[float, dict[str, float], object]:
+              memory=None, loss_steps: set[int] | None = None,
+              net: torch.nn.Module | None = None) -> tuple[float, dict[str, float], object]:
     """Run the clip step by step with carried memory. Returns (mean loss, parts, final memory).
 
     With backward=True, gradients are accumulated segment by segment (truncated BPTT every `tbptt`
     steps, memory detached between segments) so a long clip fits in memory.
+
+    loss_steps: if given, only those steps carry a loss; every other step still updates the memories
+    (exactly as online) but runs without autograd, and each loss step starts from detached memory.
+    This is truncated BPTT of length 1 at a fraction of the cost, used by `atlasvla train`.
+
+    net: the module to call for loss steps (e.g. the DistributedDataParallel wrapper of `model`);
+    gradients are synchronised only on the last backward of the clip (no_sync before it).
     """
+    import contextlib
+    net = model if net is None else net
+    last_loss_step = max(loss_steps) if loss_steps else None
     cfg = model.cfg
     dev = next(model.parameters()).device
     B, T = clip.active.shape
     mem = model.empty_memory(B, dev) if memory is None else memory
     seg = tbptt or T
     total, parts_sum, n_steps = 0.0, {"diffusion": 0.0, "depth": 0.0}, 0
-    n_active = clip.active.sum().clamp_min(1).item()
+    if loss_steps is not None:
+        n_active = sum(int(clip.active[:, t].sum()) for t in loss_steps if t < T) or 1
+        seg = 1
+    else:
+        n_active = clip.active.sum().clamp_min(1).item()
     for s0 in range(0, T, seg):
         seg_loss = torch.zeros((), device=dev)
         for t in range(s0, min(T, s0 + seg)):
@@ -137,13 +152,19 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
                 step=torch.full((B,), t + step_offset, dtype=torch.long, device=dev),
                 text_ids=clip.text_ids.to(dev), text_mask=clip.text_mask.to(dev),
             )
-            cond, mem, aux = model.observe(mem, b, active=act)
-            idx = act.nonzero()[:, 0]
-            sub = type(cond)(cond.ego[idx], cond.world[idx])
-            l_diff = model.diffusion_loss(sub, clip.targets[:, t].to(dev)[idx], generator)
-            l_depth = aux.get("depth_loss", torch.zeros((), device=dev))
-            frac = idx.numel() / n_active
-            seg_loss = seg_loss + (l_diff + cfg.depth_loss_weight * l_depth) * frac
+            if loss_steps is not None and t not in loss_steps:
+                with torch.no_grad():
+                    _, mem, _ = model.observe(mem, b, active=act)
+                continue
+            sync = loss_steps is None or t == last_loss_step or not hasattr(net, "no_sync")
+            with (contextlib.nullcontext() if sync else net.no_sync()):
+                l_diff, l_depth, mem = net(mem, b, act, clip.targets[:, t].to(dev), generator)
+                frac = int(act.sum()) / n_active
+                if loss_steps is not None and backward:
+                    ((l_diff + cfg.depth_loss_weight * l_depth) * frac).backward()
+            seg_loss = seg_loss + ((l_diff + cfg.depth_loss_weight * l_depth) * frac
+                                   if not (loss_steps is not None and backward) else
+                                   ((l_diff + cfg.depth_loss_weight * l_depth) * frac).detach())
             parts_sum["diffusion"] += l_diff.item() * frac
             parts_sum["depth"] += l_depth.item() * frac
             n_steps += 1

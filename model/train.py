@@ -1,0 +1,217 @@
+"""`atlasvla train`: train a policy on a demonstration dataset (HDF5 episodes, see model/dataset.py).
+
+    atlasvla train --data data/pick-place --preset tiny --out runs/ckpt --steps 400
+    torchrun --nproc-per-node 2 -m atlasvla.model.train --data ... --out ...   (DDP, gloo on CPU / NCCL on GPU)
+
+Every clip starts at an episode's first frame (the anchored frame) and runs to the episode's end, so
+the ego bank consolidates (episodes are longer than L) exactly as it does online. Memories are
+rolled out step by step; the diffusion loss is taken at `--loss-steps` random steps of each clip.
+AdamW, cosine LR with warmup, gradient clipping, periodic checkpoints and `--resume`, a tqdm bar
+with the loss and a loss curve PNG beside the checkpoint.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import ABLATIONS, get_preset
+from .normalize import ActionStats
+
+TRAIN_STATE = "train_state.pt"   # optimizer + progress, our own file: loaded with weights_only=True
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", action="append", required=True, help="dataset folder (repeatable)")
+    p.add_argument("--preset", default="tiny")
+    p.add_argument("--out", required=True, help="checkpoint folder to write")
+    p.add_argument("--steps", type=int, default=400, help="optimizer steps")
+    p.add_argument("--batch", type=int, default=8, help="episodes per step (per process)")
+    p.add_argument("--loss-steps", type=int, default=8, help="steps of each clip that carry the loss")
+    p.add_argument("--max-clip", type=int, default=0, help="cap clip length (0 = whole episodes)")
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--warmup", type=int, default=20)
+    p.add_argument("--clip-grad", type=float, default=1.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ablate", action="append", default=[], choices=list(ABLATIONS))
+    p.add_argument("--threads", type=int, default=2, help="torch threads per process")
+    p.add_argument("--save-every", type=int, default=100)
+    p.add_argument("--resume", action="store_true", help="continue from --out if it holds a train state")
+    p.add_argument("--max-episodes", type=int, default=0, help="use at most N episodes per dataset (0 = all)")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a config field of the preset (e.g. --set image_size=128)")
+
+
+def _parse_overrides(items: list[str], cfg) -> dict:
+    out = {}
+    for it in items:
+        k, _, v = it.partition("=")
+        cur = getattr(cfg, k)
+        out[k] = (v.lower() in ("1", "true", "yes")) if isinstance(cur, bool) else type(cur)(v)
+    return out
+
+
+def load_dataset(folders: list[str], max_episodes: int = 0):
+    from .dataset import list_episodes, read_episode
+    from .training import EpisodeArrays
+
+    eps = []
+    for folder in folders:
+        files = list_episodes(folder, success_only=True)
+        if max_episodes:
+            files = files[:max_episodes]
+        for f in files:
+            e = read_episode(f)
+            i = e.intrinsics
+            eps.append(EpisodeArrays(e.wrist_rgb, e.depth, e.ee_pose, e.gripper, e.actions,
+                                     (i["fx"], i["fy"], i["cx"], i["cy"], int(i["width"]), int(i["height"])),
+                                     e.hand_to_camera, e.instruction))
+    if not eps:
+        raise SystemExit(f"no successful episodes found in {folders}")
+    return eps
+
+
+def _lr_at(step: int, total: int, base: float, warmup: int) -> float:
+    if step < warmup:
+        return base * (step + 1) / warmup
+    t = (step - warmup) / max(1, total - warmup)
+    return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
+
+
+def save_loss_curve(losses: list[float], path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(losses, lw=0.6, alpha=0.5, label="loss")
+    if len(losses) >= 10:
+        k = max(5, len(losses) // 30)
+        ax.plot(np.arange(k - 1, len(losses)), np.convolve(losses, np.ones(k) / k, "valid"), lw=1.5, label=f"mean of {k}")
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("diffusion + depth loss")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def train(args: argparse.Namespace) -> dict:
+    from .checkpoint import read_config, save_checkpoint
+    from .network import AtlasVLA
+    from .training import clip_loss, collate_clips, prepare_episode
+
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    distributed = world > 1
+    device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0"))) if torch.cuda.is_available() else torch.device("cpu")
+    if distributed:
+        import torch.distributed as dist
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    torch.set_num_threads(max(1, args.threads))
+    out = Path(args.out)
+    resume = args.resume and (out / TRAIN_STATE).is_file()
+
+    episodes = load_dataset(args.data, args.max_episodes)
+    if resume:
+        cfg, stats = read_config(out)
+    else:
+        cfg = get_preset(args.preset)
+        cfg = cfg.replace(**_parse_overrides(args.set, cfg)) if args.set else cfg
+        if args.ablate:
+            cfg = cfg.with_ablations(args.ablate)
+        stats = ActionStats.from_actions(np.concatenate([e.actions for e in episodes]))
+    prepared = [prepare_episode(e, cfg, stats) for e in episodes]
+
+    torch.manual_seed(args.seed)
+    model = AtlasVLA(cfg).to(device).train()
+    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    start, losses = 0, []
+    if resume:
+        from .checkpoint import load_weights
+        load_weights(out, model)
+        st = torch.load(out / TRAIN_STATE, map_location="cpu", weights_only=True)
+        opt.load_state_dict(st["optimizer"])
+        start, losses = int(st["step"]), list(st["losses"])
+    net = model
+    if distributed:
+        from torch.nn.parallel import DistributedDataParallel as DDP
+        # parameters unused under some ablations (e.g. world attention) need find_unused_parameters
+        # DDP broadcasts rank 0's weights at construction; parameters unused under some ablations
+        # (e.g. the DiT's world attention) need find_unused_parameters.
+        net = DDP(model, find_unused_parameters=bool(cfg.ablations()))
+
+    rng = np.random.default_rng(args.seed * 1000 + rank + start)
+    gen = torch.Generator().manual_seed(args.seed * 7 + rank + start)
+    bar = None
+    if rank == 0 and not args.no_progress:
+        from tqdm import tqdm
+        bar = tqdm(total=args.steps, initial=start, desc="train", dynamic_ncols=True)
+    t_start = time.time()
+    for step in range(start, args.steps):
+        lr = _lr_at(step, args.steps, args.lr, args.warmup)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        idx = rng.choice(len(prepared), size=min(args.batch, len(prepared)), replace=False)
+        T = max(prepared[i]["rgb"].shape[0] for i in idx)
+        if args.max_clip:
+            T = min(T, args.max_clip)
+        clip = collate_clips([prepared[i] for i in idx], T, cfg)
+        loss_steps = set(rng.choice(T, size=min(args.loss_steps, T), replace=False).tolist())
+        opt.zero_grad(set_to_none=True)
+        loss, parts, _ = clip_loss(model, clip, generator=gen, backward=True, loss_steps=loss_steps, net=net)
+        torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
+        opt.step()
+        if distributed:
+            t = torch.tensor([loss]); torch.distributed.all_reduce(t); loss = float(t) / world
+        losses.append(loss)
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{lr:.1e}")
+        if rank == 0 and ((step + 1) % args.save_every == 0 or step + 1 == args.steps):
+            _save(out, model, cfg, stats, opt, step + 1, losses, args, time.time() - t_start, len(episodes))
+    if bar is not None:
+        bar.close()
+    if distributed:
+        torch.distributed.barrier()
+        torch.distributed.destroy_process_group()
+    return {"steps": args.steps, "final_loss": float(np.mean(losses[-20:])) if losses else None, "out": str(out)}
+
+
+def _save(out: Path, model, cfg, stats, opt, step: int, losses: list[float], args, seconds: float, n_eps: int) -> None:
+    from .checkpoint import save_checkpoint
+    meta = {
+        "command": "atlasvla train " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else []),
+        "data": args.data, "episodes": n_eps, "seed": args.seed, "step": step, "batch": args.batch,
+        "loss_steps": args.loss_steps, "lr": args.lr, "ablations": cfg.ablations(),
+        "final_loss": float(np.mean(losses[-20:])), "train_seconds_this_run": round(seconds, 1),
+        "world_size": int(os.environ.get("WORLD_SIZE", "1")),
+    }
+    save_checkpoint(out, model, cfg, stats, meta)
+    torch.save({"optimizer": opt.state_dict(), "step": step, "losses": losses}, out / (TRAIN_STATE + ".tmp"))
+    (out / (TRAIN_STATE + ".tmp")).replace(out / TRAIN_STATE)
+    (out / "losses.json").write_text(json.dumps([round(x, 6) for x in losses]))
+    save_loss_curve(losses, out / "loss_curve.png")
+
+
+def run(args: argparse.Namespace) -> int:
+    res = train(args)
+    if int(os.environ.get("RANK", "0")) == 0:
+        print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":   # torchrun -m atlasvla.model.train ...
+    parser = argparse.ArgumentParser(prog="atlasvla train")
+    add_arguments(parser)
+    raise SystemExit(run(parser.parse_args()))

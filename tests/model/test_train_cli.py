@@ -1,0 +1,62 @@
+"""`atlasvla train` on a real on-disk dataset: one process, resume, and torchrun with 2 processes (gloo)."""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from atlasvla.model.dataset import write_episode
+from atlasvla.model.policy import AtlasPolicy
+
+from .test_training import synthetic_episode
+
+TINY = ["--set", "image_size=64", "--set", "world_capacity=256", "--set", "ego_len=4"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    d = tmp_path_factory.mktemp("data")
+    for i in range(3):
+        e = synthetic_episode(i, T=8)
+        fx, fy, cx, cy, w, h = e.intrinsics
+        write_episode(str(d / f"episode_{i:06d}.h5"), wrist_rgb=e.rgb, depth=e.depth, ee_pose=e.ee_pose,
+                      gripper=e.gripper, joints=np.zeros((8, 7), np.float32), actions=e.actions,
+                      intrinsics=dict(fx=fx, fy=fy, cx=cx, cy=cy, width=w, height=h),
+                      hand_to_camera=e.hand_to_camera, instruction=e.instruction, task="synthetic", seed=i,
+                      success=True)
+    return d
+
+
+def _env():
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    env.pop("WORLD_SIZE", None)
+    return env
+
+
+def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path):
+    out = tmp_path / "ck"
+    cmd = [sys.executable, "-m", "atlasvla.server.cli", "train", "--data", str(dataset), "--out", str(out),
+           "--batch", "2", "--loss-steps", "2", "--threads", "1", "--no-progress", "--save-every", "2", *TINY]
+    subprocess.run(cmd + ["--steps", "2"], check=True, env=_env(), timeout=300)
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["step"] == 2 and np.isfinite(meta["final_loss"])
+    assert (out / "loss_curve.png").stat().st_size > 1000
+    subprocess.run(cmd + ["--steps", "4", "--resume"], check=True, env=_env(), timeout=300)
+    assert json.loads((out / "meta.json").read_text())["step"] == 4
+    assert len(json.loads((out / "losses.json").read_text())) == 4
+    p = AtlasPolicy.from_checkpoint(out)
+    assert p.config.image_size == 64 and p.stats.q99[0] > p.stats.q01[0]
+
+
+def test_torchrun_with_two_processes_trains_and_its_checkpoint_loads(dataset, tmp_path):
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "atlasvla.model.train", "--data", str(dataset), "--out", str(out), "--steps", "2",
+           "--batch", "2", "--loss-steps", "2", "--threads", "1", "--no-progress", *TINY]
+    r = subprocess.run(cmd, env=_env(), timeout=400, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["world_size"] == 2 and meta["step"] == 2
+    AtlasPolicy.from_checkpoint(out)
