@@ -14,6 +14,18 @@ import torch.nn as nn
 from .layers import CrossBlock
 
 
+def compact(memory: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Move valid entries to the front and cut to the longest episode's count:
+    memory [B, M, D], valid [B, M] -> [B, M', D], [B, M'] with M' = max valid count.
+    Exact for masked attention (masked keys contribute nothing), and a large saving while the
+    2048-slot world memory is only partly filled."""
+    n = int(valid.sum(1).max()) if valid.numel() else 0
+    if n == valid.shape[1]:
+        return memory, valid
+    order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :n]     # valid first, in slot order
+    return memory.gather(1, order[:, :, None].expand(-1, -1, memory.shape[2])), valid.gather(1, order)
+
+
 class MemoryRetrieval(nn.Module):
     def __init__(self, dim: int, heads: int, layers: int) -> None:
         super().__init__()
@@ -23,6 +35,7 @@ class MemoryRetrieval(nn.Module):
     def forward(self, queries: torch.Tensor, memory: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
         """queries [B, Nq, D], memory [B, M, D], valid bool [B, M] -> [B, Nq, D]."""
         B = queries.shape[0]
+        memory, valid = compact(memory, valid)
         mem = torch.cat([self.null.expand(B, -1, -1), memory], 1)
         mask = torch.cat([torch.ones(B, 1, dtype=torch.bool, device=valid.device), valid], 1)
         x = queries

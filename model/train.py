@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", required=True, help="checkpoint folder to write")
     p.add_argument("--steps", type=int, default=400, help="optimizer steps")
     p.add_argument("--batch", type=int, default=8, help="episodes per step (per process)")
-    p.add_argument("--loss-steps", type=int, default=8, help="steps of each clip that carry the loss")
+    p.add_argument("--loss-steps", type=int, default=0, help="steps of each clip that carry the loss (0 = every step)")
     p.add_argument("--max-clip", type=int, default=0, help="cap clip length (0 = whole episodes)")
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=0.01)
@@ -167,7 +167,8 @@ def train(args: argparse.Namespace) -> dict:
         if args.max_clip:
             T = min(T, args.max_clip)
         clip = collate_clips([prepared[i] for i in idx], T, cfg)
-        loss_steps = set(rng.choice(T, size=min(args.loss_steps, T), replace=False).tolist())
+        k = T if args.loss_steps <= 0 else min(args.loss_steps, T)
+        loss_steps = set(rng.choice(T, size=k, replace=False).tolist())
         opt.zero_grad(set_to_none=True)
         loss, parts, _ = clip_loss(model, clip, generator=gen, backward=True, loss_steps=loss_steps, net=net)
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
