@@ -211,7 +211,9 @@ class AtlasPolicy:
 
     # ---- stepping --------------------------------------------------------------------------------
     @torch.no_grad()
-    def step(self, state: PolicyState, obs: list[Observation]) -> StepOutput:
+    def step(self, state: PolicyState, obs: list[Observation], sample: bool = True) -> StepOutput:
+        """One observation per episode -> actions and the new state. sample=False updates the
+        memories only (no DDIM; `actions` is then [B, 0, 7]): for frames whose chunk is not needed."""
         if len(obs) != state.batch_size:
             raise ValueError(f"got {len(obs)} observations for {state.batch_size} episodes")
         t0 = time.perf_counter()
@@ -219,10 +221,12 @@ class AtlasPolicy:
         t1 = time.perf_counter()
         cond, mem, _ = self.model.observe(state.memory, batch)
         c = self.config
-        noise = torch.stack([noise_for(int(state.seed[i]), int(o.step), (c.chunk_len, c.action_dim))
-                             for i, o in enumerate(obs)]).to(self.device)
-        a = self.model.sample(cond, noise)
-        actions = self.stats.unnormalize(a.cpu().numpy())
+        if sample:
+            noise = torch.stack([noise_for(int(state.seed[i]), int(o.step), (c.chunk_len, c.action_dim))
+                                 for i, o in enumerate(obs)]).to(self.device)
+            actions = self.stats.unnormalize(self.model.sample(cond, noise).cpu().numpy())
+        else:
+            actions = np.zeros((len(obs), 0, c.action_dim), np.float32)
         t2 = time.perf_counter()
         new = PolicyState(memory=mem, text_ids=state.text_ids, text_mask=state.text_mask, K=state.K,
                           size=state.size, hand_to_camera=state.hand_to_camera, seed=state.seed,

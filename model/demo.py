@@ -1,0 +1,76 @@
+"""`atlasvla demo`: start the policy service with the bundled checkpoint, run closed-loop episodes
+in the simulator through gRPC, print the success rate and write a video.
+
+    atlasvla demo [--task pick-place] [--episodes 3] [--video demo.gif] [--checkpoint CKPT]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="pick-place")
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--seed", type=int, default=200000, help="first layout seed (unseen in training)")
+    p.add_argument("--checkpoint", default=None, help="default: the bundled checkpoint")
+    p.add_argument("--video", default="atlasvla-demo.gif", help="video of the first episode (.gif or .mp4)")
+    p.add_argument("--open-loop-steps", type=int, default=8)
+    p.add_argument("--startup-timeout-s", type=float, default=120.0)
+
+
+def start_server(checkpoint: str | None, timeout_s: float) -> tuple[subprocess.Popen, str]:
+    """`atlasvla serve --port 0` in a subprocess; returns (process, 'host:port') once it is ready."""
+    cmd = [sys.executable, "-m", "atlasvla.server.cli", "serve", "--host", "127.0.0.1", "--port", "0",
+           "--metrics-port", "-1"]
+    if checkpoint:
+        cmd += ["--checkpoint", checkpoint]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=None, text=True)
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(l) for l in proc.stdout], daemon=True).start()
+    target, deadline = None, time.time() + timeout_s
+    while time.time() < deadline:
+        try:
+            line = lines.get(timeout=0.5)
+        except queue.Empty:
+            if proc.poll() is not None:
+                raise RuntimeError(f"the server exited with code {proc.returncode} before it was ready")
+            continue
+        if "listening on" in line:
+            target = line.rsplit(" ", 1)[-1].strip()
+        if line.strip().endswith("ready") and target:
+            return proc, target
+    proc.kill()
+    raise RuntimeError(f"the server was not ready within {timeout_s} s")
+
+
+def run(args: argparse.Namespace) -> int:
+    from atlasvla_client import PolicyClient
+
+    from .evaluate import evaluate, print_table
+
+    proc, target = start_server(args.checkpoint, args.startup_timeout_s)
+    try:
+        print(f"atlasvla demo: server at {target}; running {args.episodes} {args.task} episode(s)", flush=True)
+        client = PolicyClient(target, image_encoding="png")
+        info = client.server_info()
+        print(f"atlasvla demo: serving preset {info.preset}, checkpoint {info.checkpoint_id}", flush=True)
+        res = evaluate(client, args.task, args.episodes, args.seed, open_loop_steps=args.open_loop_steps,
+                       video=args.video)
+        client.close()
+        print_table(res, f"service {info.checkpoint_id}")
+        print(f"\nsuccess rate: {res['success_rate'] * 100:.0f}% ({res['successes']}/{res['episodes']}); "
+              f"video: {os.path.abspath(args.video) if args.video else '-'}")
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    return 0

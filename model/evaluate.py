@@ -1,0 +1,117 @@
+"""`atlasvla eval`: closed-loop evaluation in the pybullet simulator.
+
+    atlasvla eval --task pick-place --episodes 50 --seed 100000 --checkpoint CKPT [--ablate world] [--json F]
+    atlasvla eval --task pick-place --episodes 50 --target localhost:50051          (through the gRPC service)
+
+Episode i uses layout seed S + i; the default S = 100000 keeps evaluation layouts apart from the
+collected training layouts (seeds 0 .. N-1 and their retries). Success is judged by the simulator.
+Prints a table and optionally writes JSON: success rate with a 95% Wilson interval, steps to success,
+and step latency percentiles (inference steps, client side).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .config import ABLATIONS
+
+
+def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    if n == 0:
+        return (0.0, 1.0)
+    p = k / n
+    d = 1 + z * z / n
+    c = (p + z * z / (2 * n)) / d
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / d
+    return (max(0.0, c - h), min(1.0, c + h))
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", required=True, help="pick-place | pick-place-order | return-to-start")
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=100000, help="first layout seed (episode i uses seed + i)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--target", help="host:port of a running PolicyService")
+    g.add_argument("--checkpoint", help="checkpoint folder, evaluated in-process (default: the bundled one)")
+    p.add_argument("--ablate", action="append", default=[], choices=list(ABLATIONS),
+                   help="inference-time ablation switch (with --checkpoint)")
+    p.add_argument("--token", default=None, help="bearer token for --target")
+    p.add_argument("--open-loop-steps", type=int, default=8, help="actions executed per chunk")
+    p.add_argument("--image-size", type=int, default=128, help="simulator wrist frame size, pixels")
+    p.add_argument("--max-steps", type=int, default=None)
+    p.add_argument("--video", default=None, help="write the first episode's video here (.gif/.mp4)")
+    p.add_argument("--json", default=None, help="write the results as JSON to this file")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (in-process)")
+
+
+def evaluate(client, task: str, episodes: int, seed: int, *, open_loop_steps: int = 8, image_size: int = 128,
+             max_steps: int | None = None, video: str | None = None, progress: bool = True) -> dict:
+    from atlasvla_client.executor import ActionChunkExecutor
+    from atlasvla_client.sim.bridge import run_episode
+    from atlasvla_client.sim.env import PandaTabletopEnv
+
+    results = []
+    t0 = time.time()
+    with PandaTabletopEnv(image_size=image_size, on_slow_render="warn") as env:
+        for i in range(episodes):
+            ex = ActionChunkExecutor(mode="open_loop", open_loop_steps=open_loop_steps)
+            rec = video is not None and i == 0
+            r = run_episode(client, env, task, seed + i, ex, max_steps=max_steps, record=rec,
+                            video_path=video if rec else None)
+            lat = [r.latencies[j] for j in range(len(r.latencies)) if j in set(r.inference_steps)]
+            results.append({"seed": seed + i, "success": bool(r.success), "steps": int(r.steps), "latency_ms": lat})
+            if progress:
+                k = sum(x["success"] for x in results)
+                print(f"  episode {i + 1}/{episodes} seed {seed + i}: {'success' if r.success else 'fail'} "
+                      f"in {r.steps} steps   ({k}/{i + 1})", flush=True)
+    k = sum(x["success"] for x in results)
+    lo, hi = wilson_interval(k, episodes)
+    steps_ok = [x["steps"] for x in results if x["success"]]
+    lat = np.array([v for x in results for v in x["latency_ms"]] or [float("nan")])
+    return {
+        "task": task, "episodes": episodes, "first_seed": seed, "successes": k, "success_rate": k / max(1, episodes),
+        "ci95": [lo, hi], "steps_to_success_mean": float(np.mean(steps_ok)) if steps_ok else None,
+        "steps_to_success_median": float(np.median(steps_ok)) if steps_ok else None,
+        "latency_ms": {"p50": float(np.nanpercentile(lat, 50)), "p90": float(np.nanpercentile(lat, 90)),
+                       "p99": float(np.nanpercentile(lat, 99))},
+        "open_loop_steps": open_loop_steps, "wall_s": round(time.time() - t0, 1), "per_episode": results,
+    }
+
+
+def print_table(res: dict, label: str) -> None:
+    lo, hi = res["ci95"]
+    print(f"\n{'policy':28s} {'task':18s} {'success':>9s} {'95% CI':>15s} {'steps':>7s} {'p50 ms':>8s} {'p99 ms':>8s}")
+    st = res["steps_to_success_mean"]
+    print(f"{label[:28]:28s} {res['task']:18s} {res['successes']:>4d}/{res['episodes']:<4d} "
+          f"[{lo * 100:5.1f}, {hi * 100:5.1f}]% {(f'{st:.1f}' if st else '-'):>7s} "
+          f"{res['latency_ms']['p50']:8.1f} {res['latency_ms']['p99']:8.1f}")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.target:
+        from atlasvla_client import PolicyClient
+        client = PolicyClient(args.target, token=args.token, image_encoding="png")
+        label = f"service {args.target}"
+    else:
+        import torch
+
+        from .local_client import LocalPolicyClient
+        from .policy import DEFAULT_CHECKPOINT, AtlasPolicy
+        torch.set_num_threads(max(1, args.threads))
+        ck = args.checkpoint or str(DEFAULT_CHECKPOINT)
+        policy = AtlasPolicy.from_checkpoint(ck, ablations=args.ablate)
+        client = LocalPolicyClient(policy)
+        label = f"{Path(ck).name}" + (f" -{'-'.join(args.ablate)}" if args.ablate else "")
+    res = evaluate(client, args.task, args.episodes, args.seed, open_loop_steps=args.open_loop_steps,
+                   image_size=args.image_size, max_steps=args.max_steps, video=args.video)
+    res["policy"] = label
+    print_table(res, label)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    return 0
