@@ -1,0 +1,37 @@
+# One command to serve, one to test; both install what they need into .venv first.
+#   make serve            start the policy service (bundled tiny checkpoint) on :50051, metrics on :9100
+#   make test             proto-stub check + the whole test suite
+#   make demo             serve + closed-loop simulator episodes, prints the success rate, writes a GIF
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+.PHONY: setup serve test demo bench proto check-proto
+
+setup: $(STAMP)
+
+$(STAMP): pyproject.toml client/pyproject.toml constraints.txt
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -c constraints.txt -e "./client[sim]" -e ".[dev]"
+	touch $(STAMP)
+
+serve: setup
+	$(VENV)/bin/atlasvla serve $(ARGS)
+
+test: setup check-proto
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q $(ARGS)
+
+demo: setup
+	$(VENV)/bin/atlasvla demo $(ARGS)
+
+bench: setup
+	$(PY) benchmarks/bench_model.py
+	$(PY) benchmarks/bench_service.py
+
+proto: setup
+	PYTHON=$(PY) scripts/gen_proto.sh
+
+check-proto: setup
+	PYTHON=$(PY) scripts/gen_proto.sh --check
