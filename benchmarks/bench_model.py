@@ -1,0 +1,116 @@
+"""Model benchmark (tiny preset, this machine): one policy step for 1 and 8 episodes, the world-memory
+update at full capacity, and parameter counts. Prints a table and JSON (--json FILE to save).
+
+    python benchmarks/bench_model.py [--threads 1 2] [--repeats 30]
+
+Targets (issue 2): world-memory update at capacity <= 5% of a tiny step; a tiny step for one episode
+<= 60 ms on 2 cores with 10 DDIM steps and CFG.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import time
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from atlasvla.model.info import count_parameters  # noqa: E402
+from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation  # noqa: E402
+from atlasvla.model.world_memory import empty_world_memory, update_world_memory  # noqa: E402
+
+
+def _spec(i, size):
+    f = (size / 2) / np.tan(np.radians(30))
+    h2e = np.eye(4)
+    h2e[:3, 3] = [0.06, 0, -0.08]
+    return EpisodeSpec("put the red cube in the tray", f, f, size / 2, size / 2, size, size, h2e, i)
+
+
+def _obs(rng, t, size):
+    pose = np.eye(4)
+    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    pose[:3, 3] = [0.4 + 0.005 * t, 0.1 * np.sin(t / 10), 0.3]
+    return Observation(rng.integers(0, 256, (size, size, 3), dtype=np.uint8), pose, 0.0, t,
+                       rng.uniform(0.2, 0.5, (size, size)).astype(np.float32))
+
+
+def bench_step(policy, B, repeats, size):
+    rng = np.random.default_rng(0)
+    state = policy.new_state([_spec(i, size) for i in range(B)])
+    times = []
+    for t in range(repeats + 5):
+        obs = [_obs(rng, t, size) for _ in range(B)]
+        t0 = time.perf_counter()
+        out = policy.step(state, obs)
+        dt = time.perf_counter() - t0
+        state = out.state
+        if t >= 5:
+            times.append(dt * 1e3)
+    return statistics.median(times)
+
+
+def bench_world_update(cfg, B, repeats):
+    g = torch.Generator().manual_seed(0)
+    P, D, C = cfg.tokens_per_frame, cfg.d_model, cfg.world_capacity
+    mem = empty_world_memory(B, C, D)
+    t = 0
+    while int(mem.num_tokens().min()) < C:                         # fill to capacity with new voxels
+        pts = torch.rand(B, P, 3, generator=g) * 3.0
+        mem = update_world_memory(mem, torch.randn(B, P, D, generator=g), pts, torch.ones(B, P), torch.full((B,), t),
+                                  voxel_size=cfg.voxel_size, decay=cfg.world_decay, window=10 ** 6)
+        t += 1
+    times = []
+    for i in range(repeats):
+        pts = torch.rand(B, P, 3, generator=g) * 3.0
+        feats = torch.randn(B, P, D, generator=g)
+        t0 = time.perf_counter()
+        mem = update_world_memory(mem, feats, pts, torch.ones(B, P), torch.full((B,), t + i),
+                                  voxel_size=cfg.voxel_size, decay=cfg.world_decay, window=10 ** 6)
+        times.append((time.perf_counter() - t0) * 1e3)
+    assert int(mem.num_tokens().max()) <= C
+    return statistics.median(times)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--image-size", type=int, default=128, help="frame size sent to the policy")
+    ap.add_argument("--json", default=None)
+    a = ap.parse_args()
+    policy = AtlasPolicy.from_preset("tiny")
+    cfg = policy.config
+    rows = []
+    for th in a.threads:
+        torch.set_num_threads(th)
+        with torch.no_grad():
+            s1 = bench_step(policy, 1, a.repeats, a.image_size)
+            s8 = bench_step(policy, 8, a.repeats, a.image_size)
+            w1 = bench_world_update(cfg, 1, a.repeats)
+            w8 = bench_world_update(cfg, 8, a.repeats)
+        rows.append({"threads": th, "step_ms_1ep": s1, "step_ms_8ep": s8, "step_ms_per_ep_at_8": s8 / 8,
+                     "world_update_full_ms_1ep": w1, "world_update_full_ms_8ep": w8,
+                     "world_update_share_1ep": w1 / s1, "world_update_share_8ep": w8 / s8})
+    result = {"preset": "tiny", "ddim_steps": cfg.ddim_steps, "cfg_scale": cfg.cfg_scale,
+              "world_capacity": cfg.world_capacity, "tokens_per_frame": cfg.tokens_per_frame,
+              "parameters": count_parameters(policy.model), "rows": rows,
+              "targets": {"step_ms_1ep": 60.0, "world_update_share": 0.05}}
+    print(f"{'threads':>7} {'step 1 ep':>10} {'step 8 ep':>10} {'per ep @8':>10} {'world@cap 1':>12} {'world@cap 8':>12} {'share 1':>8} {'share 8':>8}")
+    for r in rows:
+        print(f"{r['threads']:>7} {r['step_ms_1ep']:>8.1f}ms {r['step_ms_8ep']:>8.1f}ms {r['step_ms_per_ep_at_8']:>8.1f}ms "
+              f"{r['world_update_full_ms_1ep']:>10.2f}ms {r['world_update_full_ms_8ep']:>10.2f}ms "
+              f"{r['world_update_share_1ep'] * 100:>7.1f}% {r['world_update_share_8ep'] * 100:>7.1f}%")
+    print("parameters:", ", ".join(f"{k} {v / 1e6:.2f}M" for k, v in result["parameters"].items()))
+    print(json.dumps(result))
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump(result, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
