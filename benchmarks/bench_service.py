@@ -93,29 +93,35 @@ def pct(values, q) -> float:
 
 # --- in-process baseline --------------------------------------------------------------------------
 
-def bench_in_process(frames_rgb: list[np.ndarray], steps: int, warmup: int, threads: int) -> dict:
-    import torch
+class InProcessPolicy:
+    """The same tiny policy in this process, stepped on the already-decoded frames (the baseline)."""
 
-    from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation
+    def __init__(self, frames_rgb: list[np.ndarray], threads: int) -> None:
+        import torch
 
-    torch.set_num_threads(threads)
-    policy = AtlasPolicy.from_preset("tiny", seed=0)
-    spec = EpisodeSpec(instruction="put the red cube in the bowl", fx=200.0, fy=200.0, cx=SIZE / 2, cy=SIZE / 2,
-                       width=SIZE, height=SIZE, hand_to_camera=h2c(), seed=0)
-    state = policy.new_state([spec])
-    times = []
-    for i in range(warmup + steps):
-        obs = Observation(rgb=frames_rgb[i % len(frames_rgb)], ee_pose=pose(i), gripper=0.0, step=i, depth=None)
+        from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation
+
+        torch.set_num_threads(threads)
+        self.Observation = Observation
+        self.frames = frames_rgb
+        self.policy = AtlasPolicy.from_preset("tiny", seed=0)
+        spec = EpisodeSpec(instruction="put the red cube in the bowl", fx=200.0, fy=200.0, cx=SIZE / 2,
+                           cy=SIZE / 2, width=SIZE, height=SIZE, hand_to_camera=h2c(), seed=0)
+        self.state = self.policy.new_state([spec])
+        cfg = self.policy.config
+        self.info = dict(preset=cfg.preset, image_size=cfg.image_size, checkpoint_id=self.policy.checkpoint_id)
+
+    def step(self, i: int) -> float:
+        obs = self.Observation(rgb=self.frames[i % len(self.frames)], ee_pose=pose(i), gripper=0.0, step=i, depth=None)
         t0 = time.perf_counter()
-        out = policy.step(state, [obs])
-        dt = time.perf_counter() - t0
-        state = out.state
-        if i >= warmup:
-            times.append(dt * 1e3)
-    info = dict(preset=policy.config.preset, image_size=policy.config.image_size, checkpoint_id=policy.checkpoint_id)
-    del policy, state, out
-    gc.collect()
-    return dict(p50_ms=pct(times, 50), p99_ms=pct(times, 99), mean_ms=float(np.mean(times)), n=len(times), **info)
+        out = self.policy.step(self.state, [obs])
+        dt = (time.perf_counter() - t0) * 1e3
+        self.state = out.state
+        return dt
+
+    def close(self) -> None:
+        del self.policy, self.state
+        gc.collect()
 
 
 # --- server process -------------------------------------------------------------------------------
@@ -175,25 +181,42 @@ async def _episode_stream(stub, seed: int, reqs: list[pb.StepRequest], rtts: Opt
     return t_first_done
 
 
-async def bench_latency(target: str, reqs: list[pb.StepRequest], warmup: int) -> dict:
+async def bench_latency(target: str, reqs: list[pb.StepRequest], warmup: int, inproc: InProcessPolicy) -> dict:
+    """One episode over the stream, interleaved step by step with the in-process baseline on the same
+    frames and poses, so both see the same machine conditions (the server idles while the baseline runs)."""
     import grpc
 
+    rtts, server_t, base = [], [], []
     async with grpc.aio.insecure_channel(target) as ch:
         stub = pbg.PolicyServiceStub(ch)
-        rtts: list = []
-        server_t: list = []
-        await _episode_stream(stub, 1, reqs, rtts, server_t)
-    rtts, server_t = rtts[warmup:], server_t[warmup:]
-    st = np.asarray(server_t)
+        eid = (await stub.StartEpisode(start_request(0))).episode_id
+        call = stub.StreamSteps()
+        for i, template in enumerate(reqs):
+            req = pb.StepRequest()
+            req.CopyFrom(template)
+            req.episode_id = eid
+            t0 = time.perf_counter()
+            await call.write(req)
+            resp = await call.read()
+            rtts.append((time.perf_counter() - t0) * 1e3)
+            t = resp.timing
+            server_t.append((t.queue_ms, t.preprocess_ms, t.model_ms, t.total_ms))
+            base.append(inproc.step(i))
+        await call.done_writing()
+        await stub.EndEpisode(pb.EndEpisodeRequest(episode_id=eid))
+    rtts, server_t, base = rtts[warmup:], np.asarray(server_t[warmup:]), base[warmup:]
     # paired, per step: round trip minus the server's forward time for that same step. Insensitive to
     # model-time noise; an upper bound on the overhead (it also counts the model's own resize/normalise).
-    paired = np.asarray(rtts) - st[:, 2]
-    return dict(
+    paired = np.asarray(rtts) - server_t[:, 2]
+    stream = dict(
         p50_ms=pct(rtts, 50), p99_ms=pct(rtts, 99), mean_ms=float(np.mean(rtts)), n=len(rtts),
         paired_overhead_p50_ms=pct(paired, 50), paired_overhead_p99_ms=pct(paired, 99),
-        server_queue_p50_ms=pct(st[:, 0], 50), server_preprocess_p50_ms=pct(st[:, 1], 50),
-        server_model_p50_ms=pct(st[:, 2], 50), server_total_p50_ms=pct(st[:, 3], 50),
+        server_queue_p50_ms=pct(server_t[:, 0], 50), server_preprocess_p50_ms=pct(server_t[:, 1], 50),
+        server_model_p50_ms=pct(server_t[:, 2], 50), server_total_p50_ms=pct(server_t[:, 3], 50),
     )
+    in_process = dict(p50_ms=pct(base, 50), p99_ms=pct(base, 99), mean_ms=float(np.mean(base)), n=len(base),
+                      **inproc.info)
+    return dict(stream=stream, in_process=in_process)
 
 
 async def bench_throughput(target: str, reqs: list[pb.StepRequest], episodes: int) -> dict:
@@ -221,6 +244,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--throughput-steps", type=int, default=16, help="steps per episode in the throughput runs")
     ap.add_argument("--episodes", default="1,4,8", help="concurrent episodes to measure")
+    ap.add_argument("--repeats", type=int, default=3, help="throughput runs per cell (the median is reported)")
     ap.add_argument("--max-batch", type=int, default=8, help="batching-on setting")
     ap.add_argument("--max-batch-wait-ms", type=float, default=5.0)
     ap.add_argument("--threads", type=int, default=2, help="torch threads (server and in-process)")
@@ -247,20 +271,31 @@ def main(argv: Optional[list[str]] = None) -> int:
         max_batch_wait_ms=args.max_batch_wait_ms, cpu_count=os.cpu_count(), python=platform.python_version(),
         omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"), load_avg_start=list(os.getloadavg()),
     )
-    print(f"in-process policy.step x{n_lat} ...", file=sys.stderr, flush=True)
-    result["in_process"] = bench_in_process(decoded, args.steps, args.warmup, args.threads)
+    inproc = InProcessPolicy(decoded, args.threads)
 
     throughput: dict = {}
-    for label, mb in (("batching_on", args.max_batch), ("batching_off", 1)):
-        srv = ServerProcess(mb, args.max_batch_wait_ms, args.threads)
-        try:
-            if label == "batching_on":
-                print("stream latency ...", file=sys.stderr, flush=True)
-                result["stream"] = asyncio.run(bench_latency(srv.target, lat_reqs, args.warmup))
+    servers = {"batching_on": ServerProcess(args.max_batch, args.max_batch_wait_ms, args.threads),
+               "batching_off": ServerProcess(1, args.max_batch_wait_ms, args.threads)}
+    try:
+        print(f"stream latency vs in-process, {n_lat} steps interleaved ...", file=sys.stderr, flush=True)
+        result.update(asyncio.run(bench_latency(servers["batching_on"].target, lat_reqs, args.warmup, inproc)))
+        inproc.close()
+        # on / off alternate cell by cell and repeat, so slow drifts of a shared machine hit both alike
+        runs: dict = {}
+        for rep in range(args.repeats):
             for n in counts:
-                print(f"throughput {label} x{n} ...", file=sys.stderr, flush=True)
-                throughput.setdefault(label, {})[str(n)] = asyncio.run(bench_throughput(srv.target, thr_reqs, n))
-        finally:
+                for label, srv in servers.items():
+                    print(f"throughput rep {rep + 1}/{args.repeats} {label} x{n} ...", file=sys.stderr, flush=True)
+                    runs.setdefault(label, {}).setdefault(str(n), []).append(
+                        asyncio.run(bench_throughput(srv.target, thr_reqs, n)))
+        for label, per_n in runs.items():
+            for n, rs in per_n.items():
+                order = np.argsort([r["steps_per_s"] for r in rs])
+                med = dict(rs[int(order[len(rs) // 2])])  # the median run
+                med["steps_per_s_runs"] = [r["steps_per_s"] for r in rs]
+                throughput.setdefault(label, {})[n] = med
+    finally:
+        for srv in servers.values():
             srv.close()
     result["throughput"] = throughput
     result["load_avg_end"] = list(os.getloadavg())
