@@ -84,7 +84,7 @@ class Batcher:
         loader: Callable[[], Any],
         *,
         max_batch: int = 8,
-        max_wait_ms: float = 5.0,
+        max_wait_ms: float = 10.0,
         threads: int = 2,
         on_batch: Optional[Callable[[int, float], None]] = None,
     ) -> None:

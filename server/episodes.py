@@ -39,6 +39,7 @@ class Episode:
     world_capacity: int = 1
     latencies_ms: array = field(default_factory=lambda: array("d"))
     busy: int = 0                 # calls in progress (the reaper never takes a busy episode)
+    closed: bool = False          # ended or reaped: calls still waiting on the lock must not step it
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
 
     @property
@@ -144,6 +145,7 @@ class EpisodeStore:
             idle = now - ep.last_seen
             if ep.busy == 0 and not ep.lock.locked() and idle > self.idle_timeout_s:
                 del self._episodes[ep.episode_id]
+                ep.closed = True
                 self._remember(self._expired, ep.episode_id, idle)
                 gone.append(ep)
         if gone:

@@ -34,8 +34,13 @@ def _configure_logging(level: str) -> None:
 async def serve(settings: ServerSettings) -> int:
     from .service import PolicyServer
 
-    server = PolicyServer(settings)
-    await server.start()
+    try:
+        server = PolicyServer(settings)
+        await server.start()
+    except (OSError, RuntimeError, ValueError) as exc:  # unreadable TLS / token files, port in use ...
+        log.error("could not start the server: %s", exc)
+        print(f"atlasvla serve: could not start: {exc}", file=sys.stderr, flush=True)
+        return 1
     print(f"atlasvla serve: listening on {server.address}", flush=True)
     if server.metrics_port:
         print(f"atlasvla serve: metrics on http://{settings.metrics_host or settings.host}:{server.metrics_port}/metrics",

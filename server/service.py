@@ -299,6 +299,9 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
             identity = self.identity(context)
             ep = self.store.get(request.episode_id, identity)
             async with ep.lock:  # let an in-flight step finish first
+                if ep.closed:
+                    raise ServiceError(grpc.StatusCode.NOT_FOUND, f"episode {ep.episode_id} has ended")
+                ep.closed = True
                 self.store.remove(ep.episode_id)
             self.batcher.forget(ep.episode_id)
             self.metrics.episodes_ended.inc()
@@ -373,6 +376,8 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         ep.busy += 1
         try:
             async with ep.lock:
+                if ep.closed:  # ended (or reaped) while this call waited for the episode
+                    raise ServiceError(grpc.StatusCode.NOT_FOUND, f"episode {ep.episode_id} has ended")
                 idx = int(req.step_index)
                 if idx == ep.next_step - 1 and ep.last_response is not None:
                     self.metrics.replays.inc()

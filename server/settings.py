@@ -38,7 +38,7 @@ class ServerSettings(BaseSettings):
     episode_idle_timeout_s: float = Field(300.0, gt=0, description="an episode without a call expires after this")
     max_batch: int = Field(8, ge=1, description="episodes stepped together in one forward pass at most")
     max_batch_wait_ms: float = Field(
-        5.0, ge=0, description="longest time the first step of a batch waits for more episodes"
+        10.0, ge=0, description="longest time the first step of a batch waits for more episodes"
     )
     threads: int = Field(2, ge=1, description="torch intra-op threads of the inference worker")
     tls_cert: Optional[str] = Field(None, description="PEM server certificate (enables TLS)")

@@ -309,3 +309,46 @@ def test_with_the_client_library(make_server, tmp_path):
         assert len(world["centers"]) == r.memory["world_tokens"]
         summary = ep.end(success=False)
         assert summary.steps == 4 and summary.success is False
+
+
+def test_calls_waiting_on_an_ended_episode_do_not_step_it(server, policy):
+    """EndEpisode waits for the in-flight step; a step queued behind EndEpisode gets NOT_FOUND."""
+    stub, ch = stub_for(server.target)
+    eid = stub.StartEpisode(start_request(31)).episode_id
+    stub.Step(step_request(eid, 0, 31))
+    entered, release = threading.Event(), threading.Event()
+    real_step = policy.step
+
+    def gated_step(state, obs):
+        entered.set()
+        release.wait(30)
+        return real_step(state, obs)
+
+    out: dict = {}
+
+    def call(name, fn):
+        try:
+            out[name] = fn()
+        except grpc.RpcError as exc:
+            out[name] = exc
+
+    policy.step = gated_step
+    try:
+        ta = threading.Thread(target=call, args=("a", lambda: stub.Step(step_request(eid, 1, 31), timeout=60)))
+        ta.start()
+        assert entered.wait(30)
+        te = threading.Thread(target=call, args=("end", lambda: stub.EndEpisode(pb.EndEpisodeRequest(episode_id=eid))))
+        te.start()
+        time.sleep(0.3)
+        tb = threading.Thread(target=call, args=("b", lambda: stub.Step(step_request(eid, 2, 31), timeout=60)))
+        tb.start()
+        time.sleep(0.3)
+    finally:
+        release.set()
+        del policy.step
+    for t in (ta, te, tb):
+        t.join(60)
+    assert out["a"].step_index == 1
+    assert out["end"].steps == 2
+    assert isinstance(out["b"], grpc.RpcError) and out["b"].code() == grpc.StatusCode.NOT_FOUND
+    ch.close()
