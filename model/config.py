@@ -41,6 +41,9 @@ class AtlasConfig:
     vision_dim: int = 128
     vision_depth: int = 4
     vision_heads: int = 4
+    vision_weights: str = ""         # local folder with dinov2/ and siglip/ (HF layout): pretrained, frozen
+    depth_weights: str = ""          # local Depth Anything folder (HF layout); "" = the learned depth head
+    backbone_weights: str = ""       # local LLaMA folder (HF layout) for backbone="llama2"
     depth_min_m: float = 0.02        # sensor depth outside [min, max] gets confidence 0
     depth_max_m: float = 3.0
 

@@ -66,14 +66,27 @@ class AtlasVLA(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        self.vision = build_vision(cfg)
+        if cfg.vision_weights:                                               # paper: pretrained, frozen
+            from .hf_adapters import AdapterError, PretrainedDualVision
+            self.vision = PretrainedDualVision(cfg.vision_weights)
+            if self.vision.out_dim != cfg.vision_dim:
+                raise AdapterError(f"vision_dim is {cfg.vision_dim} but the weights give {self.vision.out_dim}")
+        else:
+            self.vision = build_vision(cfg)
         self.vis_proj = nn.Linear(cfg.vision_dim, d)                        # X_t -> m_t features
         self.depth_head = DepthHead(cfg.vision_dim, cfg.grid)
+        self.depth_estimator = None
+        if cfg.depth_weights:
+            from .hf_adapters import PretrainedDepth
+            self.depth_estimator = PretrainedDepth(cfg.depth_weights)
         pe_in = 3 + 6 * cfg.pe_fourier_bands
         self.e_spatial = nn.Sequential(nn.Linear(pe_in, d), nn.GELU(), nn.Linear(d, d))    # E_spatial (MLP)
         self.e_temporal = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))       # E_temporal (MLP)
         self.proprio = nn.Sequential(nn.Linear(10, d), nn.GELU(), nn.Linear(d, d))
         self.backbone = build_backbone(cfg)
+        if cfg.backbone_weights:
+            from .backbone import load_llama_weights
+            load_llama_weights(self.backbone, cfg.backbone_weights)
         self.q_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)                  # Q_ego [N, d]
         self.ego_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.ego_retrieval_layers)     # Eq. 8
         self.world_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.world_retrieval_layers)  # Eq. 9
@@ -106,15 +119,20 @@ class AtlasVLA(nn.Module):
         m = self.vis_proj(X)                                                  # m_t features [B, P, d]
 
         # depth D_t and confidence c_t per patch: sensor if sent, else the learned head
-        d_pred, c_pred = self.depth_head(X)                                   # [B, g*4, g*4]
-        pd_est, pc_est = patch_depth(d_pred, c_pred, 4)                       # [B, P]
+        if self.depth_estimator is not None:                                  # Depth Anything, full res
+            d_est, c_est = self.depth_estimator(b.image)
+            pd_est, pc_est = patch_depth(d_est, c_est, c.patch_size)
+            d_pred = None
+        else:
+            d_pred, c_pred = self.depth_head(X)                               # [B, g*4, g*4]
+            pd_est, pc_est = patch_depth(d_pred, c_pred, 4)                   # [B, P]
         conf_px = sensor_confidence(b.depth, c.depth_min_m, c.depth_max_m)
         pd_sen, pc_sen = patch_depth(b.depth, conf_px, c.patch_size)
         hd = b.has_depth[:, None]
         pdepth = torch.where(hd, pd_sen, pd_est)
         pconf = torch.where(hd, pc_sen, pc_est)
         aux = {}
-        if self.training:
+        if self.training and d_pred is not None:
             aux["depth_loss"] = self._depth_loss(d_pred, b.depth, conf_px, b.has_depth)
 
         T_ex = camera_extrinsics(b.ee_pose, b.hand_to_camera)                # T_ex = psi(S_t) T_h2e
