@@ -75,12 +75,35 @@ def load_weights(folder: str | Path, model: torch.nn.Module) -> str:
     if missing or extra or wrong:
         raise CheckpointError(f"{path} does not match the config: missing {missing[:5]}, "
                               f"unexpected {extra[:5]}, wrong shapes {wrong[:5]}")
-    bad_dtype = [k for k in own if state[k].dtype != own[k].dtype]
+    half = (torch.float16, torch.bfloat16)
+    bad_dtype = [k for k in own if state[k].dtype != own[k].dtype
+                 and not (state[k].dtype in half and own[k].dtype == torch.float32)]
     if bad_dtype:
         raise CheckpointError(f"{path}: wrong dtypes for {bad_dtype[:5]}")
-    model.load_state_dict(state, strict=True)
+    # half-precision storage (see export_checkpoint) is widened to the model's float32
+    model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=True)
     h = hashlib.sha256()
     with open(path, "rb") as f:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()[:16]
+
+
+def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> Path:
+    """Copy a trained checkpoint for shipping: weights (float16 storage if `half`), config, stats,
+    meta and the loss curve; never the optimizer state."""
+    import shutil
+
+    from safetensors.torch import load_file, save_file
+
+    src, dst = Path(src), Path(dst)
+    read_config(src)
+    dst.mkdir(parents=True, exist_ok=True)
+    state = load_file(str(src / WEIGHTS))
+    if half:
+        state = {k: v.half() if v.dtype == torch.float32 else v for k, v in state.items()}
+    save_file(state, str(dst / WEIGHTS), metadata={"format": "atlasvla", "storage": "float16" if half else "float32"})
+    for name in (CONFIG, NORM, META, "loss_curve.png", "losses.json"):
+        if (src / name).is_file():
+            shutil.copyfile(src / name, dst / name)
+    return dst

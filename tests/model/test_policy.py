@@ -176,3 +176,21 @@ def test_llama_weights_load_by_name_from_a_local_folder(tmp_path):
     save_file({"model.norm.weight": torch.ones(64)}, str(tmp_path / "model.safetensors"))
     with pytest.raises(ValueError, match="missing"):
         load_llama_weights(dst, tmp_path)
+
+
+def test_half_precision_export_loads_and_acts_like_the_original(tmp_path):
+    from atlasvla.model.checkpoint import export_checkpoint
+    p = AtlasPolicy.from_preset("tiny", seed=2)
+    src = p.save(tmp_path / "src")
+    (src / "train_state.pt").write_bytes(b"optimizer state stays behind")
+    dst = export_checkpoint(src, tmp_path / "ship")
+    assert not (dst / "train_state.pt").exists()
+    assert (dst / "model.safetensors").stat().st_size < 0.6 * (src / "model.safetensors").stat().st_size
+    q = AtlasPolicy.from_checkpoint(dst)
+    rng = np.random.default_rng(0)
+    o = make_obs(rng, 0)
+    a = p.step(p.new_state([make_spec()]), [o]).actions
+    b = q.step(q.new_state([make_spec()]), [o]).actions
+    span = np.array(p.stats.q99[:6]) - np.array(p.stats.q01[:6])
+    assert (np.abs(a[..., :6] - b[..., :6]) < 0.01 * span).all()            # within 1% of the action range
+    assert np.array_equal(a[..., 6], b[..., 6])
