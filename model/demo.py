@@ -22,6 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", default=None, help="default: the bundled checkpoint")
     p.add_argument("--video", default="atlasvla-demo.gif", help="video of the first episode (.gif or .mp4)")
     p.add_argument("--open-loop-steps", type=int, default=8)
+    p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the task's)")
+    p.add_argument("--json", default=None, help="write the results as JSON to this file")
     p.add_argument("--startup-timeout-s", type=float, default=120.0)
 
 
@@ -62,8 +64,13 @@ def run(args: argparse.Namespace) -> int:
         info = client.server_info()
         print(f"atlasvla demo: serving preset {info.preset}, checkpoint {info.checkpoint_id}", flush=True)
         res = evaluate(client, args.task, args.episodes, args.seed, open_loop_steps=args.open_loop_steps,
-                       video=args.video)
+                       max_steps=args.max_steps, video=args.video)
         client.close()
+        res["policy"] = f"service {info.checkpoint_id}"
+        if args.json:
+            import json
+            with open(args.json, "w") as f:
+                json.dump(res, f, indent=2)
         print_table(res, f"service {info.checkpoint_id}")
         print(f"\nsuccess rate: {res['success_rate'] * 100:.0f}% ({res['successes']}/{res['episodes']}); "
               f"video: {os.path.abspath(args.video) if args.video else '-'}")

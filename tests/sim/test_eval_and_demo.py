@@ -1,0 +1,53 @@
+"""`atlasvla eval` (in-process) and `atlasvla demo` (a real server subprocess + gRPC) run closed-loop
+simulator episodes end to end and report what the simulator judged."""
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from atlasvla.model.evaluate import wilson_interval  # noqa: E402
+from atlasvla.model.policy import AtlasPolicy  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return str(AtlasPolicy.from_preset("tiny", seed=0).save(tmp_path_factory.mktemp("ck") / "tiny"))
+
+
+def _env():
+    return dict(os.environ, OMP_NUM_THREADS="1")
+
+
+def test_wilson_interval_brackets_the_rate():
+    lo, hi = wilson_interval(30, 50)
+    assert lo < 0.6 < hi and 0.45 < lo and hi < 0.75
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == 1.0
+
+
+def test_eval_writes_json_with_simulator_judged_outcomes(checkpoint, tmp_path):
+    out = tmp_path / "eval.json"
+    r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "eval", "--task", "pick-place", "--episodes", "2",
+                        "--checkpoint", checkpoint, "--max-steps", "6", "--json", str(out), "--ablate", "world"],
+                       env=_env(), timeout=300, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res["episodes"] == 2 and [e["seed"] for e in res["per_episode"]] == [100000, 100001]
+    assert all(e["steps"] == 6 and e["success"] is False for e in res["per_episode"])   # untrained: no success in 6 steps
+    assert res["latency_ms"]["p50"] > 0 and "world" in res["policy"]
+    assert "pick-place" in r.stdout
+
+
+def test_demo_serves_a_checkpoint_and_runs_episodes_through_grpc(checkpoint, tmp_path):
+    video, out = tmp_path / "demo.gif", tmp_path / "demo.json"
+    r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "demo", "--checkpoint", checkpoint, "--episodes", "1",
+                        "--max-steps", "5", "--video", str(video), "--json", str(out)],
+                       env=_env(), timeout=300, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res["episodes"] == 1 and res["per_episode"][0]["steps"] == 5
+    assert res["policy"].startswith("service ") and "untrained" not in res["policy"]
+    assert video.stat().st_size > 1000 and "success rate" in r.stdout
