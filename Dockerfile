@@ -12,10 +12,13 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
 WORKDIR /app
 
 # 1. CPU-only torch, pinned by the repository's constraints (an unpinned torch pulls a multi-GB CUDA build).
-#    PyTorch's CPU index serves `torch==X` as `X+cpu`; the extra index supplies the rest of the constraints.
+#    Pass PyTorch's CPU wheel index as TORCH_INDEX_URL to get the small CPU build; without it pip takes the
+#    default build of the pinned version from your configured index.
+ARG TORCH_INDEX_URL=""
 COPY constraints.txt ./
-RUN pip install --index-url https://download.pytorch.org/whl/cpu --extra-index-url https://pypi.org/simple \
-        -c constraints.txt torch
+RUN if [ -n "$TORCH_INDEX_URL" ]; then \
+        pip install --index-url "$TORCH_INDEX_URL" "torch==$(grep '^torch==' constraints.txt | cut -d= -f3)"; \
+    else pip install -c constraints.txt torch; fi
 
 # 2. The torch-free client (wire contract + generated stubs), then the server/model distribution.
 COPY client/ ./client/

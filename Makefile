@@ -1,5 +1,5 @@
 # One command to serve, one to test; both install what they need into .venv first.
-#   make serve            start the policy service (bundled tiny checkpoint) on :50051, metrics on :9100
+#   make serve            start the policy service (bundled tiny checkpoint) on 127.0.0.1:50051, metrics on :9464
 #   make test             proto-stub check + the whole test suite
 #   make demo             serve + closed-loop simulator episodes, prints the success rate, writes a GIF
 PYTHON ?= python3
