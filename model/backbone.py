@@ -46,6 +46,8 @@ class TinyBackbone(nn.Module):
         """text_ids [B, Lt], visual [B, P, d], world [B, P, d] | None, proprio [B, 1, d] | None,
         queries [B, N, d] -> Z_ego [B, N, d]."""
         B = visual.shape[0]
+        n = int(text_mask.sum(1).max())            # drop trailing padding columns (masked anyway)
+        text_ids, text_mask = text_ids[:, :n], text_mask[:, :n]
         parts = [self.embed(text_ids) + self.text_pos[:, : text_ids.shape[1]] + self.type_emb[0],
                  visual + self.vis_pos + self.type_emb[1]]
         masks = [text_mask, torch.ones(B, visual.shape[1], dtype=torch.bool, device=visual.device)]

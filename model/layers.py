@@ -37,6 +37,30 @@ class Attention(nn.Module):
         return self.out(y.transpose(1, 2).reshape(B, Lq, D))
 
 
+def absorbed_cross_attention(attn: Attention, x: torch.Tensor, ctx: torch.Tensor,
+                             mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Exactly `attn(x, ctx, mask)` for few queries over a long context, without projecting the context.
+
+    Per head h: q_h K_h^T = (q_h W_k,h) ctx^T  (the key bias adds a per-query constant: softmax-invariant)
+    and softmax . V_h = (softmax . ctx) W_v,h^T + b_v,h  (attention weights sum to one).
+    Cost O(Lq * heads * M * D) instead of O(M * D^2): for 4 intent queries over ~1000 world-memory
+    tokens that is ~10x less work, and it is what makes batching episodes pay off on a CPU.
+    x [B, Lq, D], ctx [B, M, Dc], mask bool [B, M] -> [B, Lq, D].
+    """
+    B, Lq, D = x.shape
+    h, dh = attn.heads, D // attn.heads
+    Dc = ctx.shape[-1]
+    q = attn.q(x).view(B, Lq, h, dh)
+    qk = torch.einsum("blhd,hdc->blhc", q, attn.k.weight.view(h, dh, Dc))            # [B, Lq, h, Dc]
+    scores = torch.einsum("blhc,bmc->bhlm", qk, ctx) / math.sqrt(dh)                 # [B, h, Lq, M]
+    if mask is not None:
+        scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
+    w = scores.softmax(-1)
+    pc = torch.einsum("bhlm,bmc->blhc", w, ctx)                                       # [B, Lq, h, Dc]
+    o = torch.einsum("blhc,hdc->blhd", pc, attn.v.weight.view(h, dh, Dc)) + attn.v.bias.view(h, dh)
+    return attn.out(o.reshape(B, Lq, D))
+
+
 class FeedForward(nn.Module):
     def __init__(self, dim: int, mult: float = 4.0) -> None:
         super().__init__()
@@ -71,7 +95,11 @@ class CrossBlock(nn.Module):
         self.norm_out = nn.LayerNorm(dim)
 
     def forward(self, x: torch.Tensor, ctx: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-        x = x + self.attn(self.nq(x), self.nc(ctx), mask)
+        q, c = self.nq(x), self.nc(ctx)
+        if c.shape[1] > 4 * x.shape[1] * self.attn.heads:     # long context: never project it (same result)
+            x = x + absorbed_cross_attention(self.attn, q, c, mask)
+        else:
+            x = x + self.attn(q, c, mask)
         return self.norm_out(x + self.ffn(self.n2(x)))
 
 

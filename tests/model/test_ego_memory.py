@@ -56,3 +56,17 @@ def test_retrieval_ignores_masked_memory_entries():
     mem2 = mem.clone()
     mem2[0, 2:] = 100.0
     assert torch.allclose(a, r(q, mem2, valid))
+
+
+def test_absorbed_cross_attention_equals_projecting_the_context():
+    from atlasvla.model.layers import Attention, absorbed_cross_attention
+    torch.manual_seed(0)
+    attn = Attention(32, 4)
+    q, ctx = torch.randn(3, 4, 32), torch.randn(3, 200, 32)
+    mask = torch.rand(3, 200) > 0.3
+    mask[:, 0] = True
+    ref = attn(q, ctx, mask)
+    torch.testing.assert_close(absorbed_cross_attention(attn, q, ctx, mask), ref, atol=1e-5, rtol=1e-4)
+    g1 = torch.autograd.grad(absorbed_cross_attention(attn, q, ctx, mask).sum(), attn.k.weight)[0]
+    g2 = torch.autograd.grad(attn(q, ctx, mask).sum(), attn.k.weight)[0]
+    torch.testing.assert_close(g1, g2, atol=1e-4, rtol=1e-3)
