@@ -194,3 +194,15 @@ def test_half_precision_export_loads_and_acts_like_the_original(tmp_path):
     span = np.array(p.stats.q99[:6]) - np.array(p.stats.q01[:6])
     assert (np.abs(a[..., :6] - b[..., :6]) < 0.01 * span).all()            # within 1% of the action range
     assert np.array_equal(a[..., 6], b[..., 6])
+
+
+def test_the_bundled_checkpoint_is_the_default_and_loads_strictly():
+    from atlasvla.model.policy import DEFAULT_CHECKPOINT
+    meta = json.loads((DEFAULT_CHECKPOINT / "meta.json").read_text())
+    assert meta["step"] > 0 and meta["final_loss"] > 0 and "atlasvla train" in meta["command"]
+    p = AtlasPolicy.default()
+    assert not p.checkpoint_id.startswith("untrained") and p.config.preset == "tiny"
+    out = p.step(p.new_state([make_spec()]), [make_obs(np.random.default_rng(0), 0)])
+    assert np.isfinite(out.actions).all()
+    # the stats are the dataset's, not the untrained defaults
+    assert p.stats.q99 != type(p.stats).default().q99
