@@ -247,7 +247,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--repeats", type=int, default=3, help="throughput runs per cell (the median is reported)")
     ap.add_argument("--max-batch", type=int, default=8, help="batching-on setting")
     ap.add_argument("--max-batch-wait-ms", type=float, default=10.0)
-    ap.add_argument("--threads", type=int, default=2, help="torch threads (server and in-process)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (server and in-process)")
     ap.add_argument("--jpeg-quality", type=int, default=90)
     ap.add_argument("--json", default=None, help="also write the JSON result here")
     args = ap.parse_args(argv)

@@ -20,7 +20,7 @@ services:
       ATLASVLA_EPISODE_IDLE_TIMEOUT_S: "300"
       ATLASVLA_MAX_BATCH: "8"
       ATLASVLA_MAX_BATCH_WAIT_MS: "10"
-      ATLASVLA_THREADS: "2"
+      ATLASVLA_THREADS: "1"
       ATLASVLA_DRAIN_DELAY_S: "2"
       ATLASVLA_DRAIN_GRACE_S: "20"
       # ATLASVLA_CHECKPOINT: /checkpoints/my-run          # mount it below; default: bundled checkpoint / tiny

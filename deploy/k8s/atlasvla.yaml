@@ -19,7 +19,7 @@ data:
   ATLASVLA_EPISODE_IDLE_TIMEOUT_S: "300"
   ATLASVLA_MAX_BATCH: "8"
   ATLASVLA_MAX_BATCH_WAIT_MS: "10"
-  ATLASVLA_THREADS: "2"
+  ATLASVLA_THREADS: "1"
   ATLASVLA_MAX_MESSAGE_BYTES: "8388608"
   ATLASVLA_DRAIN_DELAY_S: "5"      # keep serving live episodes while endpoints are withdrawn
   ATLASVLA_DRAIN_GRACE_S: "20"     # then wait at most this for in-flight steps

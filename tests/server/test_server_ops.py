@@ -243,7 +243,7 @@ def test_settings_flags_over_env(monkeypatch):
     add_arguments(p)
     s = settings_from_args(p.parse_args(["--port", "7000", "--preset", "tiny", "--max-batch-wait-ms", "2.5"]))
     assert s.port == 7000 and s.max_batch == 4 and s.host == "0.0.0.0"
-    assert s.preset == "tiny" and s.max_batch_wait_ms == 2.5 and s.threads == 2
+    assert s.preset == "tiny" and s.max_batch_wait_ms == 2.5 and s.threads == 1
     with pytest.raises(Exception):
         settings_from_args(p.parse_args(["--preset", "tiny", "--checkpoint", "/x"]))
     with pytest.raises(Exception):
