@@ -4,7 +4,8 @@
 (4 x 4 sub-pixel) depth map and confidence per patch.
 `paper`: DINOv2 ViT-L/14 and SigLIP so400m/14 patch features concatenated (256 patches at 224),
 frozen. Their architecture is defined here in plain PyTorch so sizes can be counted on the meta
-device; loading their published weights from a local folder is NOT built yet (see README).
+device; with `vision_weights` set, the pretrained models are loaded from local folders instead
+(`hf_adapters.PretrainedDualVision`).
 """
 from __future__ import annotations
 
