@@ -5,6 +5,8 @@ from __future__ import annotations
 from types import SimpleNamespace
 
 import numpy as np
+import copy
+
 import pytest
 
 from atlasvla_client._proto import policy_pb2
@@ -105,7 +107,7 @@ def test_depth_errors_name_field() -> None:
 def test_error_types() -> None:
     e = ContractError("wrist_rgb.jpeg", "undecodable")
     assert isinstance(e, ValueError) and str(e) == "wrist_rgb.jpeg: undecodable"
-    e2 = type(e)(*e.args)  # rebuilt from its args (what crossing a process boundary does): field and message kept
+    e2 = copy.deepcopy(e)  # rebuilt through __reduce__, as when it crosses a process boundary: field and message kept
     assert (e2.field, e2.message) == (e.field, e.message)
     p = PolicyError("NOT_FOUND", "no such episode", "Step")
     assert "Step" in str(p) and "no such episode" in str(p) and p.code == "NOT_FOUND"
