@@ -118,19 +118,24 @@ class AtlasVLA(nn.Module):
         X = self.vision(b.image)                                              # X_t [B, P, Dv]
         m = self.vis_proj(X)                                                  # m_t features [B, P, d]
 
-        # depth D_t and confidence c_t per patch: sensor if sent, else the learned head
-        if self.depth_estimator is not None:                                  # Depth Anything, full res
-            d_est, c_est = self.depth_estimator(b.image)
-            pd_est, pc_est = patch_depth(d_est, c_est, c.patch_size)
-            d_pred = None
-        else:
-            d_pred, c_pred = self.depth_head(X)                               # [B, g*4, g*4]
-            pd_est, pc_est = patch_depth(d_pred, c_pred, 4)                   # [B, P]
+        # depth D_t and confidence c_t per patch: sensor if sent, else the estimator. At inference the
+        # estimator only runs when some episode sent no depth (training always runs it for its aux loss).
+        all_sensor = bool(b.has_depth.all())
         conf_px = sensor_confidence(b.depth, c.depth_min_m, c.depth_max_m)
         pd_sen, pc_sen = patch_depth(b.depth, conf_px, c.patch_size)
-        hd = b.has_depth[:, None]
-        pdepth = torch.where(hd, pd_sen, pd_est)
-        pconf = torch.where(hd, pc_sen, pc_est)
+        d_pred = None
+        if all_sensor and not self.training:
+            pdepth, pconf = pd_sen, pc_sen
+        else:
+            if self.depth_estimator is not None:                              # Depth Anything, full res
+                d_est, c_est = self.depth_estimator(b.image)
+                pd_est, pc_est = patch_depth(d_est, c_est, c.patch_size)
+            else:
+                d_pred, c_pred = self.depth_head(X)                           # [B, g*4, g*4]
+                pd_est, pc_est = patch_depth(d_pred, c_pred, 4)               # [B, P]
+            hd = b.has_depth[:, None]
+            pdepth = torch.where(hd, pd_sen, pd_est)
+            pconf = torch.where(hd, pc_sen, pc_est)
         aux = {}
         if self.training and d_pred is not None:
             aux["depth_loss"] = self._depth_loss(d_pred, b.depth, conf_px, b.has_depth)
