@@ -177,13 +177,16 @@ class AtlasVLA(nn.Module):
         return Conditions(c_ego, c_world), MemoryState(world, ego), aux
 
     def forward(self, mem: MemoryState, b: StepBatch, active: torch.Tensor, targets: torch.Tensor,
-                generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor, MemoryState]:
+                generator: torch.Generator | None = None, repeats: int = 1
+                ) -> tuple[torch.Tensor, torch.Tensor, MemoryState]:
         """One teacher-forced training step (what DistributedDataParallel wraps):
         observe, then the diffusion loss on the active episodes' target chunks [B, T, A].
+        `repeats` noise draws per observation share one observe() (see `diffusion_loss`).
         Returns (diffusion loss, depth loss, new memory)."""
         cond, new_mem, aux = self.observe(mem, b, active=active)
         idx = active.nonzero()[:, 0]
-        l_diff = self.diffusion_loss(Conditions(cond.ego[idx], cond.world[idx]), targets[idx], generator)
+        l_diff = self.diffusion_loss(Conditions(cond.ego[idx], cond.world[idx]), targets[idx], generator,
+                                     repeats=repeats)
         l_depth = aux.get("depth_loss", l_diff * 0.0)
         return l_diff, l_depth, new_mem
 
@@ -202,10 +205,17 @@ class AtlasVLA(nn.Module):
     def null_conditions(self, B: int) -> Conditions:
         return Conditions(self.null_ego[None].expand(B, -1, -1), self.null_world[None].expand(B, -1, -1))
 
-    def diffusion_loss(self, cond: Conditions, actions: torch.Tensor, generator: torch.Generator | None = None
-                       ) -> torch.Tensor:
+    def diffusion_loss(self, cond: Conditions, actions: torch.Tensor, generator: torch.Generator | None = None,
+                       repeats: int = 1) -> torch.Tensor:
         """L_act = E || eps - eps_theta(a_k, k, C_ego, C_world) ||^2 with condition dropout (Appendix).
-        actions [B, T, A] normalised to [-1, 1]."""
+        actions [B, T, A] normalised to [-1, 1].
+
+        repeats R > 1 draws R (k, eps) pairs per observation (CogACT's "repeated diffusion steps"):
+        the expectation over noise is estimated R times more precisely for the price of R denoiser
+        passes, while the conditioning (vision, backbone, memories: most of the cost) runs once."""
+        if repeats > 1:
+            cond = Conditions(cond.ego.repeat(repeats, 1, 1), cond.world.repeat(repeats, 1, 1))
+            actions = actions.repeat(repeats, 1, 1)
         B = actions.shape[0]
         dev = actions.device
         p = self.cfg.cond_dropout

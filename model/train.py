@@ -35,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=400, help="optimizer steps")
     p.add_argument("--batch", type=int, default=8, help="episodes per step (per process)")
     p.add_argument("--loss-steps", type=int, default=0, help="steps of each clip that carry the loss (0 = every step)")
+    p.add_argument("--diffusion-repeats", type=int, default=1,
+                   help="noise draws per observation in the diffusion loss (observe runs once)")
     p.add_argument("--max-clip", type=int, default=0, help="cap clip length (0 = whole episodes)")
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=0.01)
@@ -46,6 +48,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--save-every", type=int, default=100)
     p.add_argument("--resume", action="store_true", help="continue from --out if it holds a train state")
     p.add_argument("--max-episodes", type=int, default=0, help="use at most N episodes per dataset (0 = all)")
+    p.add_argument("--probe-episodes", type=int, default=16,
+                   help="at each save, log how much the first chunk depends on the first frame (0 = off)")
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field of the preset (e.g. --set image_size=128)")
@@ -146,10 +150,11 @@ def train(args: argparse.Namespace) -> dict:
     net = model
     if distributed:
         from torch.nn.parallel import DistributedDataParallel as DDP
-        # parameters unused under some ablations (e.g. world attention) need find_unused_parameters
-        # DDP broadcasts rank 0's weights at construction; parameters unused under some ablations
-        # (e.g. the DiT's world attention) need find_unused_parameters.
-        net = DDP(model, find_unused_parameters=bool(cfg.ablations()))
+        # DDP broadcasts rank 0's weights at construction. Some parameters receive no gradient in a
+        # step: those of ablated paths (e.g. the DiT's world attention) and, always, the key biases of
+        # the retrieval attention, which the absorbed form never reads (softmax is invariant to the
+        # per-query constant q.b_k they add). Hence find_unused_parameters.
+        net = DDP(model, find_unused_parameters=True)
 
     rng = np.random.default_rng(args.seed * 1000 + rank + start)
     gen = torch.Generator().manual_seed(args.seed * 7 + rank + start)
@@ -170,7 +175,8 @@ def train(args: argparse.Namespace) -> dict:
         k = T if args.loss_steps <= 0 else min(args.loss_steps, T)
         loss_steps = set(rng.choice(T, size=k, replace=False).tolist())
         opt.zero_grad(set_to_none=True)
-        loss, parts, _ = clip_loss(model, clip, generator=gen, backward=True, loss_steps=loss_steps, net=net)
+        loss, parts, _ = clip_loss(model, clip, generator=gen, backward=True, loss_steps=loss_steps, net=net,
+                                   repeats=max(1, args.diffusion_repeats))
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
         opt.step()
         if distributed:
@@ -181,6 +187,8 @@ def train(args: argparse.Namespace) -> dict:
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{lr:.1e}")
         if rank == 0 and ((step + 1) % args.save_every == 0 or step + 1 == args.steps):
             _save(out, model, cfg, stats, opt, step + 1, losses, args, time.time() - t_start, len(episodes))
+            if args.probe_episodes > 0:
+                _probe(out, model, prepared, stats, step + 1, args.probe_episodes, bar)
     if bar is not None:
         bar.close()
     if distributed:
@@ -189,12 +197,26 @@ def train(args: argparse.Namespace) -> dict:
     return {"steps": args.steps, "final_loss": float(np.mean(losses[-20:])) if losses else None, "out": str(out)}
 
 
+def _probe(out: Path, model, prepared, stats, step: int, n: int, bar) -> None:
+    """Append the conditioning probe (training.conditioning_probe) to probe.jsonl beside the checkpoint."""
+    from .training import conditioning_probe
+    # the layouts are spread over the dataset (every k-th episode), so they differ
+    k = max(1, len(prepared) // n)
+    res = {"step": step, **{k_: round(v, 5) for k_, v in conditioning_probe(model, prepared[::k][:n], stats).items()}}
+    with open(out / "probe.jsonl", "a") as f:
+        f.write(json.dumps(res) + "\n")
+    msg = (f"probe @ {step}: first-chunk xy std pred {res['pred_std_x']:.4f},{res['pred_std_y']:.4f} "
+           f"demo {res['demo_std_x']:.4f},{res['demo_std_y']:.4f} corr {res['corr_x']:.2f},{res['corr_y']:.2f} "
+           f"err {res['abs_err_m']:.4f} m")
+    (bar.write if bar is not None else print)(msg)
+
+
 def _save(out: Path, model, cfg, stats, opt, step: int, losses: list[float], args, seconds: float, n_eps: int) -> None:
     from .checkpoint import save_checkpoint
     meta = {
         "command": "atlasvla train " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else []),
         "data": args.data, "episodes": n_eps, "seed": args.seed, "step": step, "batch": args.batch,
-        "loss_steps": args.loss_steps, "lr": args.lr, "ablations": cfg.ablations(),
+        "loss_steps": args.loss_steps, "diffusion_repeats": args.diffusion_repeats, "lr": args.lr, "ablations": cfg.ablations(),
         "final_loss": float(np.mean(losses[-20:])), "train_seconds_this_run": round(seconds, 1),
         "world_size": int(os.environ.get("WORLD_SIZE", "1")),
     }

@@ -112,7 +112,7 @@ def collate_clips(prepared: list[dict], T: int, cfg: AtlasConfig, start: int = 0
 def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | None = None,
               tbptt: int | None = None, backward: bool = False, step_offset: int = 0,
               memory=None, loss_steps: set[int] | None = None,
-              net: torch.nn.Module | None = None) -> tuple[float, dict[str, float], object]:
+              net: torch.nn.Module | None = None, repeats: int = 1) -> tuple[float, dict[str, float], object]:
     """Run the clip step by step with carried memory. Returns (mean loss, parts, final memory).
 
     With backward=True, gradients are accumulated segment by segment (truncated BPTT every `tbptt`
@@ -122,6 +122,7 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
     (exactly as online) but runs without autograd, and each loss step starts from detached memory.
     This is truncated BPTT of length 1 at a fraction of the cost, used by `atlasvla train`.
 
+    repeats: noise draws per observation in the diffusion loss (`AtlasVLA.diffusion_loss`).
     net: the module to call for loss steps (e.g. the DistributedDataParallel wrapper of `model`);
     gradients are synchronised only on the last backward of the clip (no_sync before it).
     """
@@ -158,7 +159,7 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
                 continue
             sync = loss_steps is None or t == last_loss_step or not hasattr(net, "no_sync")
             with (contextlib.nullcontext() if sync else net.no_sync()):
-                l_diff, l_depth, mem = net(mem, b, act, clip.targets[:, t].to(dev), generator)
+                l_diff, l_depth, mem = net(mem, b, act, clip.targets[:, t].to(dev), generator, repeats)
                 frac = int(act.sum()) / n_active
                 if loss_steps is not None and backward:
                     ((l_diff + cfg.depth_loss_weight * l_depth) * frac).backward()
@@ -173,3 +174,44 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
         total += seg_loss.item()
         mem = mem.detach() if backward else mem
     return total, parts_sum, mem
+
+
+@torch.no_grad()
+def conditioning_probe(model: AtlasVLA, prepared: list[dict], stats: ActionStats, n: int = 16,
+                       horizon: int = 8, seed: int = 0) -> dict[str, float]:
+    """Does the first chunk depend on the first frame? (a cheap training-time diagnostic)
+
+    For n demonstrations, observe only the anchored first frame, sample the first chunk (DDIM + CFG,
+    fixed noise) and compare the mean of its first `horizon` translations with the demonstration's.
+    A policy that ignores the image predicts the same chunk for every layout (pred_std ~ 0) and
+    its error equals the demos' spread around their mean. Returns per-axis (x, y) standard deviations
+    across layouts, the Pearson correlation with the demos, and the mean absolute error in metres.
+    """
+    was_training = model.training
+    model.eval()
+    try:
+        eps = prepared[:n]
+        cfg = model.cfg
+        dev = next(model.parameters()).device
+        clip = collate_clips(eps, 1, cfg)
+        B = len(eps)
+        b = StepBatch(image=clip.image[:, 0].to(dev).float() / 255.0, depth=clip.depth[:, 0].to(dev),
+                      has_depth=clip.has_depth.to(dev), K=clip.K.to(dev), hand_to_camera=clip.hand_to_camera.to(dev),
+                      ee_pose=clip.ee_pose[:, 0].to(dev), gripper=clip.gripper[:, 0].to(dev),
+                      step=torch.zeros(B, dtype=torch.long, device=dev),
+                      text_ids=clip.text_ids.to(dev), text_mask=clip.text_mask.to(dev))
+        cond, _, _ = model.observe(model.empty_memory(B, dev), b)
+        g = torch.Generator().manual_seed(seed)
+        noise = torch.randn(1, cfg.chunk_len, cfg.action_dim, generator=g).expand(B, -1, -1).to(dev)   # same for all
+        pred = stats.unnormalize(model.sample(cond, noise).cpu().numpy())[:, :horizon, :3].mean(1)   # [B, 3]
+        demo = stats.unnormalize(clip.targets[:, 0].numpy())[:, :horizon, :3].mean(1)
+    finally:
+        model.train(was_training)
+    out: dict[str, float] = {}
+    for i, ax in enumerate("xy"):
+        p, d = pred[:, i], demo[:, i]
+        out[f"pred_std_{ax}"] = float(p.std())
+        out[f"demo_std_{ax}"] = float(d.std())
+        out[f"corr_{ax}"] = float(np.corrcoef(p, d)[0, 1]) if p.std() > 0 and d.std() > 0 else 0.0
+    out["abs_err_m"] = float(np.abs(pred[:, :2] - demo[:, :2]).mean())
+    return out

@@ -56,3 +56,38 @@ def test_overfitting_a_tiny_sequence_drives_the_loss_down_and_every_path_learns(
         losses.append(loss)
     assert (mem.ego.count.sum(1) == 12).all() and (mem.ego.filled() == 4).all()
     assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5]), losses
+
+
+def test_repeated_noise_draws_make_the_diffusion_loss_estimate_less_noisy():
+    torch.manual_seed(0)
+    cfg = get_preset("tiny", image_size=64, ego_len=4, world_capacity=256)
+    model = AtlasVLA(cfg).train()
+    from atlasvla.model.network import Conditions
+    cond = Conditions(torch.randn(3, cfg.ego_queries, cfg.d_model), torch.randn(3, cfg.ego_queries, cfg.d_model))
+    actions = torch.rand(3, cfg.chunk_len, 7) * 2 - 1
+
+    def spread(repeats: int) -> float:
+        with torch.no_grad():
+            vals = [model.diffusion_loss(cond, actions, torch.Generator().manual_seed(s), repeats=repeats).item()
+                    for s in range(40)]
+        return float(np.std(vals))
+
+    assert spread(8) < 0.6 * spread(1)
+
+
+def test_conditioning_probe_sees_identical_frames_as_identical_and_reports_the_demo_spread():
+    from atlasvla.model.training import conditioning_probe
+    torch.manual_seed(0)
+    cfg = get_preset("tiny", image_size=64, ego_len=4, world_capacity=256)
+    model = AtlasVLA(cfg)
+    eps = [synthetic_episode(s) for s in range(3)]
+    for e, dx in zip(eps, (0.0, 0.01, 0.02)):
+        e.actions[:, 0] += dx                                   # demos that differ in x
+    stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
+    prep = [prepare_episode(e, cfg, stats) for e in eps]
+    same = conditioning_probe(model, [prep[0]] * 4, stats)      # one layout four times
+    assert same["pred_std_x"] < 1e-6 and same["pred_std_y"] < 1e-6   # same frame + same noise -> same chunk
+    diff = conditioning_probe(model, prep, stats)
+    demo_x = stats.unnormalize(np.stack([p["targets"][0] for p in prep]))[:, :8, 0].mean(1)
+    assert abs(diff["demo_std_x"] - demo_x.std()) < 1e-6 and diff["demo_std_x"] > 0.005
+    assert model.training                                        # the probe restores train mode
