@@ -211,10 +211,20 @@ def _probe(out: Path, model, prepared, stats, step: int, n: int, bar) -> None:
     (bar.write if bar is not None else print)(msg)
 
 
+def _command_line() -> str:
+    """The command that is training, as a user would type it (`atlasvla train ...` or torchrun)."""
+    argv = sys.argv[1:]
+    if argv[:1] == ["train"]:                       # atlasvla train ...
+        return "atlasvla " + " ".join(argv)
+    world = int(os.environ.get("WORLD_SIZE", "1"))   # python -m / torchrun -m atlasvla.model.train ...
+    launcher = f"torchrun --standalone --nproc-per-node {world} -m" if world > 1 else "python -m"
+    return f"{launcher} atlasvla.model.train " + " ".join(argv)
+
+
 def _save(out: Path, model, cfg, stats, opt, step: int, losses: list[float], args, seconds: float, n_eps: int) -> None:
     from .checkpoint import save_checkpoint
     meta = {
-        "command": "atlasvla train " + " ".join(sys.argv[2:] if len(sys.argv) > 2 else []),
+        "command": _command_line(),
         "data": args.data, "episodes": n_eps, "seed": args.seed, "step": step, "batch": args.batch,
         "loss_steps": args.loss_steps, "diffusion_repeats": args.diffusion_repeats, "lr": args.lr, "ablations": cfg.ablations(),
         "final_loss": float(np.mean(losses[-20:])), "train_seconds_this_run": round(seconds, 1),

@@ -42,6 +42,7 @@ def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path):
     subprocess.run(cmd + ["--steps", "2"], check=True, env=_env(), timeout=300)
     meta = json.loads((out / "meta.json").read_text())
     assert meta["step"] == 2 and np.isfinite(meta["final_loss"])
+    assert meta["command"].startswith("atlasvla train --data ")
     assert (out / "loss_curve.png").stat().st_size > 1000
     subprocess.run(cmd + ["--steps", "4", "--resume"], check=True, env=_env(), timeout=300)
     assert json.loads((out / "meta.json").read_text())["step"] == 4
@@ -62,6 +63,7 @@ def test_torchrun_with_two_processes_trains_and_its_checkpoint_loads(dataset, tm
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((out / "meta.json").read_text())
     assert meta["world_size"] == 2 and meta["step"] == 3 and meta["diffusion_repeats"] == 2
+    assert meta["command"].startswith("torchrun --standalone --nproc-per-node 2 -m atlasvla.model.train --data ")
     AtlasPolicy.from_checkpoint(out)
     probe = [json.loads(line) for line in (out / "probe.jsonl").read_text().splitlines()]
     assert probe[-1]["step"] == 3 and probe[-1]["demo_std_y"] > 0
