@@ -91,7 +91,7 @@ def load_weights(folder: str | Path, model: torch.nn.Module) -> str:
 
 def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> Path:
     """Copy a trained checkpoint for shipping: weights (float16 storage if `half`), config, stats,
-    meta and the loss curve; never the optimizer state."""
+    meta, the loss curve and the conditioning probe log; never the optimizer state."""
     import shutil
 
     from safetensors.torch import load_file, save_file
@@ -103,7 +103,7 @@ def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> Pa
     if half:
         state = {k: v.half() if v.dtype == torch.float32 else v for k, v in state.items()}
     save_file(state, str(dst / WEIGHTS), metadata={"format": "atlasvla", "storage": "float16" if half else "float32"})
-    for name in (CONFIG, NORM, META, "loss_curve.png", "losses.json"):
+    for name in (CONFIG, NORM, META, "loss_curve.png", "losses.json", "probe.jsonl"):
         if (src / name).is_file():
             shutil.copyfile(src / name, dst / name)
     return dst
