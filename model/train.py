@@ -28,6 +28,13 @@ from .normalize import ActionStats
 TRAIN_STATE = "train_state.pt"   # optimizer + progress, our own file: loaded with weights_only=True
 
 
+def _positive_int(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", action="append", required=True, help="dataset folder (repeatable)")
     p.add_argument("--preset", default="tiny")
@@ -35,7 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=400, help="optimizer steps")
     p.add_argument("--batch", type=int, default=8, help="episodes per step (per process)")
     p.add_argument("--loss-steps", type=int, default=0, help="steps of each clip that carry the loss (0 = every step)")
-    p.add_argument("--diffusion-repeats", type=int, default=1,
+    p.add_argument("--diffusion-repeats", type=_positive_int, default=1,
                    help="noise draws per observation in the diffusion loss (observe runs once)")
     p.add_argument("--max-clip", type=int, default=0, help="cap clip length (0 = whole episodes)")
     p.add_argument("--lr", type=float, default=5e-4)
@@ -176,7 +183,7 @@ def train(args: argparse.Namespace) -> dict:
         loss_steps = set(rng.choice(T, size=k, replace=False).tolist())
         opt.zero_grad(set_to_none=True)
         loss, parts, _ = clip_loss(model, clip, generator=gen, backward=True, loss_steps=loss_steps, net=net,
-                                   repeats=max(1, args.diffusion_repeats))
+                                   repeats=args.diffusion_repeats)
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip_grad)
         opt.step()
         if distributed:
@@ -201,8 +208,8 @@ def _probe(out: Path, model, prepared, stats, step: int, n: int, bar) -> None:
     """Append the conditioning probe (training.conditioning_probe) to probe.jsonl beside the checkpoint."""
     from .training import conditioning_probe
     # the layouts are spread over the dataset (every k-th episode), so they differ
-    k = max(1, len(prepared) // n)
-    res = {"step": step, **{k_: round(v, 5) for k_, v in conditioning_probe(model, prepared[::k][:n], stats).items()}}
+    stride = max(1, len(prepared) // n)
+    res = {"step": step, **{k: round(v, 5) for k, v in conditioning_probe(model, prepared[::stride][:n], stats).items()}}
     with open(out / "probe.jsonl", "a") as f:
         f.write(json.dumps(res) + "\n")
     msg = (f"probe @ {step}: first-chunk xy std pred {res['pred_std_x']:.4f},{res['pred_std_y']:.4f} "

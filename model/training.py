@@ -46,6 +46,17 @@ class ClipBatch:
     text_ids: torch.Tensor
     text_mask: torch.Tensor
 
+    def step_batch(self, t: int, device: torch.device, step: int) -> StepBatch:
+        """Step t of every clip as the model's input, labelled environment step `step`."""
+        B = self.image.shape[0]
+        return StepBatch(
+            image=self.image[:, t].to(device).float() / 255.0, depth=self.depth[:, t].to(device),
+            has_depth=self.has_depth.to(device), K=self.K.to(device), hand_to_camera=self.hand_to_camera.to(device),
+            ee_pose=self.ee_pose[:, t].to(device), gripper=self.gripper[:, t].to(device),
+            step=torch.full((B,), step, dtype=torch.long, device=device),
+            text_ids=self.text_ids.to(device), text_mask=self.text_mask.to(device),
+        )
+
 
 def chunk_targets(actions: np.ndarray, chunk: int) -> np.ndarray:
     """[T, 7] -> [T, chunk, 7]: chunk at t = actions[t : t+chunk]; past the end, hold still
@@ -146,13 +157,7 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
             act = clip.active[:, t].to(dev)
             if not act.any():
                 continue
-            b = StepBatch(
-                image=clip.image[:, t].to(dev).float() / 255.0, depth=clip.depth[:, t].to(dev),
-                has_depth=clip.has_depth.to(dev), K=clip.K.to(dev), hand_to_camera=clip.hand_to_camera.to(dev),
-                ee_pose=clip.ee_pose[:, t].to(dev), gripper=clip.gripper[:, t].to(dev),
-                step=torch.full((B,), t + step_offset, dtype=torch.long, device=dev),
-                text_ids=clip.text_ids.to(dev), text_mask=clip.text_mask.to(dev),
-            )
+            b = clip.step_batch(t, dev, t + step_offset)
             if loss_steps is not None and t not in loss_steps:
                 with torch.no_grad():
                     _, mem, _ = model.observe(mem, b, active=act)
@@ -195,11 +200,7 @@ def conditioning_probe(model: AtlasVLA, prepared: list[dict], stats: ActionStats
         dev = next(model.parameters()).device
         clip = collate_clips(eps, 1, cfg)
         B = len(eps)
-        b = StepBatch(image=clip.image[:, 0].to(dev).float() / 255.0, depth=clip.depth[:, 0].to(dev),
-                      has_depth=clip.has_depth.to(dev), K=clip.K.to(dev), hand_to_camera=clip.hand_to_camera.to(dev),
-                      ee_pose=clip.ee_pose[:, 0].to(dev), gripper=clip.gripper[:, 0].to(dev),
-                      step=torch.zeros(B, dtype=torch.long, device=dev),
-                      text_ids=clip.text_ids.to(dev), text_mask=clip.text_mask.to(dev))
+        b = clip.step_batch(0, dev, 0)
         cond, _, _ = model.observe(model.empty_memory(B, dev), b)
         g = torch.Generator().manual_seed(seed)
         noise = torch.randn(1, cfg.chunk_len, cfg.action_dim, generator=g).expand(B, -1, -1).to(dev)   # same for all
