@@ -44,6 +44,11 @@ class AtlasConfig:
     vision_weights: str = ""         # local folder with dinov2/ and siglip/ (HF layout): pretrained, frozen
     depth_weights: str = ""          # local Depth Anything folder (HF layout); "" = the learned depth head
     backbone_weights: str = ""       # local LLaMA folder (HF layout) for backbone="llama2"
+    # Ours, not in the paper: n 3D spatial-softmax keypoints of the current frame (encoders.py) added to
+    # the intent queries Q_ego, relative to the end effector. For a from-scratch encoder (`tiny`: 8);
+    # 0 = off (class default: older checkpoints, and `paper`, whose pretrained encoders localise already).
+    keypoints: int = 0
+    keypoint_stride: int = 2         # pixels per keypoint cell side (at image_size)
     depth_min_m: float = 0.02        # sensor depth outside [min, max] gets confidence 0
     depth_max_m: float = 3.0
 
@@ -84,6 +89,14 @@ class AtlasConfig:
     cfg_scale: float = 1.5           # Appendix
     cond_dropout: float = 0.1        # Appendix, each condition independently
     depth_loss_weight: float = 0.1   # auxiliary loss of the learned depth head against sensor depth
+    # Ours, not in the paper: an auxiliary regression of the NEXT SUBGOAL (where the end effector will
+    # be at the demonstration's next gripper event, relative to now, base frame) from (C_ego, C_world).
+    # Derived from ee_pose + actions alone (no privileged state), so any dataset has it. It gives the
+    # conditioning a direct, noise-free signal for "where is the object", which the diffusion loss
+    # alone teaches a from-scratch encoder only slowly. 0 = off (class default: older checkpoints and
+    # the `paper` preset); the `tiny` preset uses 1.0. Unused at inference.
+    subgoal_loss_weight: float = 0.0
+    subgoal_scale_m: float = 0.1     # metres per unit of the regressed subgoal offset
 
     # --- ablations (inference and training) ------------------------------------------------
     no_world: bool = False
@@ -167,12 +180,17 @@ def _validate(c: AtlasConfig) -> None:
     need(c.ddim_steps >= 1 and c.train_timesteps >= c.ddim_steps, "need 1 <= ddim_steps <= train_timesteps")
     need(c.cfg_scale >= 0.0, "cfg_scale must be >= 0")
     need(0.0 <= c.cond_dropout < 1.0, "cond_dropout must be in [0, 1)")
+    need(c.depth_loss_weight >= 0.0 and c.subgoal_loss_weight >= 0.0, "loss weights must be >= 0")
+    need(c.keypoints >= 0, "keypoints must be >= 0")
+    need(c.keypoint_stride >= 1 and c.patch_size % c.keypoint_stride == 0,
+         f"keypoint_stride ({c.keypoint_stride}) must divide patch_size ({c.patch_size})")
+    need(c.subgoal_scale_m > 0.0, "subgoal_scale_m must be > 0 metres")
     need(0.0 < c.depth_min_m < c.depth_max_m, "need 0 < depth_min_m < depth_max_m")
     need(c.max_text_tokens >= 2 and c.vocab_size >= 259, "max_text_tokens >= 2 and vocab_size >= 259")
 
 
 def _tiny() -> AtlasConfig:
-    return AtlasConfig(preset="tiny")
+    return AtlasConfig(preset="tiny", subgoal_loss_weight=1.0, keypoints=8)
 
 
 def _paper() -> AtlasConfig:

@@ -11,7 +11,9 @@ from __future__ import annotations
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
+from .geometry import back_project, patch_centres
 from .layers import EncoderBlock
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -69,6 +71,46 @@ class DepthHead(nn.Module):
         y = self.mlp(tokens).view(B, g, g, 2, s, s).permute(0, 3, 1, 4, 2, 5).reshape(B, 2, g * s, g * s)
         log_depth, conf_logit = y[:, 0], y[:, 1]
         return torch.exp(log_depth.clamp(-6.0, 3.0)) * 0.5, torch.sigmoid(conf_logit)
+
+
+class SpatialKeypoints3D(nn.Module):
+    """3D spatial soft-argmax keypoints (ours, not in the paper; `config.keypoints`).
+
+    A small conv net scores every cell of the frame (stride `stride` pixels) in n channels; a softmax
+    over the cells of each channel is an attention map, and its expectation over the cells'
+    back-projected 3D points is one keypoint in the base frame: the spatial-softmax keypoint of
+    visuomotor policy learning, lifted to 3D with the same depth and T_ex as the world tokens (Eq. 2).
+    A from-scratch encoder gets "where is the coloured thing" as a near-linear function of its
+    weights instead of having to learn content-selective attention first.
+
+    image [B, 3, S, S] in [0, 1], cell depth [B, S/stride, S/stride] metres, K [B, 3, 3], T_ex [B, 4, 4]
+    -> keypoints [B, n, 3] metres, base frame.
+    """
+
+    def __init__(self, n: int, image_size: int, stride: int, hidden: int = 16) -> None:
+        super().__init__()
+        self.stride = stride
+        self.net = nn.Sequential(nn.Conv2d(4, hidden, 3, padding=1), nn.GELU(),
+                                 nn.Conv2d(hidden, hidden, 3, padding=1), nn.GELU(), nn.Conv2d(hidden, n, 1))
+        self.log_temp = nn.Parameter(torch.zeros(n))                    # per-channel softmax sharpness
+        # a learnable gain of the chroma map added to each channel's logits. Channel 0 starts at 20:
+        # from step one it sits on the most saturated pixels (coloured objects on a neutral table),
+        # the others start at 0 and learn what to find. It is a prior, trained like every weight.
+        gain = torch.zeros(n)
+        gain[0] = 20.0
+        self.chroma_gain = nn.Parameter(gain)
+        self.register_buffer("uv", patch_centres(image_size // stride, stride), persistent=False)   # [C, 2]
+
+    def forward(self, image: torch.Tensor, cell_depth: torch.Tensor, K: torch.Tensor,
+                T_ex: torch.Tensor) -> torch.Tensor:
+        x = F.avg_pool2d(image, self.stride)                              # [B, 3, h, w]
+        sat = x.amax(1, keepdim=True) - x.amin(1, keepdim=True)           # chroma: objects vs table
+        x = torch.cat([x, sat], 1)                                        # [B, 4, h, w]
+        logits = self.net(x) + self.chroma_gain[None, :, None, None] * sat       # [B, n, h, w]
+        logits = logits.flatten(2) * self.log_temp.exp()[None, :, None]          # [B, n, C]
+        attn = logits.softmax(-1)
+        pts = back_project(self.uv, cell_depth.flatten(1), K, T_ex)       # [B, C, 3]
+        return attn @ pts                                                 # [B, n, 3]
 
 
 def build_vision(cfg) -> nn.Module:

@@ -16,7 +16,7 @@ from .backbone import build_backbone
 from .config import AtlasConfig
 from .dit import ActionDenoiser
 from .ego_memory import EgoBank, consolidate, empty_ego_bank
-from .encoders import DepthHead, build_vision
+from .encoders import DepthHead, SpatialKeypoints3D, build_vision
 from .geometry import back_project, camera_extrinsics, patch_centres, patch_depth, sensor_confidence
 from .layers import fourier3d, sinusoidal
 from .retrieval import MemoryRetrieval
@@ -87,6 +87,13 @@ class AtlasVLA(nn.Module):
         if cfg.backbone_weights:
             from .backbone import load_llama_weights
             load_llama_weights(self.backbone, cfg.backbone_weights)
+        self.keypoints = None                                                 # ours (config.py)
+        if cfg.keypoints > 0:
+            self.keypoints = SpatialKeypoints3D(cfg.keypoints, cfg.image_size, cfg.keypoint_stride)
+            self.kp_to_queries = nn.Sequential(nn.Linear(3 * cfg.keypoints, d), nn.GELU(),
+                                               nn.Linear(d, cfg.ego_queries * d))
+            self.kp_to_cond = nn.Sequential(nn.Linear(3 * cfg.keypoints, d), nn.GELU(),
+                                            nn.Linear(d, cfg.ego_queries * d))
         self.q_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)                  # Q_ego [N, d]
         self.ego_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.ego_retrieval_layers)     # Eq. 8
         self.world_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.world_retrieval_layers)  # Eq. 9
@@ -95,6 +102,10 @@ class AtlasVLA(nn.Module):
         self.denoiser = ActionDenoiser(cfg.action_dim, cfg.chunk_len, d, cfg.dit_dim, cfg.dit_depth,
                                        cfg.dit_heads, cfg.dit_ffn_mult, world_cond=not cfg.no_world_cond)
         self.scheduler = DDIMScheduler(cfg.train_timesteps)
+        self.subgoal_head = None                                              # ours (config.py): aux only
+        if cfg.subgoal_loss_weight > 0:
+            n_in = 2 * cfg.ego_queries * d
+            self.subgoal_head = nn.Sequential(nn.LayerNorm(n_in), nn.Linear(n_in, d), nn.GELU(), nn.Linear(d, 3))
         self.register_buffer("uv", patch_centres(cfg.grid, cfg.patch_size), persistent=False)
 
     # ---- state -------------------------------------------------------------------------------
@@ -159,6 +170,12 @@ class AtlasVLA(nn.Module):
             s = torch.cat([b.ee_pose[:, :3, 3], R[:, :, 0], R[:, :, 1], b.gripper[:, None]], -1)
             prop = self.proprio(s.float())[:, None, :]
         q = self.q_ego[None].expand(B, -1, -1)
+        kp_cond = None
+        if self.keypoints is not None:
+            kp = self.keypoints(b.image, self._cell_depth(b, conf_px, pdepth), b.K, T_ex)   # [B, n, 3] base
+            rel = ((kp - b.ee_pose[:, None, :3, 3]) / 0.1).flatten(1).float()   # decimetres from the hand
+            q = q + self.kp_to_queries(rel).view(B, c.ego_queries, -1)       # into the backbone (Eq. 6)
+            kp_cond = self.kp_to_cond(rel).view(B, c.ego_queries, -1)        # and straight into C_ego
         z_ego = self.backbone(b.text_ids, b.text_mask, m, None if c.no_world else m_hat, prop, q)   # Eq. 6
 
         entry = z_ego + e_t[:, None, :]
@@ -170,6 +187,8 @@ class AtlasVLA(nn.Module):
             L, N = ego.length, c.ego_queries
             c_ego = self.ego_retrieval(z_ego, ego.entries.flatten(1, 2),
                                        ego.valid()[:, :, None].expand(B, L, N).reshape(B, L * N))  # Eq. 8
+        if kp_cond is not None:
+            c_ego = c_ego + kp_cond
         if c.no_world:
             c_world = self.null_world[None].expand(B, -1, -1)
         else:
@@ -177,18 +196,44 @@ class AtlasVLA(nn.Module):
         return Conditions(c_ego, c_world), MemoryState(world, ego), aux
 
     def forward(self, mem: MemoryState, b: StepBatch, active: torch.Tensor, targets: torch.Tensor,
-                generator: torch.Generator | None = None, repeats: int = 1
-                ) -> tuple[torch.Tensor, torch.Tensor, MemoryState]:
+                generator: torch.Generator | None = None, repeats: int = 1,
+                subgoal: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], MemoryState]:
         """One teacher-forced training step (what DistributedDataParallel wraps):
         observe, then the diffusion loss on the active episodes' target chunks [B, T, A].
         `repeats` noise draws per observation share one observe() (see `diffusion_loss`).
-        Returns (diffusion loss, depth loss, new memory)."""
+        subgoal [B, 4]: the next-subgoal offset (x, y, z in units of subgoal_scale_m) and a 0/1 valid flag.
+        Returns ({"diffusion", "depth", "subgoal"} losses, each unweighted, and the new memory)."""
         cond, new_mem, aux = self.observe(mem, b, active=active)
         idx = active.nonzero()[:, 0]
-        l_diff = self.diffusion_loss(Conditions(cond.ego[idx], cond.world[idx]), targets[idx], generator,
-                                     repeats=repeats)
-        l_depth = aux.get("depth_loss", l_diff * 0.0)
-        return l_diff, l_depth, new_mem
+        sel = Conditions(cond.ego[idx], cond.world[idx])
+        l_diff = self.diffusion_loss(sel, targets[idx], generator, repeats=repeats)
+        zero = l_diff * 0.0
+        l_sub = zero
+        if self.subgoal_head is not None and subgoal is not None:
+            l_sub = self.subgoal_loss(sel, subgoal[idx])
+        return {"diffusion": l_diff, "depth": aux.get("depth_loss", zero), "subgoal": l_sub}, new_mem
+
+    def predict_subgoal(self, cond: Conditions) -> torch.Tensor:
+        """(C_ego, C_world) [B, N, d] each -> subgoal offset [B, 3] in units of subgoal_scale_m."""
+        if self.subgoal_head is None:
+            raise RuntimeError("this model has no subgoal head (subgoal_loss_weight = 0)")
+        return self.subgoal_head(torch.cat([cond.ego.flatten(1), cond.world.flatten(1)], -1))
+
+    def subgoal_loss(self, cond: Conditions, subgoal: torch.Tensor) -> torch.Tensor:
+        """Mean squared error of the predicted subgoal offset over the steps that have one."""
+        valid = subgoal[:, 3] > 0.5                                           # [B]
+        err = ((self.predict_subgoal(cond) - subgoal[:, :3]) ** 2).mean(-1)   # [B]
+        return (err * valid).sum() / valid.sum().clamp_min(1)
+
+    def _cell_depth(self, b: StepBatch, conf_px: torch.Tensor, pdepth: torch.Tensor) -> torch.Tensor:
+        """Depth per keypoint cell [B, h, w]: the sensor's where it is valid, else the patch depth."""
+        c, s = self.cfg, self.cfg.keypoint_stride
+        num = F.avg_pool2d((b.depth * conf_px).unsqueeze(1), s)[:, 0]
+        den = F.avg_pool2d(conf_px.unsqueeze(1), s)[:, 0]
+        r = c.patch_size // s
+        coarse = pdepth.view(-1, c.grid, c.grid).repeat_interleave(r, 1).repeat_interleave(r, 2)
+        ok = (den > 0.5) & b.has_depth[:, None, None]
+        return torch.where(ok, num / den.clamp_min(1e-6), coarse)
 
     def _depth_loss(self, d_pred, depth, conf_px, has_depth) -> torch.Tensor:
         """L1 of log-depth of the learned head against sensor depth (where sent and valid)."""

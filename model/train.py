@@ -47,6 +47,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-clip", type=int, default=0, help="cap clip length (0 = whole episodes)")
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--keypoint-lr-mult", type=float, default=10.0,
+                   help="LR multiplier of the keypoint stem (config.keypoints > 0)")
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--clip-grad", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=0)
@@ -146,7 +148,12 @@ def train(args: argparse.Namespace) -> dict:
 
     torch.manual_seed(args.seed)
     model = AtlasVLA(cfg).to(device).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=args.weight_decay)
+    # the keypoint stem (config.keypoints) is a few thousand conv weights behind a softmax over 4096
+    # cells: at the shared LR it finds the object only after many hundred steps, at 10x within ~200
+    kp = [p for n, p in model.named_parameters() if n.startswith("keypoints.")]
+    rest = [p for n, p in model.named_parameters() if not n.startswith("keypoints.")]
+    groups = [{"params": rest, "lr_mult": 1.0}] + ([{"params": kp, "lr_mult": args.keypoint_lr_mult}] if kp else [])
+    opt = torch.optim.AdamW(groups, lr=args.lr, weight_decay=args.weight_decay)
     start, losses = 0, []
     if resume:
         from .checkpoint import load_weights
@@ -173,7 +180,7 @@ def train(args: argparse.Namespace) -> dict:
     for step in range(start, args.steps):
         lr = _lr_at(step, args.steps, args.lr, args.warmup)
         for g in opt.param_groups:
-            g["lr"] = lr
+            g["lr"] = lr * g.get("lr_mult", 1.0)
         idx = rng.choice(len(prepared), size=min(args.batch, len(prepared)), replace=False)
         T = max(prepared[i]["rgb"].shape[0] for i in idx)
         if args.max_clip:
@@ -215,6 +222,8 @@ def _probe(out: Path, model, prepared, stats, step: int, n: int, bar) -> None:
     msg = (f"probe @ {step}: first-chunk xy std pred {res['pred_std_x']:.4f},{res['pred_std_y']:.4f} "
            f"demo {res['demo_std_x']:.4f},{res['demo_std_y']:.4f} corr {res['corr_x']:.2f},{res['corr_y']:.2f} "
            f"err {res['abs_err_m']:.4f} m")
+    if "subgoal_err_m" in res:
+        msg += f"; grasp subgoal err {res['subgoal_err_m']:.4f} m (constant guess {res['subgoal_spread_m']:.4f})"
     (bar.write if bar is not None else print)(msg)
 
 

@@ -45,6 +45,7 @@ class ClipBatch:
     active: torch.Tensor       # bool [B, T] step exists in that episode
     text_ids: torch.Tensor
     text_mask: torch.Tensor
+    subgoal: torch.Tensor | None = None   # float [B, T, 4] next-subgoal offset + valid flag (subgoal_targets)
 
     def step_batch(self, t: int, device: torch.device, step: int) -> StepBatch:
         """Step t of every clip as the model's input, labelled environment step `step`."""
@@ -69,6 +70,25 @@ def chunk_targets(actions: np.ndarray, chunk: int) -> np.ndarray:
     return ext[idx]
 
 
+def subgoal_targets(ee_pose: np.ndarray, actions: np.ndarray, scale_m: float) -> np.ndarray:
+    """Next subgoal of every step, from the demonstration alone (config.subgoal_loss_weight).
+
+    The subgoal of step t is where the end effector is at the next gripper event after t (the
+    first step of a new gripper command: the grasp, then the release). ee_pose [T, 4, 4], actions
+    [T, 7] -> [T, 4]: (p_event - p_t) / scale_m in the base frame, and 1 where such an event
+    exists (0 after the last one: nothing left to regress)."""
+    T = actions.shape[0]
+    closed = actions[:, 6] > 0.5
+    events = np.nonzero(closed[1:] != closed[:-1])[0] + 1                 # [E] ascending
+    out = np.zeros((T, 4), np.float32)
+    nxt = np.searchsorted(events, np.arange(T), side="right")              # index of the first event > t
+    has = nxt < len(events)
+    pos = ee_pose[:, :3, 3]
+    out[has, :3] = (pos[events[nxt[has]]] - pos[has]) / scale_m
+    out[has, 3] = 1.0
+    return out
+
+
 def prepare_episode(ep: EpisodeArrays, cfg: AtlasConfig, stats: ActionStats) -> dict[str, np.ndarray]:
     """Resize once to the model resolution and normalise the action chunks."""
     import cv2
@@ -88,6 +108,7 @@ def prepare_episode(ep: EpisodeArrays, cfg: AtlasConfig, stats: ActionStats) -> 
         "hand_to_camera": np.asarray(ep.hand_to_camera, np.float32),
         "ee_pose": np.asarray(ep.ee_pose, np.float32), "gripper": np.asarray(ep.gripper, np.float32),
         "targets": stats.normalize(chunk_targets(np.asarray(ep.actions, np.float32), cfg.chunk_len)),
+        "subgoal": subgoal_targets(np.asarray(ep.ee_pose, np.float64), np.asarray(ep.actions), cfg.subgoal_scale_m),
         "instruction": ep.instruction,
     }
 
@@ -101,6 +122,7 @@ def collate_clips(prepared: list[dict], T: int, cfg: AtlasConfig, start: int = 0
     pose = torch.eye(4).repeat(B, T, 1, 1)
     grip = torch.zeros(B, T)
     tgt = torch.zeros(B, T, cfg.chunk_len, 7)
+    sub = torch.zeros(B, T, 4)
     active = torch.zeros(B, T, dtype=torch.bool)
     has = torch.zeros(B, dtype=torch.bool)
     for i, p in enumerate(prepared):
@@ -113,11 +135,13 @@ def collate_clips(prepared: list[dict], T: int, cfg: AtlasConfig, start: int = 0
         pose[i, :n] = torch.from_numpy(p["ee_pose"][sl])
         grip[i, :n] = torch.from_numpy(p["gripper"][sl])
         tgt[i, :n] = torch.from_numpy(p["targets"][sl])
+        if "subgoal" in p:
+            sub[i, :n] = torch.from_numpy(p["subgoal"][sl])
         active[i, :n] = True
     ids, mask = tokenize([p["instruction"] for p in prepared], cfg.max_text_tokens)
     return ClipBatch(img, depth, has, torch.from_numpy(np.stack([p["K"] for p in prepared])),
                      torch.from_numpy(np.stack([p["hand_to_camera"] for p in prepared])),
-                     pose, grip, tgt, active, ids, mask)
+                     pose, grip, tgt, active, ids, mask, sub)
 
 
 def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | None = None,
@@ -145,12 +169,14 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
     B, T = clip.active.shape
     mem = model.empty_memory(B, dev) if memory is None else memory
     seg = tbptt or T
-    total, parts_sum, n_steps = 0.0, {"diffusion": 0.0, "depth": 0.0}, 0
+    total, parts_sum, n_steps = 0.0, {"diffusion": 0.0, "depth": 0.0, "subgoal": 0.0}, 0
+    weights = {"diffusion": 1.0, "depth": cfg.depth_loss_weight, "subgoal": cfg.subgoal_loss_weight}
     if loss_steps is not None:
         n_active = sum(int(clip.active[:, t].sum()) for t in loss_steps if t < T) or 1
         seg = 1
     else:
         n_active = clip.active.sum().clamp_min(1).item()
+    per_step_backward = loss_steps is not None and backward
     for s0 in range(0, T, seg):
         seg_loss = torch.zeros((), device=dev)
         for t in range(s0, min(T, s0 + seg)):
@@ -163,16 +189,16 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
                     _, mem, _ = model.observe(mem, b, active=act)
                 continue
             sync = loss_steps is None or t == last_loss_step or not hasattr(net, "no_sync")
+            sub = clip.subgoal[:, t].to(dev) if clip.subgoal is not None else None
             with (contextlib.nullcontext() if sync else net.no_sync()):
-                l_diff, l_depth, mem = net(mem, b, act, clip.targets[:, t].to(dev), generator, repeats)
+                losses, mem = net(mem, b, act, clip.targets[:, t].to(dev), generator, repeats, sub)
                 frac = int(act.sum()) / n_active
-                if loss_steps is not None and backward:
-                    ((l_diff + cfg.depth_loss_weight * l_depth) * frac).backward()
-            seg_loss = seg_loss + ((l_diff + cfg.depth_loss_weight * l_depth) * frac
-                                   if not (loss_steps is not None and backward) else
-                                   ((l_diff + cfg.depth_loss_weight * l_depth) * frac).detach())
-            parts_sum["diffusion"] += l_diff.item() * frac
-            parts_sum["depth"] += l_depth.item() * frac
+                step_loss = sum(weights[k] * v for k, v in losses.items()) * frac
+                if per_step_backward:
+                    step_loss.backward()
+            seg_loss = seg_loss + (step_loss.detach() if per_step_backward else step_loss)
+            for k, v in losses.items():
+                parts_sum[k] += v.item() * frac
             n_steps += 1
         if backward and seg_loss.requires_grad:
             seg_loss.backward()
@@ -190,7 +216,8 @@ def conditioning_probe(model: AtlasVLA, prepared: list[dict], stats: ActionStats
     fixed noise) and compare the mean of its first `horizon` translations with the demonstration's.
     A policy that ignores the image predicts the same chunk for every layout (pred_std ~ 0) and
     its error equals the demos' spread around their mean. Returns per-axis (x, y) standard deviations
-    across layouts, the Pearson correlation with the demos, and the mean absolute error in metres.
+    across layouts, the Pearson correlation with the demos, and the mean absolute error in metres; with a
+    subgoal head also the xy error of the first predicted subgoal (the grasp) and that of a constant guess.
     """
     was_training = model.training
     model.eval()
@@ -206,6 +233,10 @@ def conditioning_probe(model: AtlasVLA, prepared: list[dict], stats: ActionStats
         noise = torch.randn(1, cfg.chunk_len, cfg.action_dim, generator=g).expand(B, -1, -1).to(dev)   # same for all
         pred = stats.unnormalize(model.sample(cond, noise).cpu().numpy())[:, :horizon, :3].mean(1)   # [B, 3]
         demo = stats.unnormalize(clip.targets[:, 0].numpy())[:, :horizon, :3].mean(1)
+        sub = None
+        if model.subgoal_head is not None and clip.subgoal is not None:
+            scale = cfg.subgoal_scale_m
+            sub = (model.predict_subgoal(cond).cpu().numpy()[:, :2] * scale, clip.subgoal[:, 0, :2].numpy() * scale)
     finally:
         model.train(was_training)
     out: dict[str, float] = {}
@@ -215,4 +246,8 @@ def conditioning_probe(model: AtlasVLA, prepared: list[dict], stats: ActionStats
         out[f"demo_std_{ax}"] = float(d.std())
         out[f"corr_{ax}"] = float(np.corrcoef(p, d)[0, 1]) if p.std() > 0 and d.std() > 0 else 0.0
     out["abs_err_m"] = float(np.abs(pred[:, :2] - demo[:, :2]).mean())
+    if sub is not None:   # where the first subgoal (the grasp) is, read from the first frame's conditioning
+        sp, st = sub
+        out["subgoal_err_m"] = float(np.abs(sp - st).mean())
+        out["subgoal_spread_m"] = float(np.abs(st - st.mean(0)).mean())   # the error of a constant guess
     return out

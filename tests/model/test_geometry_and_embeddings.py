@@ -88,3 +88,38 @@ def test_spatio_temporal_embedding_depends_on_position_and_step():
     assert e.shape == (2, 128) and not torch.allclose(e[0], e[1])
     m2 = AtlasVLA(get_preset("tiny", no_temporal_pe=True))
     assert torch.count_nonzero(m2.temporal(torch.tensor([3]))) == 0
+
+
+def _block_scene(u0: int, v0: int, size: int = 64, depth_m: float = 0.5):
+    img = torch.full((1, 3, size, size), 0.75)
+    img[0, :, :, :] = torch.tensor([0.8, 0.72, 0.6])[:, None, None]     # a beige table
+    img[0, :, v0:v0 + 6, u0:u0 + 6] = torch.tensor([0.9, 0.1, 0.1])[:, None, None]   # a red block
+    f = size / 2 / math.tan(math.radians(30))
+    K = torch.tensor([[[f, 0, size / 2], [0, f, size / 2], [0, 0, 1.0]]])
+    T = torch.eye(4)[None]
+    T[0, :3, 3] = torch.tensor([0.4, -0.1, 0.6])
+    u, v = u0 + 3.0, v0 + 3.0                                            # the block's centre, pixels
+    centre = torch.tensor([[(u - size / 2) / f * depth_m + 0.4, (v - size / 2) / f * depth_m - 0.1, depth_m + 0.6]])
+    return img, torch.full((1, size // 2, size // 2), depth_m), K, T, centre
+
+
+def test_the_keypoint_stem_finds_a_coloured_block_in_3d_from_the_first_step():
+    from atlasvla.model.encoders import SpatialKeypoints3D
+    torch.manual_seed(0)
+    stem = SpatialKeypoints3D(4, 64, 2)
+    for u0, v0 in ((6, 10), (40, 44), (50, 8)):
+        img, depth, K, T, centre = _block_scene(u0, v0)
+        kp = stem(img, depth, K, T)                                       # [1, 4, 3] base frame
+        assert kp.shape == (1, 4, 3)
+        assert torch.linalg.norm(kp[0, 0] - centre[0]) < 0.01, (kp[0, 0], centre)   # the chroma channel
+    # the stem is trained like every weight: gradients reach its conv and its chroma gain
+    kp[0, 1].sum().backward()
+    assert stem.net[0].weight.grad.abs().sum() > 0 and stem.chroma_gain.grad is not None
+
+
+def test_tiny_has_keypoints_and_paper_and_old_configs_do_not():
+    cfg = get_preset("tiny", image_size=64, world_capacity=256)
+    assert cfg.keypoints > 0 and get_preset("paper").keypoints == 0
+    assert AtlasVLA(cfg.replace(keypoints=0)).keypoints is None
+    with pytest.raises(ValueError, match="keypoint_stride"):
+        get_preset("tiny", keypoint_stride=3)

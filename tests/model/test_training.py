@@ -5,7 +5,8 @@ import torch
 from atlasvla.model.config import get_preset
 from atlasvla.model.network import AtlasVLA
 from atlasvla.model.normalize import ActionStats
-from atlasvla.model.training import EpisodeArrays, chunk_targets, clip_loss, collate_clips, prepare_episode
+from atlasvla.model.training import (EpisodeArrays, chunk_targets, clip_loss, collate_clips, prepare_episode,
+                                     subgoal_targets)
 
 
 def synthetic_episode(seed: int, T: int = 12, size: int = 64) -> EpisodeArrays:
@@ -91,3 +92,80 @@ def test_conditioning_probe_sees_identical_frames_as_identical_and_reports_the_d
     demo_x = stats.unnormalize(np.stack([p["targets"][0] for p in prep]))[:, :8, 0].mean(1)
     assert abs(diff["demo_std_x"] - demo_x.std()) < 1e-6 and diff["demo_std_x"] > 0.005
     assert model.training                                        # the probe restores train mode
+
+
+def test_subgoal_targets_point_from_each_step_to_the_next_gripper_event():
+    T = 8
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, 0, 3] = 0.01 * np.arange(T) ** 2                  # x = 0, .01, .04, .09, .16, .25, .36, .49
+    pose[:, 2, 3] = 0.3
+    actions = np.zeros((T, 7), np.float32)
+    actions[3:6, 6] = 1.0                                      # close at step 3 (grasp), open at step 6 (release)
+    sub = subgoal_targets(pose, actions, scale_m=0.1)
+    assert sub.shape == (T, 4)
+    np.testing.assert_allclose(sub[0], [0.9, 0, 0, 1], atol=1e-6)         # (0.09 - 0) / 0.1
+    np.testing.assert_allclose(sub[2], [0.5, 0, 0, 1], atol=1e-6)         # (0.09 - 0.04) / 0.1
+    np.testing.assert_allclose(sub[3], [2.7, 0, 0, 1], atol=1e-6)         # at the grasp: the release is next
+    np.testing.assert_allclose(sub[5], [1.1, 0, 0, 1], atol=1e-6)
+    assert np.all(sub[6:] == 0)                                            # after the last event: no target
+
+
+def _blob_episode(i: int, T: int = 6, size: int = 64) -> EpisodeArrays:
+    """Same start pose and instruction for every i; only the image says where the grasp will be."""
+    rgb = np.full((T, size, size, 3), 90, np.uint8)
+    col = 16 * i
+    rgb[:, 8:56, col:col + 16] = [220, 40, 40]                 # a tall block in column i of the 4 x 4 patch grid
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, :3, :3] = np.diag([1.0, -1.0, -1.0])
+    pose[:, :3, 3] = [0.4, 0.0, 0.3]
+    pose[3:, 0, 3] = 0.3 + 0.06 * i                            # the grasp at step 3 lies under the blob
+    actions = np.zeros((T, 7), np.float32)
+    actions[3:, 6] = 1.0
+    actions[:3, 0] = 0.02 * (i - 1.5)
+    f = size / 2 / np.tan(np.radians(30))
+    return EpisodeArrays(rgb, np.full((T, size, size), 0.3, np.float32), pose, actions[:, 6].copy(), actions,
+                         (f, f, size / 2, size / 2, size, size), np.eye(4), "pick up the red block")
+
+
+def test_the_subgoal_loss_teaches_the_conditioning_where_the_target_is():
+    torch.manual_seed(0)
+    cfg = get_preset("tiny", image_size=64, ego_len=4, world_capacity=256)
+    assert cfg.subgoal_loss_weight > 0 and AtlasVLA(cfg.replace(subgoal_loss_weight=0.0)).subgoal_head is None
+    model = AtlasVLA(cfg).train()
+    eps = [_blob_episode(i) for i in range(4)]
+    stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
+    prep = [prepare_episode(e, cfg, stats) for e in eps]
+    clip = collate_clips(prep, 1, cfg)                         # the first frame only
+    target = clip.subgoal[:, 0, :3]
+    assert target[:, 0].std() > 0.5 and torch.all(clip.subgoal[:, 0, 3] == 1)
+
+    def predict():
+        model.eval()
+        with torch.no_grad():
+            cond, _, _ = model.observe(model.empty_memory(4), clip.step_batch(0, torch.device("cpu"), 0))
+            out = model.predict_subgoal(cond)
+        model.train()
+        return out
+
+    before = ((predict() - target) ** 2).mean().item()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    g = torch.Generator().manual_seed(0)
+    for it in range(60):    # ~40 needed with the keypoint stem; ~140 without it (keypoints=0)
+        opt.zero_grad()
+        _, parts, _ = clip_loss(model, clip, generator=g, backward=True)
+        if it == 0:
+            assert parts["subgoal"] > 0
+            assert sum(p.grad.abs().sum().item() for n, p in model.named_parameters()
+                       if n.startswith("vision.") and p.grad is not None) > 0
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+    pred = predict()
+    after = ((pred - target) ** 2).mean().item()
+    # identical pose and text: only reading the image can order the four predictions correctly
+    assert after < 0.2 * target[:, 0].var().item() and after < 0.2 * before, (before, after)
+    assert np.corrcoef(pred[:, 0].numpy(), target[:, 0].numpy())[0, 1] > 0.9
+    from atlasvla.model.training import conditioning_probe     # the trainer's probe reports the same
+    probe = conditioning_probe(model, prep, stats)
+    grasp_x = target[:, 0].numpy() * cfg.subgoal_scale_m
+    assert abs(probe["subgoal_spread_m"] - np.abs(grasp_x - grasp_x.mean()).mean() / 2) < 1e-6   # x and y averaged
+    assert probe["subgoal_err_m"] < 0.5 * probe["subgoal_spread_m"]
