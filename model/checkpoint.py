@@ -89,6 +89,29 @@ def load_weights(folder: str | Path, model: torch.nn.Module) -> str:
     return h.hexdigest()[:16]
 
 
+def load_weights_for_finetuning(folder: str | Path, model: torch.nn.Module) -> list[str]:
+    """Warm start: load every tensor of a checkpoint into `model`, which may have MORE parameters
+    (modules the checkpoint's config did not have, e.g. `keypoints` or the subgoal head). Every
+    checkpoint tensor must exist in the model with the same shape; returns the names left at their
+    initialisation."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    path = Path(folder) / WEIGHTS
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: unreadable weights: {e}") from e
+    own = model.state_dict()
+    extra = sorted(set(state) - set(own))
+    wrong = [f"{k}: {tuple(state[k].shape)} != {tuple(own[k].shape)}"
+             for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape)]
+    if extra or wrong:
+        raise CheckpointError(f"{path} cannot initialise this model: unexpected {extra[:5]}, wrong shapes {wrong[:5]}")
+    model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=False)
+    return sorted(set(own) - set(state))
+
+
 def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> Path:
     """Copy a trained checkpoint for shipping: weights (float16 storage if `half`), config, stats,
     meta, the loss curve and the conditioning probe log; never the optimizer state."""

@@ -94,6 +94,9 @@ class AtlasVLA(nn.Module):
                                                nn.Linear(d, cfg.ego_queries * d))
             self.kp_to_cond = nn.Sequential(nn.Linear(3 * cfg.keypoints, d), nn.GELU(),
                                             nn.Linear(d, cfg.ego_queries * d))
+            for m in (self.kp_to_queries[-1], self.kp_to_cond[-1]):   # zero-init: adding the stem to a
+                nn.init.zeros_(m.weight)                                # trained model leaves it unchanged
+                nn.init.zeros_(m.bias)
         self.q_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)                  # Q_ego [N, d]
         self.ego_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.ego_retrieval_layers)     # Eq. 8
         self.world_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.world_retrieval_layers)  # Eq. 9

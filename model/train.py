@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads per process")
     p.add_argument("--save-every", type=int, default=100)
     p.add_argument("--resume", action="store_true", help="continue from --out if it holds a train state")
+    p.add_argument("--init-from", default="", metavar="CKPT",
+                   help="warm start from a checkpoint folder: its config (plus --set / --ablate) and action "
+                        "normalisation, its weights; modules it lacks start fresh (new optimizer and schedule)")
     p.add_argument("--max-episodes", type=int, default=0, help="use at most N episodes per dataset (0 = all)")
     p.add_argument("--probe-episodes", type=int, default=16,
                    help="at each save, log how much the first chunk depends on the first frame (0 = off)")
@@ -138,6 +141,11 @@ def train(args: argparse.Namespace) -> dict:
     episodes = load_dataset(args.data, args.max_episodes)
     if resume:
         cfg, stats = read_config(out)
+    elif args.init_from:
+        cfg, stats = read_config(args.init_from)
+        cfg = cfg.replace(**_parse_overrides(args.set, cfg)) if args.set else cfg
+        if args.ablate:
+            cfg = cfg.with_ablations(args.ablate)
     else:
         cfg = get_preset(args.preset)
         cfg = cfg.replace(**_parse_overrides(args.set, cfg)) if args.set else cfg
@@ -155,6 +163,12 @@ def train(args: argparse.Namespace) -> dict:
     groups = [{"params": rest, "lr_mult": 1.0}] + ([{"params": kp, "lr_mult": args.keypoint_lr_mult}] if kp else [])
     opt = torch.optim.AdamW(groups, lr=args.lr, weight_decay=args.weight_decay)
     start, losses = 0, []
+    if args.init_from and not resume:
+        from .checkpoint import load_weights_for_finetuning
+        fresh = load_weights_for_finetuning(args.init_from, model)
+        if rank == 0:
+            print(f"initialised from {args.init_from}; {len(fresh)} tensors start fresh: "
+                  f"{sorted({n.split('.')[0] for n in fresh})}", flush=True)
     if resume:
         from .checkpoint import load_weights
         load_weights(out, model)

@@ -206,3 +206,24 @@ def test_the_bundled_checkpoint_is_the_default_and_loads_strictly():
     assert np.isfinite(out.actions).all()
     # the stats are the dataset's, not the untrained defaults
     assert p.stats.q99 != type(p.stats).default().q99
+
+
+def test_a_warm_start_adds_the_keypoint_stem_without_changing_the_actions(tmp_path):
+    from atlasvla.model.checkpoint import load_weights_for_finetuning, read_config
+    from atlasvla.model.network import AtlasVLA
+    old = AtlasPolicy.from_preset("tiny", seed=3, keypoints=0, subgoal_loss_weight=0.0)
+    old.save(tmp_path / "old")
+    cfg, stats = read_config(tmp_path / "old")
+    assert cfg.keypoints == 0                                   # an older checkpoint: no stem, no subgoal head
+    new_model = AtlasVLA(cfg.replace(keypoints=8, subgoal_loss_weight=1.0))
+    fresh = load_weights_for_finetuning(tmp_path / "old", new_model)
+    assert fresh and {n.split(".")[0] for n in fresh} == {"keypoints", "kp_to_queries", "kp_to_cond", "subgoal_head"}
+    new = AtlasPolicy(new_model, stats, "warm")
+    rng = np.random.default_rng(0)
+    frames = [[make_obs(rng, t)] for t in range(3)]
+    a, _ = _run(old, [make_spec(4)], frames)
+    b, _ = _run(new, [make_spec(4)], frames)
+    for x, y in zip(a, b):                                      # zero-initialised paths: same policy at step 0
+        np.testing.assert_allclose(x.actions, y.actions, atol=1e-5)
+    with pytest.raises(CheckpointError, match="cannot initialise"):   # shapes must still match
+        load_weights_for_finetuning(tmp_path / "old", AtlasVLA(cfg.replace(d_model=64, backbone_heads=4)))
