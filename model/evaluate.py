@@ -46,41 +46,58 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--video", default=None, help="write the first episode's video here (.gif/.mp4)")
     p.add_argument("--json", default=None, help="write the results as JSON to this file")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (in-process)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (in-process, per worker)")
+    p.add_argument("--workers", type=int, default=1,
+                   help="evaluation processes, each with its own simulator and policy (seeds interleaved)")
 
 
-def evaluate(client, task: str, episodes: int, seed: int, *, open_loop_steps: int = 8, image_size: int = 128,
-             max_steps: int | None = None, video: str | None = None, progress: bool = True) -> dict:
+def _run_episodes(client, task: str, seeds: list[int], *, open_loop_steps: int, image_size: int,
+                  max_steps: int | None, video: str | None, progress: bool, total: int, offset: int = 0) -> list[dict]:
     from atlasvla_client.executor import ActionChunkExecutor
     from atlasvla_client.sim.bridge import run_episode
     from atlasvla_client.sim.env import PandaTabletopEnv
 
     results = []
-    t0 = time.time()
     with PandaTabletopEnv(image_size=image_size, on_slow_render="warn") as env:
-        for i in range(episodes):
+        for i, seed in enumerate(seeds):
             ex = ActionChunkExecutor(mode="open_loop", open_loop_steps=open_loop_steps)
             rec = video is not None and i == 0
-            r = run_episode(client, env, task, seed + i, ex, max_steps=max_steps, record=rec,
+            r = run_episode(client, env, task, seed, ex, max_steps=max_steps, record=rec,
                             video_path=video if rec else None)
             lat = [r.latencies[j] for j in range(len(r.latencies)) if j in set(r.inference_steps)]
-            results.append({"seed": seed + i, "success": bool(r.success), "steps": int(r.steps), "latency_ms": lat})
+            results.append({"seed": seed, "success": bool(r.success), "steps": int(r.steps), "latency_ms": lat})
             if progress:
                 k = sum(x["success"] for x in results)
-                print(f"  episode {i + 1}/{episodes} seed {seed + i}: {'success' if r.success else 'fail'} "
-                      f"in {r.steps} steps   ({k}/{i + 1})", flush=True)
+                print(f"  episode {offset + i + 1}/{total} seed {seed}: {'success' if r.success else 'fail'} "
+                      f"in {r.steps} steps   ({k}/{i + 1}{' in this worker' if offset or len(seeds) < total else ''})",
+                      flush=True)
+    return results
+
+
+def summarize(task: str, results: list[dict], first_seed: int, open_loop_steps: int, wall_s: float) -> dict:
+    """Success rate with a 95% Wilson interval, steps to success and latency percentiles."""
+    results = sorted(results, key=lambda x: x["seed"])
+    episodes = len(results)
     k = sum(x["success"] for x in results)
     lo, hi = wilson_interval(k, episodes)
     steps_ok = [x["steps"] for x in results if x["success"]]
     lat = np.array([v for x in results for v in x["latency_ms"]] or [float("nan")])
     return {
-        "task": task, "episodes": episodes, "first_seed": seed, "successes": k, "success_rate": k / max(1, episodes),
+        "task": task, "episodes": episodes, "first_seed": first_seed, "successes": k, "success_rate": k / max(1, episodes),
         "ci95": [lo, hi], "steps_to_success_mean": float(np.mean(steps_ok)) if steps_ok else None,
         "steps_to_success_median": float(np.median(steps_ok)) if steps_ok else None,
         "latency_ms": {"p50": float(np.nanpercentile(lat, 50)), "p90": float(np.nanpercentile(lat, 90)),
                        "p99": float(np.nanpercentile(lat, 99))},
-        "open_loop_steps": open_loop_steps, "wall_s": round(time.time() - t0, 1), "per_episode": results,
+        "open_loop_steps": open_loop_steps, "wall_s": round(wall_s, 1), "per_episode": results,
     }
+
+
+def evaluate(client, task: str, episodes: int, seed: int, *, open_loop_steps: int = 8, image_size: int = 128,
+             max_steps: int | None = None, video: str | None = None, progress: bool = True) -> dict:
+    t0 = time.time()
+    results = _run_episodes(client, task, list(range(seed, seed + episodes)), open_loop_steps=open_loop_steps,
+                            image_size=image_size, max_steps=max_steps, video=video, progress=progress, total=episodes)
+    return summarize(task, results, seed, open_loop_steps, time.time() - t0)
 
 
 def print_table(res: dict, label: str) -> None:
@@ -92,23 +109,49 @@ def print_table(res: dict, label: str) -> None:
           f"{res['latency_ms']['p50']:8.1f} {res['latency_ms']['p99']:8.1f}")
 
 
-def run(args: argparse.Namespace) -> int:
+def _make_client(args: argparse.Namespace):
     if args.target:
         from atlasvla_client import PolicyClient
-        client = PolicyClient(args.target, token=args.token, image_encoding="png")
-        label = f"service {args.target}"
-    else:
-        import torch
+        return PolicyClient(args.target, token=args.token, image_encoding="png"), f"service {args.target}"
+    import torch
 
-        from .local_client import LocalPolicyClient
-        from .policy import DEFAULT_CHECKPOINT, AtlasPolicy
-        torch.set_num_threads(max(1, args.threads))
-        ck = args.checkpoint or str(DEFAULT_CHECKPOINT)
-        policy = AtlasPolicy.from_checkpoint(ck, ablations=args.ablate)
-        client = LocalPolicyClient(policy)
-        label = f"{Path(ck).name}" + (f" -{'-'.join(args.ablate)}" if args.ablate else "")
-    res = evaluate(client, args.task, args.episodes, args.seed, open_loop_steps=args.open_loop_steps,
-                   image_size=args.image_size, max_steps=args.max_steps, video=args.video)
+    from .local_client import LocalPolicyClient
+    from .policy import DEFAULT_CHECKPOINT, AtlasPolicy
+    torch.set_num_threads(max(1, args.threads))
+    ck = args.checkpoint or str(DEFAULT_CHECKPOINT)
+    policy = AtlasPolicy.from_checkpoint(ck, ablations=args.ablate)
+    return LocalPolicyClient(policy), f"{Path(ck).name}" + (f" -{'-'.join(args.ablate)}" if args.ablate else "")
+
+
+def _worker(args: argparse.Namespace, seeds: list[int], offset: int) -> list[dict]:
+    """One evaluation process: its own simulator and (in-process) policy, a share of the seeds."""
+    client, _ = _make_client(args)
+    return _run_episodes(client, args.task, seeds, open_loop_steps=args.open_loop_steps, image_size=args.image_size,
+                         max_steps=args.max_steps, video=None, progress=True, total=args.episodes, offset=offset)
+
+
+def run(args: argparse.Namespace) -> int:
+    workers = max(1, min(args.workers, args.episodes))
+    if workers == 1:
+        client, label = _make_client(args)
+        res = evaluate(client, args.task, args.episodes, args.seed, open_loop_steps=args.open_loop_steps,
+                       image_size=args.image_size, max_steps=args.max_steps, video=args.video)
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        label = (f"service {args.target}" if args.target else
+                 Path(args.checkpoint or "bundled").name + (f" -{'-'.join(args.ablate)}" if args.ablate else ""))
+        seeds = list(range(args.seed, args.seed + args.episodes))
+        shards = [seeds[i::workers] for i in range(workers)]      # interleaved: similar work per worker
+        t0 = time.time()
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            futs = [pool.submit(_worker, args, sh, 0) for sh in shards]
+            results = [r for f in futs for r in f.result()]
+        if args.video:
+            print("note: --video is written only with --workers 1", flush=True)
+        res = summarize(args.task, results, args.seed, args.open_loop_steps, time.time() - t0)
+        res["workers"] = workers
     res["policy"] = label
     print_table(res, label)
     if args.json:

@@ -41,6 +41,19 @@ def test_eval_writes_json_with_simulator_judged_outcomes(checkpoint, tmp_path):
     assert "pick-place" in r.stdout
 
 
+def test_eval_workers_split_the_seeds_and_merge_every_episode_once(checkpoint, tmp_path):
+    out = tmp_path / "eval.json"
+    r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "eval", "--task", "pick-place", "--episodes", "3",
+                        "--checkpoint", checkpoint, "--max-steps", "4", "--json", str(out), "--workers", "2",
+                        "--seed", "500"], env=_env(), timeout=300, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res["workers"] == 2 and res["episodes"] == 3 and res["first_seed"] == 500
+    assert [e["seed"] for e in res["per_episode"]] == [500, 501, 502]
+    assert all(e["steps"] == 4 and len(e["latency_ms"]) >= 1 for e in res["per_episode"])
+    assert r.stdout.count("episode ") >= 3
+
+
 def test_demo_serves_a_checkpoint_and_runs_episodes_through_grpc(checkpoint, tmp_path):
     video, out = tmp_path / "demo.gif", tmp_path / "demo.json"
     r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "demo", "--checkpoint", checkpoint, "--episodes", "1",
