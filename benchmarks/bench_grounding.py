@@ -1,15 +1,16 @@
-"""Grounding benchmark: how many optimizer steps until a from-scratch `tiny` model's conditioning
-reads WHERE the object is from the first frame, with and without the auxiliary subgoal loss.
+"""Grounding benchmark: how fast does a from-scratch `tiny` model's conditioning learn WHERE the object
+is, read from the first frame of layouts it was NOT trained on? Three variants of the same model:
 
-Trains on the anchored first frames of N demonstrations of a dataset (one step per iteration, all N
-layouts in the batch), and every --every iterations runs the trainer's conditioning probe on those
-layouts: the spread of the first predicted chunk across layouts vs the demonstrations' and their
-correlation, and (with the subgoal head) the grasp subgoal's error vs a constant guess.
+  base      keypoints=0, subgoal_loss_weight=0   (the paper's losses and encoder, from scratch)
+  subgoal   keypoints=0, subgoal_loss_weight=1   (+ the auxiliary next-subgoal loss)
+  keypoints keypoints=8, subgoal_loss_weight=1   (+ the 3D keypoint stem: the `tiny` preset)
 
-    python benchmarks/bench_grounding.py --data data/pick-place [--iters 101] [--layouts 16]
-        [--weights 0 1] [--threads 1] [--json FILE]
+Each trains on the anchored first frames of --train layouts (--batch random ones per step, the full
+loss of `clip_loss`), and every --every steps reads the grasp subgoal from the conditions of --held
+other layouts. For `base`, which has no subgoal head, a linear probe (least squares, fitted on the
+training layouts' flattened conditions) reads it instead. Prints one JSON object and a table.
 
-Prints one JSON object and a table (rows: weight x iteration).
+    python benchmarks/bench_grounding.py --data data/pick-place [--iters 76] [--threads 1] [--json FILE]
 """
 from __future__ import annotations
 
@@ -27,56 +28,91 @@ from atlasvla.model.config import get_preset  # noqa: E402
 from atlasvla.model.network import AtlasVLA  # noqa: E402
 from atlasvla.model.normalize import ActionStats  # noqa: E402
 from atlasvla.model.train import load_dataset  # noqa: E402
-from atlasvla.model.training import clip_loss, collate_clips, conditioning_probe, prepare_episode  # noqa: E402
+from atlasvla.model.training import clip_loss, collate_clips, prepare_episode  # noqa: E402
+
+VARIANTS = {"base": dict(keypoints=0, subgoal_loss_weight=0.0),
+            "subgoal": dict(keypoints=0, subgoal_loss_weight=1.0),
+            "keypoints": dict(keypoints=8, subgoal_loss_weight=1.0)}
 
 
-def run(data: str, weight: float, iters: int, layouts: int, every: int, lr: float, seed: int) -> list[dict]:
-    eps = load_dataset([data], layouts)
-    cfg = get_preset("tiny", subgoal_loss_weight=float(weight))
+@torch.no_grad()
+def _conditions(model, clip):
+    cond, _, _ = model.observe(model.empty_memory(clip.active.shape[0]), clip.step_batch(0, torch.device("cpu"), 0))
+    return cond
+
+
+@torch.no_grad()
+def _read_subgoal(model, train_clip, held_clip) -> np.ndarray:
+    model.eval()
+    try:
+        held = _conditions(model, held_clip)
+        if model.subgoal_head is not None:
+            return model.predict_subgoal(held).numpy()
+        tr = _conditions(model, train_clip)                       # linear probe on the conditions
+        feat = lambda c: np.c_[torch.cat([c.ego.flatten(1), c.world.flatten(1)], -1).numpy(), np.ones(c.ego.shape[0])]
+        w, *_ = np.linalg.lstsq(feat(tr), train_clip.subgoal[:, 0, :3].numpy(), rcond=1e-3)
+        return feat(held) @ w
+    finally:
+        model.train()
+
+
+def run(variant: str, data: str, iters: int, n_train: int, n_held: int, batch: int, every: int, lr: float,
+        seed: int) -> list[dict]:
+    eps = load_dataset([data], n_train + n_held)
+    cfg = get_preset("tiny", **VARIANTS[variant])
     stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
     prep = [prepare_episode(e, cfg, stats) for e in eps]
+    train, held = prep[:n_train], prep[n_train:]
+    train_clip, held_clip = collate_clips(train, 1, cfg), collate_clips(held, 1, cfg)
+    truth = held_clip.subgoal[:, 0, :3].numpy() * cfg.subgoal_scale_m
     torch.manual_seed(seed)
     model = AtlasVLA(cfg).train()
-    opt = torch.optim.AdamW(model.parameters(), lr=lr)
-    clip = collate_clips(prep, 1, cfg)                       # the anchored first frame of each layout
-    g = torch.Generator().manual_seed(seed)
+    kp = [p for n, p in model.named_parameters() if n.startswith("keypoints.")]
+    rest = [p for n, p in model.named_parameters() if not n.startswith("keypoints.")]
+    opt = torch.optim.AdamW([{"params": rest}] + ([{"params": kp, "lr": 10 * lr}] if kp else []), lr=lr)
+    g, rng = torch.Generator().manual_seed(seed), np.random.default_rng(seed)
     rows, t0 = [], time.perf_counter()
     for it in range(iters):
+        clip = collate_clips([train[i] for i in rng.choice(n_train, batch, replace=False)], 1, cfg)
         opt.zero_grad()
-        loss, parts, _ = clip_loss(model, clip, generator=g, backward=True, repeats=4)
+        clip_loss(model, clip, generator=g, backward=True, repeats=4)
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
         if it % every == 0 or it == iters - 1:
-            probe = conditioning_probe(model, prep, stats)
-            rows.append({"subgoal_loss_weight": weight, "iter": it, "diffusion_loss": round(parts["diffusion"], 4),
-                         "wall_s": round(time.perf_counter() - t0, 1),
-                         **{k: round(v, 4) for k, v in probe.items()}})
+            pred = _read_subgoal(model, train_clip, held_clip) * cfg.subgoal_scale_m
+            row = {"variant": variant, "iter": it, "wall_s": round(time.perf_counter() - t0, 1)}
+            for i, ax in enumerate("xy"):
+                row[f"err_{ax}_m"] = round(float(np.abs(pred[:, i] - truth[:, i]).mean()), 4)
+                row[f"const_{ax}_m"] = round(float(np.abs(truth[:, i] - truth[:, i].mean()).mean()), 4)
+                row[f"corr_{ax}"] = round(float(np.corrcoef(pred[:, i], truth[:, i])[0, 1]), 3)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
     return rows
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", required=True, help="dataset folder (atlasvla collect)")
-    ap.add_argument("--iters", type=int, default=101)
-    ap.add_argument("--layouts", type=int, default=16)
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--iters", type=int, default=76)
+    ap.add_argument("--train", type=int, default=80)
+    ap.add_argument("--held", type=int, default=16)
+    ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--every", type=int, default=25)
-    ap.add_argument("--weights", type=float, nargs="+", default=[0.0, 1.0])
     ap.add_argument("--lr", type=float, default=1e-3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", default="")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    rows = []
-    for w in a.weights:
-        rows += run(a.data, w, a.iters, a.layouts, a.every, a.lr, a.seed)
-    out = {"benchmark": "grounding", "data": a.data, "layouts": a.layouts, "threads": a.threads, "rows": rows}
+    rows = [r for v in a.variants for r in run(v, a.data, a.iters, a.train, a.held, a.batch, a.every, a.lr, a.seed)]
+    out = {"benchmark": "grounding", "data": a.data, "train_layouts": a.train, "held_out_layouts": a.held,
+           "batch": a.batch, "threads": a.threads, "rows": rows}
     print(json.dumps(out))
-    cols = ["subgoal_loss_weight", "iter", "pred_std_x", "demo_std_x", "corr_x", "pred_std_y", "corr_y",
-            "subgoal_err_m", "subgoal_spread_m", "wall_s"]
-    print(" | ".join(f"{c:>12}" for c in cols))
+    cols = ["variant", "iter", "err_x_m", "const_x_m", "corr_x", "err_y_m", "const_y_m", "corr_y", "wall_s"]
+    print(" | ".join(f"{c:>10}" for c in cols))
     for r in rows:
-        print(" | ".join(f"{r.get(c, float('nan')):>12}" for c in cols))
+        print(" | ".join(f"{r[c]:>10}" for c in cols))
     if a.json:
         with open(a.json, "w") as f:
             json.dump(out, f, indent=2)

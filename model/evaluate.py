@@ -52,7 +52,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _run_episodes(client, task: str, seeds: list[int], *, open_loop_steps: int, image_size: int,
-                  max_steps: int | None, video: str | None, progress: bool, total: int, offset: int = 0) -> list[dict]:
+                  max_steps: int | None, video: str | None, progress: bool, total: int) -> list[dict]:
     from atlasvla_client.executor import ActionChunkExecutor
     from atlasvla_client.sim.bridge import run_episode
     from atlasvla_client.sim.env import PandaTabletopEnv
@@ -68,9 +68,9 @@ def _run_episodes(client, task: str, seeds: list[int], *, open_loop_steps: int, 
             results.append({"seed": seed, "success": bool(r.success), "steps": int(r.steps), "latency_ms": lat})
             if progress:
                 k = sum(x["success"] for x in results)
-                print(f"  episode {offset + i + 1}/{total} seed {seed}: {'success' if r.success else 'fail'} "
-                      f"in {r.steps} steps   ({k}/{i + 1}{' in this worker' if offset or len(seeds) < total else ''})",
-                      flush=True)
+                where = f"episode {i + 1}/{total}" if len(seeds) == total else f"worker episode {i + 1}/{len(seeds)}"
+                print(f"  {where} seed {seed}: {'success' if r.success else 'fail'} in {r.steps} steps   "
+                      f"({k}/{i + 1})", flush=True)
     return results
 
 
@@ -123,11 +123,11 @@ def _make_client(args: argparse.Namespace):
     return LocalPolicyClient(policy), f"{Path(ck).name}" + (f" -{'-'.join(args.ablate)}" if args.ablate else "")
 
 
-def _worker(args: argparse.Namespace, seeds: list[int], offset: int) -> list[dict]:
+def _worker(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
     """One evaluation process: its own simulator and (in-process) policy, a share of the seeds."""
     client, _ = _make_client(args)
     return _run_episodes(client, args.task, seeds, open_loop_steps=args.open_loop_steps, image_size=args.image_size,
-                         max_steps=args.max_steps, video=None, progress=True, total=args.episodes, offset=offset)
+                         max_steps=args.max_steps, video=None, progress=True, total=args.episodes)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -146,7 +146,7 @@ def run(args: argparse.Namespace) -> int:
         shards = [seeds[i::workers] for i in range(workers)]      # interleaved: similar work per worker
         t0 = time.time()
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            futs = [pool.submit(_worker, args, sh, 0) for sh in shards]
+            futs = [pool.submit(_worker, args, sh) for sh in shards]
             results = [r for f in futs for r in f.result()]
         if args.video:
             print("note: --video is written only with --workers 1", flush=True)
