@@ -57,16 +57,21 @@ def read_config(folder: str | Path) -> tuple[AtlasConfig, ActionStats]:
     return cfg, stats
 
 
-def load_weights(folder: str | Path, model: torch.nn.Module) -> str:
-    """Strictly load weights into `model`; returns the checkpoint id (sha256 prefix of the weights)."""
+def _read_weights(folder: str | Path) -> tuple[Path, dict[str, torch.Tensor]]:
+    """The checkpoint's tensors (safetensors only: nothing is unpickled), or CheckpointError."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
     path = Path(folder) / WEIGHTS
     try:
-        state = load_file(str(path))
+        return path, load_file(str(path))
     except (SafetensorError, OSError, ValueError) as e:
         raise CheckpointError(f"{path}: unreadable weights: {e}") from e
+
+
+def load_weights(folder: str | Path, model: torch.nn.Module) -> str:
+    """Strictly load weights into `model`; returns the checkpoint id (sha256 prefix of the weights)."""
+    path, state = _read_weights(folder)
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     extra = sorted(set(state) - set(own))
@@ -94,14 +99,7 @@ def load_weights_for_finetuning(folder: str | Path, model: torch.nn.Module) -> l
     (modules the checkpoint's config did not have, e.g. `keypoints` or the subgoal head). Every
     checkpoint tensor must exist in the model with the same shape; returns the names left at their
     initialisation."""
-    from safetensors import SafetensorError
-    from safetensors.torch import load_file
-
-    path = Path(folder) / WEIGHTS
-    try:
-        state = load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise CheckpointError(f"{path}: unreadable weights: {e}") from e
+    path, state = _read_weights(folder)
     own = model.state_dict()
     extra = sorted(set(state) - set(own))
     wrong = [f"{k}: {tuple(state[k].shape)} != {tuple(own[k].shape)}"
