@@ -28,7 +28,7 @@ from atlasvla.model.config import get_preset  # noqa: E402
 from atlasvla.model.network import AtlasVLA  # noqa: E402
 from atlasvla.model.normalize import ActionStats  # noqa: E402
 from atlasvla.model.train import load_dataset  # noqa: E402
-from atlasvla.model.training import clip_loss, collate_clips, prepare_episode  # noqa: E402
+from atlasvla.model.training import clip_loss, collate_clips, param_groups, prepare_episode  # noqa: E402
 
 VARIANTS = {"base": dict(keypoints=0, subgoal_loss_weight=0.0),
             "subgoal": dict(keypoints=0, subgoal_loss_weight=1.0),
@@ -67,9 +67,8 @@ def run(variant: str, data: str, iters: int, n_train: int, n_held: int, batch: i
     truth = held_clip.subgoal[:, 0, :3].numpy() * cfg.subgoal_scale_m
     torch.manual_seed(seed)
     model = AtlasVLA(cfg).train()
-    kp = [p for n, p in model.named_parameters() if n.startswith("keypoints.")]
-    rest = [p for n, p in model.named_parameters() if not n.startswith("keypoints.")]
-    opt = torch.optim.AdamW([{"params": rest}] + ([{"params": kp, "lr": 10 * lr}] if kp else []), lr=lr)
+    opt = torch.optim.AdamW([{k: v for k, v in g.items() if k != "lr_mult"} | {"lr": lr * g["lr_mult"]}
+                             for g in param_groups(model, 10.0)], lr=lr)          # as `atlasvla train`
     g, rng = torch.Generator().manual_seed(seed), np.random.default_rng(seed)
     rows, t0 = [], time.perf_counter()
     for it in range(iters):

@@ -125,7 +125,7 @@ def save_loss_curve(losses: list[float], path: Path) -> None:
 def train(args: argparse.Namespace) -> dict:
     from .checkpoint import read_config, save_checkpoint
     from .network import AtlasVLA
-    from .training import clip_loss, collate_clips, prepare_episode
+    from .training import clip_loss, collate_clips, param_groups, prepare_episode
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -141,27 +141,18 @@ def train(args: argparse.Namespace) -> dict:
     episodes = load_dataset(args.data, args.max_episodes)
     if resume:
         cfg, stats = read_config(out)
-    elif args.init_from:
-        cfg, stats = read_config(args.init_from)
+    else:   # a warm start keeps the checkpoint's config and normalisation; --set / --ablate apply to both
+        cfg, stats = read_config(args.init_from) if args.init_from else (get_preset(args.preset), None)
         cfg = cfg.replace(**_parse_overrides(args.set, cfg)) if args.set else cfg
         if args.ablate:
             cfg = cfg.with_ablations(args.ablate)
-    else:
-        cfg = get_preset(args.preset)
-        cfg = cfg.replace(**_parse_overrides(args.set, cfg)) if args.set else cfg
-        if args.ablate:
-            cfg = cfg.with_ablations(args.ablate)
-        stats = ActionStats.from_actions(np.concatenate([e.actions for e in episodes]))
+        if stats is None:
+            stats = ActionStats.from_actions(np.concatenate([e.actions for e in episodes]))
     prepared = [prepare_episode(e, cfg, stats) for e in episodes]
 
     torch.manual_seed(args.seed)
     model = AtlasVLA(cfg).to(device).train()
-    # the keypoint stem (config.keypoints) is a few thousand conv weights behind a softmax over 4096
-    # cells: at the shared LR it finds the object only after many hundred steps, at 10x within ~200
-    kp = [p for n, p in model.named_parameters() if n.startswith("keypoints.")]
-    rest = [p for n, p in model.named_parameters() if not n.startswith("keypoints.")]
-    groups = [{"params": rest, "lr_mult": 1.0}] + ([{"params": kp, "lr_mult": args.keypoint_lr_mult}] if kp else [])
-    opt = torch.optim.AdamW(groups, lr=args.lr, weight_decay=args.weight_decay)
+    opt = torch.optim.AdamW(param_groups(model, args.keypoint_lr_mult), lr=args.lr, weight_decay=args.weight_decay)
     start, losses = 0, []
     if args.init_from and not resume:
         from .checkpoint import load_weights_for_finetuning

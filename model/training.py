@@ -70,6 +70,16 @@ def chunk_targets(actions: np.ndarray, chunk: int) -> np.ndarray:
     return ext[idx]
 
 
+def param_groups(model: AtlasVLA, keypoint_lr_mult: float) -> list[dict]:
+    """AdamW parameter groups: the keypoint stem (config.keypoints) at `keypoint_lr_mult` x the base LR
+    (key "lr_mult"), everything else at 1x. The stem is a few thousand conv weights behind a softmax
+    over 4096 cells; alone on the grasp target it found the cube within ~200 steps at 1e-2 and not
+    in 300 at 3e-3."""
+    kp = [p for n, p in model.named_parameters() if n.startswith("keypoints.")]
+    rest = [p for n, p in model.named_parameters() if not n.startswith("keypoints.")]
+    return [{"params": rest, "lr_mult": 1.0}] + ([{"params": kp, "lr_mult": keypoint_lr_mult}] if kp else [])
+
+
 def subgoal_targets(ee_pose: np.ndarray, actions: np.ndarray, scale_m: float) -> np.ndarray:
     """Next subgoal of every step, from the demonstration alone (config.subgoal_loss_weight).
 
