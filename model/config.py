@@ -97,6 +97,13 @@ class AtlasConfig:
     # the `paper` preset); the `tiny` preset uses 1.0. Unused at inference.
     subgoal_loss_weight: float = 0.0
     subgoal_scale_m: float = 0.1     # metres per unit of the regressed subgoal offset
+    # Ours: feed the predicted subgoal (detached, so only its own loss trains the head) into the action
+    # denoiser as a global conditioning vector added to every action token, like the diffusion step
+    # embedding. The DiT's cross-attention reads the subgoal from (C_ego, C_world) only slowly; this
+    # hands it "where to go next" directly. Zero-initialised, so switching it on in a trained model
+    # changes nothing until it trains; dropped together with the conditions (classifier-free
+    # guidance's unconditional branch sees none). Needs subgoal_loss_weight > 0.
+    subgoal_cond: bool = False
 
     # --- ablations (inference and training) ------------------------------------------------
     no_world: bool = False
@@ -185,6 +192,8 @@ def _validate(c: AtlasConfig) -> None:
     need(c.keypoint_stride >= 1 and c.patch_size % c.keypoint_stride == 0,
          f"keypoint_stride ({c.keypoint_stride}) must divide patch_size ({c.patch_size})")
     need(c.subgoal_scale_m > 0.0, "subgoal_scale_m must be > 0 metres")
+    need(not c.subgoal_cond or c.subgoal_loss_weight > 0.0,
+         "subgoal_cond needs subgoal_loss_weight > 0 (the subgoal head it reads is trained by that loss)")
     need(0.0 < c.depth_min_m < c.depth_max_m, "need 0 < depth_min_m < depth_max_m")
     need(c.max_text_tokens >= 2 and c.vocab_size >= 259, "max_text_tokens >= 2 and vocab_size >= 259")
 

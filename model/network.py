@@ -103,7 +103,8 @@ class AtlasVLA(nn.Module):
         self.null_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)      # learned null conditions
         self.null_world = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)
         self.denoiser = ActionDenoiser(cfg.action_dim, cfg.chunk_len, d, cfg.dit_dim, cfg.dit_depth,
-                                       cfg.dit_heads, cfg.dit_ffn_mult, world_cond=not cfg.no_world_cond)
+                                       cfg.dit_heads, cfg.dit_ffn_mult, world_cond=not cfg.no_world_cond,
+                                       goal_dim=3 if cfg.subgoal_cond else 0)
         self.scheduler = DDIMScheduler(cfg.train_timesteps)
         self.subgoal_head = None                                              # ours (config.py): aux only
         if cfg.subgoal_loss_weight > 0:
@@ -272,10 +273,18 @@ class AtlasVLA(nn.Module):
         null = self.null_conditions(B)
         c_ego = torch.where(drop_e, null.ego, cond.ego)
         c_world = torch.where(drop_w, null.world, cond.world)
+        goal, keep = self.goal_condition(cond), ~(drop_e | drop_w)[:, 0, 0]     # [B, 3] or None, [B]
         k = self.scheduler.sample_timesteps(B, generator, dev)
         eps = torch.randn(actions.shape, generator=generator).to(dev)
         a_k = self.scheduler.add_noise(actions, eps, k)
-        return F.mse_loss(self.denoiser(a_k, k, c_ego, c_world), eps)
+        return F.mse_loss(self.denoiser(a_k, k, c_ego, c_world, goal, keep), eps)
+
+    def goal_condition(self, cond: Conditions) -> torch.Tensor | None:
+        """The denoiser's global condition (config `subgoal_cond`): the predicted subgoal [B, 3],
+        detached so that only the subgoal loss trains its head; None when the option is off."""
+        if not self.cfg.subgoal_cond:
+            return None
+        return self.predict_subgoal(cond).detach()
 
     @torch.no_grad()
     def sample(self, cond: Conditions, noise: torch.Tensor, steps: int | None = None,
@@ -288,17 +297,21 @@ class AtlasVLA(nn.Module):
         sched = DDIMScheduler(self.cfg.train_timesteps)
         sched.set_timesteps(steps)
         guided = s != 1.0
+        goal = self.goal_condition(cond)                                     # [B, 3] or None
+        keep = torch.ones(B, dtype=torch.bool, device=noise.device)
         if guided:
             null = self.null_conditions(B)
             c_ego = torch.cat([cond.ego, null.ego])
             c_world = torch.cat([cond.world, null.world])
+            goal = None if goal is None else torch.cat([goal, goal])
+            keep = torch.cat([keep, torch.zeros_like(keep)])                 # unconditional: no goal
         else:
             c_ego, c_world = cond.ego, cond.world
         a = noise
         for k in sched.timesteps.tolist():
             kk = torch.full((c_ego.shape[0],), k, dtype=torch.long, device=noise.device)
             x = torch.cat([a, a]) if guided else a
-            eps = self.denoiser(x, kk, c_ego, c_world)
+            eps = self.denoiser(x, kk, c_ego, c_world, goal, keep)
             if guided:
                 e_c, e_u = eps.chunk(2)
                 eps = e_u + s * (e_c - e_u)

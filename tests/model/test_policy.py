@@ -227,3 +227,24 @@ def test_a_warm_start_adds_the_keypoint_stem_without_changing_the_actions(tmp_pa
         np.testing.assert_allclose(x.actions, y.actions, atol=1e-5)
     with pytest.raises(CheckpointError, match="cannot initialise"):   # shapes must still match
         load_weights_for_finetuning(tmp_path / "old", AtlasVLA(cfg.replace(d_model=64, backbone_heads=4)))
+
+
+def test_a_warm_start_adds_the_subgoal_condition_without_changing_the_actions(tmp_path):
+    from atlasvla.model.checkpoint import load_weights_for_finetuning, read_config
+    from atlasvla.model.network import AtlasVLA
+    old = AtlasPolicy.from_preset("tiny", seed=5, subgoal_cond=False)
+    old.save(tmp_path / "old")
+    cfg, stats = read_config(tmp_path / "old")
+    new_model = AtlasVLA(cfg.replace(subgoal_cond=True))
+    assert load_weights_for_finetuning(tmp_path / "old", new_model) == [
+        "denoiser.goal.0.bias", "denoiser.goal.0.weight", "denoiser.goal.2.bias", "denoiser.goal.2.weight"]
+    new = AtlasPolicy(new_model, stats, "warm")
+    rng = np.random.default_rng(1)
+    frames = [[make_obs(rng, t)] for t in range(3)]
+    for x, y in zip(_run(old, [make_spec(6)], frames)[0], _run(new, [make_spec(6)], frames)[0]):
+        np.testing.assert_allclose(x.actions, y.actions, atol=1e-5)
+
+
+def test_the_subgoal_condition_needs_the_subgoal_loss():
+    with pytest.raises(ConfigError, match="subgoal_cond"):
+        get_preset("tiny").replace(subgoal_cond=True, subgoal_loss_weight=0.0)
