@@ -49,6 +49,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weight-decay", type=float, default=0.01)
     p.add_argument("--keypoint-lr-mult", type=float, default=10.0,
                    help="LR multiplier of the keypoint stem (config.keypoints > 0)")
+    p.add_argument("--goal-lr-mult", type=float, default=10.0,
+                   help="LR multiplier of the denoiser's subgoal-condition MLP (config.subgoal_cond)")
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--clip-grad", type=float, default=1.0)
     p.add_argument("--seed", type=int, default=0)
@@ -152,7 +154,7 @@ def train(args: argparse.Namespace) -> dict:
 
     torch.manual_seed(args.seed)
     model = AtlasVLA(cfg).to(device).train()
-    opt = torch.optim.AdamW(param_groups(model, args.keypoint_lr_mult), lr=args.lr, weight_decay=args.weight_decay)
+    opt = torch.optim.AdamW(param_groups(model, args.keypoint_lr_mult, args.goal_lr_mult), lr=args.lr, weight_decay=args.weight_decay)
     start, losses = 0, []
     if args.init_from and not resume:
         from .checkpoint import load_weights_for_finetuning

@@ -70,14 +70,20 @@ def chunk_targets(actions: np.ndarray, chunk: int) -> np.ndarray:
     return ext[idx]
 
 
-def param_groups(model: AtlasVLA, keypoint_lr_mult: float) -> list[dict]:
-    """AdamW parameter groups: the keypoint stem (config.keypoints) at `keypoint_lr_mult` x the base LR
-    (key "lr_mult"), everything else at 1x. The stem is a few thousand conv weights behind a softmax
-    over 4096 cells; alone on the grasp target it found the cube within ~200 steps at 1e-2 and not
-    in 300 at 3e-3."""
-    kp = [p for n, p in model.named_parameters() if n.startswith("keypoints.")]
-    rest = [p for n, p in model.named_parameters() if not n.startswith("keypoints.")]
-    return [{"params": rest, "lr_mult": 1.0}] + ([{"params": kp, "lr_mult": keypoint_lr_mult}] if kp else [])
+def param_groups(model: AtlasVLA, keypoint_lr_mult: float, goal_lr_mult: float = 1.0) -> list[dict]:
+    """AdamW parameter groups (key "lr_mult": the multiple of the base LR):
+    the keypoint stem (config.keypoints) at `keypoint_lr_mult`: a few thousand conv weights behind a
+    softmax over 4096 cells; alone on the grasp target it found the cube within ~200 steps at 1e-2
+    and not in 300 at 3e-3;
+    the denoiser's subgoal-condition MLP (config.subgoal_cond) at `goal_lr_mult`: zero-initialised
+    and added to a trained DiT, at 1x it moved too little in a fine-tune's budget (80 steps at 5e-4:
+    the first chunk's x still nearly constant, though the subgoal it reads was within 2 cm);
+    everything else at 1x."""
+    groups: dict[str, list] = {"rest": [], "kp": [], "goal": []}
+    for n, p in model.named_parameters():
+        groups["kp" if n.startswith("keypoints.") else "goal" if n.startswith("denoiser.goal.") else "rest"].append(p)
+    mult = {"rest": 1.0, "kp": keypoint_lr_mult, "goal": goal_lr_mult}
+    return [{"params": ps, "lr_mult": mult[k]} for k, ps in groups.items() if ps or k == "rest"]
 
 
 def subgoal_targets(ee_pose: np.ndarray, actions: np.ndarray, scale_m: float) -> np.ndarray:

@@ -169,3 +169,16 @@ def test_the_subgoal_loss_teaches_the_conditioning_where_the_target_is():
     grasp_x = target[:, 0].numpy() * cfg.subgoal_scale_m
     assert abs(probe["subgoal_spread_m"] - np.abs(grasp_x - grasp_x.mean()).mean() / 2) < 1e-6   # x and y averaged
     assert probe["subgoal_err_m"] < 0.5 * probe["subgoal_spread_m"]
+
+
+def test_param_groups_give_the_stem_and_the_goal_path_their_own_lr_and_miss_no_parameter():
+    from atlasvla.model.training import param_groups
+    m = AtlasVLA(get_preset("tiny").replace(subgoal_cond=True))
+    groups = param_groups(m, keypoint_lr_mult=10.0, goal_lr_mult=4.0)
+    ids = [id(p) for g in groups for p in g["params"]]
+    assert len(ids) == len(set(ids)) == len(list(m.parameters()))
+    by_mult = {g["lr_mult"]: {id(p) for p in g["params"]} for g in groups}
+    assert by_mult[4.0] == {id(p) for p in m.denoiser.goal.parameters()}
+    assert by_mult[10.0] == {id(p) for p in m.keypoints.parameters()}
+    plain = AtlasVLA(get_preset("tiny"))                         # no goal path: no empty group for it
+    assert [g["lr_mult"] for g in param_groups(plain, 10.0, 4.0)] == [1.0, 10.0]
