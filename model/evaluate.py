@@ -41,7 +41,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ablate", action="append", default=[], choices=list(ABLATIONS),
                    help="inference-time ablation switch (with --checkpoint)")
     p.add_argument("--token", default=None, help="bearer token for --target")
-    p.add_argument("--open-loop-steps", type=int, default=8, help="actions executed per chunk")
+    p.add_argument("--open-loop-steps", type=int, default=8, help="steps between policy queries")
+    p.add_argument("--executor", default="open_loop", choices=["open_loop", "blend"],
+                   help="open_loop: run each chunk's first --open-loop-steps actions; blend: temporal ensembling "
+                        "of every chunk still covering the step (atlasvla_client.executor)")
+    p.add_argument("--blend-prefer", default="newer", choices=["older", "newer"],
+                   help="with --executor blend: which predictions weigh more (exp weights on their age)")
     p.add_argument("--image-size", type=int, default=128, help="simulator wrist frame size, pixels")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--video", default=None, help="write the first episode's video here (.gif/.mp4)")
@@ -52,7 +57,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _run_episodes(client, task: str, seeds: list[int], *, open_loop_steps: int, image_size: int,
-                  max_steps: int | None, video: str | None, progress: bool, total: int) -> list[dict]:
+                  max_steps: int | None, video: str | None, progress: bool, total: int,
+                  executor: str = "open_loop", blend_prefer: str = "newer") -> list[dict]:
     from atlasvla_client.executor import ActionChunkExecutor
     from atlasvla_client.sim.bridge import run_episode
     from atlasvla_client.sim.env import PandaTabletopEnv
@@ -60,7 +66,7 @@ def _run_episodes(client, task: str, seeds: list[int], *, open_loop_steps: int, 
     results = []
     with PandaTabletopEnv(image_size=image_size, on_slow_render="warn") as env:
         for i, seed in enumerate(seeds):
-            ex = ActionChunkExecutor(mode="open_loop", open_loop_steps=open_loop_steps)
+            ex = ActionChunkExecutor(mode=executor, open_loop_steps=open_loop_steps, blend_prefer=blend_prefer)
             rec = video is not None and i == 0
             r = run_episode(client, env, task, seed, ex, max_steps=max_steps, record=rec,
                             video_path=video if rec else None)
@@ -93,11 +99,15 @@ def summarize(task: str, results: list[dict], first_seed: int, open_loop_steps: 
 
 
 def evaluate(client, task: str, episodes: int, seed: int, *, open_loop_steps: int = 8, image_size: int = 128,
-             max_steps: int | None = None, video: str | None = None, progress: bool = True) -> dict:
+             max_steps: int | None = None, video: str | None = None, progress: bool = True,
+             executor: str = "open_loop", blend_prefer: str = "newer") -> dict:
     t0 = time.time()
     results = _run_episodes(client, task, list(range(seed, seed + episodes)), open_loop_steps=open_loop_steps,
-                            image_size=image_size, max_steps=max_steps, video=video, progress=progress, total=episodes)
-    return summarize(task, results, seed, open_loop_steps, time.time() - t0)
+                            image_size=image_size, max_steps=max_steps, video=video, progress=progress, total=episodes,
+                            executor=executor, blend_prefer=blend_prefer)
+    res = summarize(task, results, seed, open_loop_steps, time.time() - t0)
+    res["executor"] = executor if executor == "open_loop" else f"{executor}-{blend_prefer}"
+    return res
 
 
 def print_table(res: dict, label: str) -> None:
@@ -127,7 +137,8 @@ def _worker(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
     """One evaluation process: its own simulator and (in-process) policy, a share of the seeds."""
     client, _ = _make_client(args)
     return _run_episodes(client, args.task, seeds, open_loop_steps=args.open_loop_steps, image_size=args.image_size,
-                         max_steps=args.max_steps, video=None, progress=True, total=args.episodes)
+                         max_steps=args.max_steps, video=None, progress=True, total=args.episodes,
+                         executor=args.executor, blend_prefer=args.blend_prefer)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -135,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
     if workers == 1:
         client, label = _make_client(args)
         res = evaluate(client, args.task, args.episodes, args.seed, open_loop_steps=args.open_loop_steps,
-                       image_size=args.image_size, max_steps=args.max_steps, video=args.video)
+                       image_size=args.image_size, max_steps=args.max_steps, video=args.video,
+                       executor=args.executor, blend_prefer=args.blend_prefer)
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
@@ -151,6 +163,7 @@ def run(args: argparse.Namespace) -> int:
         if args.video:
             print("note: --video is written only with --workers 1", flush=True)
         res = summarize(args.task, results, args.seed, args.open_loop_steps, time.time() - t0)
+        res["executor"] = args.executor if args.executor == "open_loop" else f"{args.executor}-{args.blend_prefer}"
         res["workers"] = workers
     res["policy"] = label
     print_table(res, label)

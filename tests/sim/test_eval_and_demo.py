@@ -54,6 +54,17 @@ def test_eval_workers_split_the_seeds_and_merge_every_episode_once(checkpoint, t
     assert r.stdout.count("episode ") >= 3
 
 
+def test_eval_blend_executor_queries_every_open_loop_steps_and_says_so(checkpoint, tmp_path):
+    out = tmp_path / "eval.json"
+    r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "eval", "--task", "pick-place", "--episodes", "1",
+                        "--checkpoint", checkpoint, "--max-steps", "6", "--json", str(out), "--executor", "blend",
+                        "--open-loop-steps", "2"], env=_env(), timeout=300, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads(out.read_text())
+    assert res["executor"] == "blend-newer" and res["open_loop_steps"] == 2
+    assert len(res["per_episode"][0]["latency_ms"]) == 3          # queried at steps 0, 2, 4 of 6
+
+
 def test_demo_serves_a_checkpoint_and_runs_episodes_through_grpc(checkpoint, tmp_path):
     video, out = tmp_path / "demo.gif", tmp_path / "demo.json"
     r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "demo", "--checkpoint", checkpoint, "--episodes", "1",
