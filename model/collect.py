@@ -48,15 +48,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--depth-format", choices=("uint16", "float32"), default="uint16",
                         help="on-disk depth: uint16 millimetres (default) or float32 metres")
     parser.add_argument("--no-noise", action="store_true", help="deterministic nominal expert (no noise)")
+    parser.add_argument("--perturb", type=float, default=0.0, metavar="SIGMA_M",
+                        help="DART: drift the EXECUTED x, y translation for a few approach steps (per-step std, "
+                             "metres, e.g. 0.012) while recording the expert's clean action (default 0: off)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def collect_episode(env, task: str, index: int, seed: int, out: str, *, max_steps: Optional[int] = None,
                     keep_failures: bool = False, retries: int = 5, depth_format: str = "uint16",
-                    noise: bool = True) -> Dict[str, Any]:
+                    noise: bool = True, perturb: float = 0.0) -> Dict[str, Any]:
     """Roll out the expert for episode ``index`` (retrying other seeds on failure unless
-    ``keep_failures``), write it, and return a summary dict."""
-    from atlasvla_client.sim.expert import run_expert_episode
+    ``keep_failures``), write it, and return a summary dict. ``perturb`` > 0: DART disturbance
+    of the executed actions (:class:`~atlasvla_client.sim.expert.ApproachPerturbation`)."""
+    from atlasvla_client.sim.expert import ApproachPerturbation, run_expert_episode
 
     path = episode_path(out, index)
     t0 = time.perf_counter()
@@ -73,7 +77,9 @@ def collect_episode(env, task: str, index: int, seed: int, out: str, *, max_step
             buf["joints"].append(obs["joints"])
             buf["actions"].append(action)
 
-        success, steps, _ = run_expert_episode(env, task, s, max_steps=max_steps, noise=noise, on_step=record)
+        dart = ApproachPerturbation(s, sigma_m=perturb) if perturb > 0 else None
+        success, steps, _ = run_expert_episode(env, task, s, max_steps=max_steps, noise=noise, on_step=record,
+                                               perturb=dart)
         attempts.append(dict(seed=s, success=bool(success), steps=int(steps)))
         if (success or keep_failures) and steps > 0:
             frame_times = env.render_times
@@ -84,7 +90,7 @@ def collect_episode(env, task: str, index: int, seed: int, out: str, *, max_step
                 intrinsics=env.intrinsics, hand_to_camera=env.hand_to_camera,
                 instruction=env.instruction, task=task, seed=s, success=success,
                 control_dt=env.control_dt, source="scripted-expert", depth_format=depth_format,
-                metadata=dict(index=index, attempts=attempts, noise=noise,
+                metadata=dict(index=index, attempts=attempts, noise=noise, perturb_sigma_m=float(perturb),
                               max_translation_step=env.max_translation_step,
                               max_rotation_step=env.max_rotation_step,
                               render_mean_s=float(np.mean(frame_times)) if frame_times else None))
@@ -129,7 +135,8 @@ def _remove_stale_temp(out: str) -> int:
 
 def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1, image_size: int = 224,
             max_steps: Optional[int] = None, keep_failures: bool = False, retries: int = 5,
-            depth_format: str = "uint16", noise: bool = True, progress: bool = True) -> Dict[str, Any]:
+            depth_format: str = "uint16", noise: bool = True, progress: bool = True,
+            perturb: float = 0.0) -> Dict[str, Any]:
     """Collect episodes ``0..episodes-1`` into ``out`` (skipping complete ones); returns a summary."""
     from atlasvla_client.sim.tasks import task_names
 
@@ -142,7 +149,7 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
     todo = [i for i in range(episodes) if not is_complete(episode_path(out, i))]
     skipped = episodes - len(todo)
     options = dict(max_steps=max_steps, keep_failures=keep_failures, retries=retries,
-                   depth_format=depth_format, noise=noise)
+                   depth_format=depth_format, noise=noise, perturb=perturb)
     jobs = [(i, seed, out) for i in todo]
     results: List[Dict[str, Any]] = []
     t0 = time.perf_counter()
@@ -197,7 +204,7 @@ def run(args: argparse.Namespace) -> int:
     summary = collect(args.task, args.episodes, args.out, seed=args.seed, workers=args.workers,
                       image_size=args.image_size, max_steps=args.max_steps,
                       keep_failures=args.keep_failures, retries=args.retries,
-                      depth_format=args.depth_format, noise=not args.no_noise,
+                      depth_format=args.depth_format, noise=not args.no_noise, perturb=args.perturb,
                       progress=not args.no_progress)
     print(json.dumps(summary, indent=1, default=str))
     if summary["errors"]:

@@ -51,3 +51,22 @@ def test_collect_rejects_unknown_task(tmp_path):
 
     with pytest.raises(ValueError, match="unknown task"):
         collect("juggle", 1, str(tmp_path), progress=False)
+
+
+def test_collect_with_perturb_records_clean_actions_of_a_pushed_arm(tmp_path):
+    from atlasvla.model.collect import collect
+    from atlasvla.model.dataset import read_episode
+
+    def drift(ep):          # how far the arm's path departs from what its recorded actions describe (m)
+        return np.abs(np.cumsum(np.diff(ep.ee_pose[:, :3, 3], axis=0)[:, :2] - ep.actions[:-1, :2], axis=0)).max()
+
+    eps = {}
+    for name, sigma in (("dart", 0.02), ("plain", 0.0)):
+        out = str(tmp_path / name)
+        assert collect("pick-place", 1, out, seed=3, workers=1, image_size=128, progress=False,
+                       perturb=sigma)["written"] == 1
+        eps[name] = read_episode(list_episodes(out)[0])
+    ep = eps["dart"]
+    assert ep.success and ep.metadata["perturb_sigma_m"] == 0.02 and eps["plain"].metadata["perturb_sigma_m"] == 0.0
+    assert np.all(np.abs(ep.actions[:, :3]) <= 0.05 + 1e-6)          # recorded: the expert's clean actions
+    assert drift(ep) > drift(eps["plain"]) + 0.01

@@ -130,3 +130,43 @@ def test_container_leaves_the_wrist_view(make_env, task):
             obs = env.step(expert.act(obs))
         assert env.visible_pixels("tray") == 0, f"seed {seed}: tray still visible over the cube"
         assert env.visible_pixels(first) > 50
+
+
+def test_dart_perturbation_drifts_only_the_open_gripper_window_and_is_seeded():
+    from atlasvla_client.sim.expert import ApproachPerturbation
+    p, q = ApproachPerturbation(5, sigma_m=0.02), ApproachPerturbation(5, sigma_m=0.02)
+    assert p.active and 0 <= p.start < 15 and 3 <= p.stop - p.start <= 10
+    open_a = np.array([0.01, -0.01, -0.02, 0, 0, 0, 0.0], np.float32)
+    closed_a = open_a.copy()
+    closed_a[6] = 1.0
+    for t in range(p.stop + 3):
+        a = open_a.copy()
+        out = p.apply(t, a)
+        np.testing.assert_array_equal(a, open_a)                       # the recorded action is untouched
+        np.testing.assert_array_equal(out, q.apply(t, open_a))         # same seed, same drift
+        if p.start <= t < p.stop:
+            assert np.abs(out[:2] - a[:2]).max() > 0 and np.array_equal(out[2:], a[2:])
+        else:
+            np.testing.assert_array_equal(out, a)
+    assert np.array_equal(ApproachPerturbation(5, 0.02).apply(p.start, closed_a), closed_a)   # never while grasping
+    assert not ApproachPerturbation(5, 0.02, prob=0.0).active
+
+
+@pytest.mark.slow
+def test_the_expert_recovers_from_dart_drift_and_records_its_clean_actions(make_env):
+    from atlasvla_client.sim.expert import ApproachPerturbation
+    env = make_env("pick-place", image_size=64, render_wrist=False)
+
+    def rollout(seed, perturb):
+        rec = []
+        success, _, _ = run_expert_episode(env, "pick-place", seed, on_step=lambda o, a: rec.append(
+            (o["ee_pose"][:3, 3].copy(), a)), perturb=perturb)
+        moved = np.array([rec[t + 1][0] - rec[t][0] for t in range(len(rec) - 1)])[:, :2]
+        cmd = np.array([a[:2] for _, a in rec[:-1]])
+        return success, np.abs(np.cumsum(moved - cmd, 0)).max()   # executed vs recorded, accumulated (m)
+
+    pushed = [rollout(seed, ApproachPerturbation(seed, sigma_m=0.012)) for seed in range(10)]
+    plain = [rollout(seed, None)[1] for seed in range(6)]
+    assert np.mean([ok for ok, _ in pushed]) >= 0.9
+    # the arm really was pushed off the path its recorded actions describe (IK lag alone: ~1.4 cm)
+    assert np.median([g for _, g in pushed]) > np.median(plain) + 0.01

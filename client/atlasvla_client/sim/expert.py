@@ -21,7 +21,7 @@ import numpy as np
 from .env import DOWN, TABLE_Z
 from .geometry import quat_to_matrix, rot_z, so3_log
 
-__all__ = ["ScriptedExpert", "run_expert_episode"]
+__all__ = ["ApproachPerturbation", "ScriptedExpert", "run_expert_episode"]
 
 
 def _yaw_of(R: np.ndarray) -> float:
@@ -222,12 +222,45 @@ class ScriptedExpert:
         return np.concatenate([d, dr, [grip]]).astype(np.float32)
 
 
+class ApproachPerturbation:
+    """DART-style disturbance of the EXECUTED actions (Laskey et al., 2017): the expert's clean
+    action is what a dataset records, a drifted one is what the arm does. Without it every
+    demonstration stays on the expert's path, so a learned policy never sees itself off course near
+    the object, nor the correction from there (measured here: closed-loop grasps 2-8 cm beside the
+    cube, with the policy's own subgoal read-out near zero there).
+
+    Per episode, drawn from ``seed``: with probability ``prob`` a window of 3-10 steps starting in
+    steps 0-14, during which an AR(1) drift (coefficient 0.7, per-step std ``sigma_m`` x U[0.5, 1])
+    is added to the executed x, y translation; only while the expert's gripper command is open, so
+    grasps and carries are never disturbed."""
+
+    def __init__(self, seed: int, sigma_m: float = 0.012, prob: float = 1.0) -> None:
+        rng = np.random.default_rng([int(seed), 104729])
+        self.rng = rng
+        self.active = bool(rng.random() < prob) and sigma_m > 0
+        self.start = int(rng.integers(0, 15))
+        self.stop = self.start + int(rng.integers(3, 11))
+        self.sigma = float(sigma_m) * float(rng.uniform(0.5, 1.0))
+        self.drift = np.zeros(2)
+
+    def apply(self, step: int, action: np.ndarray) -> np.ndarray:
+        """The action to execute at ``step`` (``action`` itself is left unchanged)."""
+        if not self.active or not (self.start <= step < self.stop) or action[6] > 0.5:
+            return action
+        self.drift = 0.7 * self.drift + self.rng.normal(0.0, self.sigma, 2)
+        out = np.array(action, dtype=np.float32, copy=True)
+        out[:2] += self.drift
+        return out
+
+
 def run_expert_episode(env, task, seed: int, max_steps: Optional[int] = None, noise: bool = True,
-                       on_step=None):
+                       on_step=None, perturb: Optional[ApproachPerturbation] = None):
     """Roll out the scripted expert; returns ``(success, steps, last_obs)``.
 
     ``on_step(obs, action)`` is called for every control step before the action is applied (the
-    pair a dataset records). Stops at success, at an irrecoverable failure or at the step limit.
+    pair a dataset records: always the expert's own action). With ``perturb``, the arm executes
+    ``perturb.apply(step, action)`` instead (see :class:`ApproachPerturbation`). Stops at
+    success, at an irrecoverable failure or at the step limit.
     """
     obs = env.reset(seed, task=task)
     task = env.task
@@ -241,7 +274,7 @@ def run_expert_episode(env, task, seed: int, max_steps: Optional[int] = None, no
         action = expert.act(obs)
         if on_step is not None:
             on_step(obs, action)
-        obs = env.step(action)
+        obs = env.step(action if perturb is None else perturb.apply(steps, action))
         steps += 1
         success = bool(obs["success"])
         if task.failed(env):
