@@ -4,6 +4,7 @@ is, read from the first frame of layouts it was NOT trained on? Three variants o
   base      keypoints=0, subgoal_loss_weight=0   (the paper's losses and encoder, from scratch)
   subgoal   keypoints=0, subgoal_loss_weight=1   (+ the auxiliary next-subgoal loss)
   keypoints keypoints=8, subgoal_loss_weight=1   (+ the 3D keypoint stem: the `tiny` preset)
+(all three with subgoal_cond off: it changes only the denoiser, which this benchmark does not read)
 
 Each trains on the anchored first frames of --train layouts (--batch random ones per step, the full
 loss of `clip_loss`), and every --every steps reads the grasp subgoal from the conditions of --held
@@ -30,9 +31,9 @@ from atlasvla.model.normalize import ActionStats  # noqa: E402
 from atlasvla.model.train import load_dataset  # noqa: E402
 from atlasvla.model.training import clip_loss, collate_clips, param_groups, prepare_episode  # noqa: E402
 
-VARIANTS = {"base": dict(keypoints=0, subgoal_loss_weight=0.0),
-            "subgoal": dict(keypoints=0, subgoal_loss_weight=1.0),
-            "keypoints": dict(keypoints=8, subgoal_loss_weight=1.0)}
+VARIANTS = {"base": dict(keypoints=0, subgoal_loss_weight=0.0, subgoal_cond=False),
+            "subgoal": dict(keypoints=0, subgoal_loss_weight=1.0, subgoal_cond=False),
+            "keypoints": dict(keypoints=8, subgoal_loss_weight=1.0, subgoal_cond=False)}
 
 
 @torch.no_grad()

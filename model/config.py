@@ -102,7 +102,8 @@ class AtlasConfig:
     # embedding. The DiT's cross-attention reads the subgoal from (C_ego, C_world) only slowly; this
     # hands it "where to go next" directly. Zero-initialised, so switching it on in a trained model
     # changes nothing until it trains; dropped together with the conditions (classifier-free
-    # guidance's unconditional branch sees none). Needs subgoal_loss_weight > 0.
+    # guidance's unconditional branch sees none). Needs subgoal_loss_weight > 0. On in `tiny`, off in
+    # `paper` and in checkpoints that predate it.
     subgoal_cond: bool = False
 
     # --- ablations (inference and training) ------------------------------------------------
@@ -199,7 +200,7 @@ def _validate(c: AtlasConfig) -> None:
 
 
 def _tiny() -> AtlasConfig:
-    return AtlasConfig(preset="tiny", subgoal_loss_weight=1.0, keypoints=8)
+    return AtlasConfig(preset="tiny", subgoal_loss_weight=1.0, keypoints=8, subgoal_cond=True)
 
 
 def _paper() -> AtlasConfig:

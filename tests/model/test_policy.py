@@ -211,7 +211,7 @@ def test_the_bundled_checkpoint_is_the_default_and_loads_strictly():
 def test_a_warm_start_adds_the_keypoint_stem_without_changing_the_actions(tmp_path):
     from atlasvla.model.checkpoint import load_weights_for_finetuning, read_config
     from atlasvla.model.network import AtlasVLA
-    old = AtlasPolicy.from_preset("tiny", seed=3, keypoints=0, subgoal_loss_weight=0.0)
+    old = AtlasPolicy.from_preset("tiny", seed=3, keypoints=0, subgoal_loss_weight=0.0, subgoal_cond=False)
     old.save(tmp_path / "old")
     cfg, stats = read_config(tmp_path / "old")
     assert cfg.keypoints == 0                                   # an older checkpoint: no stem, no subgoal head

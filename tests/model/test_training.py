@@ -130,7 +130,7 @@ def _blob_episode(i: int, T: int = 6, size: int = 64) -> EpisodeArrays:
 def test_the_subgoal_loss_teaches_the_conditioning_where_the_target_is():
     torch.manual_seed(0)
     cfg = get_preset("tiny", image_size=64, ego_len=4, world_capacity=256)
-    assert cfg.subgoal_loss_weight > 0 and AtlasVLA(cfg.replace(subgoal_loss_weight=0.0)).subgoal_head is None
+    assert cfg.subgoal_loss_weight > 0 and AtlasVLA(cfg.replace(subgoal_loss_weight=0.0, subgoal_cond=False)).subgoal_head is None
     model = AtlasVLA(cfg).train()
     eps = [_blob_episode(i) for i in range(4)]
     stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
@@ -173,12 +173,13 @@ def test_the_subgoal_loss_teaches_the_conditioning_where_the_target_is():
 
 def test_param_groups_give_the_stem_and_the_goal_path_their_own_lr_and_miss_no_parameter():
     from atlasvla.model.training import param_groups
-    m = AtlasVLA(get_preset("tiny").replace(subgoal_cond=True))
+    m = AtlasVLA(get_preset("tiny"))
+    assert m.denoiser.goal is not None                           # `tiny` has the goal path
     groups = param_groups(m, keypoint_lr_mult=10.0, goal_lr_mult=4.0)
     ids = [id(p) for g in groups for p in g["params"]]
     assert len(ids) == len(set(ids)) == len(list(m.parameters()))
     by_mult = {g["lr_mult"]: {id(p) for p in g["params"]} for g in groups}
     assert by_mult[4.0] == {id(p) for p in m.denoiser.goal.parameters()}
     assert by_mult[10.0] == {id(p) for p in m.keypoints.parameters()}
-    plain = AtlasVLA(get_preset("tiny"))                         # no goal path: no empty group for it
+    plain = AtlasVLA(get_preset("tiny", subgoal_cond=False))     # no goal path: no empty group for it
     assert [g["lr_mult"] for g in param_groups(plain, 10.0, 4.0)] == [1.0, 10.0]
