@@ -80,7 +80,8 @@ def _run_episodes(client, task: str, seeds: list[int], *, open_loop_steps: int, 
     return results
 
 
-def summarize(task: str, results: list[dict], first_seed: int, open_loop_steps: int, wall_s: float) -> dict:
+def summarize(task: str, results: list[dict], first_seed: int, open_loop_steps: int, wall_s: float,
+              executor: str = "open_loop", blend_prefer: str = "newer") -> dict:
     """Success rate with a 95% Wilson interval, steps to success and latency percentiles."""
     results = sorted(results, key=lambda x: x["seed"])
     episodes = len(results)
@@ -94,7 +95,8 @@ def summarize(task: str, results: list[dict], first_seed: int, open_loop_steps: 
         "steps_to_success_median": float(np.median(steps_ok)) if steps_ok else None,
         "latency_ms": {"p50": float(np.nanpercentile(lat, 50)), "p90": float(np.nanpercentile(lat, 90)),
                        "p99": float(np.nanpercentile(lat, 99))},
-        "open_loop_steps": open_loop_steps, "wall_s": round(wall_s, 1), "per_episode": results,
+        "open_loop_steps": open_loop_steps, "executor": executor if executor == "open_loop" else f"{executor}-{blend_prefer}",
+        "wall_s": round(wall_s, 1), "per_episode": results,
     }
 
 
@@ -105,9 +107,7 @@ def evaluate(client, task: str, episodes: int, seed: int, *, open_loop_steps: in
     results = _run_episodes(client, task, list(range(seed, seed + episodes)), open_loop_steps=open_loop_steps,
                             image_size=image_size, max_steps=max_steps, video=video, progress=progress, total=episodes,
                             executor=executor, blend_prefer=blend_prefer)
-    res = summarize(task, results, seed, open_loop_steps, time.time() - t0)
-    res["executor"] = executor if executor == "open_loop" else f"{executor}-{blend_prefer}"
-    return res
+    return summarize(task, results, seed, open_loop_steps, time.time() - t0, executor, blend_prefer)
 
 
 def print_table(res: dict, label: str) -> None:
@@ -162,8 +162,8 @@ def run(args: argparse.Namespace) -> int:
             results = [r for f in futs for r in f.result()]
         if args.video:
             print("note: --video is written only with --workers 1", flush=True)
-        res = summarize(args.task, results, args.seed, args.open_loop_steps, time.time() - t0)
-        res["executor"] = args.executor if args.executor == "open_loop" else f"{args.executor}-{args.blend_prefer}"
+        res = summarize(args.task, results, args.seed, args.open_loop_steps, time.time() - t0,
+                        args.executor, args.blend_prefer)
         res["workers"] = workers
     res["policy"] = label
     print_table(res, label)

@@ -22,6 +22,15 @@ def _env():
     return dict(os.environ, OMP_NUM_THREADS="1")
 
 
+def _eval(checkpoint, out, *args):
+    """`atlasvla eval --task pick-place` in a subprocess -> (completed process, the JSON it wrote)."""
+    r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "eval", "--task", "pick-place",
+                        "--checkpoint", checkpoint, "--json", str(out), *args],
+                       env=_env(), timeout=300, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return r, json.loads(out.read_text())
+
+
 def test_wilson_interval_brackets_the_rate():
     lo, hi = wilson_interval(30, 50)
     assert lo < 0.6 < hi and 0.45 < lo and hi < 0.75
@@ -29,25 +38,16 @@ def test_wilson_interval_brackets_the_rate():
 
 
 def test_eval_writes_json_with_simulator_judged_outcomes(checkpoint, tmp_path):
-    out = tmp_path / "eval.json"
-    r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "eval", "--task", "pick-place", "--episodes", "2",
-                        "--checkpoint", checkpoint, "--max-steps", "6", "--json", str(out), "--ablate", "world"],
-                       env=_env(), timeout=300, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-2000:]
-    res = json.loads(out.read_text())
+    r, res = _eval(checkpoint, tmp_path / "eval.json", "--episodes", "2", "--max-steps", "6", "--ablate", "world")
     assert res["episodes"] == 2 and [e["seed"] for e in res["per_episode"]] == [100000, 100001]
     assert all(e["steps"] == 6 and e["success"] is False for e in res["per_episode"])   # untrained: no success in 6 steps
-    assert res["latency_ms"]["p50"] > 0 and "world" in res["policy"]
+    assert res["latency_ms"]["p50"] > 0 and "world" in res["policy"] and res["executor"] == "open_loop"
     assert "pick-place" in r.stdout
 
 
 def test_eval_workers_split_the_seeds_and_merge_every_episode_once(checkpoint, tmp_path):
-    out = tmp_path / "eval.json"
-    r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "eval", "--task", "pick-place", "--episodes", "3",
-                        "--checkpoint", checkpoint, "--max-steps", "4", "--json", str(out), "--workers", "2",
-                        "--seed", "500"], env=_env(), timeout=300, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-2000:]
-    res = json.loads(out.read_text())
+    r, res = _eval(checkpoint, tmp_path / "eval.json", "--episodes", "3", "--max-steps", "4", "--workers", "2",
+                   "--seed", "500")
     assert res["workers"] == 2 and res["episodes"] == 3 and res["first_seed"] == 500
     assert [e["seed"] for e in res["per_episode"]] == [500, 501, 502]
     assert all(e["steps"] == 4 and len(e["latency_ms"]) >= 1 for e in res["per_episode"])
@@ -55,12 +55,8 @@ def test_eval_workers_split_the_seeds_and_merge_every_episode_once(checkpoint, t
 
 
 def test_eval_blend_executor_queries_every_open_loop_steps_and_says_so(checkpoint, tmp_path):
-    out = tmp_path / "eval.json"
-    r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "eval", "--task", "pick-place", "--episodes", "1",
-                        "--checkpoint", checkpoint, "--max-steps", "6", "--json", str(out), "--executor", "blend",
-                        "--open-loop-steps", "2"], env=_env(), timeout=300, capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-2000:]
-    res = json.loads(out.read_text())
+    _, res = _eval(checkpoint, tmp_path / "eval.json", "--episodes", "1", "--max-steps", "6", "--executor", "blend",
+                   "--open-loop-steps", "2")
     assert res["executor"] == "blend-newer" and res["open_loop_steps"] == 2
     assert len(res["per_episode"][0]["latency_ms"]) == 3          # queried at steps 0, 2, 4 of 6
 
