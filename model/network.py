@@ -262,9 +262,11 @@ class AtlasVLA(nn.Module):
         repeats R > 1 draws R (k, eps) pairs per observation (CogACT's "repeated diffusion steps"):
         the expectation over noise is estimated R times more precisely for the price of R denoiser
         passes, while the conditioning (vision, backbone, memories: most of the cost) runs once."""
+        goal = self.goal_condition(cond)                                     # [B, 3] or None, before repeating
         if repeats > 1:
             cond = Conditions(cond.ego.repeat(repeats, 1, 1), cond.world.repeat(repeats, 1, 1))
             actions = actions.repeat(repeats, 1, 1)
+            goal = None if goal is None else goal.repeat(repeats, 1)
         B = actions.shape[0]
         dev = actions.device
         p = self.cfg.cond_dropout
@@ -273,7 +275,7 @@ class AtlasVLA(nn.Module):
         null = self.null_conditions(B)
         c_ego = torch.where(drop_e, null.ego, cond.ego)
         c_world = torch.where(drop_w, null.world, cond.world)
-        goal, keep = self.goal_condition(cond), ~(drop_e | drop_w)[:, 0, 0]     # [B, 3] or None, [B]
+        keep = ~(drop_e | drop_w)[:, 0, 0]                                   # [B]: goal only with both conditions
         k = self.scheduler.sample_timesteps(B, generator, dev)
         eps = torch.randn(actions.shape, generator=generator).to(dev)
         a_k = self.scheduler.add_noise(actions, eps, k)
