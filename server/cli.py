@@ -16,6 +16,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("atlasvla.server.serve", "start the gRPC policy service"),
     "collect": ("atlasvla.model.collect", "collect scripted-expert demonstrations in the simulator"),
     "train": ("atlasvla.model.train", "train a policy on a demonstration dataset"),
+    "train-expert": ("atlasvla.model.train_expert",
+                     "fine-tune the action expert on conditions cached from a frozen checkpoint"),
     "eval": ("atlasvla.model.evaluate", "closed-loop evaluation in the simulator"),
     "demo": ("atlasvla.model.demo", "serve the bundled checkpoint and run closed-loop episodes"),
 }
