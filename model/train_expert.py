@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from dataclasses import dataclass
@@ -132,17 +131,10 @@ def expert_loss(model, cache: ConditionCache, idx: torch.Tensor, generator: torc
     return loss, parts
 
 
-def _lr_at(step: int, total: int, base: float, warmup: int) -> float:
-    if step < warmup:
-        return base * (step + 1) / warmup
-    t = (step - warmup) / max(1, total - warmup)
-    return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
-
-
 def train_expert(args: argparse.Namespace) -> dict:
     from .checkpoint import load_weights, read_config, save_checkpoint
     from .network import AtlasVLA
-    from .train import load_dataset, save_loss_curve
+    from .train import _lr_at, load_dataset, save_loss_curve   # the same warmup + cosine schedule
     from .training import prepare_episode
 
     torch.set_num_threads(max(1, args.threads))
