@@ -141,6 +141,10 @@ def train_expert(args: argparse.Namespace) -> dict:
     out = Path(args.out)
     resume = args.resume and (out / TRAIN_STATE).is_file()
     src = out if resume else Path(args.init_from)
+    if resume:   # the run continues from its own folder: --init-from must still name the parent it started from
+        parent = json.loads((out / "meta.json").read_text()).get("parent")
+        if parent is not None and Path(parent) != Path(args.init_from):
+            raise SystemExit(f"--init-from {args.init_from} is not the parent {parent} that {out} was started from")
     cfg, stats = read_config(src)
     model = AtlasVLA(cfg)
     load_weights(src, model)

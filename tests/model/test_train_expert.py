@@ -119,6 +119,10 @@ def test_train_expert_cli_writes_a_checkpoint_with_the_parents_encoder_and_resum
     subprocess.run(cmd + ["--steps", "6", "--resume"], check=True, env=env, timeout=300)
     assert json.loads((out / "meta.json").read_text())["step"] == 6
     assert len(json.loads((out / "losses.json").read_text())) == 6
+    wrong = subprocess.run([*cmd[:5], str(tmp_path / "other"), *cmd[6:], "--steps", "9", "--resume"],
+                           env=env, timeout=300, capture_output=True, text=True)
+    assert wrong.returncode != 0 and "is not the parent" in wrong.stderr
+    assert json.loads((out / "meta.json").read_text())["step"] == 6          # nothing was overwritten
     child = AtlasPolicy.from_checkpoint(out)
     assert child.stats == stats and child.config == cfg
     parent = dict(parent_model.named_parameters())
