@@ -3,20 +3,20 @@
     atlasvla train-expert --init-from runs/ckpt --data data/pick-place --out runs/ckpt-expert --steps 3000
 
 Why (ours, not in the paper): in `atlasvla train` every optimizer step rolls the whole perception
-stack (vision, backbone, both memories) through episode clips, ~10 s a step on two CPU cores for
-4 episodes, so the DiT sees each demonstration step only a few times. Its loss was still falling
-when the budget ran out, and in closed loop it closed the gripper 3-8 cm beside the cube even when
-it was handed the true subgoal (see the checkpoint README). The conditions the DiT reads,
+stack (vision, backbone, both memories) through whole-episode clips, ~9.5 s a step for 8 episodes
+under torchrun on two CPU cores; in the 280 steps of v4 (the only ones with the goal path) the DiT saw
+each demonstration step ~11 times. In closed loop v4 closed the gripper 3-8 cm beside the cube even
+when it was handed the true subgoal (benchmarks/bench_oracle_subgoal.py; the README's "Status"). The conditions the DiT reads,
 (C_ego, C_world) of Eq. 8-9, are only [N=4, d] each per step. So this stage freezes everything that
 produces them, rolls every demonstration through the frozen model ONCE (teacher-forced from the
 anchored first frame, memories carried exactly as online, eval mode as at inference), keeps
 (C_ego_t, C_world_t, target chunk_t, subgoal_t) for every step in memory (about 8 KB a step), and
 then trains only the DiT denoiser (and the subgoal head, config `subgoal_loss_weight`) on random
-mini-batches of those steps: hundreds of samples per step at ~0.3 s a step. The loss is the same
+mini-batches of those steps: 256 samples per step at ~0.3-0.5 s a step on one thread. The loss is the same
 L_act (condition dropout, the subgoal condition dropped with it) plus the subgoal term.
 
-The encoder's weights are bit-identical to the parent's (tested), so the conditions the policy
-computes online are exactly the cached ones' distribution on the demonstrations.
+The encoder's weights are bit-identical to the parent's (tested), so on a demonstration's frames the
+served policy computes exactly the cached conditions (tested too).
 """
 from __future__ import annotations
 
