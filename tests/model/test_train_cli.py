@@ -7,10 +7,9 @@ import sys
 import numpy as np
 import pytest
 
-from atlasvla.model.dataset import write_episode
 from atlasvla.model.policy import AtlasPolicy
 
-from .test_training import synthetic_episode
+from .test_training import write_synthetic_dataset
 
 TINY = ["--set", "image_size=64", "--set", "world_capacity=256", "--set", "ego_len=4"]
 
@@ -18,14 +17,7 @@ TINY = ["--set", "image_size=64", "--set", "world_capacity=256", "--set", "ego_l
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     d = tmp_path_factory.mktemp("data")
-    for i in range(3):
-        e = synthetic_episode(i, T=8)
-        fx, fy, cx, cy, w, h = e.intrinsics
-        write_episode(str(d / f"episode_{i:06d}.h5"), wrist_rgb=e.rgb, depth=e.depth, ee_pose=e.ee_pose,
-                      gripper=e.gripper, joints=np.zeros((8, 7), np.float32), actions=e.actions,
-                      intrinsics=dict(fx=fx, fy=fy, cx=cx, cy=cy, width=w, height=h),
-                      hand_to_camera=e.hand_to_camera, instruction=e.instruction, task="synthetic", seed=i,
-                      success=True)
+    write_synthetic_dataset(d, 3, T=8)
     return d
 
 

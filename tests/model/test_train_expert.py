@@ -9,14 +9,13 @@ import torch
 
 from atlasvla.model.checkpoint import save_checkpoint
 from atlasvla.model.config import get_preset
-from atlasvla.model.dataset import write_episode
 from atlasvla.model.network import AtlasVLA
 from atlasvla.model.normalize import ActionStats
 from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation
 from atlasvla.model.train_expert import cache_conditions, expert_loss, expert_parameters
 from atlasvla.model.training import prepare_episode
 
-from .test_training import synthetic_episode
+from .test_training import synthetic_episode, write_synthetic_dataset
 
 
 def _small():
@@ -94,14 +93,7 @@ def test_train_expert_cli_writes_a_checkpoint_with_the_parents_encoder_and_resum
     cfg = _small()
     data = tmp_path / "data"
     data.mkdir()
-    eps = [synthetic_episode(i, T=8) for i in range(3)]
-    for i, e in enumerate(eps):
-        fx, fy, cx, cy, w, h = e.intrinsics
-        write_episode(str(data / f"episode_{i:06d}.h5"), wrist_rgb=e.rgb, depth=e.depth, ee_pose=e.ee_pose,
-                      gripper=e.gripper, joints=np.zeros((8, 7), np.float32), actions=e.actions,
-                      intrinsics=dict(fx=fx, fy=fy, cx=cx, cy=cy, width=w, height=h),
-                      hand_to_camera=e.hand_to_camera, instruction=e.instruction, task="synthetic", seed=i,
-                      success=True)
+    eps = write_synthetic_dataset(data, 3, T=8)
     parent_model = AtlasVLA(cfg)
     stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
     save_checkpoint(tmp_path / "parent", parent_model, cfg, stats, {"note": "made by the test"})

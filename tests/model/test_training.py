@@ -26,6 +26,21 @@ def synthetic_episode(seed: int, T: int = 12, size: int = 64) -> EpisodeArrays:
                          actions, (f, f, size / 2, size / 2, size, size), np.eye(4), "push the red block")
 
 
+def write_synthetic_dataset(folder, n: int = 3, T: int = 8) -> list[EpisodeArrays]:
+    """n synthetic episodes written as a real on-disk dataset (model/dataset.py); returns them."""
+    from atlasvla.model.dataset import write_episode
+
+    eps = [synthetic_episode(i, T=T) for i in range(n)]
+    for i, e in enumerate(eps):
+        fx, fy, cx, cy, w, h = e.intrinsics
+        write_episode(str(folder / f"episode_{i:06d}.h5"), wrist_rgb=e.rgb, depth=e.depth, ee_pose=e.ee_pose,
+                      gripper=e.gripper, joints=np.zeros((T, 7), np.float32), actions=e.actions,
+                      intrinsics=dict(fx=fx, fy=fy, cx=cx, cy=cy, width=w, height=h),
+                      hand_to_camera=e.hand_to_camera, instruction=e.instruction, task="synthetic", seed=i,
+                      success=True)
+    return eps
+
+
 def test_chunk_targets_hold_still_past_the_end():
     a = np.arange(14, dtype=np.float32).reshape(2, 7)
     c = chunk_targets(a, 4)
