@@ -90,11 +90,12 @@ def cache_conditions(model, prepared: list[dict], batch: int = 16, progress=None
             for t in range(T):
                 act = clip.active[:, t]
                 cond, mem, _ = model.observe(mem, clip.step_batch(t, dev, t), active=act.to(dev))
-                idx = act.nonzero()[:, 0]
-                cols["ego"].append(cond.ego[idx.to(dev)].cpu())
-                cols["world"].append(cond.world[idx.to(dev)].cpu())
+                idx = act.nonzero()[:, 0]                                    # real steps only
+                on_dev = idx.to(dev)
+                cols["ego"].append(cond.ego[on_dev].cpu())
+                cols["world"].append(cond.world[on_dev].cpu())
                 cols["targets"].append(clip.targets[idx, t])
-                cols["subgoal"].append(clip.subgoal[idx, t] if clip.subgoal is not None else torch.zeros(len(idx), 4))
+                cols["subgoal"].append(clip.subgoal[idx, t])                 # collate_clips always fills it
                 cols["episode"].append(idx + i0)
                 cols["step"].append(torch.full((len(idx),), t, dtype=torch.long))
             if progress is not None:
