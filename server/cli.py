@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train-expert": ("atlasvla.model.train_expert",
                      "fine-tune the action expert on conditions cached from a frozen checkpoint"),
     "eval": ("atlasvla.model.evaluate", "closed-loop evaluation in the simulator"),
+    "compare": ("atlasvla.model.compare", "compare the success of `atlasvla eval` JSON files, with exact tests"),
     "demo": ("atlasvla.model.demo", "serve the bundled checkpoint and run closed-loop episodes"),
 }
 

@@ -43,6 +43,10 @@ def test_eval_writes_json_with_simulator_judged_outcomes(checkpoint, tmp_path):
     assert all(e["steps"] == 6 and e["success"] is False for e in res["per_episode"])   # untrained: no success in 6 steps
     assert res["latency_ms"]["p50"] > 0 and "world" in res["policy"] and res["executor"] == "open_loop"
     assert "pick-place" in r.stdout
+    # `atlasvla compare` reads what eval wrote: the run against itself agrees on every seed
+    c = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "compare", str(tmp_path / "eval.json"),
+                        str(tmp_path / "eval.json")], env=_env(), timeout=60, capture_output=True, text=True)
+    assert c.returncode == 0 and "0 / 0, p = 1.000" in c.stdout, c.stderr
 
 
 def test_eval_workers_split_the_seeds_and_merge_every_episode_once(checkpoint, tmp_path):
