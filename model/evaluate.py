@@ -71,7 +71,8 @@ def _run_episodes(client, task: str, seeds: list[int], *, open_loop_steps: int, 
             r = run_episode(client, env, task, seed, ex, max_steps=max_steps, record=rec,
                             video_path=video if rec else None)
             lat = [r.latencies[j] for j in range(len(r.latencies)) if j in set(r.inference_steps)]
-            results.append({"seed": seed, "success": bool(r.success), "steps": int(r.steps), "latency_ms": lat})
+            results.append({"seed": seed, "success": bool(r.success), "steps": int(r.steps), "latency_ms": lat,
+                            "failed_early": bool(r.failed_early), "task_state": r.task_state})
             if progress:
                 k = sum(x["success"] for x in results)
                 where = f"episode {i + 1}/{total}" if len(seeds) == total else f"worker episode {i + 1}/{len(seeds)}"

@@ -42,6 +42,7 @@ def test_eval_writes_json_with_simulator_judged_outcomes(checkpoint, tmp_path):
     assert res["episodes"] == 2 and [e["seed"] for e in res["per_episode"]] == [100000, 100001]
     assert all(e["steps"] == 6 and e["success"] is False for e in res["per_episode"])   # untrained: no success in 6 steps
     assert res["latency_ms"]["p50"] > 0 and "world" in res["policy"] and res["executor"] == "open_loop"
+    assert all(e["task_state"]["name"] == "pick-place" and e["failed_early"] is False for e in res["per_episode"])
     assert "pick-place" in r.stdout
     # `atlasvla compare` reads what eval wrote: the run against itself agrees on every seed
     c = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "compare", str(tmp_path / "eval.json"),

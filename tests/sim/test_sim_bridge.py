@@ -1,6 +1,7 @@
 """run_episode: the closed loop through a duck-typed in-process policy and through the real gRPC service."""
 from __future__ import annotations
 
+import json
 import os
 from dataclasses import dataclass
 
@@ -83,6 +84,9 @@ def test_bridge_closed_loop_with_in_process_policy(make_env, tmp_path):
     np.testing.assert_array_equal(start[3], env.hand_to_camera)
     assert client.ended == [(res.episode_id, True)]
     assert res.latency_percentiles()["p50_ms"] >= 0
+    # the task's bookkeeping at the end, in plain JSON types
+    assert res.task_state["name"] == "pick-place" and res.task_state["instruction"] == res.instruction
+    assert json.loads(json.dumps(res.task_state)) == res.task_state
 
 
 def test_bridge_open_loop_chunks_fail_and_report(make_env):
@@ -120,5 +124,6 @@ def test_bridge_against_the_real_service(make_env):
         assert res.inference_steps == [0, 2] and len(res.latencies) == 4
         assert len(res.server_latencies) == 4
         assert res.summary.steps == 4 and res.summary.success is False
+        assert res.task_state["entered"] == [] and len(res.task_state["order"]) == 2 and not res.failed_early
     finally:
         srv.stop()

@@ -46,6 +46,19 @@ log = logging.getLogger(__name__)
 __all__ = ["EpisodeResult", "run_episode"]
 
 
+def _jsonable(x: Any) -> Any:
+    """Task state -> plain JSON types (arrays become lists, numpy scalars Python numbers)."""
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
 @dataclass
 class EpisodeResult:
     """Outcome of one closed-loop episode.
@@ -53,6 +66,8 @@ class EpisodeResult:
     ``latencies``: client-measured round trip of every policy call, milliseconds.
     ``server_latencies``: the server's ``timing.total_ms`` per call when reported.
     ``frames``: composed wrist | third-person RGB frames (only with ``record=True``).
+    ``task_state``: the task's bookkeeping when the episode ended (``Task.state()``, JSON-friendly:
+    e.g. which cubes entered the tray in which order), to tell failure modes apart.
     """
 
     success: bool
@@ -69,6 +84,7 @@ class EpisodeResult:
     video_path: Optional[str] = None
     summary: Any = None
     wall_s: float = 0.0
+    task_state: dict = field(default_factory=dict)
 
     def latency_percentiles(self) -> dict:
         if not self.latencies:
@@ -178,6 +194,7 @@ def run_episode(client: Any, env: Any, task: Any, seed: int, executor: Any = Non
             result.summary = client.end_episode(ep.episode_id, success=result.success)
         except Exception:
             log.exception("EndEpisode failed for %s", ep.episode_id)
+    result.task_state = _jsonable(task_obj.state())
     if record and video_path:
         result.video_path = save_video(video_path, result.frames, fps=fps)
     result.wall_s = time.perf_counter() - t_start
