@@ -1,7 +1,10 @@
 """Model benchmark (tiny preset, this machine): one policy step for 1 and 8 episodes, the world-memory
 update at full capacity, and parameter counts. Prints a table and JSON (--json FILE to save).
 
-    python benchmarks/bench_model.py [--threads 1 2] [--repeats 30]
+    python benchmarks/bench_model.py [--threads 1 2] [--repeats 30] [--checkpoint model/checkpoints/tiny-pick-place]
+
+Without --checkpoint it times the `tiny` preset; with it, that checkpoint's own config (the bundled one
+adds the keypoint stem and the subgoal-conditioned denoiser to `tiny`).
 
 Targets (issue 2): world-memory update at capacity <= 5% of a tiny step; a tiny step for one episode
 <= 60 ms on 2 cores with 10 DDIM steps and CFG.
@@ -81,9 +84,10 @@ def main() -> None:
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--image-size", type=int, default=128, help="frame size sent to the policy")
+    ap.add_argument("--checkpoint", default=None, help="time this checkpoint's config instead of the tiny preset")
     ap.add_argument("--json", default=None)
     a = ap.parse_args()
-    policy = AtlasPolicy.from_preset("tiny")
+    policy = AtlasPolicy.from_checkpoint(a.checkpoint) if a.checkpoint else AtlasPolicy.from_preset("tiny")
     cfg = policy.config
     rows = []
     for th in a.threads:
@@ -96,7 +100,8 @@ def main() -> None:
         rows.append({"threads": th, "step_ms_1ep": s1, "step_ms_8ep": s8, "step_ms_per_ep_at_8": s8 / 8,
                      "world_update_full_ms_1ep": w1, "world_update_full_ms_8ep": w8,
                      "world_update_share_1ep": w1 / s1, "world_update_share_8ep": w8 / s8})
-    result = {"preset": "tiny", "ddim_steps": cfg.ddim_steps, "cfg_scale": cfg.cfg_scale,
+    result = {"preset": cfg.preset, "checkpoint": a.checkpoint, "keypoints": cfg.keypoints, "subgoal_cond": cfg.subgoal_cond,
+              "ddim_steps": cfg.ddim_steps, "cfg_scale": cfg.cfg_scale,
               "world_capacity": cfg.world_capacity, "tokens_per_frame": cfg.tokens_per_frame,
               "parameters": count_parameters(policy.model), "rows": rows,
               "targets": {"step_ms_1ep": 60.0, "world_update_share": 0.05}}
