@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from math import comb
 from pathlib import Path
 
@@ -48,13 +48,13 @@ class EvalRun:
 
     @classmethod
     def load(cls, path: str | Path) -> "EvalRun":
-        d = json.loads(Path(path).read_text())
         try:
+            d = json.loads(Path(path).read_text())
             outcomes = {int(e["seed"]): bool(e["success"]) for e in d.get("per_episode", [])}
             return cls(label=str(d.get("policy") or Path(path).stem), task=str(d["task"]),
                        successes=int(d["successes"]), episodes=int(d["episodes"]),
                        ci95=(float(d["ci95"][0]), float(d["ci95"][1])), outcomes=outcomes)
-        except (KeyError, TypeError, ValueError) as e:
+        except (KeyError, TypeError, ValueError, AttributeError) as e:   # JSONDecodeError is a ValueError
             raise ValueError(f"{path}: not an `atlasvla eval --json` file ({e!r})") from e
 
 
@@ -97,7 +97,7 @@ def run(args) -> int:
     except (OSError, ValueError) as e:
         raise SystemExit(f"atlasvla compare: {e}") from e
     if args.label:
-        runs = [EvalRun(lbl, r.task, r.successes, r.episodes, r.ci95, r.outcomes) for lbl, r in zip(args.label, runs)]
+        runs = [replace(r, label=lbl) for lbl, r in zip(args.label, runs)]
     tasks = {r.task for r in runs}
     if len(tasks) > 1:
         raise SystemExit(f"atlasvla compare: the files evaluate different tasks {sorted(tasks)}")

@@ -69,3 +69,6 @@ def test_compare_refuses_files_of_different_tasks_or_formats(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps({"task": "pick-place"}))
     r = _cli(a, tmp_path / "bad.json")
     assert r.returncode != 0 and "bad.json" in r.stderr and "Traceback" not in r.stderr
+    (tmp_path / "trunc.json").write_text('{"task": "pick-')          # not JSON at all
+    r = _cli(a, tmp_path / "trunc.json")
+    assert r.returncode != 0 and "trunc.json" in r.stderr and "Traceback" not in r.stderr
