@@ -12,6 +12,7 @@ alone or batched with others.
 """
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -25,6 +26,8 @@ from .config import AtlasConfig, get_preset
 from .network import AtlasVLA, MemoryState, StepBatch
 from .normalize import ACTION_NAMES, ActionStats
 from .world_memory import voxel_centres
+
+log = logging.getLogger(__name__)
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "tiny-pick-place"
 
@@ -190,6 +193,13 @@ class AtlasPolicy:
     # ---- state -----------------------------------------------------------------------------------
     def new_state(self, specs: list[EpisodeSpec]) -> PolicyState:
         B = len(specs)
+        limit = self.config.max_text_tokens - 2          # bytes the byte tokenizer keeps (BOS and EOS take 2)
+        for s in specs:
+            n = len(s.instruction.encode("utf-8"))
+            if n > limit:   # the model cannot read more; say so instead of truncating silently
+                log.warning("instruction of %d bytes is longer than this model reads (max_text_tokens %d: %d bytes); "
+                            "it sees only %r", n, self.config.max_text_tokens, limit,
+                            s.instruction.encode("utf-8")[:limit].decode("utf-8", "ignore"))
         ids, mask = tokenize([s.instruction for s in specs], self.config.max_text_tokens)
         K = torch.zeros(B, 3, 3, dtype=torch.float64)
         for i, s in enumerate(specs):

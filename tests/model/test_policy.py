@@ -248,3 +248,19 @@ def test_a_warm_start_adds_the_subgoal_condition_without_changing_the_actions(tm
 def test_the_subgoal_condition_needs_the_subgoal_loss():
     with pytest.raises(ConfigError, match="subgoal_cond"):
         get_preset("tiny").replace(subgoal_cond=True, subgoal_loss_weight=0.0)
+
+
+def test_an_instruction_longer_than_the_model_reads_is_reported_not_silently_cut(caplog):
+    policy = AtlasPolicy.from_preset("tiny", seed=0)
+    limit = policy.config.max_text_tokens - 2
+    long = "put the yellow cube in the tray, then the green cube"            # 52 bytes > 46
+    assert len(long) > limit
+    with caplog.at_level("WARNING", logger="atlasvla.model.policy"):
+        state = policy.new_state([make_spec(instruction=long), make_spec(1)])
+    msgs = [r.getMessage() for r in caplog.records]
+    assert len(msgs) == 1 and "52 bytes" in msgs[0] and repr(long[:limit]) in msgs[0]
+    assert int(state.text_mask[0].sum()) == policy.config.max_text_tokens          # what it kept: the first 46 bytes
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="atlasvla.model.policy"):
+        policy.new_state([make_spec(instruction="put the red cube in the tray")])
+    assert not caplog.records
