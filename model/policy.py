@@ -12,6 +12,7 @@ alone or batched with others.
 """
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass, fields
@@ -28,6 +29,15 @@ from .normalize import ACTION_NAMES, ActionStats
 from .world_memory import voxel_centres
 
 log = logging.getLogger(__name__)
+
+
+@functools.lru_cache(maxsize=256)      # once per distinct instruction, not once per episode
+def _warn_if_cut(instruction: str, max_text_tokens: int) -> None:
+    """The byte tokenizer keeps max_text_tokens - 2 bytes (BOS and EOS take 2): say so instead of cutting silently."""
+    raw, limit = instruction.encode("utf-8"), max_text_tokens - 2
+    if len(raw) > limit:
+        log.warning("instruction of %d bytes is longer than this model reads (max_text_tokens %d: %d bytes); "
+                    "it sees only %r", len(raw), max_text_tokens, limit, raw[:limit].decode("utf-8", "ignore"))
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "tiny-pick-place"
 
@@ -193,13 +203,8 @@ class AtlasPolicy:
     # ---- state -----------------------------------------------------------------------------------
     def new_state(self, specs: list[EpisodeSpec]) -> PolicyState:
         B = len(specs)
-        limit = self.config.max_text_tokens - 2          # bytes the byte tokenizer keeps (BOS and EOS take 2)
         for s in specs:
-            n = len(s.instruction.encode("utf-8"))
-            if n > limit:   # the model cannot read more; say so instead of truncating silently
-                log.warning("instruction of %d bytes is longer than this model reads (max_text_tokens %d: %d bytes); "
-                            "it sees only %r", n, self.config.max_text_tokens, limit,
-                            s.instruction.encode("utf-8")[:limit].decode("utf-8", "ignore"))
+            _warn_if_cut(s.instruction, self.config.max_text_tokens)
         ids, mask = tokenize([s.instruction for s in specs], self.config.max_text_tokens)
         K = torch.zeros(B, 3, 3, dtype=torch.float64)
         for i, s in enumerate(specs):

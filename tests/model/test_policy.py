@@ -251,6 +251,8 @@ def test_the_subgoal_condition_needs_the_subgoal_loss():
 
 
 def test_an_instruction_longer_than_the_model_reads_is_reported_not_silently_cut(caplog):
+    from atlasvla.model.policy import _warn_if_cut
+    _warn_if_cut.cache_clear()                       # said once per process and instruction
     policy = AtlasPolicy.from_preset("tiny", seed=0)
     limit = policy.config.max_text_tokens - 2
     long = "put the yellow cube in the tray, then the green cube"            # 52 bytes > 46
@@ -263,4 +265,5 @@ def test_an_instruction_longer_than_the_model_reads_is_reported_not_silently_cut
     caplog.clear()
     with caplog.at_level("WARNING", logger="atlasvla.model.policy"):
         policy.new_state([make_spec(instruction="put the red cube in the tray")])
+        policy.new_state([make_spec(instruction=long)])                     # the same one again: said once
     assert not caplog.records
