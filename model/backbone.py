@@ -20,11 +20,16 @@ from .layers import EncoderBlock
 BOS, EOS, PAD = 256, 257, 258
 
 
+def text_byte_limit(max_len: int) -> int:
+    """How many UTF-8 bytes of a text `tokenize` keeps at max_len tokens (BOS and EOS take two)."""
+    return max_len - 2
+
+
 def tokenize(texts: list[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Byte-level tokenizer: UTF-8 bytes + BOS/EOS, padded -> (ids int64 [B, L], mask bool [B, L])."""
     ids = torch.full((len(texts), max_len), PAD, dtype=torch.long)
     for i, t in enumerate(texts):
-        b = [BOS] + list(t.encode("utf-8"))[: max_len - 2] + [EOS]
+        b = [BOS] + list(t.encode("utf-8"))[: text_byte_limit(max_len)] + [EOS]
         ids[i, : len(b)] = torch.tensor(b)
     return ids, ids != PAD
 

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .backbone import tokenize
+from .backbone import text_byte_limit, tokenize
 from .checkpoint import CheckpointError, load_weights, read_config, save_checkpoint
 from .config import AtlasConfig, get_preset
 from .network import AtlasVLA, MemoryState, StepBatch
@@ -33,8 +33,8 @@ log = logging.getLogger(__name__)
 
 @functools.lru_cache(maxsize=256)      # once per distinct instruction, not once per episode
 def _warn_if_cut(instruction: str, max_text_tokens: int) -> None:
-    """The byte tokenizer keeps max_text_tokens - 2 bytes (BOS and EOS take 2): say so instead of cutting silently."""
-    raw, limit = instruction.encode("utf-8"), max_text_tokens - 2
+    """The byte tokenizer keeps only `text_byte_limit` bytes: say so instead of cutting silently."""
+    raw, limit = instruction.encode("utf-8"), text_byte_limit(max_text_tokens)
     if len(raw) > limit:
         log.warning("instruction of %d bytes is longer than this model reads (max_text_tokens %d: %d bytes); "
                     "it sees only %r", len(raw), max_text_tokens, limit, raw[:limit].decode("utf-8", "ignore"))
