@@ -115,6 +115,21 @@ def test_return_to_start_needs_the_start_pose(make_env):
     assert np.ptp(np.stack(starts), axis=0).max() > 0.03, "start poses are randomised"
 
 
+def test_return_to_start_records_whether_the_cube_was_lifted_and_how_close_it_came(make_env):
+    env = make_env("return-to-start", image_size=64, render_wrist=False)
+    obs = env.reset(3)
+    assert obs["state"]["task"]["lifted"] is False and obs["state"]["task"]["closest_held_m"] is None
+    for _ in range(5):                                   # holding still: nothing lifted
+        obs = env.step(np.zeros(7, np.float32))
+    assert obs["state"]["task"]["lifted"] is False and obs["state"]["task"]["closest_held_m"] is None
+    ok, _, obs = run_expert_episode(env, "return-to-start", 3)
+    st = obs["state"]["task"]
+    assert ok and st["lifted"] is True
+    assert st["closest_held_m"] < make_task("return-to-start").tolerance
+    d_now = np.linalg.norm(obs["ee_pose"][:3, 3] - st["start_position"])
+    assert st["closest_held_m"] <= d_now + 1e-9
+
+
 @pytest.mark.parametrize("task", ["pick-place", "pick-place-order"])
 def test_container_leaves_the_wrist_view(make_env, task):
     """The tray is in the first wrist frame and out of view once the arm is over the (first) cube."""

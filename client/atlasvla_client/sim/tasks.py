@@ -173,13 +173,28 @@ class ReturnToStart(Task):
         start = self._start_arm(env, rng, center=(0.44, -side * 0.03, 0.42),
                                 jitter=(0.04, 0.04, 0.04))
         self.instruction = f"pick up the {color} cube and bring it back to where you started"
-        self.info = dict(cube_color=color, targets=["cube"], start_position=start)
+        # lifted: the cube was held off the table at some step; closest_held_m: the end effector's
+        # closest distance to the start while holding it (None until lifted). Bookkeeping for the
+        # evaluation (a failure that never lifted vs one that lifted and went to the wrong place).
+        self.info = dict(cube_color=color, targets=["cube"], start_position=start,
+                         lifted=False, closest_held_m=None)
+
+    @staticmethod
+    def _held(env) -> bool:
+        return bool(env.touching_fingers("cube") == 2 and env.object_position("cube")[2] > TABLE_Z + 0.06)
+
+    def _distance_to_start(self, env) -> float:
+        return float(np.linalg.norm(env.ee_pose()[:3, 3] - self.info["start_position"]))
+
+    def update(self, env):
+        if self._held(env):
+            d = self._distance_to_start(env)
+            best = self.info["closest_held_m"]
+            self.info["lifted"] = True
+            self.info["closest_held_m"] = d if best is None else min(best, d)
 
     def success(self, env):
-        c = env.object_position("cube")
-        held = env.touching_fingers("cube") == 2 and c[2] > TABLE_Z + 0.06
-        near = np.linalg.norm(env.ee_pose()[:3, 3] - self.info["start_position"]) < self.tolerance
-        return bool(held and near)
+        return bool(self._held(env) and self._distance_to_start(env) < self.tolerance)
 
     def state(self):
         s = super().state()
