@@ -7,6 +7,12 @@ The first file is the reference (e.g. the full model); every other file is compa
   reference solved and how many only the other solved, and the exact McNemar test (a one-sided
   binomial test on those discordant seeds), which is the sharper test for the same layouts.
 
+`--metric KEY` adds a per-episode number to the table: a key of the episode records, dotted into
+nested ones (`steps`, `task_state.closest_held_m`). Each file gets its median; an episode without
+the value (None: e.g. never lifted the cube) counts as the worst possible one. On the same seeds,
+the exact sign test (one-sided, H1: the reference is better on more layouts; ties dropped) says
+whether the difference is more than layout-to-layout chance; `--better` says which way is better.
+
 Pure Python (no numpy, no torch): it reads the JSON that `atlasvla eval --json` writes.
 """
 from __future__ import annotations
@@ -14,7 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 from dataclasses import dataclass, replace
-from math import comb
+from math import comb, inf
 from pathlib import Path
 
 
@@ -45,15 +51,18 @@ class EvalRun:
     episodes: int
     ci95: tuple[float, float]
     outcomes: dict[int, bool]          # episode seed -> success
+    records: dict[int, dict] | None = None   # episode seed -> the episode's JSON record
 
     @classmethod
     def load(cls, path: str | Path) -> "EvalRun":
         try:
             d = json.loads(Path(path).read_text())
-            outcomes = {int(e["seed"]): bool(e["success"]) for e in d.get("per_episode", [])}
+            per = d.get("per_episode", [])
+            outcomes = {int(e["seed"]): bool(e["success"]) for e in per}
             return cls(label=str(d.get("policy") or Path(path).stem), task=str(d["task"]),
                        successes=int(d["successes"]), episodes=int(d["episodes"]),
-                       ci95=(float(d["ci95"][0]), float(d["ci95"][1])), outcomes=outcomes)
+                       ci95=(float(d["ci95"][0]), float(d["ci95"][1])), outcomes=outcomes,
+                       records={int(e["seed"]): e for e in per})
         except (KeyError, TypeError, ValueError, AttributeError) as e:   # JSONDecodeError is a ValueError
             raise ValueError(f"{path}: not an `atlasvla eval --json` file ({e!r})") from e
 
@@ -75,6 +84,49 @@ def compare(ref: EvalRun, other: EvalRun) -> dict:
     return out
 
 
+def metric_value(record: dict, key: str) -> float | None:
+    """The number at dotted `key` in one episode record; None where it is absent or null.
+    A value that is present but not a number is an error naming the key."""
+    v = record
+    for part in key.split("."):
+        if not isinstance(v, dict) or part not in v:
+            return None
+        v = v[part]
+    if v is None:
+        return None
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ValueError(f"--metric {key}: {v!r} is not a number")
+    return float(v)
+
+
+def _median(xs: list[float]) -> float:
+    ys = sorted(xs)
+    n = len(ys)
+    return ys[n // 2] if n % 2 else 0.5 * (ys[n // 2 - 1] + ys[n // 2])
+
+
+def compare_metric(ref: EvalRun, other: EvalRun | None, key: str, lower_is_better: bool = True) -> dict:
+    """Median of `key` over `other`'s episodes (absent = worst), and, if `ref` ran the same seeds,
+    the one-sided exact sign test that `ref` is better on more of them (ties dropped)."""
+    worst = inf if lower_is_better else -inf
+    run = other if other is not None else ref
+    vals = {s: metric_value(r, key) for s, r in (run.records or {}).items()}
+    filled = {s: (worst if v is None else v) for s, v in vals.items()}
+    med = _median(list(filled.values())) if filled else None
+    out = {"metric": key, "median": None if med in (inf, -inf) else med,   # None: most episodes lack it
+           "missing": sum(v is None for v in vals.values()), "paired": None}
+    if other is not None and ref.records and set(ref.records) == set(other.records):
+        rv = {s: metric_value(r, key) for s, r in ref.records.items()}
+        rv = {s: (worst if v is None else v) for s, v in rv.items()}
+        sign = 1.0 if lower_is_better else -1.0
+        ref_better = sum(sign * (filled[s] - rv[s]) > 0 for s in rv)
+        other_better = sum(sign * (rv[s] - filled[s]) > 0 for s in rv)
+        out["paired"] = {"reference_better": ref_better, "other_better": other_better,
+                         "ties": len(rv) - ref_better - other_better,
+                         "sign_p_one_sided": mcnemar_one_sided(ref_better, other_better)}
+    return out
+
+
 def _p(p: float) -> str:
     return f"{p:.3f}" if p >= 1e-3 else f"{p:.1e}"
 
@@ -84,6 +136,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="files written by `atlasvla eval --json`; the first is the reference")
     p.add_argument("--label", action="append", default=[],
                    help="a name per file, in order (default: the policy name the file records)")
+    p.add_argument("--metric", default=None, metavar="KEY",
+                   help="also compare this per-episode number (dotted key, e.g. task_state.closest_held_m)")
+    p.add_argument("--better", choices=("lower", "higher"), default="lower",
+                   help="which way --metric is better (default lower); absent values count as the worst")
     p.add_argument("--json", default=None, help="also write the comparison here")
 
 
@@ -102,6 +158,16 @@ def run(args) -> int:
     if len(tasks) > 1:
         raise SystemExit(f"atlasvla compare: the files evaluate different tasks {sorted(tasks)}")
     ref, rows = runs[0], [compare(runs[0], r) for r in runs[1:]]
+    metrics = None
+    if args.metric:
+        low = args.better == "lower"
+        try:
+            metrics = [compare_metric(ref, None, args.metric, low)] + [
+                compare_metric(ref, r, args.metric, low) for r in runs[1:]]
+        except ValueError as e:
+            raise SystemExit(f"atlasvla compare: {e}") from e
+        if all(m["missing"] == len(r.records or {}) for m, r in zip(metrics, runs)):
+            raise SystemExit(f"atlasvla compare: no episode of any file has --metric {args.metric}")
     w = max(len(r.label) for r in runs)
     print(f"task: {ref.task}   reference: {ref.label}")
     print(f"{'policy':<{w}}  {'success':>9}  {'95% CI':>13}  {'ref - it':>8}  {'Fisher p':>8}  paired (ref only / it only, McNemar p)")
@@ -116,9 +182,24 @@ def run(args) -> int:
             else:
                 line += "  (different seeds: not paired)"
         print(line)
+    if metrics:
+        print(f"\n{args.metric} ({args.better} is better; absent = worst)")
+        print(f"{'policy':<{w}}  {'median':>9}  {'absent':>6}  paired (ref better / it better / ties, sign test p)")
+        for r, m in zip(runs, metrics):
+            med = "-" if m["median"] is None else f"{m['median']:.4g}"
+            line = f"{r.label:<{w}}  {med:>9}  {m['missing']:>6}"
+            if m["paired"]:
+                pr = m["paired"]
+                line += f"  {pr['reference_better']} / {pr['other_better']} / {pr['ties']}, p = {_p(pr['sign_p_one_sided'])}"
+            elif r is not ref:
+                line += "  (different seeds: not paired)"
+            print(line)
     if args.json:
-        Path(args.json).write_text(json.dumps(
-            {"task": ref.task, "reference": {"label": ref.label, "successes": ref.successes, "episodes": ref.episodes},
-             "others": [dict(c, successes=r.successes, episodes=r.episodes) for r, c in zip(runs[1:], rows)]},
-            indent=1))
+        doc = {"task": ref.task, "reference": {"label": ref.label, "successes": ref.successes, "episodes": ref.episodes},
+               "others": [dict(c, successes=r.successes, episodes=r.episodes) for r, c in zip(runs[1:], rows)]}
+        if metrics:
+            doc["reference"]["metric"] = metrics[0]
+            for o, m in zip(doc["others"], metrics[1:]):
+                o["metric"] = m
+        Path(args.json).write_text(json.dumps(doc, indent=1))
     return 0

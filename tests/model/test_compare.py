@@ -72,3 +72,48 @@ def test_compare_refuses_files_of_different_tasks_or_formats(tmp_path):
     (tmp_path / "trunc.json").write_text('{"task": "pick-')          # not JSON at all
     r = _cli(a, tmp_path / "trunc.json")
     assert r.returncode != 0 and "trunc.json" in r.stderr and "Traceback" not in r.stderr
+
+
+def _with_metric(path, values):
+    """Give each episode of an eval file a task_state.closest_held_m (None = never lifted)."""
+    d = json.loads(path.read_text())
+    for e, v in zip(d["per_episode"], values):
+        e["task_state"] = {"name": d["task"], "closest_held_m": v}
+    path.write_text(json.dumps(d))
+    return path
+
+
+def test_metric_sign_test_counts_layouts_where_the_reference_is_better(tmp_path):
+    from atlasvla.model.compare import compare_metric, metric_value
+
+    a = _with_metric(_write_eval(tmp_path / "a.json", "return-to-start", [1, 0, 0, 0, 0], "full"),
+                     [0.01, 0.04, 0.05, 0.20, None])
+    b = _with_metric(_write_eval(tmp_path / "b.json", "return-to-start", [0, 0, 0, 0, 0], "noego"),
+                     [0.06, 0.09, 0.05, 0.10, None])
+    ref, other = EvalRun.load(a), EvalRun.load(b)
+    assert metric_value(ref.records[100000], "task_state.closest_held_m") == 0.01
+    assert metric_value(ref.records[100004], "task_state.closest_held_m") is None
+    assert metric_value(ref.records[100000], "task_state.nope") is None
+    assert metric_value(ref.records[100000], "steps") == 10.0
+    m = compare_metric(ref, other, "task_state.closest_held_m")
+    # ref better on seeds 0 and 1, other better on seed 3, ties on seed 2 and on the two absent (worst) values
+    assert m["paired"] == {"reference_better": 2, "other_better": 1, "ties": 2,
+                           "sign_p_one_sided": pytest.approx(mcnemar_one_sided(2, 1))}
+    assert m["median"] == pytest.approx(0.09) and m["missing"] == 1
+    flipped = compare_metric(ref, other, "task_state.closest_held_m", lower_is_better=False)
+    assert flipped["paired"]["reference_better"] == 1 and flipped["paired"]["other_better"] == 2
+    with pytest.raises(ValueError, match="task_state.name"):
+        compare_metric(ref, other, "task_state.name")          # a string is not a number
+
+
+def test_compare_cli_metric_table_and_json(tmp_path):
+    a = _with_metric(_write_eval(tmp_path / "a.json", "return-to-start", [1, 1, 0, 0], "full"), [0.01, 0.02, 0.05, 0.06])
+    b = _with_metric(_write_eval(tmp_path / "b.json", "return-to-start", [0, 1, 0, 0], "noego"), [0.2, 0.01, 0.3, 0.4])
+    r = _cli(a, b, "--metric", "task_state.closest_held_m", "--json", tmp_path / "cmp.json")
+    assert r.returncode == 0, r.stderr
+    assert "task_state.closest_held_m (lower is better" in r.stdout and "3 / 1 / 0" in r.stdout
+    out = json.loads((tmp_path / "cmp.json").read_text())
+    assert out["reference"]["metric"]["median"] == pytest.approx(0.035)
+    assert out["others"][0]["metric"]["paired"]["reference_better"] == 3
+    bad = _cli(a, b, "--metric", "task_state.nothing_here")
+    assert bad.returncode != 0 and "task_state.nothing_here" in bad.stderr and "Traceback" not in bad.stderr
