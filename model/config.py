@@ -105,6 +105,12 @@ class AtlasConfig:
     # guidance's unconditional branch sees none). Needs subgoal_loss_weight > 0. On in `tiny`, off in
     # `paper` and in checkpoints that predate it.
     subgoal_cond: bool = False
+    # Ours: the subgoal after the demonstration's last gripper event is where the demonstration ends
+    # (its final end-effector position) instead of none. A task whose last move has no gripper event
+    # (return-to-start: grasp, then carry back to a pose that only memory holds) then still has a
+    # target to regress, and the head (and the denoiser through subgoal_cond) is told where that move
+    # goes. Training targets only (training.subgoal_targets); off in checkpoints that predate it.
+    subgoal_final: bool = False
 
     # --- ablations (inference and training) ------------------------------------------------
     no_world: bool = False

@@ -50,6 +50,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-episodes", type=int, default=0, help="use at most N episodes per dataset (0 = all)")
     p.add_argument("--no-subgoal", action="store_true",
                    help="leave the subgoal head frozen too (by default it trains on its own loss)")
+    p.add_argument("--subgoal-final", action="store_true",
+                   help="regress where the demonstration ends after its last gripper event (config subgoal_final; "
+                        "recorded in the new checkpoint's config)")
     p.add_argument("--save-every", type=int, default=500)
     p.add_argument("--resume", action="store_true", help="continue from --out if it holds a train state")
     p.add_argument("--no-progress", action="store_true")
@@ -147,6 +150,8 @@ def train_expert(args: argparse.Namespace) -> dict:
         if parent is not None and Path(parent) != Path(args.init_from):
             raise SystemExit(f"--init-from {args.init_from} is not the parent {parent} that {out} was started from")
     cfg, stats = read_config(src)
+    if args.subgoal_final and not cfg.subgoal_final:   # a training-target option: the network is unchanged
+        cfg = cfg.replace(subgoal_final=True)
     model = AtlasVLA(cfg)
     load_weights(src, model)
     train_subgoal = not args.no_subgoal

@@ -86,16 +86,20 @@ def param_groups(model: AtlasVLA, keypoint_lr_mult: float, goal_lr_mult: float =
     return [{"params": ps, "lr_mult": mult[k]} for k, ps in groups.items() if ps or k == "rest"]
 
 
-def subgoal_targets(ee_pose: np.ndarray, actions: np.ndarray, scale_m: float) -> np.ndarray:
+def subgoal_targets(ee_pose: np.ndarray, actions: np.ndarray, scale_m: float, final: bool = False) -> np.ndarray:
     """Next subgoal of every step, from the demonstration alone (config.subgoal_loss_weight).
 
     The subgoal of step t is where the end effector is at the next gripper event after t (the
     first step of a new gripper command: the grasp, then the release). ee_pose [T, 4, 4], actions
     [T, 7] -> [T, 4]: (p_event - p_t) / scale_m in the base frame, and 1 where such an event
-    exists (0 after the last one: nothing left to regress)."""
+    exists (0 after the last one: nothing left to regress). With `final` (config.subgoal_final)
+    the demonstration's last step T-1 is one more event, so the steps after the last gripper event
+    regress where the demonstration ends (only the last step itself has none)."""
     T = actions.shape[0]
     closed = actions[:, 6] > 0.5
     events = np.nonzero(closed[1:] != closed[:-1])[0] + 1                 # [E] ascending
+    if final and T > 1 and (len(events) == 0 or events[-1] < T - 1):
+        events = np.append(events, T - 1)
     out = np.zeros((T, 4), np.float32)
     nxt = np.searchsorted(events, np.arange(T), side="right")              # index of the first event > t
     has = nxt < len(events)
@@ -124,7 +128,8 @@ def prepare_episode(ep: EpisodeArrays, cfg: AtlasConfig, stats: ActionStats) -> 
         "hand_to_camera": np.asarray(ep.hand_to_camera, np.float32),
         "ee_pose": np.asarray(ep.ee_pose, np.float32), "gripper": np.asarray(ep.gripper, np.float32),
         "targets": stats.normalize(chunk_targets(np.asarray(ep.actions, np.float32), cfg.chunk_len)),
-        "subgoal": subgoal_targets(np.asarray(ep.ee_pose, np.float64), np.asarray(ep.actions), cfg.subgoal_scale_m),
+        "subgoal": subgoal_targets(np.asarray(ep.ee_pose, np.float64), np.asarray(ep.actions), cfg.subgoal_scale_m,
+                                   final=cfg.subgoal_final),
         "instruction": ep.instruction,
     }
 

@@ -121,3 +121,20 @@ def test_train_expert_cli_writes_a_checkpoint_with_the_parents_encoder_and_resum
     for n, p in child.model.named_parameters():
         same = torch.equal(p, parent[n])
         assert same != n.startswith(("denoiser.", "subgoal_head.")), n
+
+
+def test_train_expert_subgoal_final_is_recorded_in_the_new_config(tmp_path):
+    torch.manual_seed(0)
+    cfg = _small()
+    assert not cfg.subgoal_final
+    data = tmp_path / "data"
+    data.mkdir()
+    eps = write_synthetic_dataset(data, 2, T=6)
+    stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
+    save_checkpoint(tmp_path / "parent", AtlasVLA(cfg), cfg, stats, {"note": "made by the test"})
+    out = tmp_path / "expert"
+    subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "train-expert", "--init-from", str(tmp_path / "parent"),
+                    "--data", str(data), "--out", str(out), "--batch", "8", "--threads", "1", "--no-progress",
+                    "--steps", "1", "--subgoal-final"], check=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300)
+    child = AtlasPolicy.from_checkpoint(out)
+    assert child.config == cfg.replace(subgoal_final=True)

@@ -125,6 +125,25 @@ def test_subgoal_targets_point_from_each_step_to_the_next_gripper_event():
     assert np.all(sub[6:] == 0)                                            # after the last event: no target
 
 
+def test_subgoal_final_makes_the_end_of_the_demonstration_the_last_target():
+    T = 8
+    pose = np.tile(np.eye(4), (T, 1, 1))
+    pose[:, 0, 3] = 0.01 * np.arange(T) ** 2
+    actions = np.zeros((T, 7), np.float32)
+    actions[3:, 6] = 1.0                                       # grasp at step 3, then carry: no further gripper event
+    plain = subgoal_targets(pose, actions, scale_m=0.1)
+    assert np.all(plain[3:] == 0)                              # without it the carry has no target
+    sub = subgoal_targets(pose, actions, scale_m=0.1, final=True)
+    np.testing.assert_allclose(sub[:3], plain[:3])             # before the grasp: unchanged
+    np.testing.assert_allclose(sub[3], [4.0, 0, 0, 1], atol=1e-6)      # (0.49 - 0.09) / 0.1: where it ends
+    np.testing.assert_allclose(sub[6], [1.3, 0, 0, 1], atol=1e-6)      # (0.49 - 0.36) / 0.1
+    assert np.all(sub[7] == 0)                                 # the last step itself has nothing left
+    # a demonstration whose last gripper event is its last step gets no extra target
+    actions2 = np.zeros((T, 7), np.float32)
+    actions2[T - 1, 6] = 1.0
+    np.testing.assert_allclose(subgoal_targets(pose, actions2, 0.1, final=True), subgoal_targets(pose, actions2, 0.1))
+
+
 def _blob_episode(i: int, T: int = 6, size: int = 64) -> EpisodeArrays:
     """Same start pose and instruction for every i; only the image says where the grasp will be."""
     rgb = np.full((T, size, size, 3), 90, np.uint8)
