@@ -21,6 +21,7 @@ import argparse
 import json
 from dataclasses import dataclass, replace
 from math import comb, inf
+from statistics import median
 from pathlib import Path
 
 
@@ -99,28 +100,25 @@ def metric_value(record: dict, key: str) -> float | None:
     return float(v)
 
 
-def _median(xs: list[float]) -> float:
-    ys = sorted(xs)
-    n = len(ys)
-    return ys[n // 2] if n % 2 else 0.5 * (ys[n // 2 - 1] + ys[n // 2])
+def _filled(run: EvalRun, key: str, worst: float) -> tuple[dict[int, float], int]:
+    """Seed -> the metric (absent = `worst`), and how many episodes lacked it."""
+    vals = {s: metric_value(r, key) for s, r in (run.records or {}).items()}
+    return {s: (worst if v is None else v) for s, v in vals.items()}, sum(v is None for v in vals.values())
 
 
 def compare_metric(ref: EvalRun, other: EvalRun | None, key: str, lower_is_better: bool = True) -> dict:
-    """Median of `key` over `other`'s episodes (absent = worst), and, if `ref` ran the same seeds,
-    the one-sided exact sign test that `ref` is better on more of them (ties dropped)."""
+    """Median of `key` over `other`'s episodes (`ref`'s when None; absent = worst), and, if `ref`
+    ran the same seeds, the one-sided exact sign test that `ref` is better on more of them (ties dropped)."""
     worst = inf if lower_is_better else -inf
-    run = other if other is not None else ref
-    vals = {s: metric_value(r, key) for s, r in (run.records or {}).items()}
-    filled = {s: (worst if v is None else v) for s, v in vals.items()}
-    med = _median(list(filled.values())) if filled else None
+    vals, missing = _filled(other if other is not None else ref, key, worst)
+    med = median(vals.values()) if vals else None
     out = {"metric": key, "median": None if med in (inf, -inf) else med,   # None: most episodes lack it
-           "missing": sum(v is None for v in vals.values()), "paired": None}
+           "missing": missing, "paired": None}
     if other is not None and ref.records and set(ref.records) == set(other.records):
-        rv = {s: metric_value(r, key) for s, r in ref.records.items()}
-        rv = {s: (worst if v is None else v) for s, v in rv.items()}
+        rv, _ = _filled(ref, key, worst)
         sign = 1.0 if lower_is_better else -1.0
-        ref_better = sum(sign * (filled[s] - rv[s]) > 0 for s in rv)
-        other_better = sum(sign * (rv[s] - filled[s]) > 0 for s in rv)
+        ref_better = sum(sign * (vals[s] - rv[s]) > 0 for s in rv)
+        other_better = sum(sign * (rv[s] - vals[s]) > 0 for s in rv)
         out["paired"] = {"reference_better": ref_better, "other_better": other_better,
                          "ties": len(rv) - ref_better - other_better,
                          "sign_p_one_sided": mcnemar_one_sided(ref_better, other_better)}
