@@ -12,6 +12,17 @@ is skipped, files are written to a temporary name and renamed into place, and st
 of an interrupted run are removed at start. ``OUT/index.json`` is rebuilt at the end.
 
 Workers are separate processes (multiprocessing, spawn context), each with its own simulator.
+
+On-policy data (DAgger, Ross et al., 2011)::
+
+    atlasvla collect --task return-to-start --episodes 100 --out data/rts-dagger --policy CKPT --seed 0
+
+With ``--policy`` a trained checkpoint drives the arm (in-process, its chunks executed as ``atlasvla
+eval`` executes them) while the scripted expert, in follow mode, labels every visited state with the
+action it would take there (:class:`~atlasvla_client.sim.expert.ScriptedExpert`, ``follow=True``).
+The file records the policy's frames and the expert's labels as ``actions``, source ``"dagger"``,
+and ``success`` = the policy's outcome; it is written whatever the outcome (training uses on-policy
+episodes either way: :func:`atlasvla.model.dataset.trainable`), one attempt per seed.
 """
 from __future__ import annotations
 
@@ -51,6 +62,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--perturb", type=float, default=0.0, metavar="SIGMA_M",
                         help="DART: drift the EXECUTED x, y translation for a few approach steps (per-step std, "
                              "metres, e.g. 0.012) while recording the expert's clean action (default 0: off)")
+    parser.add_argument("--policy", metavar="CKPT", default=None,
+                        help="on-policy (DAgger) collection: this checkpoint drives, the expert labels every "
+                             "visited state; episodes are written whatever the outcome (source 'dagger')")
+    parser.add_argument("--open-loop-steps", type=int, default=8,
+                        help="with --policy: actions executed per chunk before the next inference (default 8, "
+                             "as atlasvla eval)")
+    parser.add_argument("--threads", type=int, default=1, help="with --policy: torch threads per worker (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -100,21 +118,95 @@ def collect_episode(env, task: str, index: int, seed: int, out: str, *, max_step
                 seconds=time.perf_counter() - t0)
 
 
+def collect_on_policy_episode(env, task: str, index: int, seed: int, out: str, client, *,
+                              open_loop_steps: int = 8, max_steps: Optional[int] = None,
+                              depth_format: str = "uint16", noise: bool = True,
+                              policy_label: str = "") -> Dict[str, Any]:
+    """One DAgger episode: ``client`` (a PolicyClient or :class:`~atlasvla.model.local_client.LocalPolicyClient`)
+    drives the arm from layout seed ``seed + index``; the follow-mode expert labels each visited state.
+    Writes it whatever the outcome and returns a summary dict."""
+    from atlasvla_client.executor import ActionChunkExecutor
+    from atlasvla_client.sim.bridge import run_episode
+    from atlasvla_client.sim.expert import ScriptedExpert
+
+    from atlasvla.model.dataset import SOURCE_DAGGER
+
+    path = episode_path(out, index)
+    t0 = time.perf_counter()
+    s = int(seed + index)
+    expert = ScriptedExpert(seed=s, noise=noise, max_translation=env.max_translation_step,
+                            max_rotation=env.max_rotation_step, follow=True)
+    buf: Dict[str, list] = {k: [] for k in ("rgb", "depth", "ee_pose", "gripper", "joints", "actions", "executed")}
+
+    def record(t, obs, executed):
+        if t == 0:
+            expert.reset(obs)
+        buf["rgb"].append(obs["rgb"])
+        buf["depth"].append(obs["depth"])
+        buf["ee_pose"].append(obs["ee_pose"])
+        buf["gripper"].append(obs["gripper"])
+        buf["joints"].append(obs["joints"])
+        buf["actions"].append(expert.act(obs))          # the label: what the expert would do here
+        buf["executed"].append(np.asarray(executed, np.float32))
+
+    ex = ActionChunkExecutor(mode="open_loop", open_loop_steps=open_loop_steps)
+    r = run_episode(client, env, task, s, ex, max_steps=max_steps, on_step=record)
+    if r.steps == 0:
+        return dict(index=index, written=False, success=bool(r.success), seed=s, steps=0,
+                    attempts=[dict(seed=s, success=bool(r.success), steps=0)], seconds=time.perf_counter() - t0)
+    labels, executed = np.stack(buf["actions"]), np.stack(buf["executed"])
+    frame_times = env.render_times
+    write_episode(
+        path, wrist_rgb=np.stack(buf["rgb"]), depth=np.stack(buf["depth"]),
+        ee_pose=np.stack(buf["ee_pose"]), gripper=np.asarray(buf["gripper"]),
+        joints=np.stack(buf["joints"]), actions=labels,
+        intrinsics=env.intrinsics, hand_to_camera=env.hand_to_camera,
+        instruction=env.instruction, task=task, seed=s, success=bool(r.success),
+        control_dt=env.control_dt, source=SOURCE_DAGGER, depth_format=depth_format,
+        metadata=dict(index=index, policy=policy_label, open_loop_steps=int(open_loop_steps), noise=noise,
+                      failed_early=bool(r.failed_early), task_state=r.task_state,
+                      # how far the policy's executed actions were from the labels (translation, m; gripper)
+                      label_gap_translation_m=float(np.median(np.linalg.norm(labels[:, :3] - executed[:, :3], axis=1))),
+                      label_gap_gripper=float(np.mean(np.abs(labels[:, 6] - executed[:, 6]))),
+                      max_translation_step=env.max_translation_step,
+                      max_rotation_step=env.max_rotation_step,
+                      render_mean_s=float(np.mean(frame_times)) if frame_times else None))
+    return dict(index=index, written=True, success=bool(r.success), seed=s, steps=int(r.steps),
+                attempts=[dict(seed=s, success=bool(r.success), steps=int(r.steps))],
+                seconds=time.perf_counter() - t0)
+
+
 # -- worker processes (module-level so the spawn context can import them) ----------------------------
 _WORKER: Dict[str, Any] = {}
 
 
-def _worker_init(task: str, image_size: int, options: dict) -> None:
+def _worker_init(task: str, image_size: int, options: dict, policy: Optional[dict] = None) -> None:
     from atlasvla_client.sim.env import PandaTabletopEnv
 
     _WORKER["env"] = PandaTabletopEnv(task, image_size=image_size, on_slow_render="warn")
     _WORKER["task"] = task
     _WORKER["options"] = options
+    _WORKER.pop("client", None)
+    if policy is not None:                      # on-policy collection: this worker's own in-process policy
+        import torch
+
+        from atlasvla.model.local_client import LocalPolicyClient
+        from atlasvla.model.policy import AtlasPolicy
+
+        torch.set_num_threads(max(1, int(policy["threads"])))
+        _WORKER["client"] = LocalPolicyClient(AtlasPolicy.from_checkpoint(policy["checkpoint"]))
+        _WORKER["policy_options"] = dict(open_loop_steps=int(policy["open_loop_steps"]),
+                                         policy_label=str(policy["checkpoint"]))
 
 
 def _worker_run(job: tuple) -> Dict[str, Any]:
     index, seed, out = job
     try:
+        if "client" in _WORKER:
+            o = _WORKER["options"]
+            return collect_on_policy_episode(_WORKER["env"], _WORKER["task"], index, seed, out, _WORKER["client"],
+                                             max_steps=o["max_steps"], depth_format=o["depth_format"],
+                                             noise=o["noise"], **_WORKER["policy_options"])
         return collect_episode(_WORKER["env"], _WORKER["task"], index, seed, out, **_WORKER["options"])
     except Exception as exc:  # report, don't kill the pool
         return dict(index=index, written=False, success=False, error=f"{type(exc).__name__}: {exc}",
@@ -136,14 +228,26 @@ def _remove_stale_temp(out: str) -> int:
 def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1, image_size: int = 224,
             max_steps: Optional[int] = None, keep_failures: bool = False, retries: int = 5,
             depth_format: str = "uint16", noise: bool = True, progress: bool = True,
-            perturb: float = 0.0) -> Dict[str, Any]:
-    """Collect episodes ``0..episodes-1`` into ``out`` (skipping complete ones); returns a summary."""
+            perturb: float = 0.0, policy: Optional[str] = None, open_loop_steps: int = 8,
+            threads: int = 1) -> Dict[str, Any]:
+    """Collect episodes ``0..episodes-1`` into ``out`` (skipping complete ones); returns a summary.
+    With ``policy`` (a checkpoint folder) the episodes are on-policy, expert-labelled (module docstring)."""
     from atlasvla_client.sim.tasks import task_names
 
     if task not in task_names():
         raise ValueError(f"unknown task {task!r}; known: {', '.join(task_names())}")
     if episodes < 0 or workers < 1:
         raise ValueError("--episodes must be >= 0 and --workers >= 1")
+    pol = None
+    if policy is not None:
+        from atlasvla.model.checkpoint import read_config
+
+        if perturb > 0:
+            raise ValueError("--perturb disturbs the expert's own rollouts; with --policy the policy drives")
+        if open_loop_steps < 1 or threads < 1:
+            raise ValueError("--open-loop-steps and --threads must be >= 1")
+        read_config(policy)                      # a missing or broken checkpoint fails here, not in every worker
+        pol = dict(checkpoint=str(policy), open_loop_steps=int(open_loop_steps), threads=int(threads))
     os.makedirs(out, exist_ok=True)
     stale = _remove_stale_temp(out)
     todo = [i for i in range(episodes) if not is_complete(episode_path(out, i))]
@@ -157,12 +261,13 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
     if progress and jobs:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(jobs), desc=f"collect {task}", unit="ep", dynamic_ncols=True)
+        bar = tqdm(total=len(jobs), desc=f"collect {task}" + (" (on-policy)" if pol else ""), unit="ep",
+                   dynamic_ncols=True)
     try:
         if not jobs:
             pass
         elif workers == 1 or len(jobs) == 1:
-            _worker_init(task, image_size, options)
+            _worker_init(task, image_size, options, pol)
             try:
                 for job in jobs:
                     results.append(_worker_run(job))
@@ -175,7 +280,7 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
 
             ctx = mp.get_context("spawn")
             with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init,
-                          initargs=(task, image_size, options)) as pool:
+                          initargs=(task, image_size, options, pol)) as pool:
                 for r in pool.imap_unordered(_worker_run, jobs):
                     results.append(r)
                     if bar is not None:
@@ -197,17 +302,30 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
         mean_steps=float(np.mean([r["steps"] for r in results if r["written"]])) if any(
             r["written"] for r in results) else None,
         seconds=time.perf_counter() - t0, index_episodes=index["num_episodes"])
+    if pol is not None:                          # the attempts are the policy's, not the expert's
+        summary["expert_attempts"] = summary["expert_success_rate"] = None
+        summary["policy"] = pol["checkpoint"]
+        summary["policy_success_rate"] = (sum(r["success"] for r in results) / len(results)) if results else None
     return summary
 
 
 def run(args: argparse.Namespace) -> int:
-    summary = collect(args.task, args.episodes, args.out, seed=args.seed, workers=args.workers,
-                      image_size=args.image_size, max_steps=args.max_steps,
-                      keep_failures=args.keep_failures, retries=args.retries,
-                      depth_format=args.depth_format, noise=not args.no_noise, perturb=args.perturb,
-                      progress=not args.no_progress)
+    try:
+        summary = _collect_from_args(args)
+    except ValueError as exc:        # bad arguments or checkpoint (CheckpointError is one): one line, no traceback
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     print(json.dumps(summary, indent=1, default=str))
     if summary["errors"]:
         print(f"error: {len(summary['errors'])} episodes raised", file=sys.stderr)
         return 1
     return 0 if not summary["not_written"] else 3
+
+
+def _collect_from_args(args: argparse.Namespace) -> Dict[str, Any]:
+    return collect(args.task, args.episodes, args.out, seed=args.seed, workers=args.workers,
+                   image_size=args.image_size, max_steps=args.max_steps,
+                   keep_failures=args.keep_failures, retries=args.retries,
+                   depth_format=args.depth_format, noise=not args.no_noise, perturb=args.perturb,
+                   progress=not args.no_progress, policy=args.policy, open_loop_steps=args.open_loop_steps,
+                   threads=args.threads)

@@ -22,7 +22,8 @@ action is the one that completed the task)::
         control_dt       float, seconds per control step
         action_mode      "delta_ee" (ACTION_MODE_DELTA_EE of policy.proto)
         action_names     JSON list ["dx","dy","dz","drx","dry","drz","gripper"]
-        source           str, who produced the actions (e.g. "scripted-expert")
+        source           str, who produced the actions: "scripted-expert" (the expert drove), "dagger"
+                         (a policy drove; actions are the expert's labels of the visited states)
         metadata         JSON object, free-form (env settings, expert parameters, timings)
     datasets
         wrist_rgb        uint8   [T, H, W, 3]  RGB, row 0 = top; chunked per frame, gzip
@@ -68,7 +69,7 @@ import numpy as np
 
 __all__ = [
     "SCHEMA_VERSION", "FORMAT", "ACTION_NAMES", "DatasetError", "Episode", "write_episode",
-    "read_episode", "read_episode_attrs", "is_complete", "list_episodes", "episode_path",
+    "read_episode", "read_episode_attrs", "is_complete", "list_episodes", "trainable", "SOURCE_DAGGER", "episode_path",
     "write_index", "load_index", "INDEX_NAME",
 ]
 
@@ -329,11 +330,23 @@ def read_episode(path: str, fields: Optional[Iterable[str]] = None) -> Episode:
             metadata=json.loads(_attr_str(f.attrs.get("metadata", "{}")) or "{}"), path=path)
 
 
-def list_episodes(directory: str, success_only: bool = False, task: Optional[str] = None) -> List[str]:
+SOURCE_DAGGER = "dagger"
+
+
+def trainable(attrs: Dict[str, Any]) -> bool:
+    """Whether an episode's actions are fit to imitate: a successful demonstration, or an on-policy
+    episode (source "dagger") whatever its outcome: its actions are the expert's labels, not what the
+    failing policy did."""
+    return bool(attrs["success"]) or attrs.get("source") == SOURCE_DAGGER
+
+
+def list_episodes(directory: str, success_only: bool = False, task: Optional[str] = None,
+                  trainable_only: bool = False) -> List[str]:
     """Paths of the complete episode files in ``directory``, sorted by episode index.
 
-    Temporary files of writes in progress are ignored; ``success_only`` / ``task`` filter on the
-    file attributes (which means opening each file's header)."""
+    Temporary files of writes in progress are ignored; ``success_only`` / ``task`` /
+    ``trainable_only`` (:func:`trainable`) filter on the file attributes (which means opening each
+    file's header)."""
     if not os.path.isdir(directory):
         return []
     names = sorted((n for n in os.listdir(directory) if _EPISODE_RE.match(n)),
@@ -341,12 +354,14 @@ def list_episodes(directory: str, success_only: bool = False, task: Optional[str
     paths = []
     for n in names:
         p = os.path.join(directory, n)
-        if success_only or task is not None:
+        if success_only or trainable_only or task is not None:
             try:
                 a = read_episode_attrs(p)
             except DatasetError:
                 continue
             if success_only and not a["success"]:
+                continue
+            if trainable_only and not trainable(a):
                 continue
             if task is not None and a["task"] != task:
                 continue

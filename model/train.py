@@ -84,7 +84,7 @@ def load_dataset(folders: list[str], max_episodes: int = 0):
 
     eps = []
     for folder in folders:
-        files = list_episodes(folder, success_only=True)
+        files = list_episodes(folder, trainable_only=True)      # demonstrations + on-policy (DAgger) episodes
         if max_episodes:
             files = files[:max_episodes]
         for f in files:
@@ -94,7 +94,7 @@ def load_dataset(folders: list[str], max_episodes: int = 0):
                                      (i["fx"], i["fy"], i["cx"], i["cy"], int(i["width"]), int(i["height"])),
                                      e.hand_to_camera, e.instruction))
     if not eps:
-        raise SystemExit(f"no successful episodes found in {folders}")
+        raise SystemExit(f"no successful (or on-policy labelled) episodes found in {folders}")
     return eps
 
 

@@ -9,6 +9,13 @@ so the recorded action is the executed action.
 Each episode draws its own speed, approach/carry/release heights and placement offsets from the
 seed, and adds small Gaussian noise to every translation, so demonstrations differ. The expert
 re-tries a grasp that missed and re-picks a cube that dropped.
+
+``ScriptedExpert(seed, follow=True)`` labels states it does not drive (on-policy data, DAgger: Ross et
+al., 2011): a policy moves the arm and the expert, called every step, says what it would do there.
+Its plan is then re-synchronised with the state every step (a held target skips to the lift, a cube
+already in the container completes its pick and place, the descent starts from any height above
+the approach, a place whose cube is still held after the release opens again), so a label never
+undoes progress the policy made by another path.
 """
 from __future__ import annotations
 
@@ -20,6 +27,7 @@ import numpy as np
 
 from .env import DOWN, TABLE_Z
 from .geometry import quat_to_matrix, rot_z, so3_log
+from .tasks import TRAY_ENTRY_Z, TRAY_INNER_HALF
 
 __all__ = ["ApproachPerturbation", "ScriptedExpert", "run_expert_episode"]
 
@@ -45,13 +53,16 @@ class ScriptedExpert:
     """Task-generic pick / place / go-to expert driven by privileged state.
 
     Parameters are drawn per episode in :meth:`reset` from ``seed``; ``noise=False`` gives the
-    deterministic nominal expert.
+    deterministic nominal expert; ``follow=True`` re-synchronises the plan with the state every
+    step, for labelling states another controller visits (module docstring). Off, the expert's own
+    rollouts are exactly as before.
     """
 
     def __init__(self, seed: int = 0, noise: bool = True, max_translation: float = 0.05,
-                 max_rotation: float = 0.25):
+                 max_rotation: float = 0.25, follow: bool = False):
         self.seed = int(seed)
         self.noise = bool(noise)
+        self.follow = bool(follow)
         self.max_translation = float(max_translation)
         self.max_rotation = float(max_rotation)
         self.plan: List[_Sub] = []
@@ -97,6 +108,8 @@ class ScriptedExpert:
         T = np.asarray(obs["ee_pose"], dtype=np.float64)
         pos, R = T[:3, 3], T[:3, :3]
         objs = obs["state"]["objects"]
+        if self.follow and not self.done:
+            self._resync(obs, objs)
         if self.done or self.sub >= len(self.plan):
             self.done = True
             return self._action(pos, R, pos, _yaw_of(R), grip=self._last_grip, fast=False)
@@ -119,6 +132,51 @@ class ScriptedExpert:
         self.phase = 0
         self.phase_steps = 0
 
+    # ------------------------------------------------------------------ follow mode
+    def _container_of(self, i: int) -> str:
+        """The container sub-task ``i`` (a pick or a place) delivers to ('' for none)."""
+        sub = self.plan[i]
+        if sub.kind == "place":
+            return sub.target
+        nxt = self.plan[i + 1] if i + 1 < len(self.plan) else None
+        return nxt.target if nxt is not None and nxt.kind == "place" else ""
+
+    def _cube_of(self, i: int) -> str:
+        sub = self.plan[i]
+        if sub.kind == "pick":
+            return sub.target
+        return self.plan[i - 1].target if i > 0 and self.plan[i - 1].kind == "pick" else ""
+
+    @staticmethod
+    def _in_container(objs: dict, cube: str, container: str) -> bool:
+        """The cube is over the container's floor and low enough to have entered it (as the tasks judge)."""
+        if container not in objs or cube not in objs:
+            return False
+        c, t = np.asarray(objs[cube]["position"]), np.asarray(objs[container]["position"])
+        return bool(np.all(np.abs(c[:2] - t[:2]) < TRAY_INNER_HALF) and c[2] < TRAY_ENTRY_Z)
+
+    def _resync(self, obs: dict, objs: dict) -> None:
+        """Follow mode: move the plan to where the state says the task is (see the module docstring)."""
+        while self.sub < len(self.plan):
+            sub, cube, box = self.plan[self.sub], self._cube_of(self.sub), self._container_of(self.sub)
+            if sub.kind in ("pick", "place") and cube and box and not self._holding(obs, cube) \
+                    and self._in_container(objs, cube, box):
+                self.sub += 2 if sub.kind == "pick" else 1        # delivered already: pick (+ place) done
+                self.phase = 0
+                self.phase_steps = 0
+                continue
+            break
+        if self.sub >= len(self.plan):
+            self.done = True
+            return
+        sub = self.plan[self.sub]
+        if sub.kind == "pick" and self.phase < 3 and self._holding(obs, sub.target):
+            self.phase = 3                                       # grasped by another path: lift
+            self.phase_steps = 0
+        elif sub.kind == "place" and self.phase == 3 and self._holding(obs, self._cube_of(self.sub)):
+            self.phase = 2                                       # still held after the release: open again
+            self.phase_steps = 0
+
     def _pick(self, obs, sub, pos, R, objs):
         c = objs[sub.target]["position"]
         cube_yaw = _wrap_quarter(_yaw_of(quat_to_matrix(objs[sub.target]["quat"])))
@@ -127,8 +185,8 @@ class ScriptedExpert:
             goal = np.array([c[0], c[1], self.approach_h])
             self.grasp_yaw = cube_yaw
             # descend only once nearly above: travel at approach height
-            if np.linalg.norm(pos[:2] - c[:2]) < 0.012 and abs(_yaw_of(R) - cube_yaw) < 0.06 \
-                    and abs(pos[2] - goal[2]) < 0.03:
+            at_height = (c[2] < pos[2] < goal[2] + 0.03) if self.follow else abs(pos[2] - goal[2]) < 0.03
+            if np.linalg.norm(pos[:2] - c[:2]) < 0.012 and abs(_yaw_of(R) - cube_yaw) < 0.06 and at_height:
                 self._next_phase()
             return self._action(pos, R, goal, cube_yaw, grip=0.0, fast=True)
         if self.phase == 1:      # straight down to the grasp height

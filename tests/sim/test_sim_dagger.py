@@ -1,0 +1,125 @@
+"""On-policy (DAgger) data: the follow-mode expert labels states a policy visits without undoing the
+policy's progress, and `atlasvla collect --policy` writes those episodes (real simulator, a real
+checkpoint the test saves, the real CLI)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from atlasvla_client.sim.expert import ScriptedExpert, run_expert_episode
+
+TASK_NAMES = ["pick-place", "pick-place-order", "return-to-start"]
+
+
+def _expert(env, seed, follow):
+    return ScriptedExpert(seed=seed, max_translation=env.max_translation_step,
+                          max_rotation=env.max_rotation_step, follow=follow)
+
+
+def _drive_until(env, task, seed, stop):
+    """The plain expert drives from the reset until ``stop(obs)``; returns that observation."""
+    obs = env.reset(seed, task=task)
+    ex = _expert(env, seed, follow=False)
+    ex.reset(obs)
+    for _ in range(env.task.max_steps):
+        if stop(obs):
+            return obs
+        obs = env.step(ex.act(obs))
+    raise AssertionError("the expert never reached the state")
+
+
+def test_follow_expert_lifts_a_cube_it_did_not_grasp(make_env):
+    env = make_env("pick-place", image_size=64, render_wrist=False)
+    obs = _drive_until(env, "pick-place", 3, lambda o: o["state"]["held"].get("cube", False))
+    z = obs["ee_pose"][2, 3]
+    follow, plain = _expert(env, 3, True), _expert(env, 3, False)
+    for ex in (follow, plain):
+        ex.reset(obs)
+    a_follow, a_plain = follow.act(obs), plain.act(obs)
+    # a fresh follow-mode expert sees the held cube and keeps it (close, lift) ...
+    assert a_follow[6] == 1.0 and a_follow[2] >= 0.0 and follow.phase == 3
+    # ... where the plain expert, whose plan starts at the approach, would open the gripper
+    assert a_plain[6] == 0.0
+    obs = env.step(a_follow)
+    assert obs["state"]["held"]["cube"] and obs["ee_pose"][2, 3] >= z - 1e-3
+
+
+def test_follow_expert_does_not_repick_a_delivered_cube(make_env):
+    env = make_env("pick-place", image_size=64, render_wrist=False)
+    ok, _, obs = run_expert_episode(env, "pick-place", 5)
+    assert ok
+    follow, plain = _expert(env, 5, True), _expert(env, 5, False)
+    for ex in (follow, plain):
+        ex.reset(obs)
+    a_follow, a_plain = follow.act(obs), plain.act(obs)
+    assert follow.done and np.linalg.norm(a_follow[:3]) < 0.005       # the task is done: hold still
+    assert not plain.done and np.linalg.norm(a_plain[:3]) > 0.01     # the plain plan goes for the cube again
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("task", TASK_NAMES)
+def test_follow_expert_still_solves_each_task_when_it_drives(make_env, task):
+    env = make_env(task, image_size=64, render_wrist=False)
+    wins = 0
+    for seed in range(3):
+        obs = env.reset(seed, task=task)
+        ex = _expert(env, seed, follow=True)
+        ex.reset(obs)
+        for _ in range(env.task.max_steps):
+            obs = env.step(ex.act(obs))
+            if obs["success"] or env.task.failed(env):
+                break
+        wins += bool(obs["success"])
+    assert wins == 3, f"{task}: follow-mode expert solved {wins}/3"
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    torch = pytest.importorskip("torch")
+    from atlasvla.model.policy import AtlasPolicy
+
+    torch.manual_seed(0)
+    return str(AtlasPolicy.from_preset("tiny", seed=0).save(tmp_path_factory.mktemp("ck") / "tiny"))
+
+
+@pytest.mark.slow
+def test_on_policy_collect_records_the_experts_labels_of_the_policys_states(tiny_checkpoint, tmp_path, make_env,
+                                                                            capsys):
+    from atlasvla.model.dataset import SOURCE_DAGGER, list_episodes, read_episode
+    from atlasvla.model.train import load_dataset
+    from atlasvla.server.cli import main
+
+    out = str(tmp_path / "dagger")
+    argv = ["collect", "--task", "return-to-start", "--episodes", "2", "--out", out, "--seed", "40",
+            "--image-size", "128", "--max-steps", "12", "--policy", tiny_checkpoint, "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    paths = list_episodes(out)
+    assert len(paths) == 2
+    env = make_env("return-to-start", image_size=128, render_wrist=False)
+    for i, p in enumerate(paths):
+        ep = read_episode(p)
+        # an untrained policy fails, and the episode is written anyway, as on-policy data
+        assert ep.source == SOURCE_DAGGER and not ep.success and ep.num_steps == 12 and ep.seed == 40 + i
+        assert ep.metadata["policy"] == tiny_checkpoint and ep.metadata["open_loop_steps"] == 8
+        # the first label is the expert's own first action (same reset, same seed) ...
+        demo = []
+        run_expert_episode(env, "return-to-start", 40 + i, max_steps=1, on_step=lambda o, a: demo.append(a))
+        np.testing.assert_allclose(ep.actions[0], demo[0], atol=1e-6)
+        # ... but the policy drove: the recorded motion is not what the labels say
+        dp = np.diff(ep.ee_pose[:, :3, 3], axis=0)
+        assert np.median(np.linalg.norm(dp - ep.actions[:-1, :3], axis=1)) > 0.003
+        assert ep.metadata["label_gap_translation_m"] > 0.003
+    # training keeps failed on-policy episodes (their actions are labels), not failed demonstrations
+    assert list_episodes(out, success_only=True) == []
+    assert len(load_dataset([out])) == 2
+
+
+def test_collect_refuses_a_policy_that_is_not_a_checkpoint(tmp_path, capsys):
+    from atlasvla.server.cli import main
+
+    rc = main(["collect", "--task", "pick-place", "--episodes", "1", "--out", str(tmp_path / "d"),
+               "--policy", str(tmp_path / "nothing-here"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "nothing-here" in err and "is not a checkpoint" in err and "Traceback" not in err
+    assert not list((tmp_path / "d").glob("episode_*.h5"))
