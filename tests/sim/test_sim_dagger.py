@@ -123,3 +123,20 @@ def test_collect_refuses_a_policy_that_is_not_a_checkpoint(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "nothing-here" in err and "is not a checkpoint" in err and "Traceback" not in err
     assert not list((tmp_path / "d").glob("episode_*.h5"))
+
+
+def test_follow_expert_realigns_a_low_hand_beside_the_cube_without_backing_up(make_env):
+    from atlasvla_client.sim.env import DOWN
+
+    env = make_env("pick-place", image_size=64, render_wrist=False)
+    obs = env.reset(8, task="pick-place")
+    c = obs["state"]["objects"]["cube"]["position"]
+    env.teleport_ee(np.array([c[0] + 0.03, c[1], c[2] + 0.05]), DOWN)     # 3 cm beside it, just over its top
+    obs = env.observe()
+    follow, plain = _expert(env, 8, True), _expert(env, 8, False)
+    for ex in (follow, plain):
+        ex.reset(obs)
+    a_follow, a_plain = follow.act(obs), plain.act(obs)
+    assert a_plain[2] > 0.01                        # the plain expert backs up to its approach height ...
+    assert abs(a_follow[2]) < 0.006                 # ... the follow-mode label stays low
+    assert a_follow[0] < -0.01 and a_follow[6] == 0.0   # and moves over the cube, gripper open

@@ -13,9 +13,12 @@ re-tries a grasp that missed and re-picks a cube that dropped.
 ``ScriptedExpert(seed, follow=True)`` labels states it does not drive (on-policy data, DAgger: Ross et
 al., 2011): a policy moves the arm and the expert, called every step, says what it would do there.
 Its plan is then re-synchronised with the state every step (a held target skips to the lift, a cube
-already in the container completes its pick and place, the descent starts from any height above
-the approach, a place whose cube is still held after the release opens again), so a label never
-undoes progress the policy made by another path.
+already in the container completes its pick and place, a hand that is low beside the cube
+re-aligns at its height (rising only to clear the cube) and descends from any height above the
+approach, a place whose cube is still held after the release opens again), so a label never undoes
+progress the policy made by another path. (Without the low re-alignment, the plain expert's
+"back up to the approach height" made 95-98% of the on-policy labels near the table rise, where the
+demonstrations' never do, and one DAgger round taught the policy not to grasp.)
 """
 from __future__ import annotations
 
@@ -122,6 +125,7 @@ class ScriptedExpert:
         return self._goto(obs, sub, pos, R)
 
     _last_grip = 0.0
+    CLEAR_DZ = 0.045     # follow mode: hand height over the cube's centre that clears its top (5 cm cube) by 2 cm
 
     def _next_phase(self):
         self.phase += 1
@@ -183,6 +187,8 @@ class ScriptedExpert:
         held = self._holding(obs, sub.target)
         if self.phase == 0:      # above the cube, gripper open, yaw aligned
             goal = np.array([c[0], c[1], self.approach_h])
+            if self.follow:      # re-align from where the hand is: rise only to clear the cube, not to the approach
+                goal[2] = float(np.clip(pos[2], c[2] + self.CLEAR_DZ, self.approach_h))
             self.grasp_yaw = cube_yaw
             # descend only once nearly above: travel at approach height
             at_height = (c[2] < pos[2] < goal[2] + 0.03) if self.follow else abs(pos[2] - goal[2]) < 0.03
