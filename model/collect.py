@@ -72,6 +72,32 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
+def _new_buffer() -> Dict[str, list]:
+    return {k: [] for k in ("rgb", "depth", "ee_pose", "gripper", "joints", "actions")}
+
+
+def _record(buf: Dict[str, list], obs: dict, action) -> None:
+    """Row t of an episode: the observation at step t and the action recorded for it."""
+    for k in ("rgb", "depth", "ee_pose", "gripper", "joints"):
+        buf[k].append(obs[k])
+    buf["actions"].append(action)
+
+
+def _write_recorded(path: str, buf: Dict[str, list], env, task: str, seed: int, success: bool, source: str,
+                    depth_format: str, metadata: dict) -> None:
+    frame_times = env.render_times
+    write_episode(
+        path, wrist_rgb=np.stack(buf["rgb"]), depth=np.stack(buf["depth"]),
+        ee_pose=np.stack(buf["ee_pose"]), gripper=np.asarray(buf["gripper"]),
+        joints=np.stack(buf["joints"]), actions=np.stack(buf["actions"]),
+        intrinsics=env.intrinsics, hand_to_camera=env.hand_to_camera,
+        instruction=env.instruction, task=task, seed=seed, success=success,
+        control_dt=env.control_dt, source=source, depth_format=depth_format,
+        metadata=dict(metadata, max_translation_step=env.max_translation_step,
+                      max_rotation_step=env.max_rotation_step,
+                      render_mean_s=float(np.mean(frame_times)) if frame_times else None))
+
+
 def collect_episode(env, task: str, index: int, seed: int, out: str, *, max_steps: Optional[int] = None,
                     keep_failures: bool = False, retries: int = 5, depth_format: str = "uint16",
                     noise: bool = True, perturb: float = 0.0) -> Dict[str, Any]:
@@ -85,33 +111,18 @@ def collect_episode(env, task: str, index: int, seed: int, out: str, *, max_step
     attempts: List[Dict[str, Any]] = []
     for attempt in range(retries + 1 if not keep_failures else 1):
         s = int(seed + index + attempt * SEED_STRIDE)
-        buf: Dict[str, list] = {k: [] for k in ("rgb", "depth", "ee_pose", "gripper", "joints", "actions")}
+        buf = _new_buffer()
 
         def record(obs, action):
-            buf["rgb"].append(obs["rgb"])
-            buf["depth"].append(obs["depth"])
-            buf["ee_pose"].append(obs["ee_pose"])
-            buf["gripper"].append(obs["gripper"])
-            buf["joints"].append(obs["joints"])
-            buf["actions"].append(action)
+            _record(buf, obs, action)
 
         dart = ApproachPerturbation(s, sigma_m=perturb) if perturb > 0 else None
         success, steps, _ = run_expert_episode(env, task, s, max_steps=max_steps, noise=noise, on_step=record,
                                                perturb=dart)
         attempts.append(dict(seed=s, success=bool(success), steps=int(steps)))
         if (success or keep_failures) and steps > 0:
-            frame_times = env.render_times
-            write_episode(
-                path, wrist_rgb=np.stack(buf["rgb"]), depth=np.stack(buf["depth"]),
-                ee_pose=np.stack(buf["ee_pose"]), gripper=np.asarray(buf["gripper"]),
-                joints=np.stack(buf["joints"]), actions=np.stack(buf["actions"]),
-                intrinsics=env.intrinsics, hand_to_camera=env.hand_to_camera,
-                instruction=env.instruction, task=task, seed=s, success=success,
-                control_dt=env.control_dt, source="scripted-expert", depth_format=depth_format,
-                metadata=dict(index=index, attempts=attempts, noise=noise, perturb_sigma_m=float(perturb),
-                              max_translation_step=env.max_translation_step,
-                              max_rotation_step=env.max_rotation_step,
-                              render_mean_s=float(np.mean(frame_times)) if frame_times else None))
+            _write_recorded(path, buf, env, task, s, success, "scripted-expert", depth_format,
+                            dict(index=index, attempts=attempts, noise=noise, perturb_sigma_m=float(perturb)))
             return dict(index=index, written=True, success=bool(success), seed=s, steps=int(steps),
                         attempts=attempts, seconds=time.perf_counter() - t0)
     return dict(index=index, written=False, success=False, seed=None, steps=0, attempts=attempts,
@@ -136,41 +147,26 @@ def collect_on_policy_episode(env, task: str, index: int, seed: int, out: str, c
     s = int(seed + index)
     expert = ScriptedExpert(seed=s, noise=noise, max_translation=env.max_translation_step,
                             max_rotation=env.max_rotation_step, follow=True)
-    buf: Dict[str, list] = {k: [] for k in ("rgb", "depth", "ee_pose", "gripper", "joints", "actions", "executed")}
+    buf, executed_actions = _new_buffer(), []
 
     def record(t, obs, executed):
         if t == 0:
             expert.reset(obs)
-        buf["rgb"].append(obs["rgb"])
-        buf["depth"].append(obs["depth"])
-        buf["ee_pose"].append(obs["ee_pose"])
-        buf["gripper"].append(obs["gripper"])
-        buf["joints"].append(obs["joints"])
-        buf["actions"].append(expert.act(obs))          # the label: what the expert would do here
-        buf["executed"].append(np.asarray(executed, np.float32))
+        _record(buf, obs, expert.act(obs))               # the label: what the expert would do here
+        executed_actions.append(np.asarray(executed, np.float32))
 
     ex = ActionChunkExecutor(mode="open_loop", open_loop_steps=open_loop_steps)
     r = run_episode(client, env, task, s, ex, max_steps=max_steps, on_step=record)
     if r.steps == 0:
         return dict(index=index, written=False, success=bool(r.success), seed=s, steps=0,
                     attempts=[dict(seed=s, success=bool(r.success), steps=0)], seconds=time.perf_counter() - t0)
-    labels, executed = np.stack(buf["actions"]), np.stack(buf["executed"])
-    frame_times = env.render_times
-    write_episode(
-        path, wrist_rgb=np.stack(buf["rgb"]), depth=np.stack(buf["depth"]),
-        ee_pose=np.stack(buf["ee_pose"]), gripper=np.asarray(buf["gripper"]),
-        joints=np.stack(buf["joints"]), actions=labels,
-        intrinsics=env.intrinsics, hand_to_camera=env.hand_to_camera,
-        instruction=env.instruction, task=task, seed=s, success=bool(r.success),
-        control_dt=env.control_dt, source=SOURCE_DAGGER, depth_format=depth_format,
-        metadata=dict(index=index, policy=policy_label, open_loop_steps=int(open_loop_steps), noise=noise,
-                      failed_early=bool(r.failed_early), task_state=r.task_state,
-                      # how far the policy's executed actions were from the labels (translation, m; gripper)
-                      label_gap_translation_m=float(np.median(np.linalg.norm(labels[:, :3] - executed[:, :3], axis=1))),
-                      label_gap_gripper=float(np.mean(np.abs(labels[:, 6] - executed[:, 6]))),
-                      max_translation_step=env.max_translation_step,
-                      max_rotation_step=env.max_rotation_step,
-                      render_mean_s=float(np.mean(frame_times)) if frame_times else None))
+    labels, executed = np.stack(buf["actions"]), np.stack(executed_actions)
+    _write_recorded(path, buf, env, task, s, bool(r.success), SOURCE_DAGGER, depth_format, dict(
+        index=index, policy=policy_label, open_loop_steps=int(open_loop_steps), noise=noise,
+        failed_early=bool(r.failed_early), task_state=r.task_state,
+        # how far the policy's executed actions were from the labels (translation, m; gripper)
+        label_gap_translation_m=float(np.median(np.linalg.norm(labels[:, :3] - executed[:, :3], axis=1))),
+        label_gap_gripper=float(np.mean(np.abs(labels[:, 6] - executed[:, 6])))))
     return dict(index=index, written=True, success=bool(r.success), seed=s, steps=int(r.steps),
                 attempts=[dict(seed=s, success=bool(r.success), steps=int(r.steps))],
                 seconds=time.perf_counter() - t0)
