@@ -18,7 +18,7 @@ re-aligns at its height (rising only to clear the cube) and descends from any he
 approach, a place whose cube is still held after the release opens again), so a label never undoes
 progress the policy made by another path. (Without the low re-alignment, the plain expert's
 "back up to the approach height" made 95-98% of the on-policy labels near the table rise, where the
-demonstrations' never do, and one DAgger round taught the policy not to grasp.)
+demonstrations' never do; with it 65-72%. Neither DAgger round helped grasping: see the README.)
 """
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ import numpy as np
 
 from .env import DOWN, TABLE_Z
 from .geometry import quat_to_matrix, rot_z, so3_log
-from .tasks import TRAY_ENTRY_Z, TRAY_INNER_HALF
+from .tasks import TRAY_ENTRY_Z, inside_tray
 
 __all__ = ["ApproachPerturbation", "ScriptedExpert", "run_expert_episode"]
 
@@ -156,8 +156,7 @@ class ScriptedExpert:
         """The cube is over the container's floor and low enough to have entered it (as the tasks judge)."""
         if container not in objs or cube not in objs:
             return False
-        c, t = np.asarray(objs[cube]["position"]), np.asarray(objs[container]["position"])
-        return bool(np.all(np.abs(c[:2] - t[:2]) < TRAY_INNER_HALF) and c[2] < TRAY_ENTRY_Z)
+        return inside_tray(objs[cube]["position"], objs[container]["position"], TRAY_ENTRY_Z)
 
     def _resync(self, obs: dict, objs: dict) -> None:
         """Follow mode: move the plan to where the state says the task is (see the module docstring)."""

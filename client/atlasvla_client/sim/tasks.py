@@ -38,6 +38,12 @@ TRAY_ENTRY_Z = TABLE_Z + 0.09   # cube centre below this while over the floor = 
 TRAY_REST_Z = TABLE_Z + 0.06    # cube centre below this = resting in the tray
 
 
+def inside_tray(cube_position, tray_position, z_max: float = TRAY_REST_Z) -> bool:
+    """A cube centre (base frame, m) over the tray's floor and below ``z_max``."""
+    c, t = np.asarray(cube_position), np.asarray(tray_position)
+    return bool(np.all(np.abs(c[:2] - t[:2]) < TRAY_INNER_HALF) and c[2] < z_max)
+
+
 class Task:
     """Base class. Subclasses set ``name``, ``max_steps`` and implement ``_layout``/``success``."""
 
@@ -81,9 +87,7 @@ class Task:
 
     @staticmethod
     def in_tray(env: PandaTabletopEnv, cube: str, tray: str = "tray", z_max: float = TRAY_REST_Z) -> bool:
-        c = env.object_position(cube)
-        t = env.object_position(tray)
-        return bool(np.all(np.abs(c[:2] - t[:2]) < TRAY_INNER_HALF) and c[2] < z_max)
+        return inside_tray(env.object_position(cube), env.object_position(tray), z_max)
 
     @staticmethod
     def resting_in_tray(env: PandaTabletopEnv, cube: str, tray: str = "tray") -> bool:
