@@ -28,8 +28,8 @@ import torch  # noqa: E402
 from atlasvla.model.config import get_preset  # noqa: E402
 from atlasvla.model.network import AtlasVLA  # noqa: E402
 from atlasvla.model.normalize import ActionStats  # noqa: E402
-from atlasvla.model.train import load_dataset  # noqa: E402
-from atlasvla.model.training import clip_loss, collate_clips, param_groups, prepare_episode  # noqa: E402
+from atlasvla.training.train import load_dataset  # noqa: E402
+from atlasvla.training.clips import clip_loss, collate_clips, param_groups, prepare_episode  # noqa: E402
 
 VARIANTS = {"base": dict(keypoints=0, subgoal_loss_weight=0.0, subgoal_cond=False),
             "subgoal": dict(keypoints=0, subgoal_loss_weight=1.0, subgoal_cond=False),

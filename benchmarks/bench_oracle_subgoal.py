@@ -39,7 +39,7 @@ def _current_target(task) -> str:
 
 
 def _run(checkpoint: str, mode: str, seeds: list[int], image_size: int, task: str = "pick-place") -> list[dict]:
-    from atlasvla.model.local_client import LocalPolicyClient
+    from atlasvla.training.local_client import LocalPolicyClient
     from atlasvla.model.policy import AtlasPolicy
     from atlasvla_client.executor import ActionChunkExecutor
     from atlasvla_client.sim.bridge import run_episode

@@ -128,7 +128,7 @@ class InProcessPolicy:
 
 class ServerProcess:
     def __init__(self, max_batch: int, max_wait_ms: float, threads: int) -> None:
-        cmd = [sys.executable, "-m", "atlasvla.server.cli", "serve", "--preset", "tiny", "--host", "127.0.0.1",
+        cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--preset", "tiny", "--host", "127.0.0.1",
                "--port", "0", "--metrics-port", "-1", "--max-batch", str(max_batch), "--max-batch-wait-ms",
                str(max_wait_ms), "--threads", str(threads), "--max-episodes", "64", "--log-level", "WARNING",
                "--drain-grace-s", "2"]

@@ -12,3 +12,24 @@ def pytest_configure(config):
     except ImportError:  # the client-only environment has no torch
         return
     torch.set_num_threads(1)
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture
+def make_env():
+    """Factory: ``make_env(task, **kwargs)`` -> PandaTabletopEnv (real pybullet), closed at teardown."""
+    pytest.importorskip("pybullet")
+    from atlasvla_client.sim.env import PandaTabletopEnv
+
+    envs = []
+
+    def factory(task="pick-place", **kwargs):
+        env = PandaTabletopEnv(task, **kwargs)
+        envs.append(env)
+        return env
+
+    yield factory
+    for env in envs:
+        env.close()

@@ -199,7 +199,7 @@ def test_half_precision_export_loads_and_acts_like_the_original(tmp_path):
 def test_the_bundled_checkpoint_is_the_default_and_loads_strictly():
     from atlasvla.model.policy import DEFAULT_CHECKPOINT
     meta = json.loads((DEFAULT_CHECKPOINT / "meta.json").read_text())
-    assert meta["step"] > 0 and meta["final_loss"] > 0 and ("atlasvla train" in meta["command"] or "atlasvla.model.train" in meta["command"])
+    assert meta["step"] > 0 and meta["final_loss"] > 0 and ("atlasvla train" in meta["command"] or "atlasvla.training.train" in meta["command"])
     p = AtlasPolicy.default()
     assert not p.checkpoint_id.startswith("untrained") and p.config.preset == "tiny"
     out = p.step(p.new_state([make_spec()]), [make_obs(np.random.default_rng(0), 0)])

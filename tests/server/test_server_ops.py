@@ -184,7 +184,7 @@ def _read_until(proc, needle: str, timeout: float, lines: list) -> str:
 
 def test_sigterm_drains_and_exits(tmp_path):
     env = dict(os.environ, ATLASVLA_LOG_LEVEL="INFO", ATLASVLA_MAX_EPISODES="4")
-    cmd = [sys.executable, "-m", "atlasvla.server.cli", "serve", "--preset", "tiny", "--port", "0",
+    cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--preset", "tiny", "--port", "0",
            "--metrics-port", "-1", "--drain-delay-s", "30", "--drain-grace-s", "30"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(tmp_path / "stderr.log", "w"), text=True,
                             env=env)
@@ -278,7 +278,7 @@ def test_deploy_files_match_the_metrics():
 
 
 def test_bad_checkpoint_exits_with_a_clear_error(tmp_path):
-    cmd = [sys.executable, "-m", "atlasvla.server.cli", "serve", "--checkpoint", str(tmp_path / "missing"),
+    cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--checkpoint", str(tmp_path / "missing"),
            "--port", "0", "--metrics-port", "-1"]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1

@@ -8,7 +8,7 @@ import sys
 MODULES = ["atlasvla_client.sim", "atlasvla_client.sim.env", "atlasvla_client.sim.tasks",
            "atlasvla_client.sim.expert", "atlasvla_client.sim.bridge", "atlasvla_client.sim.video",
            "atlasvla_client.sim.geometry", "atlasvla_client.sim.bench",
-           "atlasvla.model.dataset", "atlasvla.model.collect"]
+           "atlasvla.training.dataset", "atlasvla.training.collect"]
 
 SCRIPT = """
 import importlib, json, sys

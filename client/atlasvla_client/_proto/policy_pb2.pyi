@@ -170,20 +170,22 @@ class StartEpisodeResponse(_message.Message):
     def __init__(self, episode_id: _Optional[str] = ..., server: _Optional[_Union[ServerInfo, _Mapping]] = ..., idle_timeout_s: _Optional[float] = ...) -> None: ...
 
 class StepRequest(_message.Message):
-    __slots__ = ("episode_id", "step_index", "wrist_rgb", "depth", "proprio", "timestamp")
+    __slots__ = ("episode_id", "step_index", "wrist_rgb", "depth", "proprio", "timestamp", "memory_only")
     EPISODE_ID_FIELD_NUMBER: _ClassVar[int]
     STEP_INDEX_FIELD_NUMBER: _ClassVar[int]
     WRIST_RGB_FIELD_NUMBER: _ClassVar[int]
     DEPTH_FIELD_NUMBER: _ClassVar[int]
     PROPRIO_FIELD_NUMBER: _ClassVar[int]
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
+    MEMORY_ONLY_FIELD_NUMBER: _ClassVar[int]
     episode_id: str
     step_index: int
     wrist_rgb: Image
     depth: Tensor
     proprio: Proprio
     timestamp: float
-    def __init__(self, episode_id: _Optional[str] = ..., step_index: _Optional[int] = ..., wrist_rgb: _Optional[_Union[Image, _Mapping]] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., proprio: _Optional[_Union[Proprio, _Mapping]] = ..., timestamp: _Optional[float] = ...) -> None: ...
+    memory_only: bool
+    def __init__(self, episode_id: _Optional[str] = ..., step_index: _Optional[int] = ..., wrist_rgb: _Optional[_Union[Image, _Mapping]] = ..., depth: _Optional[_Union[Tensor, _Mapping]] = ..., proprio: _Optional[_Union[Proprio, _Mapping]] = ..., timestamp: _Optional[float] = ..., memory_only: _Optional[bool] = ...) -> None: ...
 
 class Action(_message.Message):
     __slots__ = ("step_index", "values")

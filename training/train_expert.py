@@ -77,7 +77,7 @@ def cache_conditions(model, prepared: list[dict], batch: int = 16, progress=None
     """Roll each prepared episode (training.prepare_episode) through `model.observe` from its first,
     anchored frame with memories carried step to step, in eval mode (sensor depth, as at inference),
     `batch` episodes at a time. Returns the conditions of every real step (padding excluded)."""
-    from .training import collate_clips
+    from .clips import collate_clips
 
     was_training = model.training
     model.eval()
@@ -122,7 +122,7 @@ def expert_loss(model, cache: ConditionCache, idx: torch.Tensor, generator: torc
                 train_subgoal: bool = True) -> tuple[torch.Tensor, dict[str, float]]:
     """L_act on cached steps `idx` (condition dropout and the subgoal condition as in
     AtlasVLA.diffusion_loss) plus, with a subgoal head, subgoal_loss_weight x its MSE."""
-    from .network import Conditions
+    from atlasvla.model.network import Conditions
 
     dev = next(model.parameters()).device
     cond = Conditions(cache.ego[idx].to(dev), cache.world[idx].to(dev))
@@ -136,10 +136,10 @@ def expert_loss(model, cache: ConditionCache, idx: torch.Tensor, generator: torc
 
 
 def train_expert(args: argparse.Namespace) -> dict:
-    from .checkpoint import load_weights, read_config, save_checkpoint
-    from .network import AtlasVLA
+    from atlasvla.model.checkpoint import load_weights, read_config, save_checkpoint
+    from atlasvla.model.network import AtlasVLA
     from .train import _lr_at, load_dataset, save_loss_curve   # the same warmup + cosine schedule
-    from .training import prepare_episode
+    from .clips import prepare_episode
 
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)

@@ -1,7 +1,7 @@
 """`atlasvla train`: train a policy on a demonstration dataset (HDF5 episodes, see model/dataset.py).
 
     atlasvla train --data data/pick-place --preset tiny --out runs/ckpt --steps 400
-    torchrun --nproc-per-node 2 -m atlasvla.model.train --data ... --out ...   (DDP, gloo on CPU / NCCL on GPU)
+    torchrun --nproc-per-node 2 -m atlasvla.training.train --data ... --out ...   (DDP, gloo on CPU / NCCL on GPU)
 
 Every clip starts at an episode's first frame (the anchored frame) and runs to the episode's end, so
 the ego bank consolidates (episodes are longer than L) exactly as it does online. Memories are
@@ -22,8 +22,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import ABLATIONS, get_preset
-from .normalize import ActionStats
+from atlasvla.model.config import ABLATIONS, get_preset
+from atlasvla.model.normalize import ActionStats
 
 TRAIN_STATE = "train_state.pt"   # optimizer + progress, our own file: loaded with weights_only=True
 
@@ -80,7 +80,7 @@ def _parse_overrides(items: list[str], cfg) -> dict:
 
 def load_dataset(folders: list[str], max_episodes: int = 0):
     from .dataset import list_episodes, read_episode
-    from .training import EpisodeArrays
+    from .clips import EpisodeArrays
 
     eps = []
     for folder in folders:
@@ -125,9 +125,9 @@ def save_loss_curve(losses: list[float], path: Path) -> None:
 
 
 def train(args: argparse.Namespace) -> dict:
-    from .checkpoint import read_config, save_checkpoint
-    from .network import AtlasVLA
-    from .training import clip_loss, collate_clips, param_groups, prepare_episode
+    from atlasvla.model.checkpoint import read_config, save_checkpoint
+    from atlasvla.model.network import AtlasVLA
+    from .clips import clip_loss, collate_clips, param_groups, prepare_episode
 
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -157,13 +157,13 @@ def train(args: argparse.Namespace) -> dict:
     opt = torch.optim.AdamW(param_groups(model, args.keypoint_lr_mult, args.goal_lr_mult), lr=args.lr, weight_decay=args.weight_decay)
     start, losses = 0, []
     if args.init_from and not resume:
-        from .checkpoint import load_weights_for_finetuning
+        from atlasvla.model.checkpoint import load_weights_for_finetuning
         fresh = load_weights_for_finetuning(args.init_from, model)
         if rank == 0:
             print(f"initialised from {args.init_from}; {len(fresh)} tensors start fresh: "
                   f"{sorted({n.split('.')[0] for n in fresh})}", flush=True)
     if resume:
-        from .checkpoint import load_weights
+        from atlasvla.model.checkpoint import load_weights
         load_weights(out, model)
         st = torch.load(out / TRAIN_STATE, map_location="cpu", weights_only=True)
         opt.load_state_dict(st["optimizer"])
@@ -220,7 +220,7 @@ def train(args: argparse.Namespace) -> dict:
 
 def _probe(out: Path, model, prepared, stats, step: int, n: int, bar) -> None:
     """Append the conditioning probe (training.conditioning_probe) to probe.jsonl beside the checkpoint."""
-    from .training import conditioning_probe
+    from .clips import conditioning_probe
     # the layouts are spread over the dataset (every k-th episode), so they differ
     stride = max(1, len(prepared) // n)
     res = {"step": step, **{k: round(v, 5) for k, v in conditioning_probe(model, prepared[::stride][:n], stats).items()}}
@@ -239,13 +239,13 @@ def _command_line() -> str:
     argv = sys.argv[1:]
     if argv[:1] == ["train"]:                       # atlasvla train ...
         return "atlasvla " + " ".join(argv)
-    world = int(os.environ.get("WORLD_SIZE", "1"))   # python -m / torchrun -m atlasvla.model.train ...
+    world = int(os.environ.get("WORLD_SIZE", "1"))   # python -m / torchrun -m atlasvla.training.train ...
     launcher = f"torchrun --standalone --nproc-per-node {world} -m" if world > 1 else "python -m"
-    return f"{launcher} atlasvla.model.train " + " ".join(argv)
+    return f"{launcher} atlasvla.training.train " + " ".join(argv)
 
 
 def _save(out: Path, model, cfg, stats, opt, step: int, losses: list[float], args, seconds: float, n_eps: int) -> None:
-    from .checkpoint import save_checkpoint
+    from atlasvla.model.checkpoint import save_checkpoint
     meta = {
         "command": _command_line(),
         "data": args.data, "episodes": n_eps, "seed": args.seed, "step": step, "batch": args.batch,
@@ -267,7 +267,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-if __name__ == "__main__":   # torchrun -m atlasvla.model.train ...
+if __name__ == "__main__":   # torchrun -m atlasvla.training.train ...
     parser = argparse.ArgumentParser(prog="atlasvla train")
     add_arguments(parser)
     raise SystemExit(run(parser.parse_args()))

@@ -9,7 +9,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from atlasvla.model.evaluate import wilson_interval  # noqa: E402
+from atlasvla.training.evaluate import wilson_interval  # noqa: E402
 from atlasvla.model.policy import AtlasPolicy  # noqa: E402
 
 
@@ -24,7 +24,7 @@ def _env():
 
 def _eval(checkpoint, out, *args):
     """`atlasvla eval --task pick-place` in a subprocess -> (completed process, the JSON it wrote)."""
-    r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "eval", "--task", "pick-place",
+    r = subprocess.run([sys.executable, "-m", "atlasvla.cli", "eval", "--task", "pick-place",
                         "--checkpoint", checkpoint, "--json", str(out), *args],
                        env=_env(), timeout=300, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -45,7 +45,7 @@ def test_eval_writes_json_with_simulator_judged_outcomes(checkpoint, tmp_path):
     assert all(e["task_state"]["name"] == "pick-place" and e["failed_early"] is False for e in res["per_episode"])
     assert "pick-place" in r.stdout
     # `atlasvla compare` reads what eval wrote: the run against itself agrees on every seed
-    c = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "compare", str(tmp_path / "eval.json"),
+    c = subprocess.run([sys.executable, "-m", "atlasvla.cli", "compare", str(tmp_path / "eval.json"),
                         str(tmp_path / "eval.json")], env=_env(), timeout=60, capture_output=True, text=True)
     assert c.returncode == 0 and "0 / 0, p = 1.000" in c.stdout, c.stderr
 
@@ -68,7 +68,7 @@ def test_eval_blend_executor_queries_every_open_loop_steps_and_says_so(checkpoin
 
 def test_demo_serves_a_checkpoint_and_runs_episodes_through_grpc(checkpoint, tmp_path):
     video, out = tmp_path / "demo.gif", tmp_path / "demo.json"
-    r = subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "demo", "--checkpoint", checkpoint, "--episodes", "1",
+    r = subprocess.run([sys.executable, "-m", "atlasvla.cli", "demo", "--checkpoint", checkpoint, "--episodes", "1",
                         "--max-steps", "5", "--video", str(video), "--json", str(out)],
                        env=_env(), timeout=300, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]

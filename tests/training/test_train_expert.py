@@ -12,8 +12,8 @@ from atlasvla.model.config import get_preset
 from atlasvla.model.network import AtlasVLA
 from atlasvla.model.normalize import ActionStats
 from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation
-from atlasvla.model.train_expert import cache_conditions, expert_loss, expert_parameters
-from atlasvla.model.training import prepare_episode
+from atlasvla.training.train_expert import cache_conditions, expert_loss, expert_parameters
+from atlasvla.training.clips import prepare_episode
 
 from .test_training import synthetic_episode, write_synthetic_dataset
 
@@ -98,7 +98,7 @@ def test_train_expert_cli_writes_a_checkpoint_with_the_parents_encoder_and_resum
     stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
     save_checkpoint(tmp_path / "parent", parent_model, cfg, stats, {"note": "made by the test"})
     out = tmp_path / "expert"
-    cmd = [sys.executable, "-m", "atlasvla.server.cli", "train-expert", "--init-from", str(tmp_path / "parent"),
+    cmd = [sys.executable, "-m", "atlasvla.cli", "train-expert", "--init-from", str(tmp_path / "parent"),
            "--data", str(data), "--out", str(out), "--batch", "16", "--threads", "1", "--no-progress",
            "--save-every", "3"]
     env = dict(os.environ, OMP_NUM_THREADS="1")
@@ -133,7 +133,7 @@ def test_train_expert_subgoal_final_is_recorded_in_the_new_config(tmp_path):
     stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
     save_checkpoint(tmp_path / "parent", AtlasVLA(cfg), cfg, stats, {"note": "made by the test"})
     out = tmp_path / "expert"
-    subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "train-expert", "--init-from", str(tmp_path / "parent"),
+    subprocess.run([sys.executable, "-m", "atlasvla.cli", "train-expert", "--init-from", str(tmp_path / "parent"),
                     "--data", str(data), "--out", str(out), "--batch", "8", "--threads", "1", "--no-progress",
                     "--steps", "1", "--subgoal-final"], check=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300)
     child = AtlasPolicy.from_checkpoint(out)

@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from atlasvla.model.compare import EvalRun, compare, fisher_one_sided, mcnemar_one_sided
+from atlasvla.training.compare import EvalRun, compare, fisher_one_sided, mcnemar_one_sided
 
 
 def _write_eval(path, task, outcomes, policy):
@@ -47,7 +47,7 @@ def test_compare_pairs_runs_on_the_same_seeds(tmp_path):
 
 
 def _cli(*args):
-    return subprocess.run([sys.executable, "-m", "atlasvla.server.cli", "compare", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "atlasvla.cli", "compare", *map(str, args)],
                           capture_output=True, text=True, timeout=60)
 
 
@@ -84,7 +84,7 @@ def _with_metric(path, values):
 
 
 def test_metric_sign_test_counts_layouts_where_the_reference_is_better(tmp_path):
-    from atlasvla.model.compare import compare_metric, metric_value
+    from atlasvla.training.compare import compare_metric, metric_value
 
     a = _with_metric(_write_eval(tmp_path / "a.json", "return-to-start", [1, 0, 0, 0, 0], "full"),
                      [0.01, 0.04, 0.05, 0.20, None])

@@ -8,7 +8,7 @@ import h5py
 import numpy as np
 import pytest
 
-from atlasvla.model.dataset import (SCHEMA_VERSION, DatasetError, episode_path, is_complete, list_episodes,
+from atlasvla.training.dataset import (SCHEMA_VERSION, DatasetError, episode_path, is_complete, list_episodes,
                                     load_index, read_episode, read_episode_attrs, write_episode, write_index)
 
 

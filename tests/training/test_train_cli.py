@@ -29,7 +29,7 @@ def _env():
 
 def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path):
     out = tmp_path / "ck"
-    cmd = [sys.executable, "-m", "atlasvla.server.cli", "train", "--data", str(dataset), "--out", str(out),
+    cmd = [sys.executable, "-m", "atlasvla.cli", "train", "--data", str(dataset), "--out", str(out),
            "--batch", "2", "--loss-steps", "2", "--threads", "1", "--no-progress", "--save-every", "2", *TINY]
     subprocess.run(cmd + ["--steps", "2"], check=True, env=_env(), timeout=300)
     meta = json.loads((out / "meta.json").read_text())
@@ -48,14 +48,14 @@ def test_torchrun_with_two_processes_trains_and_its_checkpoint_loads(dataset, tm
     # retrieval attention (whose key biases get no gradient), the case that once broke DDP.
     out = tmp_path / "ddp"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "atlasvla.model.train", "--data", str(dataset), "--out", str(out), "--steps", "3",
+           "-m", "atlasvla.training.train", "--data", str(dataset), "--out", str(out), "--steps", "3",
            "--batch", "2", "--loss-steps", "3", "--diffusion-repeats", "2", "--threads", "1", "--no-progress",
            *TINY, "--set", "patch_size=8"]
     r = subprocess.run(cmd, env=_env(), timeout=400, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((out / "meta.json").read_text())
     assert meta["world_size"] == 2 and meta["step"] == 3 and meta["diffusion_repeats"] == 2
-    assert meta["command"].startswith("torchrun --standalone --nproc-per-node 2 -m atlasvla.model.train --data ")
+    assert meta["command"].startswith("torchrun --standalone --nproc-per-node 2 -m atlasvla.training.train --data ")
     AtlasPolicy.from_checkpoint(out)
     probe = [json.loads(line) for line in (out / "probe.jsonl").read_text().splitlines()]
     assert probe[-1]["step"] == 3 and probe[-1]["demo_std_y"] > 0

@@ -3,7 +3,7 @@
     atlasvla collect --task pick-place --episodes 200 --out data/pick-place --seed 0 --workers 2 \\
         --image-size 128
 
-Episode ``i`` is written to ``OUT/episode_{i:06d}.h5`` (schema: :mod:`atlasvla.model.dataset`) from
+Episode ``i`` is written to ``OUT/episode_{i:06d}.h5`` (schema: :mod:`atlasvla.training.dataset`) from
 layout seed ``seed + i``. Only successful demonstrations are kept by default: when the expert fails
 on a seed, episode ``i`` is retried with seed ``seed + i + k * 1000003`` (k = 1..``--retries``); the
 file records the seed actually used. ``--keep-failures`` writes the first attempt whatever its
@@ -22,7 +22,7 @@ eval`` executes them) while the scripted expert, in follow mode, labels every vi
 action it would take there (:class:`~atlasvla_client.sim.expert.ScriptedExpert`, ``follow=True``).
 The file records the policy's frames and the expert's labels as ``actions``, source ``"dagger"``,
 and ``success`` = the policy's outcome; it is written whatever the outcome (training uses on-policy
-episodes either way: :func:`atlasvla.model.dataset.trainable`), one attempt per seed.
+episodes either way: :func:`atlasvla.training.dataset.trainable`), one attempt per seed.
 """
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ from typing import Any, Dict, List, Optional
 
 import numpy as np
 
-from atlasvla.model.dataset import episode_path, is_complete, write_episode, write_index
+from atlasvla.training.dataset import episode_path, is_complete, write_episode, write_index
 
 SEED_STRIDE = 1_000_003
 
@@ -133,14 +133,14 @@ def collect_on_policy_episode(env, task: str, index: int, seed: int, out: str, c
                               open_loop_steps: int = 8, max_steps: Optional[int] = None,
                               depth_format: str = "uint16", noise: bool = True,
                               policy_label: str = "") -> Dict[str, Any]:
-    """One DAgger episode: ``client`` (a PolicyClient or :class:`~atlasvla.model.local_client.LocalPolicyClient`)
+    """One DAgger episode: ``client`` (a PolicyClient or :class:`~atlasvla.training.local_client.LocalPolicyClient`)
     drives the arm from layout seed ``seed + index``; the follow-mode expert labels each visited state.
     Writes it whatever the outcome and returns a summary dict."""
     from atlasvla_client.executor import ActionChunkExecutor
     from atlasvla_client.sim.bridge import run_episode
     from atlasvla_client.sim.expert import ScriptedExpert
 
-    from atlasvla.model.dataset import SOURCE_DAGGER
+    from atlasvla.training.dataset import SOURCE_DAGGER
 
     path = episode_path(out, index)
     t0 = time.perf_counter()
@@ -186,7 +186,7 @@ def _worker_init(task: str, image_size: int, options: dict, policy: Optional[dic
     if policy is not None:                      # on-policy collection: this worker's own in-process policy
         import torch
 
-        from atlasvla.model.local_client import LocalPolicyClient
+        from atlasvla.training.local_client import LocalPolicyClient
         from atlasvla.model.policy import AtlasPolicy
 
         torch.set_num_threads(max(1, int(policy["threads"])))

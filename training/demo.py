@@ -29,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def start_server(checkpoint: str | None, timeout_s: float) -> tuple[subprocess.Popen, str]:
     """`atlasvla serve --port 0` in a subprocess; returns (process, 'host:port') once it is ready."""
-    cmd = [sys.executable, "-m", "atlasvla.server.cli", "serve", "--host", "127.0.0.1", "--port", "0",
+    cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--host", "127.0.0.1", "--port", "0",
            "--metrics-port", "-1"]
     if checkpoint:
         cmd += ["--checkpoint", checkpoint]

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .policy import AtlasPolicy, EpisodeSpec, Observation
+from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation
 
 
 @dataclass

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from .backbone import tokenize
-from .config import AtlasConfig
-from .network import AtlasVLA, StepBatch
-from .normalize import ActionStats
+from atlasvla.model.backbone import tokenize
+from atlasvla.model.config import AtlasConfig
+from atlasvla.model.network import AtlasVLA, StepBatch
+from atlasvla.model.normalize import ActionStats
 
 
 @dataclass

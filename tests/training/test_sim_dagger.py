@@ -85,9 +85,9 @@ def tiny_checkpoint(tmp_path_factory):
 @pytest.mark.slow
 def test_on_policy_collect_records_the_experts_labels_of_the_policys_states(tiny_checkpoint, tmp_path, make_env,
                                                                             capsys):
-    from atlasvla.model.dataset import SOURCE_DAGGER, list_episodes, read_episode
-    from atlasvla.model.train import load_dataset
-    from atlasvla.server.cli import main
+    from atlasvla.training.dataset import SOURCE_DAGGER, list_episodes, read_episode
+    from atlasvla.training.train import load_dataset
+    from atlasvla.cli import main
 
     out = str(tmp_path / "dagger")
     argv = ["collect", "--task", "return-to-start", "--episodes", "2", "--out", out, "--seed", "40",
@@ -116,7 +116,7 @@ def test_on_policy_collect_records_the_experts_labels_of_the_policys_states(tiny
 
 
 def test_collect_refuses_a_policy_that_is_not_a_checkpoint(tmp_path, capsys):
-    from atlasvla.server.cli import main
+    from atlasvla.cli import main
 
     rc = main(["collect", "--task", "pick-place", "--episodes", "1", "--out", str(tmp_path / "d"),
                "--policy", str(tmp_path / "nothing-here"), "--no-progress"])

@@ -6,12 +6,12 @@ import os
 import numpy as np
 import pytest
 
-from atlasvla.model.dataset import list_episodes, load_index, read_episode
+from atlasvla.training.dataset import list_episodes, load_index, read_episode
 
 
 @pytest.mark.slow
 def test_collect_twice_is_resumable(tmp_path, capsys):
-    from atlasvla.server.cli import main
+    from atlasvla.cli import main
 
     out = str(tmp_path / "demos")
     argv = ["collect", "--task", "pick-place", "--episodes", "2", "--out", out, "--seed", "7",
@@ -34,7 +34,7 @@ def test_collect_twice_is_resumable(tmp_path, capsys):
     capsys.readouterr()
 
     # second run: nothing new
-    from atlasvla.model.collect import collect
+    from atlasvla.training.collect import collect
 
     summary = collect("pick-place", 2, out, seed=7, workers=2, image_size=128, progress=False)
     assert summary["skipped_existing"] == 2 and summary["written"] == 0 and summary["expert_attempts"] == 0
@@ -47,15 +47,15 @@ def test_collect_twice_is_resumable(tmp_path, capsys):
 
 
 def test_collect_rejects_unknown_task(tmp_path):
-    from atlasvla.model.collect import collect
+    from atlasvla.training.collect import collect
 
     with pytest.raises(ValueError, match="unknown task"):
         collect("juggle", 1, str(tmp_path), progress=False)
 
 
 def test_collect_with_perturb_records_clean_actions_of_a_pushed_arm(tmp_path):
-    from atlasvla.model.collect import collect
-    from atlasvla.model.dataset import read_episode
+    from atlasvla.training.collect import collect
+    from atlasvla.training.dataset import read_episode
 
     def drift(ep):          # how far the arm's path departs from what its recorded actions describe (m)
         return np.abs(np.cumsum(np.diff(ep.ee_pose[:, :3, 3], axis=0)[:, :2] - ep.actions[:-1, :2], axis=0)).max()

@@ -5,7 +5,7 @@ import torch
 from atlasvla.model.config import get_preset
 from atlasvla.model.network import AtlasVLA
 from atlasvla.model.normalize import ActionStats
-from atlasvla.model.training import (EpisodeArrays, chunk_targets, clip_loss, collate_clips, prepare_episode,
+from atlasvla.training.clips import (EpisodeArrays, chunk_targets, clip_loss, collate_clips, prepare_episode,
                                      subgoal_targets)
 
 
@@ -28,7 +28,7 @@ def synthetic_episode(seed: int, T: int = 12, size: int = 64) -> EpisodeArrays:
 
 def write_synthetic_dataset(folder, n: int = 3, T: int = 8) -> list[EpisodeArrays]:
     """n synthetic episodes written as a real on-disk dataset (model/dataset.py); returns them."""
-    from atlasvla.model.dataset import write_episode
+    from atlasvla.training.dataset import write_episode
 
     eps = [synthetic_episode(i, T=T) for i in range(n)]
     for i, e in enumerate(eps):
@@ -92,7 +92,7 @@ def test_repeated_noise_draws_make_the_diffusion_loss_estimate_less_noisy():
 
 
 def test_conditioning_probe_sees_identical_frames_as_identical_and_reports_the_demo_spread():
-    from atlasvla.model.training import conditioning_probe
+    from atlasvla.training.clips import conditioning_probe
     torch.manual_seed(0)
     cfg = get_preset("tiny", image_size=64, ego_len=4, world_capacity=256)
     model = AtlasVLA(cfg)
@@ -198,7 +198,7 @@ def test_the_subgoal_loss_teaches_the_conditioning_where_the_target_is():
     # identical pose and text: only reading the image can order the four predictions correctly
     assert after < 0.2 * target[:, 0].var().item() and after < 0.2 * before, (before, after)
     assert np.corrcoef(pred[:, 0].numpy(), target[:, 0].numpy())[0, 1] > 0.9
-    from atlasvla.model.training import conditioning_probe     # the trainer's probe reports the same
+    from atlasvla.training.clips import conditioning_probe     # the trainer's probe reports the same
     probe = conditioning_probe(model, prep, stats)
     grasp_x = target[:, 0].numpy() * cfg.subgoal_scale_m
     assert abs(probe["subgoal_spread_m"] - np.abs(grasp_x - grasp_x.mean()).mean() / 2) < 1e-6   # x and y averaged
@@ -206,7 +206,7 @@ def test_the_subgoal_loss_teaches_the_conditioning_where_the_target_is():
 
 
 def test_param_groups_give_the_stem_and_the_goal_path_their_own_lr_and_miss_no_parameter():
-    from atlasvla.model.training import param_groups
+    from atlasvla.training.clips import param_groups
     m = AtlasVLA(get_preset("tiny"))
     assert m.denoiser.goal is not None                           # `tiny` has the goal path
     groups = param_groups(m, keypoint_lr_mult=10.0, goal_lr_mult=4.0)

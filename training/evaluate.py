@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import ABLATIONS
+from atlasvla.model.config import ABLATIONS
 
 
 def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -127,7 +127,7 @@ def _make_client(args: argparse.Namespace):
     import torch
 
     from .local_client import LocalPolicyClient
-    from .policy import DEFAULT_CHECKPOINT, AtlasPolicy
+    from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy
     torch.set_num_threads(max(1, args.threads))
     ck = args.checkpoint or str(DEFAULT_CHECKPOINT)
     policy = AtlasPolicy.from_checkpoint(ck, ablations=args.ablate)

@@ -1,0 +1,3 @@
+from atlasvla.cli import main
+
+raise SystemExit(main())
