@@ -13,6 +13,7 @@ training layouts' flattened conditions) reads it instead. Prints one JSON object
 
     python benchmarks/bench_grounding.py --data data/pick-place [--iters 76] [--threads 1] [--json FILE]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,12 +29,14 @@ import torch  # noqa: E402
 from atlasvla.model.config import get_preset  # noqa: E402
 from atlasvla.model.network import AtlasVLA  # noqa: E402
 from atlasvla.model.normalize import ActionStats  # noqa: E402
-from atlasvla.training.train import load_dataset  # noqa: E402
 from atlasvla.training.clips import clip_loss, collate_clips, param_groups, prepare_episode  # noqa: E402
+from atlasvla.training.train import load_dataset  # noqa: E402
 
-VARIANTS = {"base": dict(keypoints=0, subgoal_loss_weight=0.0, subgoal_cond=False),
-            "subgoal": dict(keypoints=0, subgoal_loss_weight=1.0, subgoal_cond=False),
-            "keypoints": dict(keypoints=8, subgoal_loss_weight=1.0, subgoal_cond=False)}
+VARIANTS = {
+    "base": dict(keypoints=0, subgoal_loss_weight=0.0, subgoal_cond=False),
+    "subgoal": dict(keypoints=0, subgoal_loss_weight=1.0, subgoal_cond=False),
+    "keypoints": dict(keypoints=8, subgoal_loss_weight=1.0, subgoal_cond=False),
+}
 
 
 @torch.no_grad()
@@ -49,7 +52,7 @@ def _read_subgoal(model, train_clip, held_clip) -> np.ndarray:
         held = _conditions(model, held_clip)
         if model.subgoal_head is not None:
             return model.predict_subgoal(held).numpy()
-        tr = _conditions(model, train_clip)                       # linear probe on the conditions
+        tr = _conditions(model, train_clip)  # linear probe on the conditions
         feat = lambda c: np.c_[torch.cat([c.ego.flatten(1), c.world.flatten(1)], -1).numpy(), np.ones(c.ego.shape[0])]
         w, *_ = np.linalg.lstsq(feat(tr), train_clip.subgoal[:, 0, :3].numpy(), rcond=1e-3)
         return feat(held) @ w
@@ -57,8 +60,9 @@ def _read_subgoal(model, train_clip, held_clip) -> np.ndarray:
         model.train()
 
 
-def run(variant: str, data: str, iters: int, n_train: int, n_held: int, batch: int, every: int, lr: float,
-        seed: int) -> list[dict]:
+def run(
+    variant: str, data: str, iters: int, n_train: int, n_held: int, batch: int, every: int, lr: float, seed: int
+) -> list[dict]:
     eps = load_dataset([data], n_train + n_held)
     cfg = get_preset("tiny", **VARIANTS[variant])
     stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
@@ -68,8 +72,10 @@ def run(variant: str, data: str, iters: int, n_train: int, n_held: int, batch: i
     truth = held_clip.subgoal[:, 0, :3].numpy() * cfg.subgoal_scale_m
     torch.manual_seed(seed)
     model = AtlasVLA(cfg).train()
-    opt = torch.optim.AdamW([{k: v for k, v in g.items() if k != "lr_mult"} | {"lr": lr * g["lr_mult"]}
-                             for g in param_groups(model, 10.0)], lr=lr)          # as `atlasvla train`
+    opt = torch.optim.AdamW(
+        [{k: v for k, v in g.items() if k != "lr_mult"} | {"lr": lr * g["lr_mult"]} for g in param_groups(model, 10.0)],
+        lr=lr,
+    )  # as `atlasvla train`
     g, rng = torch.Generator().manual_seed(seed), np.random.default_rng(seed)
     rows, t0 = [], time.perf_counter()
     for it in range(iters):
@@ -106,8 +112,15 @@ def main() -> None:
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     rows = [r for v in a.variants for r in run(v, a.data, a.iters, a.train, a.held, a.batch, a.every, a.lr, a.seed)]
-    out = {"benchmark": "grounding", "data": a.data, "train_layouts": a.train, "held_out_layouts": a.held,
-           "batch": a.batch, "threads": a.threads, "rows": rows}
+    out = {
+        "benchmark": "grounding",
+        "data": a.data,
+        "train_layouts": a.train,
+        "held_out_layouts": a.held,
+        "batch": a.batch,
+        "threads": a.threads,
+        "rows": rows,
+    }
     print(json.dumps(out))
     cols = ["variant", "iter", "err_x_m", "const_x_m", "corr_x", "err_y_m", "const_y_m", "corr_y", "wall_s"]
     print(" | ".join(f"{c:>10}" for c in cols))

@@ -9,6 +9,7 @@ adds the keypoint stem and the subgoal-conditioned denoiser to `tiny`).
 Targets (issue 2): world-memory update at capacity <= 5% of a tiny step; a tiny step for one episode
 <= 60 ms on 2 cores with 10 DDIM steps and CFG.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,13 @@ def _obs(rng, t, size):
     pose = np.eye(4)
     pose[:3, :3] = np.diag([1.0, -1.0, -1.0])
     pose[:3, 3] = [0.4 + 0.005 * t, 0.1 * np.sin(t / 10), 0.3]
-    return Observation(rng.integers(0, 256, (size, size, 3), dtype=np.uint8), pose, 0.0, t,
-                       rng.uniform(0.2, 0.5, (size, size)).astype(np.float32))
+    return Observation(
+        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
+        pose,
+        0.0,
+        t,
+        rng.uniform(0.2, 0.5, (size, size)).astype(np.float32),
+    )
 
 
 def bench_step(policy, B, repeats, size):
@@ -62,18 +68,34 @@ def bench_world_update(cfg, B, repeats):
     P, D, C = cfg.tokens_per_frame, cfg.d_model, cfg.world_capacity
     mem = empty_world_memory(B, C, D)
     t = 0
-    while int(mem.num_tokens().min()) < C:                         # fill to capacity with new voxels
+    while int(mem.num_tokens().min()) < C:  # fill to capacity with new voxels
         pts = torch.rand(B, P, 3, generator=g) * 3.0
-        mem = update_world_memory(mem, torch.randn(B, P, D, generator=g), pts, torch.ones(B, P), torch.full((B,), t),
-                                  voxel_size=cfg.voxel_size, decay=cfg.world_decay, window=10 ** 6)
+        mem = update_world_memory(
+            mem,
+            torch.randn(B, P, D, generator=g),
+            pts,
+            torch.ones(B, P),
+            torch.full((B,), t),
+            voxel_size=cfg.voxel_size,
+            decay=cfg.world_decay,
+            window=10**6,
+        )
         t += 1
     times = []
     for i in range(repeats):
         pts = torch.rand(B, P, 3, generator=g) * 3.0
         feats = torch.randn(B, P, D, generator=g)
         t0 = time.perf_counter()
-        mem = update_world_memory(mem, feats, pts, torch.ones(B, P), torch.full((B,), t + i),
-                                  voxel_size=cfg.voxel_size, decay=cfg.world_decay, window=10 ** 6)
+        mem = update_world_memory(
+            mem,
+            feats,
+            pts,
+            torch.ones(B, P),
+            torch.full((B,), t + i),
+            voxel_size=cfg.voxel_size,
+            decay=cfg.world_decay,
+            window=10**6,
+        )
         times.append((time.perf_counter() - t0) * 1e3)
     assert int(mem.num_tokens().max()) <= C
     return statistics.median(times)
@@ -97,19 +119,40 @@ def main() -> None:
             s8 = bench_step(policy, 8, a.repeats, a.image_size)
             w1 = bench_world_update(cfg, 1, a.repeats)
             w8 = bench_world_update(cfg, 8, a.repeats)
-        rows.append({"threads": th, "step_ms_1ep": s1, "step_ms_8ep": s8, "step_ms_per_ep_at_8": s8 / 8,
-                     "world_update_full_ms_1ep": w1, "world_update_full_ms_8ep": w8,
-                     "world_update_share_1ep": w1 / s1, "world_update_share_8ep": w8 / s8})
-    result = {"preset": cfg.preset, "checkpoint": a.checkpoint, "keypoints": cfg.keypoints, "subgoal_cond": cfg.subgoal_cond,
-              "ddim_steps": cfg.ddim_steps, "cfg_scale": cfg.cfg_scale,
-              "world_capacity": cfg.world_capacity, "tokens_per_frame": cfg.tokens_per_frame,
-              "parameters": count_parameters(policy.model), "rows": rows,
-              "targets": {"step_ms_1ep": 60.0, "world_update_share": 0.05}}
-    print(f"{'threads':>7} {'step 1 ep':>10} {'step 8 ep':>10} {'per ep @8':>10} {'world@cap 1':>12} {'world@cap 8':>12} {'share 1':>8} {'share 8':>8}")
+        rows.append(
+            {
+                "threads": th,
+                "step_ms_1ep": s1,
+                "step_ms_8ep": s8,
+                "step_ms_per_ep_at_8": s8 / 8,
+                "world_update_full_ms_1ep": w1,
+                "world_update_full_ms_8ep": w8,
+                "world_update_share_1ep": w1 / s1,
+                "world_update_share_8ep": w8 / s8,
+            }
+        )
+    result = {
+        "preset": cfg.preset,
+        "checkpoint": a.checkpoint,
+        "keypoints": cfg.keypoints,
+        "subgoal_cond": cfg.subgoal_cond,
+        "ddim_steps": cfg.ddim_steps,
+        "cfg_scale": cfg.cfg_scale,
+        "world_capacity": cfg.world_capacity,
+        "tokens_per_frame": cfg.tokens_per_frame,
+        "parameters": count_parameters(policy.model),
+        "rows": rows,
+        "targets": {"step_ms_1ep": 60.0, "world_update_share": 0.05},
+    }
+    print(
+        f"{'threads':>7} {'step 1 ep':>10} {'step 8 ep':>10} {'per ep @8':>10} {'world@cap 1':>12} {'world@cap 8':>12} {'share 1':>8} {'share 8':>8}"
+    )
     for r in rows:
-        print(f"{r['threads']:>7} {r['step_ms_1ep']:>8.1f}ms {r['step_ms_8ep']:>8.1f}ms {r['step_ms_per_ep_at_8']:>8.1f}ms "
-              f"{r['world_update_full_ms_1ep']:>10.2f}ms {r['world_update_full_ms_8ep']:>10.2f}ms "
-              f"{r['world_update_share_1ep'] * 100:>7.1f}% {r['world_update_share_8ep'] * 100:>7.1f}%")
+        print(
+            f"{r['threads']:>7} {r['step_ms_1ep']:>8.1f}ms {r['step_ms_8ep']:>8.1f}ms {r['step_ms_per_ep_at_8']:>8.1f}ms "
+            f"{r['world_update_full_ms_1ep']:>10.2f}ms {r['world_update_full_ms_8ep']:>10.2f}ms "
+            f"{r['world_update_share_1ep'] * 100:>7.1f}% {r['world_update_share_8ep'] * 100:>7.1f}%"
+        )
     print("parameters:", ", ".join(f"{k} {v / 1e6:.2f}M" for k, v in result["parameters"].items()))
     print(json.dumps(result))
     if a.json:

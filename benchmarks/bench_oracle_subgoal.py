@@ -16,6 +16,7 @@ cube (cm), and which cubes entered the tray in which order.
 
     python benchmarks/bench_oracle_subgoal.py --checkpoint runs/a --checkpoint runs/b --episodes 20 --seed 100000
 """
+
 from __future__ import annotations
 
 import argparse
@@ -27,8 +28,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-RELEASE_HEIGHT_M = 0.10   # the nominal expert's release height above the table (sim.expert: release_h)
-GRASP_DZ_M = -0.004       # the nominal expert's grasp height relative to the cube centre (sim.expert: grasp_dz)
+RELEASE_HEIGHT_M = 0.10  # the nominal expert's release height above the table (sim.expert: release_h)
+GRASP_DZ_M = -0.004  # the nominal expert's grasp height relative to the cube centre (sim.expert: grasp_dz)
 
 
 def _current_target(task) -> str:
@@ -39,8 +40,8 @@ def _current_target(task) -> str:
 
 
 def _run(checkpoint: str, mode: str, seeds: list[int], image_size: int, task: str = "pick-place") -> list[dict]:
-    from atlasvla.training.local_client import LocalPolicyClient
     from atlasvla.model.policy import AtlasPolicy
+    from atlasvla.training.local_client import LocalPolicyClient
     from atlasvla_client.executor import ActionChunkExecutor
     from atlasvla_client.sim.bridge import run_episode
     from atlasvla_client.sim.env import PandaTabletopEnv
@@ -53,6 +54,7 @@ def _run(checkpoint: str, mode: str, seeds: list[int], image_size: int, task: st
     out = []
     with PandaTabletopEnv(image_size=image_size, on_slow_render="warn") as env:
         if mode == "oracle":
+
             def oracle(cond):
                 p = env.ee_pose()[:3, 3]
                 cube = _current_target(env.task)
@@ -63,7 +65,8 @@ def _run(checkpoint: str, mode: str, seeds: list[int], image_size: int, task: st
                     g = env.object_position(cube) + np.array([0.0, 0.0, GRASP_DZ_M])
                 o = torch.tensor((g - p) / m.cfg.subgoal_scale_m, dtype=torch.float32)[None]
                 return o.expand(cond.ego.shape[0], 3)
-            m.goal_condition = oracle          # this process's own policy object only
+
+            m.goal_condition = oracle  # this process's own policy object only
         client = LocalPolicyClient(pol)
         for s in seeds:
             log = []
@@ -73,16 +76,25 @@ def _run(checkpoint: str, mode: str, seeds: list[int], image_size: int, task: st
                 if not first:
                     first.append(env.task.info["targets"][0])
                 log.append((obs["ee_pose"][:3, 3].copy(), float(a[6]), env.object_position(first[0]).copy()))
-            r = run_episode(client, env, task, s, ActionChunkExecutor(mode="open_loop", open_loop_steps=8),
-                            on_step=on_step)
+
+            r = run_episode(
+                client, env, task, s, ActionChunkExecutor(mode="open_loop", open_loop_steps=8), on_step=on_step
+            )
             grip = np.array([g for _, g, _ in log])
             closes = np.nonzero((grip[1:] > 0.5) & (grip[:-1] < 0.5))[0] + 1
             off = None
             if len(closes):
                 p, _, c = log[closes[0]]
                 off = [round(float(v) * 100, 2) for v in (p[:2] - c[:2])]
-            out.append({"seed": s, "success": bool(r.success), "steps": int(r.steps), "first_close_offset_cm": off,
-                        "entered": list(r.task_state.get("entered", []))})
+            out.append(
+                {
+                    "seed": s,
+                    "success": bool(r.success),
+                    "steps": int(r.steps),
+                    "first_close_offset_cm": off,
+                    "entered": list(r.task_state.get("entered", [])),
+                }
+            )
     return out
 
 
@@ -103,16 +115,26 @@ def main() -> None:
         for mode in ("learned", "oracle"):
             eps = _run(ck, mode, seeds, args.image_size, args.task)
             offs = [np.hypot(*e["first_close_offset_cm"]) for e in eps if e["first_close_offset_cm"] is not None]
-            res["runs"].append({"checkpoint": ck, "mode": mode, "successes": sum(e["success"] for e in eps),
-                                "episodes": len(eps),
-                                "episodes_with_a_cube_in_the_tray": sum(bool(e["entered"]) for e in eps),
-                                "median_first_close_offset_cm": round(float(np.median(offs)), 2) if offs else None,
-                                "per_episode": eps})
+            res["runs"].append(
+                {
+                    "checkpoint": ck,
+                    "mode": mode,
+                    "successes": sum(e["success"] for e in eps),
+                    "episodes": len(eps),
+                    "episodes_with_a_cube_in_the_tray": sum(bool(e["entered"]) for e in eps),
+                    "median_first_close_offset_cm": round(float(np.median(offs)), 2) if offs else None,
+                    "per_episode": eps,
+                }
+            )
     print(json.dumps(res))
-    print(f"\n{'checkpoint':40s} {'subgoal':8s} {'success':>9s} {'median |first close - cube| cm':>32s} {'a cube in':>9s}")
+    print(
+        f"\n{'checkpoint':40s} {'subgoal':8s} {'success':>9s} {'median |first close - cube| cm':>32s} {'a cube in':>9s}"
+    )
     for r in res["runs"]:
-        print(f"{r['checkpoint']:40s} {r['mode']:8s} {r['successes']:>4d}/{r['episodes']:<4d} "
-              f"{r['median_first_close_offset_cm']!s:>32s} {r['episodes_with_a_cube_in_the_tray']:>9d}")
+        print(
+            f"{r['checkpoint']:40s} {r['mode']:8s} {r['successes']:>4d}/{r['episodes']:<4d} "
+            f"{r['median_first_close_offset_cm']!s:>32s} {r['episodes_with_a_cube_in_the_tray']:>9d}"
+        )
     if args.json:
         with open(args.json, "w") as f:
             json.dump(res, f, indent=1)

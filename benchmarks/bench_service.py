@@ -13,6 +13,7 @@ Measures, with the server in its own process (``atlasvla serve`` on 127.0.0.1, p
 
 Prints a table and a JSON document (also written to ``--json`` if given).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -36,6 +37,7 @@ SIZE = 224
 
 
 # --- inputs ---------------------------------------------------------------------------------------
+
 
 def make_frames(n: int, seed: int = 0) -> list[np.ndarray]:
     """Smooth synthetic scenes (blobs on a gradient) so the JPEGs have realistic sizes."""
@@ -71,8 +73,12 @@ def h2c() -> np.ndarray:
 
 
 def start_request(seed: int) -> pb.StartEpisodeRequest:
-    return pb.StartEpisodeRequest(instruction="put the red cube in the bowl", intrinsics=intrinsics(),
-                                  hand_to_camera=pb.Matrix4x4(values=h2c().reshape(-1).tolist()), seed=seed)
+    return pb.StartEpisodeRequest(
+        instruction="put the red cube in the bowl",
+        intrinsics=intrinsics(),
+        hand_to_camera=pb.Matrix4x4(values=h2c().reshape(-1).tolist()),
+        seed=seed,
+    )
 
 
 def step_requests(jpegs: list[bytes], n: int) -> list[pb.StepRequest]:
@@ -93,6 +99,7 @@ def pct(values, q) -> float:
 
 # --- in-process baseline --------------------------------------------------------------------------
 
+
 class InProcessPolicy:
     """The same tiny policy in this process, stepped on the already-decoded frames (the baseline)."""
 
@@ -105,8 +112,17 @@ class InProcessPolicy:
         self.Observation = Observation
         self.frames = frames_rgb
         self.policy = AtlasPolicy.from_preset("tiny", seed=0)
-        spec = EpisodeSpec(instruction="put the red cube in the bowl", fx=200.0, fy=200.0, cx=SIZE / 2,
-                           cy=SIZE / 2, width=SIZE, height=SIZE, hand_to_camera=h2c(), seed=0)
+        spec = EpisodeSpec(
+            instruction="put the red cube in the bowl",
+            fx=200.0,
+            fy=200.0,
+            cx=SIZE / 2,
+            cy=SIZE / 2,
+            width=SIZE,
+            height=SIZE,
+            hand_to_camera=h2c(),
+            seed=0,
+        )
         self.state = self.policy.new_state([spec])
         cfg = self.policy.config
         self.info = dict(preset=cfg.preset, image_size=cfg.image_size, checkpoint_id=self.policy.checkpoint_id)
@@ -126,12 +142,35 @@ class InProcessPolicy:
 
 # --- server process -------------------------------------------------------------------------------
 
+
 class ServerProcess:
     def __init__(self, max_batch: int, max_wait_ms: float, threads: int) -> None:
-        cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--preset", "tiny", "--host", "127.0.0.1",
-               "--port", "0", "--metrics-port", "-1", "--max-batch", str(max_batch), "--max-batch-wait-ms",
-               str(max_wait_ms), "--threads", str(threads), "--max-episodes", "64", "--log-level", "WARNING",
-               "--drain-grace-s", "2"]
+        cmd = [
+            sys.executable,
+            "-m",
+            "atlasvla.cli",
+            "serve",
+            "--preset",
+            "tiny",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            "0",
+            "--metrics-port",
+            "-1",
+            "--max-batch",
+            str(max_batch),
+            "--max-batch-wait-ms",
+            str(max_wait_ms),
+            "--threads",
+            str(threads),
+            "--max-episodes",
+            "64",
+            "--log-level",
+            "WARNING",
+            "--drain-grace-s",
+            "2",
+        ]
         self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         self.target: Optional[str] = None
         deadline = time.time() + 120
@@ -155,8 +194,15 @@ class ServerProcess:
             self.proc.kill()
 
 
-async def _episode_stream(stub, seed: int, reqs: list[pb.StepRequest], rtts: Optional[list], server_t: Optional[list],
-                          start_evt: Optional[asyncio.Event] = None, after_first: Optional[asyncio.Barrier] = None):
+async def _episode_stream(
+    stub,
+    seed: int,
+    reqs: list[pb.StepRequest],
+    rtts: Optional[list],
+    server_t: Optional[list],
+    start_evt: Optional[asyncio.Event] = None,
+    after_first: Optional[asyncio.Barrier] = None,
+):
     eid = (await stub.StartEpisode(start_request(seed))).episode_id
     call = stub.StreamSteps()
     t_first_done = None
@@ -171,8 +217,15 @@ async def _episode_stream(stub, seed: int, reqs: list[pb.StepRequest], rtts: Opt
         if rtts is not None:
             rtts.append(dt)
         if server_t is not None:
-            server_t.append((resp.timing.queue_ms, resp.timing.preprocess_ms, resp.timing.model_ms,
-                             resp.timing.total_ms, resp.timing.batch_size))
+            server_t.append(
+                (
+                    resp.timing.queue_ms,
+                    resp.timing.preprocess_ms,
+                    resp.timing.model_ms,
+                    resp.timing.total_ms,
+                    resp.timing.batch_size,
+                )
+            )
         if i == 0 and after_first is not None:
             await after_first.wait()  # all episodes warmed up: start the clock together
             t_first_done = time.perf_counter()
@@ -209,13 +262,20 @@ async def bench_latency(target: str, reqs: list[pb.StepRequest], warmup: int, in
     # model-time noise; an upper bound on the overhead (it also counts the model's own resize/normalise).
     paired = np.asarray(rtts) - server_t[:, 2]
     stream = dict(
-        p50_ms=pct(rtts, 50), p99_ms=pct(rtts, 99), mean_ms=float(np.mean(rtts)), n=len(rtts),
-        paired_overhead_p50_ms=pct(paired, 50), paired_overhead_p99_ms=pct(paired, 99),
-        server_queue_p50_ms=pct(server_t[:, 0], 50), server_preprocess_p50_ms=pct(server_t[:, 1], 50),
-        server_model_p50_ms=pct(server_t[:, 2], 50), server_total_p50_ms=pct(server_t[:, 3], 50),
+        p50_ms=pct(rtts, 50),
+        p99_ms=pct(rtts, 99),
+        mean_ms=float(np.mean(rtts)),
+        n=len(rtts),
+        paired_overhead_p50_ms=pct(paired, 50),
+        paired_overhead_p99_ms=pct(paired, 99),
+        server_queue_p50_ms=pct(server_t[:, 0], 50),
+        server_preprocess_p50_ms=pct(server_t[:, 1], 50),
+        server_model_p50_ms=pct(server_t[:, 2], 50),
+        server_total_p50_ms=pct(server_t[:, 3], 50),
     )
-    in_process = dict(p50_ms=pct(base, 50), p99_ms=pct(base, 99), mean_ms=float(np.mean(base)), n=len(base),
-                      **inproc.info)
+    in_process = dict(
+        p50_ms=pct(base, 50), p99_ms=pct(base, 99), mean_ms=float(np.mean(base)), n=len(base), **inproc.info
+    )
     return dict(stream=stream, in_process=in_process)
 
 
@@ -226,16 +286,22 @@ async def bench_throughput(target: str, reqs: list[pb.StepRequest], episodes: in
         stub = pbg.PolicyServiceStub(ch)
         barrier = asyncio.Barrier(episodes)
         server_t: list = []
-        t0s = await asyncio.gather(*[
-            _episode_stream(stub, 100 + k, reqs, None, server_t, after_first=barrier) for k in range(episodes)
-        ])
+        t0s = await asyncio.gather(
+            *[_episode_stream(stub, 100 + k, reqs, None, server_t, after_first=barrier) for k in range(episodes)]
+        )
         t_end = time.perf_counter()
     t_start = min(t0s)
     timed_steps = episodes * (len(reqs) - 1)
     wall = t_end - t_start
     batch = [b for (_, _, _, _, b) in server_t]
-    return dict(episodes=episodes, steps=timed_steps, wall_s=wall, steps_per_s=timed_steps / wall,
-                mean_batch=float(np.mean(batch)), max_batch=int(np.max(batch)))
+    return dict(
+        episodes=episodes,
+        steps=timed_steps,
+        wall_s=wall,
+        steps_per_s=timed_steps / wall,
+        mean_batch=float(np.mean(batch)),
+        max_batch=int(np.max(batch)),
+    )
 
 
 def main(argv: Optional[list[str]] = None) -> int:
@@ -266,16 +332,23 @@ def main(argv: Optional[list[str]] = None) -> int:
     counts = [int(x) for x in args.episodes.split(",") if x.strip()]
 
     result: dict = dict(
-        benchmark="bench_service", frame=f"{SIZE}x{SIZE} JPEG q{args.jpeg_quality}",
-        mean_jpeg_bytes=int(np.mean([len(j) for j in jpegs])), threads=args.threads,
-        max_batch_wait_ms=args.max_batch_wait_ms, cpu_count=os.cpu_count(), python=platform.python_version(),
-        omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"), load_avg_start=list(os.getloadavg()),
+        benchmark="bench_service",
+        frame=f"{SIZE}x{SIZE} JPEG q{args.jpeg_quality}",
+        mean_jpeg_bytes=int(np.mean([len(j) for j in jpegs])),
+        threads=args.threads,
+        max_batch_wait_ms=args.max_batch_wait_ms,
+        cpu_count=os.cpu_count(),
+        python=platform.python_version(),
+        omp_wait_policy=os.environ.get("OMP_WAIT_POLICY"),
+        load_avg_start=list(os.getloadavg()),
     )
     inproc = InProcessPolicy(decoded, args.threads)
 
     throughput: dict = {}
-    servers = {"batching_on": ServerProcess(args.max_batch, args.max_batch_wait_ms, args.threads),
-               "batching_off": ServerProcess(1, args.max_batch_wait_ms, args.threads)}
+    servers = {
+        "batching_on": ServerProcess(args.max_batch, args.max_batch_wait_ms, args.threads),
+        "batching_off": ServerProcess(1, args.max_batch_wait_ms, args.threads),
+    }
     try:
         print(f"stream latency vs in-process, {n_lat} steps interleaved ...", file=sys.stderr, flush=True)
         result.update(asyncio.run(bench_latency(servers["batching_on"].target, lat_reqs, args.warmup, inproc)))
@@ -287,7 +360,8 @@ def main(argv: Optional[list[str]] = None) -> int:
                 for label, srv in servers.items():
                     print(f"throughput rep {rep + 1}/{args.repeats} {label} x{n} ...", file=sys.stderr, flush=True)
                     runs.setdefault(label, {}).setdefault(str(n), []).append(
-                        asyncio.run(bench_throughput(srv.target, thr_reqs, n)))
+                        asyncio.run(bench_throughput(srv.target, thr_reqs, n))
+                    )
         for label, per_n in runs.items():
             for n, rs in per_n.items():
                 order = np.argsort([r["steps_per_s"] for r in rs])
@@ -313,25 +387,42 @@ def main(argv: Optional[list[str]] = None) -> int:
 
     ip, st = result["in_process"], result["stream"]
     print()
-    print(f"AtlasVLA service benchmark: tiny preset (model input {ip['image_size']}), {result['frame']} "
-          f"(~{result['mean_jpeg_bytes']} B), loopback, {args.threads} torch threads, {os.cpu_count()} CPUs")
+    print(
+        f"AtlasVLA service benchmark: tiny preset (model input {ip['image_size']}), {result['frame']} "
+        f"(~{result['mean_jpeg_bytes']} B), loopback, {args.threads} torch threads, {os.cpu_count()} CPUs"
+    )
     print(f"{'latency (1 episode)':<34}{'p50 ms':>10}{'p99 ms':>10}")
     print(f"{'in-process policy.step':<34}{ip['p50_ms']:>10.2f}{ip['p99_ms']:>10.2f}")
     print(f"{'StreamSteps round trip':<34}{st['p50_ms']:>10.2f}{st['p99_ms']:>10.2f}")
-    print(f"{'overhead (stream - in-process)':<34}{result['overhead_p50_ms']:>10.2f}{result['overhead_p99_ms']:>10.2f}"
-          f"   target p50 <= 3 ms: {'met' if result['targets']['overhead_p50_le_3ms'] else 'NOT met'}")
-    print(f"{'paired overhead (rtt - model)':<34}{st['paired_overhead_p50_ms']:>10.2f}{st['paired_overhead_p99_ms']:>10.2f}")
-    print(f"  server side p50: queue {st['server_queue_p50_ms']:.2f} ms, preprocess {st['server_preprocess_p50_ms']:.2f}"
-          f" ms, model {st['server_model_p50_ms']:.2f} ms, total {st['server_total_p50_ms']:.2f} ms")
+    print(
+        f"{'overhead (stream - in-process)':<34}{result['overhead_p50_ms']:>10.2f}{result['overhead_p99_ms']:>10.2f}"
+        f"   target p50 <= 3 ms: {'met' if result['targets']['overhead_p50_le_3ms'] else 'NOT met'}"
+    )
+    print(
+        f"{'paired overhead (rtt - model)':<34}{st['paired_overhead_p50_ms']:>10.2f}{st['paired_overhead_p99_ms']:>10.2f}"
+    )
+    print(
+        f"  server side p50: queue {st['server_queue_p50_ms']:.2f} ms, preprocess {st['server_preprocess_p50_ms']:.2f}"
+        f" ms, model {st['server_model_p50_ms']:.2f} ms, total {st['server_total_p50_ms']:.2f} ms"
+    )
     print()
     print(f"{'throughput (steps/s)':<22}" + "".join(f"{f'{n} ep':>12}" for n in counts))
     for label in ("batching_off", "batching_on"):
         row = throughput[label]
         print(f"{label.replace('_', ' '):<22}" + "".join(f"{row[str(n)]['steps_per_s']:>12.1f}" for n in counts))
-    print(f"{'mean batch (on)':<22}" + "".join(f"{throughput['batching_on'][str(n)]['mean_batch']:>12.2f}" for n in counts))
-    print(f"{'speedup':<22}" + "".join(f"{result['speedup'][str(n)]:>11.2f}x" for n in counts)
-          + (f"   target >= 2.5x at 8: {'met' if result['targets']['speedup_at_8_ge_2_5x'] else 'NOT met'}"
-             if "8" in result["speedup"] else ""))
+    print(
+        f"{'mean batch (on)':<22}"
+        + "".join(f"{throughput['batching_on'][str(n)]['mean_batch']:>12.2f}" for n in counts)
+    )
+    print(
+        f"{'speedup':<22}"
+        + "".join(f"{result['speedup'][str(n)]:>11.2f}x" for n in counts)
+        + (
+            f"   target >= 2.5x at 8: {'met' if result['targets']['speedup_at_8_ge_2_5x'] else 'NOT met'}"
+            if "8" in result["speedup"]
+            else ""
+        )
+    )
     print()
     text = json.dumps(result, indent=2)
     print(text)

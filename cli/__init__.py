@@ -4,6 +4,7 @@ Each subcommand is a module with `add_arguments(parser)` and `run(args) -> int`,
 command runs, so `atlasvla info` does not load gRPC and `atlasvla serve` does not load the simulator.
 The training tools need the `[train]` extra; without it their commands say how to install it.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -16,8 +17,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("atlasvla.server.serve", "start the gRPC policy service"),
     "collect": ("atlasvla.training.collect", "collect scripted-expert demonstrations in the simulator"),
     "train": ("atlasvla.training.train", "train a policy on a demonstration dataset"),
-    "train-expert": ("atlasvla.training.train_expert",
-                     "fine-tune the action expert on conditions cached from a frozen checkpoint"),
+    "train-expert": (
+        "atlasvla.training.train_expert",
+        "fine-tune the action expert on conditions cached from a frozen checkpoint",
+    ),
     "eval": ("atlasvla.training.evaluate", "closed-loop evaluation in the simulator"),
     "compare": ("atlasvla.training.compare", "compare the success of `atlasvla eval` JSON files, with exact tests"),
     "demo": ("atlasvla.training.demo", "serve the bundled checkpoint and run closed-loop episodes"),
@@ -35,8 +38,11 @@ def _load(name: str):
         if extra is None:
             raise
         where = "atlasvla-client[sim]" if extra == "sim" else "atlasvla[train]"
-        print(f"atlasvla {name}: needs {exc.name!r}, which the server install leaves out; "
-              f"install it with: pip install '{where}'", file=sys.stderr)
+        print(
+            f"atlasvla {name}: needs {exc.name!r}, which the server install leaves out; "
+            f"install it with: pip install '{where}'",
+            file=sys.stderr,
+        )
         raise SystemExit(2) from exc
 
 

@@ -6,6 +6,7 @@
 layout (`layers.N.self_attn.q_proj.weight`, ...), so a local safetensors folder of LLaMA weights maps
 onto it by name with `load_llama_weights`.
 """
+
 from __future__ import annotations
 
 import json
@@ -41,20 +42,30 @@ class TinyBackbone(nn.Module):
         self.embed = nn.Embedding(cfg.vocab_size, d)
         self.text_pos = nn.Parameter(torch.randn(1, cfg.max_text_tokens, d) * 0.02)
         self.vis_pos = nn.Parameter(torch.randn(1, cfg.tokens_per_frame, d) * 0.02)
-        self.type_emb = nn.Parameter(torch.randn(5, d) * 0.02)   # text, visual, world, proprio, query
-        self.blocks = nn.ModuleList([EncoderBlock(d, cfg.backbone_heads, cfg.backbone_ffn_mult)
-                                     for _ in range(cfg.backbone_depth)])
+        self.type_emb = nn.Parameter(torch.randn(5, d) * 0.02)  # text, visual, world, proprio, query
+        self.blocks = nn.ModuleList(
+            [EncoderBlock(d, cfg.backbone_heads, cfg.backbone_ffn_mult) for _ in range(cfg.backbone_depth)]
+        )
         self.norm = nn.LayerNorm(d)
 
-    def forward(self, text_ids: torch.Tensor, text_mask: torch.Tensor, visual: torch.Tensor,
-                world: torch.Tensor | None, proprio: torch.Tensor | None, queries: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self,
+        text_ids: torch.Tensor,
+        text_mask: torch.Tensor,
+        visual: torch.Tensor,
+        world: torch.Tensor | None,
+        proprio: torch.Tensor | None,
+        queries: torch.Tensor,
+    ) -> torch.Tensor:
         """text_ids [B, Lt], visual [B, P, d], world [B, P, d] | None, proprio [B, 1, d] | None,
         queries [B, N, d] -> Z_ego [B, N, d]."""
         B = visual.shape[0]
-        n = int(text_mask.sum(1).max())            # drop trailing padding columns (masked anyway)
+        n = int(text_mask.sum(1).max())  # drop trailing padding columns (masked anyway)
         text_ids, text_mask = text_ids[:, :n], text_mask[:, :n]
-        parts = [self.embed(text_ids) + self.text_pos[:, : text_ids.shape[1]] + self.type_emb[0],
-                 visual + self.vis_pos + self.type_emb[1]]
+        parts = [
+            self.embed(text_ids) + self.text_pos[:, : text_ids.shape[1]] + self.type_emb[0],
+            visual + self.vis_pos + self.type_emb[1],
+        ]
         masks = [text_mask, torch.ones(B, visual.shape[1], dtype=torch.bool, device=visual.device)]
         if world is not None:
             parts.append(world + self.type_emb[2])
@@ -67,10 +78,11 @@ class TinyBackbone(nn.Module):
         x, mask = torch.cat(parts, 1), torch.cat(masks, 1)
         for b in self.blocks:
             x = b(x, mask)
-        return self.norm(x[:, -queries.shape[1]:])
+        return self.norm(x[:, -queries.shape[1] :])
 
 
 # ---- paper backbone: LLaMA-2 decoder -------------------------------------------------------------
+
 
 class RMSNorm(nn.Module):
     def __init__(self, dim: int, eps: float = 1e-5) -> None:
@@ -85,9 +97,9 @@ class RMSNorm(nn.Module):
 def _rope(x: torch.Tensor, pos: torch.Tensor, theta: float = 10000.0) -> torch.Tensor:
     d = x.shape[-1]
     inv = 1.0 / theta ** (torch.arange(0, d, 2, device=x.device, dtype=torch.float32) / d)
-    ang = pos[:, None].float() * inv[None]                        # [L, d/2]
+    ang = pos[:, None].float() * inv[None]  # [L, d/2]
     cos, sin = torch.cat([ang.cos()] * 2, -1), torch.cat([ang.sin()] * 2, -1)
-    x1, x2 = x[..., : d // 2], x[..., d // 2:]
+    x1, x2 = x[..., : d // 2], x[..., d // 2 :]
     return x * cos + torch.cat([-x2, x1], -1) * sin
 
 
@@ -101,7 +113,9 @@ class LlamaAttention(nn.Module):
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         B, L, D = x.shape
         pos = torch.arange(L, device=x.device)
-        q, k, v = (p(x).view(B, L, self.h, D // self.h).transpose(1, 2) for p in (self.q_proj, self.k_proj, self.v_proj))
+        q, k, v = (
+            p(x).view(B, L, self.h, D // self.h).transpose(1, 2) for p in (self.q_proj, self.k_proj, self.v_proj)
+        )
         q, k = _rope(q, pos), _rope(k, pos)
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         return self.o_proj(y.transpose(1, 2).reshape(B, L, D))
@@ -149,7 +163,7 @@ class LlamaBackbone(nn.Module):
         mask = causal[None, None] & pad[:, None, None, :]
         for layer in self.layers:
             x = layer(x, mask)
-        return self.norm(x[:, -queries.shape[1]:])
+        return self.norm(x[:, -queries.shape[1] :])
 
 
 def load_llama_weights(module: LlamaBackbone, folder: str | Path) -> None:
@@ -159,12 +173,14 @@ def load_llama_weights(module: LlamaBackbone, folder: str | Path) -> None:
 
     folder = Path(folder)
     index = folder / "model.safetensors.index.json"
-    files = sorted(set(json.loads(index.read_text())["weight_map"].values())) if index.exists() else ["model.safetensors"]
+    files = (
+        sorted(set(json.loads(index.read_text())["weight_map"].values())) if index.exists() else ["model.safetensors"]
+    )
     state: dict[str, torch.Tensor] = {}
     for f in files:
         for k, v in load_file(str(folder / f)).items():
             if k.startswith("model."):
-                state[k[len("model."):]] = v
+                state[k[len("model.") :]] = v
     own = module.state_dict()
     missing = sorted(set(own) - set(state))
     bad = [k for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]

@@ -8,6 +8,7 @@
 Loading validates the config and that every tensor is present with the exact shape and nothing else
 is there; anything else is refused with a `CheckpointError`.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -27,8 +28,9 @@ class CheckpointError(ValueError):
     """The folder is not a valid AtlasVLA checkpoint."""
 
 
-def save_checkpoint(folder: str | Path, model: torch.nn.Module, cfg: AtlasConfig, stats: ActionStats,
-                    meta: dict[str, Any] | None = None) -> Path:
+def save_checkpoint(
+    folder: str | Path, model: torch.nn.Module, cfg: AtlasConfig, stats: ActionStats, meta: dict[str, Any] | None = None
+) -> Path:
     from safetensors.torch import save_file
 
     folder = Path(folder)
@@ -75,14 +77,21 @@ def load_weights(folder: str | Path, model: torch.nn.Module) -> str:
     own = model.state_dict()
     missing = sorted(set(own) - set(state))
     extra = sorted(set(state) - set(own))
-    wrong = [f"{k}: {tuple(state[k].shape)} != {tuple(own[k].shape)}"
-             for k in own if k in state and tuple(state[k].shape) != tuple(own[k].shape)]
+    wrong = [
+        f"{k}: {tuple(state[k].shape)} != {tuple(own[k].shape)}"
+        for k in own
+        if k in state and tuple(state[k].shape) != tuple(own[k].shape)
+    ]
     if missing or extra or wrong:
-        raise CheckpointError(f"{path} does not match the config: missing {missing[:5]}, "
-                              f"unexpected {extra[:5]}, wrong shapes {wrong[:5]}")
+        raise CheckpointError(
+            f"{path} does not match the config: missing {missing[:5]}, unexpected {extra[:5]}, wrong shapes {wrong[:5]}"
+        )
     half = (torch.float16, torch.bfloat16)
-    bad_dtype = [k for k in own if state[k].dtype != own[k].dtype
-                 and not (state[k].dtype in half and own[k].dtype == torch.float32)]
+    bad_dtype = [
+        k
+        for k in own
+        if state[k].dtype != own[k].dtype and not (state[k].dtype in half and own[k].dtype == torch.float32)
+    ]
     if bad_dtype:
         raise CheckpointError(f"{path}: wrong dtypes for {bad_dtype[:5]}")
     # half-precision storage (see export_checkpoint) is widened to the model's float32
@@ -102,8 +111,11 @@ def load_weights_for_finetuning(folder: str | Path, model: torch.nn.Module) -> l
     path, state = _read_weights(folder)
     own = model.state_dict()
     extra = sorted(set(state) - set(own))
-    wrong = [f"{k}: {tuple(state[k].shape)} != {tuple(own[k].shape)}"
-             for k in state if k in own and tuple(state[k].shape) != tuple(own[k].shape)]
+    wrong = [
+        f"{k}: {tuple(state[k].shape)} != {tuple(own[k].shape)}"
+        for k in state
+        if k in own and tuple(state[k].shape) != tuple(own[k].shape)
+    ]
     if extra or wrong:
         raise CheckpointError(f"{path} cannot initialise this model: unexpected {extra[:5]}, wrong shapes {wrong[:5]}")
     model.load_state_dict({k: v.to(own[k].dtype) for k, v in state.items()}, strict=False)

@@ -8,21 +8,22 @@ chunk 16, DDIM 10 steps, CFG 1.5, condition dropout 0.1, world capacity 2048, vo
 Values the paper leaves open are our choices and say so below (window W, decay lambda, sizes
 of the `tiny` preset).
 """
+
 from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 # Ablation switches of the paper's Table "Ablation" (plus "w/o world conditioning in the DiT").
 ABLATIONS: tuple[str, ...] = (
-    "world",          # w/o persistent world memory (no world tokens anywhere, C_world = null)
-    "ego",            # w/o ego-working memory (bank disabled: C_ego retrieves from the current Z_ego only)
-    "world_update",   # w/o spatio-temporal update: naive accumulation (no voxel fusion, no window, FIFO)
-    "spatial_pe",     # w/o E_spatial in Eq. 3
-    "temporal_pe",    # w/o E_temporal in Eq. 3 and Eq. 7
-    "world_cond",     # w/o world-context attention in the DiT (world memory still built)
+    "world",  # w/o persistent world memory (no world tokens anywhere, C_world = null)
+    "ego",  # w/o ego-working memory (bank disabled: C_ego retrieves from the current Z_ego only)
+    "world_update",  # w/o spatio-temporal update: naive accumulation (no voxel fusion, no window, FIFO)
+    "spatial_pe",  # w/o E_spatial in Eq. 3
+    "temporal_pe",  # w/o E_temporal in Eq. 3 and Eq. 7
+    "world_cond",  # w/o world-context attention in the DiT (world memory still built)
 )
 
 
@@ -35,60 +36,60 @@ class AtlasConfig:
     preset: str = "tiny"
 
     # --- observation -----------------------------------------------------------------------
-    image_size: int = 128            # model input, square, pixels (frames of any size are resized)
-    patch_size: int = 16             # ViT patch, pixels; tokens per frame = (image_size / patch_size)^2
-    vision: str = "vit"              # "vit" (trained from scratch) | "dinov2_siglip" (paper, local weights)
+    image_size: int = 128  # model input, square, pixels (frames of any size are resized)
+    patch_size: int = 16  # ViT patch, pixels; tokens per frame = (image_size / patch_size)^2
+    vision: str = "vit"  # "vit" (trained from scratch) | "dinov2_siglip" (paper, local weights)
     vision_dim: int = 128
     vision_depth: int = 4
     vision_heads: int = 4
-    vision_weights: str = ""         # local folder with dinov2/ and siglip/ (HF layout): pretrained, frozen
-    depth_weights: str = ""          # local Depth Anything folder (HF layout); "" = the learned depth head
-    backbone_weights: str = ""       # local LLaMA folder (HF layout) for backbone="llama2"
+    vision_weights: str = ""  # local folder with dinov2/ and siglip/ (HF layout): pretrained, frozen
+    depth_weights: str = ""  # local Depth Anything folder (HF layout); "" = the learned depth head
+    backbone_weights: str = ""  # local LLaMA folder (HF layout) for backbone="llama2"
     # Ours, not in the paper: n 3D spatial-softmax keypoints of the current frame (encoders.py) added to
     # the intent queries Q_ego, relative to the end effector. For a from-scratch encoder (`tiny`: 8);
     # 0 = off (class default: older checkpoints, and `paper`, whose pretrained encoders localise already).
     keypoints: int = 0
-    keypoint_stride: int = 2         # pixels per keypoint cell side (at image_size)
-    depth_min_m: float = 0.02        # sensor depth outside [min, max] gets confidence 0
+    keypoint_stride: int = 2  # pixels per keypoint cell side (at image_size)
+    depth_min_m: float = 0.02  # sensor depth outside [min, max] gets confidence 0
     depth_max_m: float = 3.0
 
     # --- language / backbone (Eq. 6) -------------------------------------------------------
-    backbone: str = "transformer"    # "transformer" (tiny, byte tokenizer) | "llama2" (paper, local weights)
+    backbone: str = "transformer"  # "transformer" (tiny, byte tokenizer) | "llama2" (paper, local weights)
     d_model: int = 128
     backbone_depth: int = 4
     backbone_heads: int = 4
     backbone_ffn_mult: float = 4.0
-    vocab_size: int = 259            # 256 bytes + BOS, EOS, PAD
+    vocab_size: int = 259  # 256 bytes + BOS, EOS, PAD
     max_text_tokens: int = 48
-    use_proprio_token: bool = True   # S_t enters the backbone as one token (pose + gripper)
+    use_proprio_token: bool = True  # S_t enters the backbone as one token (pose + gripper)
 
     # --- persistent world memory (Eq. 2-5) -------------------------------------------------
-    world_capacity: int = 2048       # tokens per episode (Appendix)
-    voxel_size: float = 0.025        # metres (Appendix)
-    world_window: int = 100          # sliding window W, environment steps (not given in the paper: ours)
-    world_decay: float = 0.98        # lambda in W_t = lambda W_{t-1} + w_t (Eq. 5; value is ours)
-    pe_fourier_bands: int = 8        # Fourier bands of the 3D position fed to E_spatial
-    pe_max_steps: int = 4096         # period scale of the sinusoidal step features fed to E_temporal
+    world_capacity: int = 2048  # tokens per episode (Appendix)
+    voxel_size: float = 0.025  # metres (Appendix)
+    world_window: int = 100  # sliding window W, environment steps (not given in the paper: ours)
+    world_decay: float = 0.98  # lambda in W_t = lambda W_{t-1} + w_t (Eq. 5; value is ours)
+    pe_fourier_bands: int = 8  # Fourier bands of the 3D position fed to E_spatial
+    pe_max_steps: int = 4096  # period scale of the sinusoidal step features fed to E_temporal
 
     # --- ego-working memory (Eq. 6-8) ------------------------------------------------------
-    ego_queries: int = 4             # N intent queries (Appendix)
-    ego_len: int = 16                # bank length L (Appendix ablation)
-    ego_retrieval_layers: int = 2    # Eq. 8 (Appendix)
+    ego_queries: int = 4  # N intent queries (Appendix)
+    ego_len: int = 16  # bank length L (Appendix ablation)
+    ego_retrieval_layers: int = 2  # Eq. 8 (Appendix)
     world_retrieval_layers: int = 4  # Eq. 9 (Appendix)
     retrieval_heads: int = 4
 
     # --- action expert (Eq. 10-11) ---------------------------------------------------------
-    chunk_len: int = 16              # k (Appendix)
-    action_dim: int = 7              # 6-DoF end-effector delta + gripper
+    chunk_len: int = 16  # k (Appendix)
+    action_dim: int = 7  # 6-DoF end-effector delta + gripper
     dit_dim: int = 128
     dit_depth: int = 4
     dit_heads: int = 4
     dit_ffn_mult: float = 4.0
-    train_timesteps: int = 100       # K of the forward process (cosine schedule)
-    ddim_steps: int = 10             # Appendix
-    cfg_scale: float = 1.5           # Appendix
-    cond_dropout: float = 0.1        # Appendix, each condition independently
-    depth_loss_weight: float = 0.1   # auxiliary loss of the learned depth head against sensor depth
+    train_timesteps: int = 100  # K of the forward process (cosine schedule)
+    ddim_steps: int = 10  # Appendix
+    cfg_scale: float = 1.5  # Appendix
+    cond_dropout: float = 0.1  # Appendix, each condition independently
+    depth_loss_weight: float = 0.1  # auxiliary loss of the learned depth head against sensor depth
     # Ours, not in the paper: an auxiliary regression of the NEXT SUBGOAL (where the end effector will
     # be at the demonstration's next gripper event, relative to now, base frame) from (C_ego, C_world).
     # Derived from ee_pose + actions alone (no privileged state), so any dataset has it. It gives the
@@ -96,7 +97,7 @@ class AtlasConfig:
     # alone teaches a from-scratch encoder only slowly. 0 = off (class default: older checkpoints and
     # the `paper` preset); the `tiny` preset uses 1.0. Unused at inference.
     subgoal_loss_weight: float = 0.0
-    subgoal_scale_m: float = 0.1     # metres per unit of the regressed subgoal offset
+    subgoal_scale_m: float = 0.1  # metres per unit of the regressed subgoal offset
     # Ours: feed the predicted subgoal (detached, so only its own loss trains the head) into the action
     # denoiser as a global conditioning vector added to every action token, like the diffusion step
     # embedding. The DiT's cross-attention reads the subgoal from (C_ego, C_world) only slowly; this
@@ -174,18 +175,28 @@ def _validate(c: AtlasConfig) -> None:
         if not cond:
             raise ConfigError(msg)
 
-    need(c.image_size > 0 and c.patch_size > 0 and c.image_size % c.patch_size == 0,
-         f"image_size ({c.image_size}) must be a positive multiple of patch_size ({c.patch_size})")
+    need(
+        c.image_size > 0 and c.patch_size > 0 and c.image_size % c.patch_size == 0,
+        f"image_size ({c.image_size}) must be a positive multiple of patch_size ({c.patch_size})",
+    )
     need(c.vision in ("vit", "dinov2_siglip"), f"vision must be 'vit' or 'dinov2_siglip', got {c.vision!r}")
     need(c.backbone in ("transformer", "llama2"), f"backbone must be 'transformer' or 'llama2', got {c.backbone!r}")
     for name in ("vision_dim", "d_model", "dit_dim"):
         need(getattr(c, name) > 0, f"{name} must be > 0")
-    for dim, heads in (("vision_dim", "vision_heads"), ("d_model", "backbone_heads"),
-                       ("d_model", "retrieval_heads"), ("dit_dim", "dit_heads")):
-        need(getattr(c, heads) > 0 and getattr(c, dim) % getattr(c, heads) == 0,
-             f"{dim} ({getattr(c, dim)}) must be divisible by {heads} ({getattr(c, heads)})")
-    need(c.world_capacity >= c.tokens_per_frame,
-         f"world_capacity ({c.world_capacity}) must hold at least one frame ({c.tokens_per_frame} tokens)")
+    for dim, heads in (
+        ("vision_dim", "vision_heads"),
+        ("d_model", "backbone_heads"),
+        ("d_model", "retrieval_heads"),
+        ("dit_dim", "dit_heads"),
+    ):
+        need(
+            getattr(c, heads) > 0 and getattr(c, dim) % getattr(c, heads) == 0,
+            f"{dim} ({getattr(c, dim)}) must be divisible by {heads} ({getattr(c, heads)})",
+        )
+    need(
+        c.world_capacity >= c.tokens_per_frame,
+        f"world_capacity ({c.world_capacity}) must hold at least one frame ({c.tokens_per_frame} tokens)",
+    )
     need(c.voxel_size > 0, "voxel_size must be > 0 metres")
     need(c.world_window >= 1, "world_window must be >= 1 step")
     need(0.0 < c.world_decay <= 1.0, "world_decay (lambda) must be in (0, 1]")
@@ -196,11 +207,15 @@ def _validate(c: AtlasConfig) -> None:
     need(0.0 <= c.cond_dropout < 1.0, "cond_dropout must be in [0, 1)")
     need(c.depth_loss_weight >= 0.0 and c.subgoal_loss_weight >= 0.0, "loss weights must be >= 0")
     need(c.keypoints >= 0, "keypoints must be >= 0")
-    need(c.keypoint_stride >= 1 and c.patch_size % c.keypoint_stride == 0,
-         f"keypoint_stride ({c.keypoint_stride}) must divide patch_size ({c.patch_size})")
+    need(
+        c.keypoint_stride >= 1 and c.patch_size % c.keypoint_stride == 0,
+        f"keypoint_stride ({c.keypoint_stride}) must divide patch_size ({c.patch_size})",
+    )
     need(c.subgoal_scale_m > 0.0, "subgoal_scale_m must be > 0 metres")
-    need(not c.subgoal_cond or c.subgoal_loss_weight > 0.0,
-         "subgoal_cond needs subgoal_loss_weight > 0 (the subgoal head it reads is trained by that loss)")
+    need(
+        not c.subgoal_cond or c.subgoal_loss_weight > 0.0,
+        "subgoal_cond needs subgoal_loss_weight > 0 (the subgoal head it reads is trained by that loss)",
+    )
     need(0.0 < c.depth_min_m < c.depth_max_m, "need 0 < depth_min_m < depth_max_m")
     need(c.max_text_tokens >= 2 and c.vocab_size >= 259, "max_text_tokens >= 2 and vocab_size >= 259")
 
@@ -213,10 +228,25 @@ def _paper() -> AtlasConfig:
     # DINOv2 + SigLIP at 224 with patch 14 -> 16 x 16 = 256 patches; LLaMA-2 7B (OpenVLA) backbone;
     # a DiT of ~300M parameters (d=1024, 14 blocks of self + ego + world attention + FFN).
     return AtlasConfig(
-        preset="paper", image_size=224, patch_size=14, vision="dinov2_siglip", vision_dim=2176,
-        vision_depth=24, vision_heads=16, backbone="llama2", d_model=4096, backbone_depth=32,
-        backbone_heads=32, backbone_ffn_mult=11008 / 4096, vocab_size=32064, max_text_tokens=64,
-        retrieval_heads=32, dit_dim=1024, dit_depth=14, dit_heads=16, world_capacity=2048,
+        preset="paper",
+        image_size=224,
+        patch_size=14,
+        vision="dinov2_siglip",
+        vision_dim=2176,
+        vision_depth=24,
+        vision_heads=16,
+        backbone="llama2",
+        d_model=4096,
+        backbone_depth=32,
+        backbone_heads=32,
+        backbone_ffn_mult=11008 / 4096,
+        vocab_size=32064,
+        max_text_tokens=64,
+        retrieval_heads=32,
+        dit_dim=1024,
+        dit_depth=14,
+        dit_heads=16,
+        world_capacity=2048,
     )
 
 

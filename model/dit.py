@@ -10,6 +10,7 @@ The cross-attention Q/K/V are initialised normally; only the output projection o
 residual branches starts small (scaled init), so the conditioning paths learn from step one.
 This module knows nothing about noise schedules: `scheduler.py` owns those.
 """
+
 from __future__ import annotations
 
 import torch
@@ -38,8 +39,18 @@ class DiTBlock(nn.Module):
 class ActionDenoiser(nn.Module):
     """eps_theta: noisy chunk a_k [B, T, A], step k [B], contexts [B, Ne, Dc], [B, Nw, Dc] -> eps [B, T, A]."""
 
-    def __init__(self, action_dim: int, chunk_len: int, context_dim: int, dim: int, depth: int,
-                 heads: int, mult: float = 4.0, world_cond: bool = True, goal_dim: int = 0) -> None:
+    def __init__(
+        self,
+        action_dim: int,
+        chunk_len: int,
+        context_dim: int,
+        dim: int,
+        depth: int,
+        heads: int,
+        mult: float = 4.0,
+        world_cond: bool = True,
+        goal_dim: int = 0,
+    ) -> None:
         super().__init__()
         self.dim = dim
         self.inp = nn.Linear(action_dim, dim)
@@ -47,30 +58,37 @@ class ActionDenoiser(nn.Module):
         self.t_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
         self.ctx_ego = nn.Linear(context_dim, dim)
         self.ctx_world = nn.Linear(context_dim, dim)
-        self.goal = None                 # optional global condition g [B, goal_dim] (config: subgoal_cond)
+        self.goal = None  # optional global condition g [B, goal_dim] (config: subgoal_cond)
         if goal_dim > 0:
             self.goal = nn.Sequential(nn.Linear(goal_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
-            nn.init.zeros_(self.goal[-1].weight)       # starts as a no-op on a trained denoiser
+            nn.init.zeros_(self.goal[-1].weight)  # starts as a no-op on a trained denoiser
             nn.init.zeros_(self.goal[-1].bias)
         self.blocks = nn.ModuleList([DiTBlock(dim, heads, mult, world_cond) for _ in range(depth)])
         self.norm = nn.LayerNorm(dim)
-        self.out = nn.Linear(dim, action_dim)   # the action decoder
+        self.out = nn.Linear(dim, action_dim)  # the action decoder
         for b in self.blocks:  # small residual outputs; Q/K/V keep their normal init
             for m in (b.self_attn.out, b.ego_attn.out, b.world_attn.out, b.ffn.net[-1]):
                 nn.init.normal_(m.weight, std=0.02 / (2 * depth) ** 0.5)
                 nn.init.zeros_(m.bias)
 
-    def forward(self, a_k: torch.Tensor, k: torch.Tensor, c_ego: torch.Tensor, c_world: torch.Tensor,
-                goal: torch.Tensor | None = None, goal_keep: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self,
+        a_k: torch.Tensor,
+        k: torch.Tensor,
+        c_ego: torch.Tensor,
+        c_world: torch.Tensor,
+        goal: torch.Tensor | None = None,
+        goal_keep: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """goal [B, goal_dim] (only with goal_dim > 0; None = absent); goal_keep [B] in {0, 1}: 0 drops
         the goal for that sample (condition dropout, and the unconditional branch of guidance)."""
-        t_emb = self.t_mlp(sinusoidal(k, self.dim))[:, None, :]                 # [B, 1, dim]
-        x = self.inp(a_k) + self.pos + t_emb                                     # [B, T, dim]
+        t_emb = self.t_mlp(sinusoidal(k, self.dim))[:, None, :]  # [B, 1, dim]
+        x = self.inp(a_k) + self.pos + t_emb  # [B, T, dim]
         if self.goal is not None and goal is not None:
-            g = self.goal(goal)                                                  # [B, dim]
+            g = self.goal(goal)  # [B, dim]
             if goal_keep is not None:
                 g = g * goal_keep.to(g.dtype)[:, None]
-            x = x + g[:, None, :]                                                # [B, T, dim]
+            x = x + g[:, None, :]  # [B, T, dim]
         ce, cw = self.ctx_ego(c_ego), self.ctx_world(c_world)
         for blk in self.blocks:
             x = blk(x, ce, cw)

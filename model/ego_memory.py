@@ -6,6 +6,7 @@ the flattened N x D entry) when the bank would exceed its length L; the merge is
 how many steps each entry already holds (its merge count), so an entry that summarises 5 steps
 outweighs a fresh one. Timestamps merge the same way.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
@@ -17,8 +18,8 @@ import torch.nn.functional as F
 @dataclass
 class EgoBank:
     entries: torch.Tensor  # float [B, L, N, D]  consolidated ego-working tokens
-    time: torch.Tensor     # float [B, L]        (count-weighted mean) step of each entry
-    count: torch.Tensor    # float [B, L]        steps merged into each entry; 0 = empty slot
+    time: torch.Tensor  # float [B, L]        (count-weighted mean) step of each entry
+    count: torch.Tensor  # float [B, L]        steps merged into each entry; 0 = empty slot
 
     @property
     def length(self) -> int:
@@ -42,8 +43,15 @@ class EgoBank:
         return EgoBank(**{f.name: torch.cat([getattr(m, f.name) for m in items]) for f in fields(EgoBank)})
 
 
-def empty_ego_bank(batch: int, length: int, queries: int, dim: int, *, device: torch.device | str = "cpu",
-                   dtype: torch.dtype = torch.float32) -> EgoBank:
+def empty_ego_bank(
+    batch: int,
+    length: int,
+    queries: int,
+    dim: int,
+    *,
+    device: torch.device | str = "cpu",
+    dtype: torch.dtype = torch.float32,
+) -> EgoBank:
     return EgoBank(
         entries=torch.zeros(batch, length, queries, dim, dtype=dtype, device=device),
         time=torch.zeros(batch, length, dtype=dtype, device=device),
@@ -51,8 +59,7 @@ def empty_ego_bank(batch: int, length: int, queries: int, dim: int, *, device: t
     )
 
 
-def consolidate(bank: EgoBank, z_new: torch.Tensor, step: torch.Tensor,
-                active: torch.Tensor | None = None) -> EgoBank:
+def consolidate(bank: EgoBank, z_new: torch.Tensor, step: torch.Tensor, active: torch.Tensor | None = None) -> EgoBank:
     """Eq. 7. z_new [B, N, D] is Z_ego_t + E_temporal(t); step [B] the step t.
 
     Not full: append at the first empty position. Full: append, then merge the most similar
@@ -61,39 +68,39 @@ def consolidate(bank: EgoBank, z_new: torch.Tensor, step: torch.Tensor,
     """
     B, L = bank.count.shape
     dev = z_new.device
-    n = bank.filled()                                                        # [B]
+    n = bank.filled()  # [B]
     t_new = step.to(bank.time.dtype)
 
     # -- path 1: room left -> write at position n
-    pos = torch.arange(L, device=dev)[None, :]                               # [1, L]
-    at = (pos == n[:, None])                                                 # [B, L]
+    pos = torch.arange(L, device=dev)[None, :]  # [1, L]
+    at = pos == n[:, None]  # [B, L]
     app_e = torch.where(at[:, :, None, None], z_new[:, None], bank.entries)
     app_t = torch.where(at, t_new[:, None], bank.time)
     app_c = torch.where(at, torch.ones_like(bank.count), bank.count)
 
     # -- path 2: full -> L+1 entries, merge the most similar adjacent pair
-    ext_e = torch.cat([bank.entries, z_new[:, None]], 1)                     # [B, L+1, N, D]
-    ext_t = torch.cat([bank.time, t_new[:, None]], 1)                        # [B, L+1]
-    ext_c = torch.cat([bank.count, torch.ones_like(bank.count[:, :1])], 1)   # [B, L+1]
-    unit = F.normalize(ext_e.flatten(2), dim=-1)                             # [B, L+1, N*D]
-    sim = (unit[:, :-1] * unit[:, 1:]).sum(-1)                               # [B, L] pair (j, j+1)
-    k = sim.detach().argmax(1)                                               # [B]
-    src = pos + (pos > k[:, None]).long()                                    # [B, L] source index
+    ext_e = torch.cat([bank.entries, z_new[:, None]], 1)  # [B, L+1, N, D]
+    ext_t = torch.cat([bank.time, t_new[:, None]], 1)  # [B, L+1]
+    ext_c = torch.cat([bank.count, torch.ones_like(bank.count[:, :1])], 1)  # [B, L+1]
+    unit = F.normalize(ext_e.flatten(2), dim=-1)  # [B, L+1, N*D]
+    sim = (unit[:, :-1] * unit[:, 1:]).sum(-1)  # [B, L] pair (j, j+1)
+    k = sim.detach().argmax(1)  # [B]
+    src = pos + (pos > k[:, None]).long()  # [B, L] source index
     gat_e = ext_e.gather(1, src[:, :, None, None].expand(-1, -1, *ext_e.shape[2:]))
     gat_t, gat_c = ext_t.gather(1, src), ext_c.gather(1, src)
-    ck, ck1 = ext_c.gather(1, k[:, None]), ext_c.gather(1, k[:, None] + 1)   # [B, 1]
+    ck, ck1 = ext_c.gather(1, k[:, None]), ext_c.gather(1, k[:, None] + 1)  # [B, 1]
     ek = ext_e.gather(1, k[:, None, None, None].expand(-1, 1, *ext_e.shape[2:]))[:, 0]
     ek1 = ext_e.gather(1, (k + 1)[:, None, None, None].expand(-1, 1, *ext_e.shape[2:]))[:, 0]
     tk, tk1 = ext_t.gather(1, k[:, None]), ext_t.gather(1, k[:, None] + 1)
     csum = ck + ck1
-    merged_e = (ck[:, :, None] * ek + ck1[:, :, None] * ek1) / csum[:, :, None]   # [B, N, D]
+    merged_e = (ck[:, :, None] * ek + ck1[:, :, None] * ek1) / csum[:, :, None]  # [B, N, D]
     merged_t = (ck * tk + ck1 * tk1) / csum
     is_k = pos == k[:, None]
     full_e = torch.where(is_k[:, :, None, None], merged_e[:, None], gat_e)
     full_t = torch.where(is_k, merged_t, gat_t)
     full_c = torch.where(is_k, csum, gat_c)
 
-    full = (n >= L)
+    full = n >= L
     if active is None:
         active = torch.ones(B, dtype=torch.bool, device=dev)
     e = torch.where(full[:, None, None, None], full_e, app_e)

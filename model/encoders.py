@@ -7,6 +7,7 @@ frozen. Their architecture is defined here in plain PyTorch so sizes can be coun
 device; with `vision_weights` set, the pretrained models are loaded from local folders instead
 (`hf_adapters.PretrainedDualVision`).
 """
+
 from __future__ import annotations
 
 import torch
@@ -90,27 +91,33 @@ class SpatialKeypoints3D(nn.Module):
     def __init__(self, n: int, image_size: int, stride: int, hidden: int = 16) -> None:
         super().__init__()
         self.stride = stride
-        self.net = nn.Sequential(nn.Conv2d(4, hidden, 3, padding=1), nn.GELU(),
-                                 nn.Conv2d(hidden, hidden, 3, padding=1), nn.GELU(), nn.Conv2d(hidden, n, 1))
-        self.log_temp = nn.Parameter(torch.zeros(n))                    # per-channel softmax sharpness
+        self.net = nn.Sequential(
+            nn.Conv2d(4, hidden, 3, padding=1),
+            nn.GELU(),
+            nn.Conv2d(hidden, hidden, 3, padding=1),
+            nn.GELU(),
+            nn.Conv2d(hidden, n, 1),
+        )
+        self.log_temp = nn.Parameter(torch.zeros(n))  # per-channel softmax sharpness
         # a learnable gain of the chroma map added to each channel's logits. Channel 0 starts at 20:
         # from step one it sits on the most saturated pixels (coloured objects on a neutral table),
         # the others start at 0 and learn what to find. It is a prior, trained like every weight.
         gain = torch.zeros(n)
         gain[0] = 20.0
         self.chroma_gain = nn.Parameter(gain)
-        self.register_buffer("uv", patch_centres(image_size // stride, stride), persistent=False)   # [C, 2]
+        self.register_buffer("uv", patch_centres(image_size // stride, stride), persistent=False)  # [C, 2]
 
-    def forward(self, image: torch.Tensor, cell_depth: torch.Tensor, K: torch.Tensor,
-                T_ex: torch.Tensor) -> torch.Tensor:
-        x = F.avg_pool2d(image, self.stride)                              # [B, 3, h, w]
-        sat = x.amax(1, keepdim=True) - x.amin(1, keepdim=True)           # chroma: objects vs table
-        x = torch.cat([x, sat], 1)                                        # [B, 4, h, w]
-        logits = self.net(x) + self.chroma_gain[None, :, None, None] * sat       # [B, n, h, w]
-        logits = logits.flatten(2) * self.log_temp.exp()[None, :, None]          # [B, n, C]
+    def forward(
+        self, image: torch.Tensor, cell_depth: torch.Tensor, K: torch.Tensor, T_ex: torch.Tensor
+    ) -> torch.Tensor:
+        x = F.avg_pool2d(image, self.stride)  # [B, 3, h, w]
+        sat = x.amax(1, keepdim=True) - x.amin(1, keepdim=True)  # chroma: objects vs table
+        x = torch.cat([x, sat], 1)  # [B, 4, h, w]
+        logits = self.net(x) + self.chroma_gain[None, :, None, None] * sat  # [B, n, h, w]
+        logits = logits.flatten(2) * self.log_temp.exp()[None, :, None]  # [B, n, C]
         attn = logits.softmax(-1)
-        pts = back_project(self.uv, cell_depth.flatten(1), K, T_ex)       # [B, C, 3]
-        return attn @ pts                                                 # [B, n, 3]
+        pts = back_project(self.uv, cell_depth.flatten(1), K, T_ex)  # [B, C, 3]
+        return attn @ pts  # [B, n, 3]
 
 
 def build_vision(cfg) -> nn.Module:

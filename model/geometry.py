@@ -7,6 +7,7 @@ Conventions
 - Poses are 4x4 homogeneous, metres, base frame. T_ex = psi(S_t) . T_h2e maps camera-frame points
   to the base frame: p_base = T_ex @ p_cam.
 """
+
 from __future__ import annotations
 
 import torch
@@ -25,8 +26,9 @@ def camera_extrinsics(ee_pose: torch.Tensor, hand_to_camera: torch.Tensor) -> to
     return ee_pose @ hand_to_camera
 
 
-def patch_centres(grid: int, patch: int, dtype: torch.dtype = torch.float32,
-                  device: torch.device | None = None) -> torch.Tensor:
+def patch_centres(
+    grid: int, patch: int, dtype: torch.dtype = torch.float32, device: torch.device | None = None
+) -> torch.Tensor:
     """Pixel coordinates (u, v) of the centres of a grid x grid patch layout -> [grid*grid, 2]
     in row-major token order (token i = row i // grid, col i % grid)."""
     c = (torch.arange(grid, dtype=dtype, device=device) + 0.5) * patch
@@ -41,8 +43,8 @@ def patch_depth(depth: torch.Tensor, conf: torch.Tensor, patch: int) -> tuple[to
     (d [B,P] confidence-weighted mean depth per patch, c [B,P] mean pixel confidence per patch).
     A patch whose pixels all have zero confidence gets c = 0 (and d = 0, never used).
     """
-    num = F.avg_pool2d((depth * conf).unsqueeze(1), patch).flatten(1)   # [B,P]
-    den = F.avg_pool2d(conf.unsqueeze(1), patch).flatten(1)             # [B,P]
+    num = F.avg_pool2d((depth * conf).unsqueeze(1), patch).flatten(1)  # [B,P]
+    den = F.avg_pool2d(conf.unsqueeze(1), patch).flatten(1)  # [B,P]
     d = torch.where(den > 0, num / den.clamp_min(1e-12), torch.zeros_like(num))
     return d, den
 
@@ -59,7 +61,7 @@ def back_project(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, T_ex: t
     cx, cy = K[:, 0, 2, None], K[:, 1, 2, None]
     x = (uv[..., 0] - cx) / fx * depth
     y = (uv[..., 1] - cy) / fy * depth
-    p_cam = torch.stack([x, y, depth], dim=-1)                            # [B,P,3]
+    p_cam = torch.stack([x, y, depth], dim=-1)  # [B,P,3]
     R, t = T_ex[:, :3, :3], T_ex[:, :3, 3]
     return p_cam @ R.transpose(1, 2) + t[:, None, :]
 
@@ -67,7 +69,7 @@ def back_project(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, T_ex: t
 def project(points: torch.Tensor, K: torch.Tensor, T_ex: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Inverse of back_project: base-frame points [B,P,3] -> (uv [B,P,2] pixels, z [B,P] metres)."""
     R, t = T_ex[:, :3, :3], T_ex[:, :3, 3]
-    p_cam = (points - t[:, None, :]) @ R                                    # R^T (p - t)
+    p_cam = (points - t[:, None, :]) @ R  # R^T (p - t)
     z = p_cam[..., 2]
     u = K[:, 0, 0, None] * p_cam[..., 0] / z + K[:, 0, 2, None]
     v = K[:, 1, 1, None] * p_cam[..., 1] / z + K[:, 1, 2, None]

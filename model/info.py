@@ -3,6 +3,7 @@
 For the `paper` preset the network is built on the meta device: sizes are counted without
 allocating a byte of weights.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -48,9 +49,14 @@ def describe(preset: str | None = None, checkpoint: str | None = None, ablations
     device = "meta" if cfg.preset != "tiny" else "cpu"
     with torch.device(device):
         model = AtlasVLA(cfg)
-    out = {"preset": cfg.preset, "config": cfg.to_dict(), "ablations": cfg.ablations(),
-           "parameters": count_parameters(model), "counted_on": device,
-           "tokens_per_frame": cfg.tokens_per_frame}
+    out = {
+        "preset": cfg.preset,
+        "config": cfg.to_dict(),
+        "ablations": cfg.ablations(),
+        "parameters": count_parameters(model),
+        "counted_on": device,
+        "tokens_per_frame": cfg.tokens_per_frame,
+    }
     if checkpoint:
         out["checkpoint"] = str(checkpoint)
         out["normalization"] = stats.to_dict()
@@ -70,7 +76,9 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
-    print(f"preset: {info['preset']}   tokens/frame: {info['tokens_per_frame']}   ablations: {info['ablations'] or 'none'}")
+    print(
+        f"preset: {info['preset']}   tokens/frame: {info['tokens_per_frame']}   ablations: {info['ablations'] or 'none'}"
+    )
     for k, v in info["config"].items():
         print(f"  {k:24s} {v}")
     print("parameters:")

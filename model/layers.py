@@ -1,4 +1,5 @@
 """Transformer building blocks shared by the encoders, the backbone, the retrievals and the DiT."""
+
 from __future__ import annotations
 
 import math
@@ -23,8 +24,9 @@ class Attention(nn.Module):
         self.v = nn.Linear(cdim, dim)
         self.out = nn.Linear(dim, dim)
 
-    def forward(self, x: torch.Tensor, context: torch.Tensor | None = None,
-                mask: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, context: torch.Tensor | None = None, mask: torch.Tensor | None = None
+    ) -> torch.Tensor:
         ctx = x if context is None else context
         B, Lq, D = x.shape
         Lk = ctx.shape[1]
@@ -37,8 +39,9 @@ class Attention(nn.Module):
         return self.out(y.transpose(1, 2).reshape(B, Lq, D))
 
 
-def absorbed_cross_attention(attn: Attention, x: torch.Tensor, ctx: torch.Tensor,
-                             mask: torch.Tensor | None = None) -> torch.Tensor:
+def absorbed_cross_attention(
+    attn: Attention, x: torch.Tensor, ctx: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
     """Exactly `attn(x, ctx, mask)` for few queries over a long context, without projecting the context.
 
     Per head h: q_h K_h^T = (q_h W_k,h) ctx^T  (the key bias adds a per-query constant: softmax-invariant)
@@ -51,12 +54,12 @@ def absorbed_cross_attention(attn: Attention, x: torch.Tensor, ctx: torch.Tensor
     h, dh = attn.heads, D // attn.heads
     Dc = ctx.shape[-1]
     q = attn.q(x).view(B, Lq, h, dh)
-    qk = torch.einsum("blhd,hdc->blhc", q, attn.k.weight.view(h, dh, Dc))            # [B, Lq, h, Dc]
-    scores = torch.einsum("blhc,bmc->bhlm", qk, ctx) / math.sqrt(dh)                 # [B, h, Lq, M]
+    qk = torch.einsum("blhd,hdc->blhc", q, attn.k.weight.view(h, dh, Dc))  # [B, Lq, h, Dc]
+    scores = torch.einsum("blhc,bmc->bhlm", qk, ctx) / math.sqrt(dh)  # [B, h, Lq, M]
     if mask is not None:
         scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
     w = scores.softmax(-1)
-    pc = torch.einsum("bhlm,bmc->blhc", w, ctx)                                       # [B, Lq, h, Dc]
+    pc = torch.einsum("bhlm,bmc->blhc", w, ctx)  # [B, Lq, h, Dc]
     o = torch.einsum("blhc,hdc->blhd", pc, attn.v.weight.view(h, dh, Dc)) + attn.v.bias.view(h, dh)
     return attn.out(o.reshape(B, Lq, D))
 
@@ -96,7 +99,7 @@ class CrossBlock(nn.Module):
 
     def forward(self, x: torch.Tensor, ctx: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         q, c = self.nq(x), self.nc(ctx)
-        if c.shape[1] > 4 * x.shape[1] * self.attn.heads:     # long context: never project it (same result)
+        if c.shape[1] > 4 * x.shape[1] * self.attn.heads:  # long context: never project it (same result)
             x = x + absorbed_cross_attention(self.attn, q, c, mask)
         else:
             x = x + self.attn(q, c, mask)
@@ -114,5 +117,5 @@ def sinusoidal(x: torch.Tensor, dim: int, max_period: float = 10000.0) -> torch.
 def fourier3d(p: torch.Tensor, bands: int, scale: float = 1.0) -> torch.Tensor:
     """NeRF-style Fourier features of 3D points p [..., 3] (metres) -> [..., 3 + 6*bands]."""
     freqs = (2.0 ** torch.arange(bands, dtype=p.dtype, device=p.device)) * math.pi / scale
-    a = p[..., None] * freqs                                                   # [..., 3, bands]
+    a = p[..., None] * freqs  # [..., 3, bands]
     return torch.cat([p, torch.sin(a).flatten(-2), torch.cos(a).flatten(-2)], dim=-1)

@@ -4,6 +4,7 @@ Per-episode state (`MemoryState`) is explicit data passed in and returned, never
 so B episodes at different steps run as one batch and the same code path trains (teacher forcing
 through a clip that starts at the episode's first frame) and infers.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -26,8 +27,8 @@ from .world_memory import WorldMemory, empty_world_memory, update_world_memory
 
 @dataclass
 class MemoryState:
-    world: WorldMemory   # persistent world state memory M_t
-    ego: EgoBank         # ego-working memory bank M_ego_t
+    world: WorldMemory  # persistent world state memory M_t
+    ego: EgoBank  # ego-working memory bank M_ego_t
 
     def detach(self) -> "MemoryState":
         return MemoryState(self.world.detach(), self.ego.detach())
@@ -43,22 +44,23 @@ class MemoryState:
 @dataclass
 class StepBatch:
     """One observation per episode, already at model resolution S (see policy.preprocess)."""
-    image: torch.Tensor        # float [B, 3, S, S] in [0, 1], RGB
-    depth: torch.Tensor        # float [B, S, S] metres along the optical axis (0 where missing / not sent)
-    has_depth: torch.Tensor    # bool [B]  sensor depth was sent (else the learned depth head is used)
-    K: torch.Tensor            # float [B, 3, 3] intrinsics at resolution S
+
+    image: torch.Tensor  # float [B, 3, S, S] in [0, 1], RGB
+    depth: torch.Tensor  # float [B, S, S] metres along the optical axis (0 where missing / not sent)
+    has_depth: torch.Tensor  # bool [B]  sensor depth was sent (else the learned depth head is used)
+    K: torch.Tensor  # float [B, 3, 3] intrinsics at resolution S
     hand_to_camera: torch.Tensor  # float [B, 4, 4] T_h2e
-    ee_pose: torch.Tensor      # float [B, 4, 4] psi(S_t), base frame
-    gripper: torch.Tensor      # float [B] in [0, 1]
-    step: torch.Tensor         # int64 [B] environment step t
-    text_ids: torch.Tensor     # int64 [B, Lt]
-    text_mask: torch.Tensor    # bool [B, Lt]
+    ee_pose: torch.Tensor  # float [B, 4, 4] psi(S_t), base frame
+    gripper: torch.Tensor  # float [B] in [0, 1]
+    step: torch.Tensor  # int64 [B] environment step t
+    text_ids: torch.Tensor  # int64 [B, Lt]
+    text_mask: torch.Tensor  # bool [B, Lt]
 
 
 @dataclass
 class Conditions:
-    ego: torch.Tensor          # C_ego   [B, N, d]
-    world: torch.Tensor        # C_world [B, N, d]
+    ego: torch.Tensor  # C_ego   [B, N, d]
+    world: torch.Tensor  # C_world [B, N, d]
 
 
 class AtlasVLA(nn.Module):
@@ -66,47 +68,60 @@ class AtlasVLA(nn.Module):
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        if cfg.vision_weights:                                               # paper: pretrained, frozen
+        if cfg.vision_weights:  # paper: pretrained, frozen
             from .hf_adapters import AdapterError, PretrainedDualVision
+
             self.vision = PretrainedDualVision(cfg.vision_weights)
             if self.vision.out_dim != cfg.vision_dim:
                 raise AdapterError(f"vision_dim is {cfg.vision_dim} but the weights give {self.vision.out_dim}")
         else:
             self.vision = build_vision(cfg)
-        self.vis_proj = nn.Linear(cfg.vision_dim, d)                        # X_t -> m_t features
+        self.vis_proj = nn.Linear(cfg.vision_dim, d)  # X_t -> m_t features
         self.depth_head = DepthHead(cfg.vision_dim, cfg.grid)
         self.depth_estimator = None
         if cfg.depth_weights:
             from .hf_adapters import PretrainedDepth
+
             self.depth_estimator = PretrainedDepth(cfg.depth_weights)
         pe_in = 3 + 6 * cfg.pe_fourier_bands
-        self.e_spatial = nn.Sequential(nn.Linear(pe_in, d), nn.GELU(), nn.Linear(d, d))    # E_spatial (MLP)
-        self.e_temporal = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))       # E_temporal (MLP)
+        self.e_spatial = nn.Sequential(nn.Linear(pe_in, d), nn.GELU(), nn.Linear(d, d))  # E_spatial (MLP)
+        self.e_temporal = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))  # E_temporal (MLP)
         self.proprio = nn.Sequential(nn.Linear(10, d), nn.GELU(), nn.Linear(d, d))
         self.backbone = build_backbone(cfg)
         if cfg.backbone_weights:
             from .backbone import load_llama_weights
+
             load_llama_weights(self.backbone, cfg.backbone_weights)
-        self.keypoints = None                                                 # ours (config.py)
+        self.keypoints = None  # ours (config.py)
         if cfg.keypoints > 0:
             self.keypoints = SpatialKeypoints3D(cfg.keypoints, cfg.image_size, cfg.keypoint_stride)
-            self.kp_to_queries = nn.Sequential(nn.Linear(3 * cfg.keypoints, d), nn.GELU(),
-                                               nn.Linear(d, cfg.ego_queries * d))
-            self.kp_to_cond = nn.Sequential(nn.Linear(3 * cfg.keypoints, d), nn.GELU(),
-                                            nn.Linear(d, cfg.ego_queries * d))
-            for m in (self.kp_to_queries[-1], self.kp_to_cond[-1]):   # zero-init: adding the stem to a
-                nn.init.zeros_(m.weight)                                # trained model leaves it unchanged
+            self.kp_to_queries = nn.Sequential(
+                nn.Linear(3 * cfg.keypoints, d), nn.GELU(), nn.Linear(d, cfg.ego_queries * d)
+            )
+            self.kp_to_cond = nn.Sequential(
+                nn.Linear(3 * cfg.keypoints, d), nn.GELU(), nn.Linear(d, cfg.ego_queries * d)
+            )
+            for m in (self.kp_to_queries[-1], self.kp_to_cond[-1]):  # zero-init: adding the stem to a
+                nn.init.zeros_(m.weight)  # trained model leaves it unchanged
                 nn.init.zeros_(m.bias)
-        self.q_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)                  # Q_ego [N, d]
-        self.ego_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.ego_retrieval_layers)     # Eq. 8
+        self.q_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)  # Q_ego [N, d]
+        self.ego_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.ego_retrieval_layers)  # Eq. 8
         self.world_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.world_retrieval_layers)  # Eq. 9
-        self.null_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)      # learned null conditions
+        self.null_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)  # learned null conditions
         self.null_world = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)
-        self.denoiser = ActionDenoiser(cfg.action_dim, cfg.chunk_len, d, cfg.dit_dim, cfg.dit_depth,
-                                       cfg.dit_heads, cfg.dit_ffn_mult, world_cond=not cfg.no_world_cond,
-                                       goal_dim=3 if cfg.subgoal_cond else 0)
+        self.denoiser = ActionDenoiser(
+            cfg.action_dim,
+            cfg.chunk_len,
+            d,
+            cfg.dit_dim,
+            cfg.dit_depth,
+            cfg.dit_heads,
+            cfg.dit_ffn_mult,
+            world_cond=not cfg.no_world_cond,
+            goal_dim=3 if cfg.subgoal_cond else 0,
+        )
         self.scheduler = DDIMScheduler(cfg.train_timesteps)
-        self.subgoal_head = None                                              # ours (config.py): aux only
+        self.subgoal_head = None  # ours (config.py): aux only
         if cfg.subgoal_loss_weight > 0:
             n_in = 2 * cfg.ego_queries * d
             self.subgoal_head = nn.Sequential(nn.LayerNorm(n_in), nn.Linear(n_in, d), nn.GELU(), nn.Linear(d, 3))
@@ -126,12 +141,13 @@ class AtlasVLA(nn.Module):
         return e * 0.0 if self.cfg.no_temporal_pe else e
 
     # ---- one observation step: Eq. 2-9 ------------------------------------------------------------
-    def observe(self, mem: MemoryState, b: StepBatch, active: torch.Tensor | None = None
-                ) -> tuple[Conditions, MemoryState, dict[str, torch.Tensor]]:
+    def observe(
+        self, mem: MemoryState, b: StepBatch, active: torch.Tensor | None = None
+    ) -> tuple[Conditions, MemoryState, dict[str, torch.Tensor]]:
         c = self.cfg
         B = b.image.shape[0]
-        X = self.vision(b.image)                                              # X_t [B, P, Dv]
-        m = self.vis_proj(X)                                                  # m_t features [B, P, d]
+        X = self.vision(b.image)  # X_t [B, P, Dv]
+        m = self.vis_proj(X)  # m_t features [B, P, d]
 
         # depth D_t and confidence c_t per patch: sensor if sent, else the estimator. At inference the
         # estimator only runs when some episode sent no depth (training always runs it for its aux loss).
@@ -142,12 +158,12 @@ class AtlasVLA(nn.Module):
         if all_sensor and not self.training:
             pdepth, pconf = pd_sen, pc_sen
         else:
-            if self.depth_estimator is not None:                              # Depth Anything, full res
+            if self.depth_estimator is not None:  # Depth Anything, full res
                 d_est, c_est = self.depth_estimator(b.image)
                 pd_est, pc_est = patch_depth(d_est, c_est, c.patch_size)
             else:
-                d_pred, c_pred = self.depth_head(X)                           # [B, g*4, g*4]
-                pd_est, pc_est = patch_depth(d_pred, c_pred, 4)               # [B, P]
+                d_pred, c_pred = self.depth_head(X)  # [B, g*4, g*4]
+                pd_est, pc_est = patch_depth(d_pred, c_pred, 4)  # [B, P]
             hd = b.has_depth[:, None]
             pdepth = torch.where(hd, pd_sen, pd_est)
             pconf = torch.where(hd, pc_sen, pc_est)
@@ -155,18 +171,27 @@ class AtlasVLA(nn.Module):
         if self.training and d_pred is not None:
             aux["depth_loss"] = self._depth_loss(d_pred, b.depth, conf_px, b.has_depth)
 
-        T_ex = camera_extrinsics(b.ee_pose, b.hand_to_camera)                # T_ex = psi(S_t) T_h2e
-        pts = back_project(self.uv, pdepth, b.K, T_ex)                        # P_t [B, P, 3] (Eq. 2)
-        e_t = self.temporal(b.step)                                           # [B, d]
-        m_hat = m + e_t[:, None, :]                                           # Eq. 3
+        T_ex = camera_extrinsics(b.ee_pose, b.hand_to_camera)  # T_ex = psi(S_t) T_h2e
+        pts = back_project(self.uv, pdepth, b.K, T_ex)  # P_t [B, P, 3] (Eq. 2)
+        e_t = self.temporal(b.step)  # [B, d]
+        m_hat = m + e_t[:, None, :]  # Eq. 3
         if not c.no_spatial_pe:
             m_hat = m_hat + self.e_spatial(fourier3d(pts, c.pe_fourier_bands))
 
         world = mem.world
-        if not c.no_world:                                                    # Eq. 4-5
-            world = update_world_memory(world, m_hat, pts, pconf, b.step, voxel_size=c.voxel_size,
-                                        decay=c.world_decay, window=c.world_window,
-                                        naive=c.no_world_update, active=active)
+        if not c.no_world:  # Eq. 4-5
+            world = update_world_memory(
+                world,
+                m_hat,
+                pts,
+                pconf,
+                b.step,
+                voxel_size=c.voxel_size,
+                decay=c.world_decay,
+                window=c.world_window,
+                naive=c.no_world_update,
+                active=active,
+            )
 
         prop = None
         if c.use_proprio_token:
@@ -176,32 +201,40 @@ class AtlasVLA(nn.Module):
         q = self.q_ego[None].expand(B, -1, -1)
         kp_cond = None
         if self.keypoints is not None:
-            kp = self.keypoints(b.image, self._cell_depth(b, conf_px, pdepth), b.K, T_ex)   # [B, n, 3] base
-            rel = ((kp - b.ee_pose[:, None, :3, 3]) / 0.1).flatten(1).float()   # decimetres from the hand
-            q = q + self.kp_to_queries(rel).view(B, c.ego_queries, -1)       # into the backbone (Eq. 6)
-            kp_cond = self.kp_to_cond(rel).view(B, c.ego_queries, -1)        # and straight into C_ego
-        z_ego = self.backbone(b.text_ids, b.text_mask, m, None if c.no_world else m_hat, prop, q)   # Eq. 6
+            kp = self.keypoints(b.image, self._cell_depth(b, conf_px, pdepth), b.K, T_ex)  # [B, n, 3] base
+            rel = ((kp - b.ee_pose[:, None, :3, 3]) / 0.1).flatten(1).float()  # decimetres from the hand
+            q = q + self.kp_to_queries(rel).view(B, c.ego_queries, -1)  # into the backbone (Eq. 6)
+            kp_cond = self.kp_to_cond(rel).view(B, c.ego_queries, -1)  # and straight into C_ego
+        z_ego = self.backbone(b.text_ids, b.text_mask, m, None if c.no_world else m_hat, prop, q)  # Eq. 6
 
         entry = z_ego + e_t[:, None, :]
-        if c.no_ego:                                                          # w/o ego memory: no bank
+        if c.no_ego:  # w/o ego memory: no bank
             ego = mem.ego
             c_ego = self.ego_retrieval(z_ego, entry, torch.ones(entry.shape[:2], dtype=torch.bool, device=entry.device))
         else:
-            ego = consolidate(mem.ego, entry, b.step, active)                # Eq. 7
+            ego = consolidate(mem.ego, entry, b.step, active)  # Eq. 7
             L, N = ego.length, c.ego_queries
-            c_ego = self.ego_retrieval(z_ego, ego.entries.flatten(1, 2),
-                                       ego.valid()[:, :, None].expand(B, L, N).reshape(B, L * N))  # Eq. 8
+            c_ego = self.ego_retrieval(
+                z_ego, ego.entries.flatten(1, 2), ego.valid()[:, :, None].expand(B, L, N).reshape(B, L * N)
+            )  # Eq. 8
         if kp_cond is not None:
             c_ego = c_ego + kp_cond
         if c.no_world:
             c_world = self.null_world[None].expand(B, -1, -1)
         else:
-            c_world = self.world_retrieval(c_ego, world.feat, world.occupied())                    # Eq. 9
+            c_world = self.world_retrieval(c_ego, world.feat, world.occupied())  # Eq. 9
         return Conditions(c_ego, c_world), MemoryState(world, ego), aux
 
-    def forward(self, mem: MemoryState, b: StepBatch, active: torch.Tensor, targets: torch.Tensor,
-                generator: torch.Generator | None = None, repeats: int = 1,
-                subgoal: torch.Tensor | None = None) -> tuple[dict[str, torch.Tensor], MemoryState]:
+    def forward(
+        self,
+        mem: MemoryState,
+        b: StepBatch,
+        active: torch.Tensor,
+        targets: torch.Tensor,
+        generator: torch.Generator | None = None,
+        repeats: int = 1,
+        subgoal: torch.Tensor | None = None,
+    ) -> tuple[dict[str, torch.Tensor], MemoryState]:
         """One teacher-forced training step (what DistributedDataParallel wraps):
         observe, then the diffusion loss on the active episodes' target chunks [B, T, A].
         `repeats` noise draws per observation share one observe() (see `diffusion_loss`).
@@ -225,8 +258,8 @@ class AtlasVLA(nn.Module):
 
     def subgoal_loss(self, cond: Conditions, subgoal: torch.Tensor) -> torch.Tensor:
         """Mean squared error of the predicted subgoal offset over the steps that have one."""
-        valid = subgoal[:, 3] > 0.5                                           # [B]
-        err = ((self.predict_subgoal(cond) - subgoal[:, :3]) ** 2).mean(-1)   # [B]
+        valid = subgoal[:, 3] > 0.5  # [B]
+        err = ((self.predict_subgoal(cond) - subgoal[:, :3]) ** 2).mean(-1)  # [B]
         return (err * valid).sum() / valid.sum().clamp_min(1)
 
     def _cell_depth(self, b: StepBatch, conf_px: torch.Tensor, pdepth: torch.Tensor) -> torch.Tensor:
@@ -254,15 +287,16 @@ class AtlasVLA(nn.Module):
     def null_conditions(self, B: int) -> Conditions:
         return Conditions(self.null_ego[None].expand(B, -1, -1), self.null_world[None].expand(B, -1, -1))
 
-    def diffusion_loss(self, cond: Conditions, actions: torch.Tensor, generator: torch.Generator | None = None,
-                       repeats: int = 1) -> torch.Tensor:
+    def diffusion_loss(
+        self, cond: Conditions, actions: torch.Tensor, generator: torch.Generator | None = None, repeats: int = 1
+    ) -> torch.Tensor:
         """L_act = E || eps - eps_theta(a_k, k, C_ego, C_world) ||^2 with condition dropout (Appendix).
         actions [B, T, A] normalised to [-1, 1].
 
         repeats R > 1 draws R (k, eps) pairs per observation (CogACT's "repeated diffusion steps"):
         the expectation over noise is estimated R times more precisely for the price of R denoiser
         passes, while the conditioning (vision, backbone, memories: most of the cost) runs once."""
-        goal = self.goal_condition(cond)                                     # [B, 3] or None, before repeating
+        goal = self.goal_condition(cond)  # [B, 3] or None, before repeating
         if repeats > 1:
             cond = Conditions(cond.ego.repeat(repeats, 1, 1), cond.world.repeat(repeats, 1, 1))
             actions = actions.repeat(repeats, 1, 1)
@@ -275,7 +309,7 @@ class AtlasVLA(nn.Module):
         null = self.null_conditions(B)
         c_ego = torch.where(drop_e, null.ego, cond.ego)
         c_world = torch.where(drop_w, null.world, cond.world)
-        keep = ~(drop_e | drop_w)[:, 0, 0]                                   # [B]: goal only with both conditions
+        keep = ~(drop_e | drop_w)[:, 0, 0]  # [B]: goal only with both conditions
         k = self.scheduler.sample_timesteps(B, generator, dev)
         eps = torch.randn(actions.shape, generator=generator).to(dev)
         a_k = self.scheduler.add_noise(actions, eps, k)
@@ -289,8 +323,9 @@ class AtlasVLA(nn.Module):
         return self.predict_subgoal(cond).detach()
 
     @torch.no_grad()
-    def sample(self, cond: Conditions, noise: torch.Tensor, steps: int | None = None,
-               cfg_scale: float | None = None) -> torch.Tensor:
+    def sample(
+        self, cond: Conditions, noise: torch.Tensor, steps: int | None = None, cfg_scale: float | None = None
+    ) -> torch.Tensor:
         """DDIM + classifier-free guidance: eps = eps_u + s (eps_c - eps_u); s = 1 is the conditional
         branch alone. noise [B, T, A] -> normalised actions [B, T, A]."""
         steps = self.cfg.ddim_steps if steps is None else steps
@@ -299,14 +334,14 @@ class AtlasVLA(nn.Module):
         sched = DDIMScheduler(self.cfg.train_timesteps)
         sched.set_timesteps(steps)
         guided = s != 1.0
-        goal = self.goal_condition(cond)                                     # [B, 3] or None
+        goal = self.goal_condition(cond)  # [B, 3] or None
         keep = torch.ones(B, dtype=torch.bool, device=noise.device)
         if guided:
             null = self.null_conditions(B)
             c_ego = torch.cat([cond.ego, null.ego])
             c_world = torch.cat([cond.world, null.world])
             goal = None if goal is None else torch.cat([goal, goal])
-            keep = torch.cat([keep, torch.zeros_like(keep)])                 # unconditional: no goal
+            keep = torch.cat([keep, torch.zeros_like(keep)])  # unconditional: no goal
         else:
             c_ego, c_world = cond.ego, cond.world
         a = noise

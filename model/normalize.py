@@ -3,6 +3,7 @@
 Pose dims 0..5: a_n = 2 (a - q01) / (q99 - q01) - 1, clipped to [-1, 1].
 Gripper dim 6: kept binary: 0 (open) -> -1, 1 (close) -> +1; decoding thresholds at 0 -> {0, 1}.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -14,7 +15,7 @@ ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
 
 @dataclass(frozen=True)
 class ActionStats:
-    q01: tuple[float, ...]   # 7 values (gripper entry unused, 0)
+    q01: tuple[float, ...]  # 7 values (gripper entry unused, 0)
     q99: tuple[float, ...]
 
     def __post_init__(self) -> None:

@@ -10,6 +10,7 @@
 generator seeded by (episode seed, step), so an episode gets the same actions whether it is stepped
 alone or batched with others.
 """
+
 from __future__ import annotations
 
 import functools
@@ -31,29 +32,43 @@ from .world_memory import voxel_centres
 log = logging.getLogger(__name__)
 
 
-@functools.lru_cache(maxsize=256)      # once per distinct instruction, not once per episode
+@functools.lru_cache(maxsize=256)  # once per distinct instruction, not once per episode
 def _warn_if_cut(instruction: str, max_text_tokens: int) -> None:
     """The byte tokenizer keeps only `text_byte_limit` bytes: say so instead of cutting silently."""
     raw, limit = instruction.encode("utf-8"), text_byte_limit(max_text_tokens)
     if len(raw) > limit:
-        log.warning("instruction of %d bytes is longer than this model reads (max_text_tokens %d: %d bytes); "
-                    "it sees only %r", len(raw), max_text_tokens, limit, raw[:limit].decode("utf-8", "ignore"))
+        log.warning(
+            "instruction of %d bytes is longer than this model reads (max_text_tokens %d: %d bytes); it sees only %r",
+            len(raw),
+            max_text_tokens,
+            limit,
+            raw[:limit].decode("utf-8", "ignore"),
+        )
+
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "tiny-pick-place"
 
-__all__ = ["AtlasPolicy", "EpisodeSpec", "Observation", "PolicyState", "StepOutput", "CheckpointError",
-           "DEFAULT_CHECKPOINT"]
+__all__ = [
+    "AtlasPolicy",
+    "EpisodeSpec",
+    "Observation",
+    "PolicyState",
+    "StepOutput",
+    "CheckpointError",
+    "DEFAULT_CHECKPOINT",
+]
 
 
 @dataclass(frozen=True)
 class EpisodeSpec:
     """Per-episode constants, fixed at StartEpisode."""
+
     instruction: str
-    fx: float                   # intrinsics of the frames as sent, pixels
+    fx: float  # intrinsics of the frames as sent, pixels
     fy: float
     cx: float
     cy: float
-    width: int                  # pixels
+    width: int  # pixels
     height: int
     hand_to_camera: np.ndarray  # [4, 4] T_h2e: camera pose in the end-effector frame, metres
     seed: int = 0
@@ -61,23 +76,23 @@ class EpisodeSpec:
 
 @dataclass
 class Observation:
-    rgb: np.ndarray                  # uint8 [H, W, 3], RGB, H x W = the spec's height x width
-    ee_pose: np.ndarray              # float [4, 4] end-effector pose, base frame, metres
-    gripper: float                   # [0, 1], 0 open
-    step: int                        # environment step t (0 = first frame)
+    rgb: np.ndarray  # uint8 [H, W, 3], RGB, H x W = the spec's height x width
+    ee_pose: np.ndarray  # float [4, 4] end-effector pose, base frame, metres
+    gripper: float  # [0, 1], 0 open
+    step: int  # environment step t (0 = first frame)
     depth: np.ndarray | None = None  # float32 [H, W] metres, 0 / nan = missing; None = estimate it
 
 
 @dataclass
 class PolicyState:
     memory: MemoryState
-    text_ids: torch.Tensor       # int64 [B, Lt]
-    text_mask: torch.Tensor      # bool [B, Lt]
-    K: torch.Tensor              # float64 [B, 3, 3] intrinsics of the frames as sent
-    size: torch.Tensor           # int64 [B, 2] (width, height) of the frames as sent
+    text_ids: torch.Tensor  # int64 [B, Lt]
+    text_mask: torch.Tensor  # bool [B, Lt]
+    K: torch.Tensor  # float64 [B, 3, 3] intrinsics of the frames as sent
+    size: torch.Tensor  # int64 [B, 2] (width, height) of the frames as sent
     hand_to_camera: torch.Tensor  # float32 [B, 4, 4]
-    seed: torch.Tensor           # int64 [B]
-    step: torch.Tensor           # int64 [B] last step observed, -1 before the first
+    seed: torch.Tensor  # int64 [B]
+    step: torch.Tensor  # int64 [B] last step observed, -1 before the first
 
     @property
     def batch_size(self) -> int:
@@ -92,8 +107,12 @@ class PolicyState:
         return PolicyState(**kw)
 
     def select(self, idx) -> "PolicyState":
-        return PolicyState(**{f.name: getattr(self, f.name).select(idx) if f.name == "memory"
-                              else getattr(self, f.name)[idx] for f in fields(self)})
+        return PolicyState(
+            **{
+                f.name: getattr(self, f.name).select(idx) if f.name == "memory" else getattr(self, f.name)[idx]
+                for f in fields(self)
+            }
+        )
 
     def unstack(self) -> list["PolicyState"]:
         return [self.select(slice(i, i + 1)) for i in range(self.batch_size)]
@@ -106,18 +125,18 @@ class PolicyState:
 
 @dataclass
 class StepOutput:
-    actions: np.ndarray          # float32 [B, chunk, 7]
+    actions: np.ndarray  # float32 [B, chunk, 7]
     state: PolicyState
-    world_tokens: np.ndarray     # int64 [B]
-    world_anchored: np.ndarray   # int64 [B]
-    ego_entries: np.ndarray      # int64 [B]
+    world_tokens: np.ndarray  # int64 [B]
+    world_anchored: np.ndarray  # int64 [B]
+    ego_entries: np.ndarray  # int64 [B]
     preprocess_ms: float
     model_ms: float
 
 
 def noise_for(seed: int, step: int, shape: tuple[int, ...]) -> torch.Tensor:
     """Initial DDIM noise of one episode's step, independent of batching."""
-    g = torch.Generator().manual_seed((int(seed) * 1_000_003 + int(step) * 7919) % (2 ** 63 - 1))
+    g = torch.Generator().manual_seed((int(seed) * 1_000_003 + int(step) * 7919) % (2**63 - 1))
     return torch.randn(shape, generator=g)
 
 
@@ -150,7 +169,8 @@ def preprocess(cfg: AtlasConfig, state: PolicyState, obs: list[Observation], dev
         ee_pose=torch.from_numpy(np.stack([np.asarray(o.ee_pose, np.float32) for o in obs])).to(device),
         gripper=torch.tensor([float(o.gripper) for o in obs], dtype=torch.float32, device=device),
         step=torch.tensor([int(o.step) for o in obs], dtype=torch.long, device=device),
-        text_ids=state.text_ids.to(device), text_mask=state.text_mask.to(device),
+        text_ids=state.text_ids.to(device),
+        text_mask=state.text_mask.to(device),
     )
 
 
@@ -164,8 +184,9 @@ class AtlasPolicy:
 
     # ---- construction --------------------------------------------------------------------------
     @classmethod
-    def from_config(cls, cfg: AtlasConfig, stats: ActionStats | None = None, seed: int = 0,
-                    device: str = "cpu") -> "AtlasPolicy":
+    def from_config(
+        cls, cfg: AtlasConfig, stats: ActionStats | None = None, seed: int = 0, device: str = "cpu"
+    ) -> "AtlasPolicy":
         torch.manual_seed(seed)
         return cls(AtlasVLA(cfg), stats or ActionStats.default(), f"untrained:{cfg.preset}:{seed}", device)
 
@@ -174,8 +195,9 @@ class AtlasPolicy:
         return cls.from_config(get_preset(name, **overrides), seed=seed, device=device)
 
     @classmethod
-    def from_checkpoint(cls, folder: str | Path, device: str = "cpu",
-                        ablations: list[str] | tuple[str, ...] = ()) -> "AtlasPolicy":
+    def from_checkpoint(
+        cls, folder: str | Path, device: str = "cpu", ablations: list[str] | tuple[str, ...] = ()
+    ) -> "AtlasPolicy":
         cfg, stats = read_config(folder)
         if ablations:
             cfg = cfg.with_ablations(list(ablations))
@@ -196,8 +218,13 @@ class AtlasPolicy:
     # ---- description -----------------------------------------------------------------------------
     def action_space(self) -> dict:
         return {
-            "names": list(ACTION_NAMES), "mode": "delta_ee", "frame": "base", "rotation": "rotation_vector",
-            "gripper": "0=open,1=close (binary)", "low": list(self.stats.q01), "high": list(self.stats.q99),
+            "names": list(ACTION_NAMES),
+            "mode": "delta_ee",
+            "frame": "base",
+            "rotation": "rotation_vector",
+            "gripper": "0=open,1=close (binary)",
+            "low": list(self.stats.q01),
+            "high": list(self.stats.q99),
         }
 
     # ---- state -----------------------------------------------------------------------------------
@@ -211,9 +238,13 @@ class AtlasPolicy:
             K[i] = torch.tensor([[s.fx, 0, s.cx], [0, s.fy, s.cy], [0, 0, 1]], dtype=torch.float64)
         return PolicyState(
             memory=self.model.empty_memory(B, self.device),
-            text_ids=ids.to(self.device), text_mask=mask.to(self.device), K=K,
+            text_ids=ids.to(self.device),
+            text_mask=mask.to(self.device),
+            K=K,
             size=torch.tensor([[s.width, s.height] for s in specs], dtype=torch.long),
-            hand_to_camera=torch.from_numpy(np.stack([np.asarray(s.hand_to_camera, np.float32) for s in specs])).to(self.device),
+            hand_to_camera=torch.from_numpy(np.stack([np.asarray(s.hand_to_camera, np.float32) for s in specs])).to(
+                self.device
+            ),
             seed=torch.tensor([int(s.seed) for s in specs], dtype=torch.long),
             step=torch.full((B,), -1, dtype=torch.long),
         )
@@ -237,21 +268,31 @@ class AtlasPolicy:
         cond, mem, _ = self.model.observe(state.memory, batch)
         c = self.config
         if sample:
-            noise = torch.stack([noise_for(int(state.seed[i]), int(o.step), (c.chunk_len, c.action_dim))
-                                 for i, o in enumerate(obs)]).to(self.device)
+            noise = torch.stack(
+                [noise_for(int(state.seed[i]), int(o.step), (c.chunk_len, c.action_dim)) for i, o in enumerate(obs)]
+            ).to(self.device)
             actions = self.stats.unnormalize(self.model.sample(cond, noise).cpu().numpy())
         else:
             actions = np.zeros((len(obs), 0, c.action_dim), np.float32)
         t2 = time.perf_counter()
-        new = PolicyState(memory=mem, text_ids=state.text_ids, text_mask=state.text_mask, K=state.K,
-                          size=state.size, hand_to_camera=state.hand_to_camera, seed=state.seed,
-                          step=batch.step.cpu())
+        new = PolicyState(
+            memory=mem,
+            text_ids=state.text_ids,
+            text_mask=state.text_mask,
+            K=state.K,
+            size=state.size,
+            hand_to_camera=state.hand_to_camera,
+            seed=state.seed,
+            step=batch.step.cpu(),
+        )
         return StepOutput(
-            actions=actions.astype(np.float32), state=new,
+            actions=actions.astype(np.float32),
+            state=new,
             world_tokens=mem.world.num_tokens().cpu().numpy().astype(np.int64),
             world_anchored=(mem.world.anchored & mem.world.occupied()).sum(1).cpu().numpy().astype(np.int64),
             ego_entries=mem.ego.filled().cpu().numpy().astype(np.int64),
-            preprocess_ms=(t1 - t0) * 1e3, model_ms=(t2 - t1) * 1e3,
+            preprocess_ms=(t1 - t0) * 1e3,
+            model_ms=(t2 - t1) * 1e3,
         )
 
     def world_map(self, state: PolicyState, i: int = 0) -> dict:
@@ -259,7 +300,7 @@ class AtlasPolicy:
         w = state.memory.world
         occ = w.key[i] >= 0
         keys = w.key[i][occ]
-        if self.config.no_world_update:   # naive accumulation: entries are tokens, not voxels
+        if self.config.no_world_update:  # naive accumulation: entries are tokens, not voxels
             centres = w.centroid[i][occ].float()
         else:
             centres = voxel_centres(keys, self.config.voxel_size)

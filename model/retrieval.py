@@ -6,6 +6,7 @@ Eq. 9  C_world_t = AddNorm(FFN(IntentAttn(C_ego_t, M_t, M_t)))                (4
 A learned null token is always prepended to the keys, so attention stays defined while a memory is
 still empty (no NaN from an all-masked row).
 """
+
 from __future__ import annotations
 
 import torch
@@ -22,7 +23,7 @@ def compact(memory: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, to
     n = int(valid.sum(1).max()) if valid.numel() else 0
     if n == valid.shape[1]:
         return memory, valid
-    order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :n]     # valid first, in slot order
+    order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :n]  # valid first, in slot order
     return memory.gather(1, order[:, :, None].expand(-1, -1, memory.shape[2])), valid.gather(1, order)
 
 

@@ -6,6 +6,7 @@ The denoiser network knows nothing about diffusion; this module owns the schedul
   reverse:  DDIM (eta = 0) over `ddim_steps` of the K training steps               (inference)
 with abar_k the cosine schedule of Nichol & Dhariwal (2021).
 """
+
 from __future__ import annotations
 
 import math
@@ -25,7 +26,7 @@ def cosine_alphas_cumprod(K: int, s: float = 0.008) -> torch.Tensor:
 class DDIMScheduler:
     def __init__(self, train_timesteps: int = 100, clip_sample: float | None = 1.0) -> None:
         self.K = train_timesteps
-        self.alphas_cumprod = cosine_alphas_cumprod(train_timesteps)     # abar_k, float64 [K]
+        self.alphas_cumprod = cosine_alphas_cumprod(train_timesteps)  # abar_k, float64 [K]
         self.clip_sample = clip_sample
         self.timesteps = torch.arange(train_timesteps - 1, -1, -1)
 
@@ -35,8 +36,9 @@ class DDIMScheduler:
         abar = self.alphas_cumprod.to(a0.device)[k].to(a0.dtype).view(-1, *([1] * (a0.dim() - 1)))
         return abar.sqrt() * a0 + (1 - abar).sqrt() * eps
 
-    def sample_timesteps(self, n: int, generator: torch.Generator | None = None,
-                         device: torch.device | str = "cpu") -> torch.Tensor:
+    def sample_timesteps(
+        self, n: int, generator: torch.Generator | None = None, device: torch.device | str = "cpu"
+    ) -> torch.Tensor:
         return torch.randint(0, self.K, (n,), generator=generator).to(device)
 
     # ---- inference -----------------------------------------------------------------------

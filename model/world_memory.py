@@ -16,26 +16,27 @@ Choices the paper leaves open (documented here and in the README):
   never anchored slots, never slots observed this step. If still no room, the new voxels with the
   lowest weight are dropped, so capacity is never exceeded.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
 import torch
 
-KEY_BITS = 16                      # bits per voxel axis: +-32768 voxels (+-819 m at 0.025 m)
+KEY_BITS = 16  # bits per voxel axis: +-32768 voxels (+-819 m at 0.025 m)
 KEY_OFFSET = 1 << (KEY_BITS - 1)
 KEY_MASK = (1 << (3 * KEY_BITS)) - 1
-BATCH_SHIFT = 3 * KEY_BITS         # combined key = (episode << 48) | voxel key
+BATCH_SHIFT = 3 * KEY_BITS  # combined key = (episode << 48) | voxel key
 
 
 @dataclass
 class WorldMemory:
-    key: torch.Tensor        # int64 [B, C]   packed voxel ijk, -1 = free slot
-    feat: torch.Tensor       # float [B, C, D] fused token features M_t(v)
-    weight: torch.Tensor     # float [B, C]   cumulative confidence W_t(v)
+    key: torch.Tensor  # int64 [B, C]   packed voxel ijk, -1 = free slot
+    feat: torch.Tensor  # float [B, C, D] fused token features M_t(v)
+    weight: torch.Tensor  # float [B, C]   cumulative confidence W_t(v)
     last_seen: torch.Tensor  # int64 [B, C]   environment step of the last observation
-    centroid: torch.Tensor   # float [B, C, 3] confidence-weighted mean observed point, metres, base frame
-    anchored: torch.Tensor   # bool [B, C]    created by the episode's first frame: never evicted
+    centroid: torch.Tensor  # float [B, C, 3] confidence-weighted mean observed point, metres, base frame
+    anchored: torch.Tensor  # bool [B, C]    created by the episode's first frame: never evicted
 
     @property
     def batch_size(self) -> int:
@@ -62,8 +63,9 @@ class WorldMemory:
         return WorldMemory(**{f.name: torch.cat([getattr(m, f.name) for m in items]) for f in fields(WorldMemory)})
 
 
-def empty_world_memory(batch: int, capacity: int, dim: int, *, device: torch.device | str = "cpu",
-                       dtype: torch.dtype = torch.float32) -> WorldMemory:
+def empty_world_memory(
+    batch: int, capacity: int, dim: int, *, device: torch.device | str = "cpu", dtype: torch.dtype = torch.float32
+) -> WorldMemory:
     return WorldMemory(
         key=torch.full((batch, capacity), -1, dtype=torch.long, device=device),
         feat=torch.zeros(batch, capacity, dim, dtype=dtype, device=device),
@@ -81,7 +83,7 @@ def voxel_keys(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, t
     finite = torch.isfinite(ijk).all(-1)
     ijk = torch.where(torch.isfinite(ijk), ijk, torch.zeros_like(ijk))
     in_range = finite & (ijk >= -KEY_OFFSET).all(-1) & (ijk < KEY_OFFSET).all(-1)
-    q = (ijk.clamp(-KEY_OFFSET, KEY_OFFSET - 1).long() + KEY_OFFSET)
+    q = ijk.clamp(-KEY_OFFSET, KEY_OFFSET - 1).long() + KEY_OFFSET
     key = (q[..., 0] << (2 * KEY_BITS)) | (q[..., 1] << KEY_BITS) | q[..., 2]
     return key, in_range
 
@@ -95,10 +97,10 @@ def voxel_centres(key: torch.Tensor, voxel_size: float) -> torch.Tensor:
 
 def update_world_memory(
     mem: WorldMemory,
-    feats: torch.Tensor,      # [B, P, D]  m_hat_t: tokens with spatio-temporal embedding (Eq. 3)
-    points: torch.Tensor,     # [B, P, 3]  P_t: base-frame points of the tokens (Eq. 2), metres
-    conf: torch.Tensor,       # [B, P]     c_t: depth confidence per token in [0, 1] (Eq. 5: w_t = c_t)
-    step: torch.Tensor,       # int64 [B]  environment step t of this frame (0 = first frame: anchored)
+    feats: torch.Tensor,  # [B, P, D]  m_hat_t: tokens with spatio-temporal embedding (Eq. 3)
+    points: torch.Tensor,  # [B, P, 3]  P_t: base-frame points of the tokens (Eq. 2), metres
+    conf: torch.Tensor,  # [B, P]     c_t: depth confidence per token in [0, 1] (Eq. 5: w_t = c_t)
+    step: torch.Tensor,  # int64 [B]  environment step t of this frame (0 = first frame: anchored)
     *,
     voxel_size: float,
     decay: float,
@@ -121,47 +123,47 @@ def update_world_memory(
     # ---- keys of this frame's tokens ------------------------------------------------------
     if naive:
         tok = torch.arange(P, device=dev)[None, :]
-        vkey = (step[:, None].clamp_min(0) * P + tok) | (1 << (BATCH_SHIFT - 1))   # unique per token
+        vkey = (step[:, None].clamp_min(0) * P + tok) | (1 << (BATCH_SHIFT - 1))  # unique per token
         in_range = torch.isfinite(points).all(-1)
     else:
         vkey, in_range = voxel_keys(points, voxel_size)
     w = torch.where(in_range & torch.isfinite(conf), conf, torch.zeros_like(conf)).clamp_min(0)
     w = w * active[:, None].to(w.dtype)
-    sel = (w > 0).flatten()                                                  # [B*P]
-    comb = ((bidx[:, None] << BATCH_SHIFT) | vkey).flatten()[sel]           # [S]
-    w_s = w.flatten()[sel]                                                   # [S]
-    f_s = feats.reshape(B * P, D)[sel]                                       # [S, D]
-    p_s = points.reshape(B * P, 3)[sel]                                      # [S, 3]
+    sel = (w > 0).flatten()  # [B*P]
+    comb = ((bidx[:, None] << BATCH_SHIFT) | vkey).flatten()[sel]  # [S]
+    w_s = w.flatten()[sel]  # [S]
+    f_s = feats.reshape(B * P, D)[sel]  # [S, D]
+    p_s = points.reshape(B * P, 3)[sel]  # [S, 3]
 
     # ---- within-frame aggregation: one entry per (episode, voxel) -------------------------
-    uniq, inv = torch.unique(comb, return_inverse=True)                      # [U], [S]
+    uniq, inv = torch.unique(comb, return_inverse=True)  # [U], [S]
     U = uniq.shape[0]
-    w_u = torch.zeros(U, dtype=w.dtype, device=dev).index_add(0, inv, w_s)   # w_t(v)  [U]
+    w_u = torch.zeros(U, dtype=w.dtype, device=dev).index_add(0, inv, w_s)  # w_t(v)  [U]
     f_u = torch.zeros(U, D, dtype=feats.dtype, device=dev).index_add(0, inv, w_s[:, None] * f_s) / w_u[:, None]
     p_u = torch.zeros(U, 3, dtype=points.dtype, device=dev).index_add(0, inv, w_s[:, None] * p_s) / w_u[:, None]
-    b_u = uniq >> BATCH_SHIFT                                                # episode of each voxel
+    b_u = uniq >> BATCH_SHIFT  # episode of each voxel
 
     # ---- match against existing slots (sort + searchsorted) --------------------------------
-    key_f = mem.key.flatten()                                                # [B*C]
+    key_f = mem.key.flatten()  # [B*C]
     occ_f = key_f >= 0
     slot_b = bidx.repeat_interleave(C)
     comb_mem = torch.where(occ_f, (slot_b << BATCH_SHIFT) | key_f.clamp_min(0), torch.full_like(key_f, -1))
     sorted_mem, order = torch.sort(comb_mem)
     pos = torch.searchsorted(sorted_mem, uniq).clamp_max(B * C - 1)
-    found = sorted_mem[pos] == uniq                                          # [U]
-    hit = order[pos[found]]                                                  # flat slot index [H]
+    found = sorted_mem[pos] == uniq  # [U]
+    hit = order[pos[found]]  # flat slot index [H]
 
     # ---- Eq. 4-5 for observed voxels; decay for all ----------------------------------------
     feat_f = mem.feat.reshape(B * C, D)
     cen_f = mem.centroid.reshape(B * C, 3)
-    W_prev = mem.weight.flatten()                                            # W_{t-1}  [B*C]
+    W_prev = mem.weight.flatten()  # W_{t-1}  [B*C]
     lam = torch.where(active[slot_b], torch.full_like(W_prev, decay), torch.ones_like(W_prev))
-    weight_f = W_prev * lam                                                  # lambda W_{t-1}
+    weight_f = W_prev * lam  # lambda W_{t-1}
     Wh, wh = W_prev[hit], w_u[found]
     denom = (Wh + wh)[:, None]
     feat_f = feat_f.index_copy(0, hit, (Wh[:, None] * feat_f[hit] + wh[:, None] * f_u[found]) / denom)
     cen_f = cen_f.index_copy(0, hit, (Wh[:, None] * cen_f[hit] + wh[:, None] * p_u[found]) / denom)
-    weight_f = weight_f.index_copy(0, hit, decay * Wh + wh)                  # W_t = lambda W_{t-1} + w_t
+    weight_f = weight_f.index_copy(0, hit, decay * Wh + wh)  # W_t = lambda W_{t-1} + w_t
     step_slot = step[slot_b]
     last_f = mem.last_seen.flatten().index_copy(0, hit, step_slot[hit])
     anch_f = mem.anchored.flatten()
@@ -185,18 +187,18 @@ def update_world_memory(
         rank_key = torch.where(protected, torch.full_like(last_f, big), rank_key).view(B, C)
         idx_w = torch.argsort(weight_f.detach().view(B, C), dim=1, stable=True)
         idx_l = torch.argsort(rank_key.gather(1, idx_w), dim=1, stable=True)
-        cand = idx_w.gather(1, idx_l)                                        # [B, C] slot order
-        n_avail = (~protected).view(B, C).sum(1)                             # [B]
+        cand = idx_w.gather(1, idx_l)  # [B, C] slot order
+        n_avail = (~protected).view(B, C).sum(1)  # [B]
         # rank new voxels inside their episode by weight, heaviest first
         o1 = torch.argsort(-nw.detach(), stable=True)
         o2 = torch.argsort(nb[o1], stable=True)
         o = o1[o2]
         nb_s = nb[o]
-        first = torch.searchsorted(nb_s, nb_s)                               # start of each episode group
+        first = torch.searchsorted(nb_s, nb_s)  # start of each episode group
         rank = torch.arange(nb_s.numel(), device=dev) - first
         keep = rank < n_avail[nb_s]
         o, nb_s, rank = o[keep], nb_s[keep], rank[keep]
-        slot = nb_s * C + cand[nb_s, rank]                                   # flat slot index [N]
+        slot = nb_s * C + cand[nb_s, rank]  # flat slot index [N]
         key_f = key_f.index_copy(0, slot, nk[o])
         feat_f = feat_f.index_copy(0, slot, nf[o])
         cen_f = cen_f.index_copy(0, slot, np_[o])
@@ -205,6 +207,10 @@ def update_world_memory(
         anch_f = anch_f.index_copy(0, slot, step[nb_s] == 0)
 
     return WorldMemory(
-        key=key_f.view(B, C), feat=feat_f.view(B, C, D), weight=weight_f.view(B, C),
-        last_seen=last_f.view(B, C), centroid=cen_f.view(B, C, 3), anchored=anch_f.view(B, C) & (key_f.view(B, C) >= 0),
+        key=key_f.view(B, C),
+        feat=feat_f.view(B, C, D),
+        weight=weight_f.view(B, C),
+        last_seen=last_f.view(B, C),
+        centroid=cen_f.view(B, C, 3),
+        anchored=anch_f.view(B, C) & (key_f.view(B, C) >= 0),
     )

@@ -1,8 +1,9 @@
 """Run a ``PolicyServer`` on its own event loop in a background thread (tests, benchmarks, demos).
 
-    with BackgroundServer(ServerSettings(port=0, metrics_port=-1), policy=policy) as srv:
-        channel = grpc.insecure_channel(srv.target)
+with BackgroundServer(ServerSettings(port=0, metrics_port=-1), policy=policy) as srv:
+    channel = grpc.insecure_channel(srv.target)
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -15,8 +16,9 @@ __all__ = ["BackgroundServer"]
 
 
 class BackgroundServer:
-    def __init__(self, settings: ServerSettings, *, policy: Any = None, loader: Any = None,
-                 use_uvloop: bool = True) -> None:
+    def __init__(
+        self, settings: ServerSettings, *, policy: Any = None, loader: Any = None, use_uvloop: bool = True
+    ) -> None:
         self.settings = settings
         self._policy = policy
         self._loader = loader

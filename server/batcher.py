@@ -13,6 +13,7 @@ step), so batched and unbatched stepping give the same actions (tested).
 Anything else that touches the model (loading it, ``new_state``, ``world_map``) also runs on the worker
 through :meth:`Batcher.call`, so the model is never used from two threads.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -37,13 +38,13 @@ class BatcherStopped(RuntimeError):
 
 @dataclass
 class StepResult:
-    actions: Any            # np.float32 [chunk_len, action_dim]
-    state: Any              # new PolicyState (batch 1)
+    actions: Any  # np.float32 [chunk_len, action_dim]
+    state: Any  # new PolicyState (batch 1)
     world_tokens: int
     world_anchored: int
     ego_entries: int
-    queue_s: float          # enqueued -> batch forward started
-    model_s: float          # wall time of the batched forward (stack + step + unstack)
+    queue_s: float  # enqueued -> batch forward started
+    model_s: float  # wall time of the batched forward (stack + step + unstack)
     model_preprocess_ms: float  # the model's own preprocess time for the whole batch
     batch_size: int
 

@@ -3,6 +3,7 @@
 All methods run on the server's event loop thread (no locking needed beyond the per-episode
 ``asyncio.Lock`` that serialises an episode's steps).
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -24,22 +25,22 @@ __all__ = ["Episode", "EpisodeStore", "latency_summary"]
 @dataclass(eq=False)
 class Episode:
     episode_id: str
-    owner: str                    # identity that started it (token's robot id, mTLS subject, or "anonymous")
-    robot_id: str                 # caller's label (== owner when token auth is on)
+    owner: str  # identity that started it (token's robot id, mTLS subject, or "anonymous")
+    robot_id: str  # caller's label (== owner when token auth is on)
     instruction: str
-    hw: tuple[int, int]           # (height, width) of the frames, from the intrinsics
-    spec: Any                     # atlasvla.model.policy.EpisodeSpec
-    state: Any                    # PolicyState of batch 1, after the last committed step
-    created: float                # monotonic seconds
-    created_wall: float           # Unix seconds
-    last_seen: float              # monotonic seconds of the last call
-    next_step: int = 0            # the step_index the next new step must carry
-    last_response: Any = None     # StepResponse of step next_step - 1 (idempotent replay)
+    hw: tuple[int, int]  # (height, width) of the frames, from the intrinsics
+    spec: Any  # atlasvla.model.policy.EpisodeSpec
+    state: Any  # PolicyState of batch 1, after the last committed step
+    created: float  # monotonic seconds
+    created_wall: float  # Unix seconds
+    last_seen: float  # monotonic seconds of the last call
+    next_step: int = 0  # the step_index the next new step must carry
+    last_response: Any = None  # StepResponse of step next_step - 1 (idempotent replay)
     world_tokens: int = 0
     world_capacity: int = 1
     latencies_ms: array = field(default_factory=lambda: array("d"))
-    busy: int = 0                 # calls in progress (the reaper never takes a busy episode)
-    closed: bool = False          # ended or reaped: calls still waiting on the lock must not step it
+    busy: int = 0  # calls in progress (the reaper never takes a busy episode)
+    closed: bool = False  # ended or reaped: calls still waiting on the lock must not step it
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
 
     @property

@@ -1,4 +1,5 @@
 """Errors the service turns into gRPC statuses (never a traceback on the wire)."""
+
 from __future__ import annotations
 
 import grpc

@@ -6,6 +6,7 @@ Uses the standard ``grpc.health.v1`` service, so it works for Docker ``HEALTHCHE
     python -m atlasvla.server.healthcheck                         # 127.0.0.1:$ATLASVLA_PORT (50051)
     python -m atlasvla.server.healthcheck --tls-ca /certs/ca.crt --server-name atlasvla.example
 """
+
 from __future__ import annotations
 
 import argparse
@@ -28,6 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     from grpc_health.v1 import health_pb2, health_pb2_grpc
 
     if args.tls_ca:
+
         def read(p):
             return open(p, "rb").read() if p else None
 

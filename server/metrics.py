@@ -1,4 +1,5 @@
 """Prometheus metrics of the policy service, on their own registry (served at ``/metrics``)."""
+
 from __future__ import annotations
 
 import logging
@@ -12,8 +13,28 @@ log = logging.getLogger("atlasvla.server.metrics")
 
 # Seconds: 0.5 ms .. 10 s (step latency of the tiny preset on CPU is tens of ms; the paper preset ~100 ms+).
 _LATENCY_BUCKETS = (
-    0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075,
-    0.1, 0.15, 0.2, 0.3, 0.5, 0.75, 1.0, 2.0, 5.0, 10.0,
+    0.0005,
+    0.001,
+    0.002,
+    0.003,
+    0.005,
+    0.0075,
+    0.01,
+    0.015,
+    0.02,
+    0.03,
+    0.05,
+    0.075,
+    0.1,
+    0.15,
+    0.2,
+    0.3,
+    0.5,
+    0.75,
+    1.0,
+    2.0,
+    5.0,
+    10.0,
 )
 _BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64)
 
@@ -27,22 +48,26 @@ class ServiceMetrics:
         self.step_latency = Histogram(
             "atlasvla_step_latency_seconds",
             "Server-side step latency, request received to response ready (replays excluded)",
-            buckets=_LATENCY_BUCKETS, registry=r,
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
         )
         self.step_queue = Histogram(
             "atlasvla_step_queue_seconds",
             "Time a step waited for a batch slot / the inference worker",
-            buckets=_LATENCY_BUCKETS, registry=r,
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
         )
         self.step_model = Histogram(
             "atlasvla_step_model_seconds",
             "Batched forward pass (memory update + action sampling) that served the step",
-            buckets=_LATENCY_BUCKETS, registry=r,
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
         )
         self.step_preprocess = Histogram(
             "atlasvla_step_preprocess_seconds",
             "Decoding and validation of the step request on the server",
-            buckets=_LATENCY_BUCKETS, registry=r,
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
         )
         self.batch_size = Histogram(
             "atlasvla_batch_size", "Episodes stepped together per forward pass", buckets=_BATCH_BUCKETS, registry=r
@@ -64,7 +89,9 @@ class ServiceMetrics:
         self.world_tokens = Gauge(
             "atlasvla_world_memory_tokens", "Occupied world-memory slots summed over active episodes", registry=r
         )
-        self.serving = Gauge("atlasvla_serving", "1 when the model is loaded and the server is not draining", registry=r)
+        self.serving = Gauge(
+            "atlasvla_serving", "1 when the model is loaded and the server is not draining", registry=r
+        )
         self._http = None
 
     def error(self, code) -> None:

@@ -3,6 +3,7 @@
 Prints one line ``atlasvla serve: listening on HOST:PORT`` (and ``metrics on http://...``) to stdout once the
 ports are bound (useful with ``--port 0``), and ``atlasvla serve: ready`` once the model is loaded.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,8 +44,10 @@ async def serve(settings: ServerSettings) -> int:
         return 1
     print(f"atlasvla serve: listening on {server.address}", flush=True)
     if server.metrics_port:
-        print(f"atlasvla serve: metrics on http://{settings.metrics_host or settings.host}:{server.metrics_port}/metrics",
-              flush=True)
+        print(
+            f"atlasvla serve: metrics on http://{settings.metrics_host or settings.host}:{server.metrics_port}/metrics",
+            flush=True,
+        )
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
 

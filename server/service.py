@@ -12,6 +12,7 @@
 No traceback reaches a client: a ``ServiceError`` becomes its status code and message; anything else is
 logged with the episode id and answered INTERNAL with a short message.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -234,24 +235,46 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         self.store.reserve()
         try:
             spec = self.spec_cls(
-                instruction=v.instruction, fx=v.fx, fy=v.fy, cx=v.cx, cy=v.cy, width=v.width, height=v.height,
-                hand_to_camera=v.hand_to_camera, seed=v.seed,
+                instruction=v.instruction,
+                fx=v.fx,
+                fy=v.fy,
+                cx=v.cx,
+                cy=v.cy,
+                width=v.width,
+                height=v.height,
+                hand_to_camera=v.hand_to_camera,
+                seed=v.seed,
             )
             state = await self.batcher.call(lambda p: p.new_state([spec]))
             now = self.store.clock()
             robot_id = identity if self.tokens is not None else (v.robot_id or identity)
             ep = Episode(
-                episode_id=self.store.new_id(), owner=identity, robot_id=robot_id, instruction=v.instruction,
-                hw=(v.height, v.width), spec=spec, state=state, created=now, created_wall=time.time(),
-                last_seen=now, world_capacity=self.world_capacity,
+                episode_id=self.store.new_id(),
+                owner=identity,
+                robot_id=robot_id,
+                instruction=v.instruction,
+                hw=(v.height, v.width),
+                spec=spec,
+                state=state,
+                created=now,
+                created_wall=time.time(),
+                last_seen=now,
+                world_capacity=self.world_capacity,
             )
         except BaseException:
             self.store.release_reservation()
             raise
         self.store.add(ep)
         self.metrics.episodes_started.inc()
-        log.info("episode %s started by %s (%dx%d, seed %d): %r",
-                 ep.episode_id, robot_id, v.width, v.height, v.seed, v.instruction[:80])
+        log.info(
+            "episode %s started by %s (%dx%d, seed %d): %r",
+            ep.episode_id,
+            robot_id,
+            v.width,
+            v.height,
+            v.seed,
+            v.instruction[:80],
+        )
         return policy_pb2.StartEpisodeResponse(
             episode_id=ep.episode_id, server=self.server_info, idle_timeout_s=self.store.idle_timeout_s
         )
@@ -307,13 +330,20 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
             self.metrics.episodes_ended.inc()
             duration = self.store.clock() - ep.created
             resp = policy_pb2.EndEpisodeResponse(
-                episode_id=ep.episode_id, steps=ep.steps, duration_s=duration,
+                episode_id=ep.episode_id,
+                steps=ep.steps,
+                duration_s=duration,
                 latency=policy_pb2.LatencySummary(**latency_summary(ep.latencies_ms)),
             )
             if request.HasField("success"):
                 resp.success = request.success
-            log.info("episode %s ended after %d steps (%.1f s, success=%s)", ep.episode_id, ep.steps, duration,
-                     request.success if request.HasField("success") else "unknown")
+            log.info(
+                "episode %s ended after %d steps (%.1f s, success=%s)",
+                ep.episode_id,
+                ep.steps,
+                duration,
+                request.success if request.HasField("success") else "unknown",
+            )
             return resp
         except Exception as exc:
             err = exc
@@ -469,12 +499,17 @@ class PolicyServer:
         self._loader = loader or (lambda: load_policy(settings))
         self.tokens = load_auth_tokens(settings.auth_tokens_file) if settings.auth_tokens_file else None
         self.store = EpisodeStore(
-            settings.max_episodes, settings.episode_idle_timeout_s,
-            remember_expired=settings.expired_ids_remembered, on_change=self._update_gauges,
+            settings.max_episodes,
+            settings.episode_idle_timeout_s,
+            remember_expired=settings.expired_ids_remembered,
+            on_change=self._update_gauges,
         )
         self.batcher = Batcher(
-            self._loader, max_batch=settings.max_batch, max_wait_ms=settings.max_batch_wait_ms,
-            threads=settings.threads, on_batch=lambda n, s: self.metrics.batch_size.observe(n),
+            self._loader,
+            max_batch=settings.max_batch,
+            max_wait_ms=settings.max_batch_wait_ms,
+            threads=settings.threads,
+            on_batch=lambda n, s: self.metrics.batch_size.observe(n),
         )
         self.servicer: Optional[PolicyServicer] = None
         self.health = health.aio.HealthServicer()
@@ -541,10 +576,15 @@ class PolicyServer:
         self._tasks.append(asyncio.ensure_future(self._reaper()))
         log.info(
             "listening on %s (%s%s%s); metrics %s; max_batch=%d max_wait=%.1fms max_episodes=%d idle_timeout=%gs",
-            self.address, "TLS" if s.tls else "plaintext", "+mTLS" if s.tls_client_ca else "",
+            self.address,
+            "TLS" if s.tls else "plaintext",
+            "+mTLS" if s.tls_client_ca else "",
             ", token auth" if self.tokens else "",
             f"http://{s.metrics_host or s.host}:{self.metrics_port}/metrics" if self.metrics_port else "off",
-            s.max_batch, s.max_batch_wait_ms, s.max_episodes, s.episode_idle_timeout_s,
+            s.max_batch,
+            s.max_batch_wait_ms,
+            s.max_episodes,
+            s.episode_idle_timeout_s,
         )
 
     async def _load(self) -> None:
@@ -561,8 +601,14 @@ class PolicyServer:
             await self._set_health(health_pb2.HealthCheckResponse.SERVING)
             self.metrics.serving.set(1)
         info = self.servicer.server_info
-        log.info("model ready in %.1f s: preset=%s checkpoint=%s image=%d chunk=%d",
-                 time.perf_counter() - t0, info.preset, info.checkpoint_id, info.image_height, info.chunk_length)
+        log.info(
+            "model ready in %.1f s: preset=%s checkpoint=%s image=%d chunk=%d",
+            time.perf_counter() - t0,
+            info.preset,
+            info.checkpoint_id,
+            info.image_height,
+            info.chunk_length,
+        )
         self._ready.set()
 
     async def wait_ready(self) -> None:
@@ -578,8 +624,12 @@ class PolicyServer:
                 for ep in self.store.reap():
                     self.metrics.episodes_expired.inc()
                     self.batcher.forget(ep.episode_id)
-                    log.info("episode %s expired after %g s idle (%d steps)", ep.episode_id,
-                             self.settings.episode_idle_timeout_s, ep.steps)
+                    log.info(
+                        "episode %s expired after %g s idle (%d steps)",
+                        ep.episode_id,
+                        self.settings.episode_idle_timeout_s,
+                        ep.steps,
+                    )
             except Exception:  # pragma: no cover
                 log.exception("episode reaper failed")
 

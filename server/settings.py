@@ -4,6 +4,7 @@ Every field can be set as an environment variable with the ``ATLASVLA_`` prefix 
 ``ATLASVLA_MAX_BATCH=8``, ``ATLASVLA_TLS_CERT=/certs/tls.crt`` ...) or as the matching ``atlasvla serve`` flag
 (``--port``, ``--max-batch``, ``--tls-cert``); a flag given on the command line wins over the environment.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -119,6 +120,8 @@ def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args: argparse.Namespace, **overrides: Any) -> ServerSettings:
-    values = {name: getattr(args, name) for name in ServerSettings.model_fields if getattr(args, name, None) is not None}
+    values = {
+        name: getattr(args, name) for name in ServerSettings.model_fields if getattr(args, name, None) is not None
+    }
     values.update(overrides)
     return ServerSettings(**values)

@@ -5,6 +5,7 @@ about the episode changes, so the caller can fix the request and carry on. The t
 are the client's wire-contract validators (``atlasvla_client.tensors``, ``atlasvla_client.images``):
 the server imports the contract, never the reverse.
 """
+
 from __future__ import annotations
 
 import math
@@ -14,13 +15,12 @@ from typing import Optional
 import numpy as np
 
 from atlasvla_client._proto import policy_pb2
-from atlasvla_client.errors import ContractError
 from atlasvla_client.contract import check_intrinsics, check_proprio
+from atlasvla_client.errors import ContractError
 from atlasvla_client.images import decode_image
 from atlasvla_client.tensors import proto_to_matrix, tensor_to_numpy
 
 from .errors import ServiceError, invalid
-
 
 __all__ = [
     "ValidatedStart",
@@ -58,9 +58,9 @@ class ValidatedStart:
 
 @dataclass(frozen=True)
 class ValidatedStep:
-    rgb: np.ndarray              # uint8 [H, W, 3] RGB
+    rgb: np.ndarray  # uint8 [H, W, 3] RGB
     depth: Optional[np.ndarray]  # float32 [H, W] metres (0 = missing) or None
-    ee_pose: np.ndarray          # float64 [4, 4]
+    ee_pose: np.ndarray  # float64 [4, 4]
     gripper: float
 
 
@@ -166,4 +166,3 @@ def validate_step(req: policy_pb2.StepRequest, hw: tuple[int, int]) -> Validated
     if not rgb.flags.writeable or not rgb.flags.c_contiguous:
         rgb = np.array(rgb, dtype=np.uint8, order="C")
     return ValidatedStep(rgb=rgb, depth=depth, ee_pose=ee, gripper=g)
-

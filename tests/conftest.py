@@ -1,6 +1,7 @@
 """Suite-wide settings. Torch runs single-threaded in tests: on this 2-core machine several processes
 (test servers, simulators) share the cores, and oversubscribed OpenMP threads slow torch down by
 orders of magnitude. Benchmarks set their own thread counts."""
+
 import os
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")

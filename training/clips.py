@@ -5,6 +5,7 @@ carried from step to step exactly as the policy does online (`AtlasVLA.observe`)
 loss of every step's action chunk is averaged. Long clips may be cut into truncated-BPTT segments:
 the memory carries on, detached, from one segment to the next.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,12 +22,13 @@ from atlasvla.model.normalize import ActionStats
 @dataclass
 class EpisodeArrays:
     """One demonstration, as recorded (any frame size)."""
-    rgb: np.ndarray            # uint8 [T, H, W, 3]
-    depth: np.ndarray | None   # float32 [T, H, W] metres, or None
-    ee_pose: np.ndarray        # float [T, 4, 4] base frame
-    gripper: np.ndarray        # float [T] in [0, 1]
-    actions: np.ndarray        # float [T, 7] DELTA_EE + gripper command
-    intrinsics: tuple[float, float, float, float, int, int]   # fx, fy, cx, cy, width, height
+
+    rgb: np.ndarray  # uint8 [T, H, W, 3]
+    depth: np.ndarray | None  # float32 [T, H, W] metres, or None
+    ee_pose: np.ndarray  # float [T, 4, 4] base frame
+    gripper: np.ndarray  # float [T] in [0, 1]
+    actions: np.ndarray  # float [T, 7] DELTA_EE + gripper command
+    intrinsics: tuple[float, float, float, float, int, int]  # fx, fy, cx, cy, width, height
     hand_to_camera: np.ndarray  # [4, 4]
     instruction: str
 
@@ -34,28 +36,34 @@ class EpisodeArrays:
 @dataclass
 class ClipBatch:
     """B clips x T steps at model resolution S (tensors, ready for `clip_loss`)."""
-    image: torch.Tensor        # uint8 [B, T, 3, S, S]
-    depth: torch.Tensor        # float [B, T, S, S]
-    has_depth: torch.Tensor    # bool [B]
-    K: torch.Tensor            # float [B, 3, 3] at S
+
+    image: torch.Tensor  # uint8 [B, T, 3, S, S]
+    depth: torch.Tensor  # float [B, T, S, S]
+    has_depth: torch.Tensor  # bool [B]
+    K: torch.Tensor  # float [B, 3, 3] at S
     hand_to_camera: torch.Tensor  # [B, 4, 4]
-    ee_pose: torch.Tensor      # [B, T, 4, 4]
-    gripper: torch.Tensor      # [B, T]
-    targets: torch.Tensor      # float [B, T, chunk, 7] normalised action chunks
-    active: torch.Tensor       # bool [B, T] step exists in that episode
+    ee_pose: torch.Tensor  # [B, T, 4, 4]
+    gripper: torch.Tensor  # [B, T]
+    targets: torch.Tensor  # float [B, T, chunk, 7] normalised action chunks
+    active: torch.Tensor  # bool [B, T] step exists in that episode
     text_ids: torch.Tensor
     text_mask: torch.Tensor
-    subgoal: torch.Tensor | None = None   # float [B, T, 4] next-subgoal offset + valid flag (subgoal_targets)
+    subgoal: torch.Tensor | None = None  # float [B, T, 4] next-subgoal offset + valid flag (subgoal_targets)
 
     def step_batch(self, t: int, device: torch.device, step: int) -> StepBatch:
         """Step t of every clip as the model's input, labelled environment step `step`."""
         B = self.image.shape[0]
         return StepBatch(
-            image=self.image[:, t].to(device).float() / 255.0, depth=self.depth[:, t].to(device),
-            has_depth=self.has_depth.to(device), K=self.K.to(device), hand_to_camera=self.hand_to_camera.to(device),
-            ee_pose=self.ee_pose[:, t].to(device), gripper=self.gripper[:, t].to(device),
+            image=self.image[:, t].to(device).float() / 255.0,
+            depth=self.depth[:, t].to(device),
+            has_depth=self.has_depth.to(device),
+            K=self.K.to(device),
+            hand_to_camera=self.hand_to_camera.to(device),
+            ee_pose=self.ee_pose[:, t].to(device),
+            gripper=self.gripper[:, t].to(device),
             step=torch.full((B,), step, dtype=torch.long, device=device),
-            text_ids=self.text_ids.to(device), text_mask=self.text_mask.to(device),
+            text_ids=self.text_ids.to(device),
+            text_mask=self.text_mask.to(device),
         )
 
 
@@ -97,11 +105,11 @@ def subgoal_targets(ee_pose: np.ndarray, actions: np.ndarray, scale_m: float, fi
     regress where the demonstration ends (only the last step itself has none)."""
     T = actions.shape[0]
     closed = actions[:, 6] > 0.5
-    events = np.nonzero(closed[1:] != closed[:-1])[0] + 1                 # [E] ascending
+    events = np.nonzero(closed[1:] != closed[:-1])[0] + 1  # [E] ascending
     if final and T > 1 and (len(events) == 0 or events[-1] < T - 1):
         events = np.append(events, T - 1)
     out = np.zeros((T, 4), np.float32)
-    nxt = np.searchsorted(events, np.arange(T), side="right")              # index of the first event > t
+    nxt = np.searchsorted(events, np.arange(T), side="right")  # index of the first event > t
     has = nxt < len(events)
     pos = ee_pose[:, :3, 3]
     out[has, :3] = (pos[events[nxt[has]]] - pos[has]) / scale_m
@@ -115,7 +123,9 @@ def prepare_episode(ep: EpisodeArrays, cfg: AtlasConfig, stats: ActionStats) -> 
 
     S = cfg.image_size
     T, H, W = ep.rgb.shape[:3]
-    rgb = ep.rgb if (H, W) == (S, S) else np.stack([cv2.resize(f, (S, S), interpolation=cv2.INTER_AREA) for f in ep.rgb])
+    rgb = (
+        ep.rgb if (H, W) == (S, S) else np.stack([cv2.resize(f, (S, S), interpolation=cv2.INTER_AREA) for f in ep.rgb])
+    )
     depth = None
     if ep.depth is not None:
         d = np.nan_to_num(ep.depth.astype(np.float32))
@@ -124,12 +134,16 @@ def prepare_episode(ep: EpisodeArrays, cfg: AtlasConfig, stats: ActionStats) -> 
     sx, sy = S / w, S / h
     K = np.array([[fx * sx, 0, cx * sx], [0, fy * sy, cy * sy], [0, 0, 1]], np.float32)
     return {
-        "rgb": rgb.transpose(0, 3, 1, 2).copy(), "depth": depth, "K": K,
+        "rgb": rgb.transpose(0, 3, 1, 2).copy(),
+        "depth": depth,
+        "K": K,
         "hand_to_camera": np.asarray(ep.hand_to_camera, np.float32),
-        "ee_pose": np.asarray(ep.ee_pose, np.float32), "gripper": np.asarray(ep.gripper, np.float32),
+        "ee_pose": np.asarray(ep.ee_pose, np.float32),
+        "gripper": np.asarray(ep.gripper, np.float32),
         "targets": stats.normalize(chunk_targets(np.asarray(ep.actions, np.float32), cfg.chunk_len)),
-        "subgoal": subgoal_targets(np.asarray(ep.ee_pose, np.float64), np.asarray(ep.actions), cfg.subgoal_scale_m,
-                                   final=cfg.subgoal_final),
+        "subgoal": subgoal_targets(
+            np.asarray(ep.ee_pose, np.float64), np.asarray(ep.actions), cfg.subgoal_scale_m, final=cfg.subgoal_final
+        ),
         "instruction": ep.instruction,
     }
 
@@ -160,15 +174,34 @@ def collate_clips(prepared: list[dict], T: int, cfg: AtlasConfig, start: int = 0
             sub[i, :n] = torch.from_numpy(p["subgoal"][sl])
         active[i, :n] = True
     ids, mask = tokenize([p["instruction"] for p in prepared], cfg.max_text_tokens)
-    return ClipBatch(img, depth, has, torch.from_numpy(np.stack([p["K"] for p in prepared])),
-                     torch.from_numpy(np.stack([p["hand_to_camera"] for p in prepared])),
-                     pose, grip, tgt, active, ids, mask, sub)
+    return ClipBatch(
+        img,
+        depth,
+        has,
+        torch.from_numpy(np.stack([p["K"] for p in prepared])),
+        torch.from_numpy(np.stack([p["hand_to_camera"] for p in prepared])),
+        pose,
+        grip,
+        tgt,
+        active,
+        ids,
+        mask,
+        sub,
+    )
 
 
-def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | None = None,
-              tbptt: int | None = None, backward: bool = False, step_offset: int = 0,
-              memory=None, loss_steps: set[int] | None = None,
-              net: torch.nn.Module | None = None, repeats: int = 1) -> tuple[float, dict[str, float], object]:
+def clip_loss(
+    model: AtlasVLA,
+    clip: ClipBatch,
+    generator: torch.Generator | None = None,
+    tbptt: int | None = None,
+    backward: bool = False,
+    step_offset: int = 0,
+    memory=None,
+    loss_steps: set[int] | None = None,
+    net: torch.nn.Module | None = None,
+    repeats: int = 1,
+) -> tuple[float, dict[str, float], object]:
     """Run the clip step by step with carried memory. Returns (mean loss, parts, final memory).
 
     With backward=True, gradients are accumulated segment by segment (truncated BPTT every `tbptt`
@@ -183,6 +216,7 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
     gradients are synchronised only on the last backward of the clip (no_sync before it).
     """
     import contextlib
+
     net = model if net is None else net
     last_loss_step = max(loss_steps) if loss_steps else None
     cfg = model.cfg
@@ -211,7 +245,7 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
                 continue
             sync = loss_steps is None or t == last_loss_step or not hasattr(net, "no_sync")
             sub = clip.subgoal[:, t].to(dev) if clip.subgoal is not None else None
-            with (contextlib.nullcontext() if sync else net.no_sync()):
+            with contextlib.nullcontext() if sync else net.no_sync():
                 losses, mem = net(mem, b, act, clip.targets[:, t].to(dev), generator, repeats, sub)
                 frac = int(act.sum()) / n_active
                 step_loss = sum(weights[k] * v for k, v in losses.items()) * frac
@@ -229,8 +263,9 @@ def clip_loss(model: AtlasVLA, clip: ClipBatch, generator: torch.Generator | Non
 
 
 @torch.no_grad()
-def conditioning_probe(model: AtlasVLA, prepared: list[dict], stats: ActionStats, n: int = 16,
-                       horizon: int = 8, seed: int = 0) -> dict[str, float]:
+def conditioning_probe(
+    model: AtlasVLA, prepared: list[dict], stats: ActionStats, n: int = 16, horizon: int = 8, seed: int = 0
+) -> dict[str, float]:
     """Does the first chunk depend on the first frame? (a cheap training-time diagnostic)
 
     For n demonstrations, observe only the anchored first frame, sample the first chunk (DDIM + CFG,
@@ -251,8 +286,8 @@ def conditioning_probe(model: AtlasVLA, prepared: list[dict], stats: ActionStats
         b = clip.step_batch(0, dev, 0)
         cond, _, _ = model.observe(model.empty_memory(B, dev), b)
         g = torch.Generator().manual_seed(seed)
-        noise = torch.randn(1, cfg.chunk_len, cfg.action_dim, generator=g).expand(B, -1, -1).to(dev)   # same for all
-        pred = stats.unnormalize(model.sample(cond, noise).cpu().numpy())[:, :horizon, :3].mean(1)   # [B, 3]
+        noise = torch.randn(1, cfg.chunk_len, cfg.action_dim, generator=g).expand(B, -1, -1).to(dev)  # same for all
+        pred = stats.unnormalize(model.sample(cond, noise).cpu().numpy())[:, :horizon, :3].mean(1)  # [B, 3]
         demo = stats.unnormalize(clip.targets[:, 0].numpy())[:, :horizon, :3].mean(1)
         sub = None
         if model.subgoal_head is not None and clip.subgoal is not None:
@@ -267,8 +302,8 @@ def conditioning_probe(model: AtlasVLA, prepared: list[dict], stats: ActionStats
         out[f"demo_std_{ax}"] = float(d.std())
         out[f"corr_{ax}"] = float(np.corrcoef(p, d)[0, 1]) if p.std() > 0 and d.std() > 0 else 0.0
     out["abs_err_m"] = float(np.abs(pred[:, :2] - demo[:, :2]).mean())
-    if sub is not None:   # where the first subgoal (the grasp) is, read from the first frame's conditioning
+    if sub is not None:  # where the first subgoal (the grasp) is, read from the first frame's conditioning
         sp, st = sub
         out["subgoal_err_m"] = float(np.abs(sp - st).mean())
-        out["subgoal_spread_m"] = float(np.abs(st - st.mean(0)).mean())   # the error of a constant guess
+        out["subgoal_spread_m"] = float(np.abs(st - st.mean(0)).mean())  # the error of a constant guess
     return out

@@ -24,6 +24,7 @@ The file records the policy's frames and the expert's labels as ``actions``, sou
 and ``success`` = the policy's outcome; it is written whatever the outcome (training uses on-policy
 episodes either way: :func:`atlasvla.training.dataset.trainable`), one attempt per seed.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -43,31 +44,55 @@ __all__ = ["add_arguments", "run", "collect", "collect_episode"]
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--task", required=True,
-                        help="task name: pick-place, pick-place-order, return-to-start")
+    parser.add_argument("--task", required=True, help="task name: pick-place, pick-place-order, return-to-start")
     parser.add_argument("--episodes", type=int, required=True, help="number of episodes (indices 0..N-1)")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--seed", type=int, default=0, help="base seed: episode i uses seed + i (default 0)")
     parser.add_argument("--workers", type=int, default=1, help="parallel worker processes (default 1)")
-    parser.add_argument("--image-size", type=int, default=224, choices=(224, 128),
-                        help="wrist image size in pixels, square (default 224)")
+    parser.add_argument(
+        "--image-size",
+        type=int,
+        default=224,
+        choices=(224, 128),
+        help="wrist image size in pixels, square (default 224)",
+    )
     parser.add_argument("--max-steps", type=int, default=None, help="step limit (default: the task's)")
-    parser.add_argument("--keep-failures", action="store_true",
-                        help="write failed expert episodes too (success attribute false) instead of retrying")
-    parser.add_argument("--retries", type=int, default=5,
-                        help="other seeds to try for an episode whose expert failed (default 5)")
-    parser.add_argument("--depth-format", choices=("uint16", "float32"), default="uint16",
-                        help="on-disk depth: uint16 millimetres (default) or float32 metres")
+    parser.add_argument(
+        "--keep-failures",
+        action="store_true",
+        help="write failed expert episodes too (success attribute false) instead of retrying",
+    )
+    parser.add_argument(
+        "--retries", type=int, default=5, help="other seeds to try for an episode whose expert failed (default 5)"
+    )
+    parser.add_argument(
+        "--depth-format",
+        choices=("uint16", "float32"),
+        default="uint16",
+        help="on-disk depth: uint16 millimetres (default) or float32 metres",
+    )
     parser.add_argument("--no-noise", action="store_true", help="deterministic nominal expert (no noise)")
-    parser.add_argument("--perturb", type=float, default=0.0, metavar="SIGMA_M",
-                        help="DART: drift the EXECUTED x, y translation for a few approach steps (per-step std, "
-                             "metres, e.g. 0.012) while recording the expert's clean action (default 0: off)")
-    parser.add_argument("--policy", metavar="CKPT", default=None,
-                        help="on-policy (DAgger) collection: this checkpoint drives, the expert labels every "
-                             "visited state; episodes are written whatever the outcome (source 'dagger')")
-    parser.add_argument("--open-loop-steps", type=int, default=8,
-                        help="with --policy: actions executed per chunk before the next inference (default 8, "
-                             "as atlasvla eval)")
+    parser.add_argument(
+        "--perturb",
+        type=float,
+        default=0.0,
+        metavar="SIGMA_M",
+        help="DART: drift the EXECUTED x, y translation for a few approach steps (per-step std, "
+        "metres, e.g. 0.012) while recording the expert's clean action (default 0: off)",
+    )
+    parser.add_argument(
+        "--policy",
+        metavar="CKPT",
+        default=None,
+        help="on-policy (DAgger) collection: this checkpoint drives, the expert labels every "
+        "visited state; episodes are written whatever the outcome (source 'dagger')",
+    )
+    parser.add_argument(
+        "--open-loop-steps",
+        type=int,
+        default=8,
+        help="with --policy: actions executed per chunk before the next inference (default 8, as atlasvla eval)",
+    )
     parser.add_argument("--threads", type=int, default=1, help="with --policy: torch threads per worker (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -83,24 +108,58 @@ def _record(buf: Dict[str, list], obs: dict, action) -> None:
     buf["actions"].append(action)
 
 
-def _write_recorded(path: str, buf: Dict[str, list], env, task: str, seed: int, success: bool, source: str,
-                    depth_format: str, metadata: dict) -> None:
+def _write_recorded(
+    path: str,
+    buf: Dict[str, list],
+    env,
+    task: str,
+    seed: int,
+    success: bool,
+    source: str,
+    depth_format: str,
+    metadata: dict,
+) -> None:
     frame_times = env.render_times
     write_episode(
-        path, wrist_rgb=np.stack(buf["rgb"]), depth=np.stack(buf["depth"]),
-        ee_pose=np.stack(buf["ee_pose"]), gripper=np.asarray(buf["gripper"]),
-        joints=np.stack(buf["joints"]), actions=np.stack(buf["actions"]),
-        intrinsics=env.intrinsics, hand_to_camera=env.hand_to_camera,
-        instruction=env.instruction, task=task, seed=seed, success=success,
-        control_dt=env.control_dt, source=source, depth_format=depth_format,
-        metadata=dict(metadata, max_translation_step=env.max_translation_step,
-                      max_rotation_step=env.max_rotation_step,
-                      render_mean_s=float(np.mean(frame_times)) if frame_times else None))
+        path,
+        wrist_rgb=np.stack(buf["rgb"]),
+        depth=np.stack(buf["depth"]),
+        ee_pose=np.stack(buf["ee_pose"]),
+        gripper=np.asarray(buf["gripper"]),
+        joints=np.stack(buf["joints"]),
+        actions=np.stack(buf["actions"]),
+        intrinsics=env.intrinsics,
+        hand_to_camera=env.hand_to_camera,
+        instruction=env.instruction,
+        task=task,
+        seed=seed,
+        success=success,
+        control_dt=env.control_dt,
+        source=source,
+        depth_format=depth_format,
+        metadata=dict(
+            metadata,
+            max_translation_step=env.max_translation_step,
+            max_rotation_step=env.max_rotation_step,
+            render_mean_s=float(np.mean(frame_times)) if frame_times else None,
+        ),
+    )
 
 
-def collect_episode(env, task: str, index: int, seed: int, out: str, *, max_steps: Optional[int] = None,
-                    keep_failures: bool = False, retries: int = 5, depth_format: str = "uint16",
-                    noise: bool = True, perturb: float = 0.0) -> Dict[str, Any]:
+def collect_episode(
+    env,
+    task: str,
+    index: int,
+    seed: int,
+    out: str,
+    *,
+    max_steps: Optional[int] = None,
+    keep_failures: bool = False,
+    retries: int = 5,
+    depth_format: str = "uint16",
+    noise: bool = True,
+    perturb: float = 0.0,
+) -> Dict[str, Any]:
     """Roll out the expert for episode ``index`` (retrying other seeds on failure unless
     ``keep_failures``), write it, and return a summary dict. ``perturb`` > 0: DART disturbance
     of the executed actions (:class:`~atlasvla_client.sim.expert.ApproachPerturbation`)."""
@@ -117,59 +176,121 @@ def collect_episode(env, task: str, index: int, seed: int, out: str, *, max_step
             _record(buf, obs, action)
 
         dart = ApproachPerturbation(s, sigma_m=perturb) if perturb > 0 else None
-        success, steps, _ = run_expert_episode(env, task, s, max_steps=max_steps, noise=noise, on_step=record,
-                                               perturb=dart)
+        success, steps, _ = run_expert_episode(
+            env, task, s, max_steps=max_steps, noise=noise, on_step=record, perturb=dart
+        )
         attempts.append(dict(seed=s, success=bool(success), steps=int(steps)))
         if (success or keep_failures) and steps > 0:
-            _write_recorded(path, buf, env, task, s, success, "scripted-expert", depth_format,
-                            dict(index=index, attempts=attempts, noise=noise, perturb_sigma_m=float(perturb)))
-            return dict(index=index, written=True, success=bool(success), seed=s, steps=int(steps),
-                        attempts=attempts, seconds=time.perf_counter() - t0)
-    return dict(index=index, written=False, success=False, seed=None, steps=0, attempts=attempts,
-                seconds=time.perf_counter() - t0)
+            _write_recorded(
+                path,
+                buf,
+                env,
+                task,
+                s,
+                success,
+                "scripted-expert",
+                depth_format,
+                dict(index=index, attempts=attempts, noise=noise, perturb_sigma_m=float(perturb)),
+            )
+            return dict(
+                index=index,
+                written=True,
+                success=bool(success),
+                seed=s,
+                steps=int(steps),
+                attempts=attempts,
+                seconds=time.perf_counter() - t0,
+            )
+    return dict(
+        index=index,
+        written=False,
+        success=False,
+        seed=None,
+        steps=0,
+        attempts=attempts,
+        seconds=time.perf_counter() - t0,
+    )
 
 
-def collect_on_policy_episode(env, task: str, index: int, seed: int, out: str, client, *,
-                              open_loop_steps: int = 8, max_steps: Optional[int] = None,
-                              depth_format: str = "uint16", noise: bool = True,
-                              policy_label: str = "") -> Dict[str, Any]:
+def collect_on_policy_episode(
+    env,
+    task: str,
+    index: int,
+    seed: int,
+    out: str,
+    client,
+    *,
+    open_loop_steps: int = 8,
+    max_steps: Optional[int] = None,
+    depth_format: str = "uint16",
+    noise: bool = True,
+    policy_label: str = "",
+) -> Dict[str, Any]:
     """One DAgger episode: ``client`` (a PolicyClient or :class:`~atlasvla.training.local_client.LocalPolicyClient`)
     drives the arm from layout seed ``seed + index``; the follow-mode expert labels each visited state.
     Writes it whatever the outcome and returns a summary dict."""
+    from atlasvla.training.dataset import SOURCE_DAGGER
     from atlasvla_client.executor import ActionChunkExecutor
     from atlasvla_client.sim.bridge import run_episode
     from atlasvla_client.sim.expert import ScriptedExpert
 
-    from atlasvla.training.dataset import SOURCE_DAGGER
-
     path = episode_path(out, index)
     t0 = time.perf_counter()
     s = int(seed + index)
-    expert = ScriptedExpert(seed=s, noise=noise, max_translation=env.max_translation_step,
-                            max_rotation=env.max_rotation_step, follow=True)
+    expert = ScriptedExpert(
+        seed=s, noise=noise, max_translation=env.max_translation_step, max_rotation=env.max_rotation_step, follow=True
+    )
     buf, executed_actions = _new_buffer(), []
 
     def record(t, obs, executed):
         if t == 0:
             expert.reset(obs)
-        _record(buf, obs, expert.act(obs))               # the label: what the expert would do here
+        _record(buf, obs, expert.act(obs))  # the label: what the expert would do here
         executed_actions.append(np.asarray(executed, np.float32))
 
     ex = ActionChunkExecutor(mode="open_loop", open_loop_steps=open_loop_steps)
     r = run_episode(client, env, task, s, ex, max_steps=max_steps, on_step=record)
     if r.steps == 0:
-        return dict(index=index, written=False, success=bool(r.success), seed=s, steps=0,
-                    attempts=[dict(seed=s, success=bool(r.success), steps=0)], seconds=time.perf_counter() - t0)
+        return dict(
+            index=index,
+            written=False,
+            success=bool(r.success),
+            seed=s,
+            steps=0,
+            attempts=[dict(seed=s, success=bool(r.success), steps=0)],
+            seconds=time.perf_counter() - t0,
+        )
     labels, executed = np.stack(buf["actions"]), np.stack(executed_actions)
-    _write_recorded(path, buf, env, task, s, bool(r.success), SOURCE_DAGGER, depth_format, dict(
-        index=index, policy=policy_label, open_loop_steps=int(open_loop_steps), noise=noise,
-        failed_early=bool(r.failed_early), task_state=r.task_state,
-        # how far the policy's executed actions were from the labels (translation, m; gripper)
-        label_gap_translation_m=float(np.median(np.linalg.norm(labels[:, :3] - executed[:, :3], axis=1))),
-        label_gap_gripper=float(np.mean(np.abs(labels[:, 6] - executed[:, 6])))))
-    return dict(index=index, written=True, success=bool(r.success), seed=s, steps=int(r.steps),
-                attempts=[dict(seed=s, success=bool(r.success), steps=int(r.steps))],
-                seconds=time.perf_counter() - t0)
+    _write_recorded(
+        path,
+        buf,
+        env,
+        task,
+        s,
+        bool(r.success),
+        SOURCE_DAGGER,
+        depth_format,
+        dict(
+            index=index,
+            policy=policy_label,
+            open_loop_steps=int(open_loop_steps),
+            noise=noise,
+            failed_early=bool(r.failed_early),
+            task_state=r.task_state,
+            # how far the policy's executed actions were from the labels (translation, m; gripper)
+            label_gap_translation_m=float(np.median(np.linalg.norm(labels[:, :3] - executed[:, :3], axis=1))),
+            label_gap_gripper=float(np.mean(np.abs(labels[:, 6] - executed[:, 6]))),
+        ),
+    )
+    return dict(
+        index=index,
+        written=True,
+        success=bool(r.success),
+        seed=s,
+        steps=int(r.steps),
+        attempts=[dict(seed=s, success=bool(r.success), steps=int(r.steps))],
+        seconds=time.perf_counter() - t0,
+    )
 
 
 # -- worker processes (module-level so the spawn context can import them) ----------------------------
@@ -183,16 +304,17 @@ def _worker_init(task: str, image_size: int, options: dict, policy: Optional[dic
     _WORKER["task"] = task
     _WORKER["options"] = options
     _WORKER.pop("client", None)
-    if policy is not None:                      # on-policy collection: this worker's own in-process policy
+    if policy is not None:  # on-policy collection: this worker's own in-process policy
         import torch
 
-        from atlasvla.training.local_client import LocalPolicyClient
         from atlasvla.model.policy import AtlasPolicy
+        from atlasvla.training.local_client import LocalPolicyClient
 
         torch.set_num_threads(max(1, int(policy["threads"])))
         _WORKER["client"] = LocalPolicyClient(AtlasPolicy.from_checkpoint(policy["checkpoint"]))
-        _WORKER["policy_options"] = dict(open_loop_steps=int(policy["open_loop_steps"]),
-                                         policy_label=str(policy["checkpoint"]))
+        _WORKER["policy_options"] = dict(
+            open_loop_steps=int(policy["open_loop_steps"]), policy_label=str(policy["checkpoint"])
+        )
 
 
 def _worker_run(job: tuple) -> Dict[str, Any]:
@@ -200,13 +322,29 @@ def _worker_run(job: tuple) -> Dict[str, Any]:
     try:
         if "client" in _WORKER:
             o = _WORKER["options"]
-            return collect_on_policy_episode(_WORKER["env"], _WORKER["task"], index, seed, out, _WORKER["client"],
-                                             max_steps=o["max_steps"], depth_format=o["depth_format"],
-                                             noise=o["noise"], **_WORKER["policy_options"])
+            return collect_on_policy_episode(
+                _WORKER["env"],
+                _WORKER["task"],
+                index,
+                seed,
+                out,
+                _WORKER["client"],
+                max_steps=o["max_steps"],
+                depth_format=o["depth_format"],
+                noise=o["noise"],
+                **_WORKER["policy_options"],
+            )
         return collect_episode(_WORKER["env"], _WORKER["task"], index, seed, out, **_WORKER["options"])
     except Exception as exc:  # report, don't kill the pool
-        return dict(index=index, written=False, success=False, error=f"{type(exc).__name__}: {exc}",
-                    attempts=[], steps=0, seconds=0.0)
+        return dict(
+            index=index,
+            written=False,
+            success=False,
+            error=f"{type(exc).__name__}: {exc}",
+            attempts=[],
+            steps=0,
+            seconds=0.0,
+        )
 
 
 def _remove_stale_temp(out: str) -> int:
@@ -221,11 +359,24 @@ def _remove_stale_temp(out: str) -> int:
     return n
 
 
-def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1, image_size: int = 224,
-            max_steps: Optional[int] = None, keep_failures: bool = False, retries: int = 5,
-            depth_format: str = "uint16", noise: bool = True, progress: bool = True,
-            perturb: float = 0.0, policy: Optional[str] = None, open_loop_steps: int = 8,
-            threads: int = 1) -> Dict[str, Any]:
+def collect(
+    task: str,
+    episodes: int,
+    out: str,
+    seed: int = 0,
+    workers: int = 1,
+    image_size: int = 224,
+    max_steps: Optional[int] = None,
+    keep_failures: bool = False,
+    retries: int = 5,
+    depth_format: str = "uint16",
+    noise: bool = True,
+    progress: bool = True,
+    perturb: float = 0.0,
+    policy: Optional[str] = None,
+    open_loop_steps: int = 8,
+    threads: int = 1,
+) -> Dict[str, Any]:
     """Collect episodes ``0..episodes-1`` into ``out`` (skipping complete ones); returns a summary.
     With ``policy`` (a checkpoint folder) the episodes are on-policy, expert-labelled (module docstring)."""
     from atlasvla_client.sim.tasks import task_names
@@ -242,14 +393,20 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
             raise ValueError("--perturb disturbs the expert's own rollouts; with --policy the policy drives")
         if open_loop_steps < 1 or threads < 1:
             raise ValueError("--open-loop-steps and --threads must be >= 1")
-        read_config(policy)                      # a missing or broken checkpoint fails here, not in every worker
+        read_config(policy)  # a missing or broken checkpoint fails here, not in every worker
         pol = dict(checkpoint=str(policy), open_loop_steps=int(open_loop_steps), threads=int(threads))
     os.makedirs(out, exist_ok=True)
     stale = _remove_stale_temp(out)
     todo = [i for i in range(episodes) if not is_complete(episode_path(out, i))]
     skipped = episodes - len(todo)
-    options = dict(max_steps=max_steps, keep_failures=keep_failures, retries=retries,
-                   depth_format=depth_format, noise=noise, perturb=perturb)
+    options = dict(
+        max_steps=max_steps,
+        keep_failures=keep_failures,
+        retries=retries,
+        depth_format=depth_format,
+        noise=noise,
+        perturb=perturb,
+    )
     jobs = [(i, seed, out) for i in todo]
     results: List[Dict[str, Any]] = []
     t0 = time.perf_counter()
@@ -257,8 +414,9 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
     if progress and jobs:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(jobs), desc=f"collect {task}" + (" (on-policy)" if pol else ""), unit="ep",
-                   dynamic_ncols=True)
+        bar = tqdm(
+            total=len(jobs), desc=f"collect {task}" + (" (on-policy)" if pol else ""), unit="ep", dynamic_ncols=True
+        )
     try:
         if not jobs:
             pass
@@ -275,8 +433,9 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
             import multiprocessing as mp
 
             ctx = mp.get_context("spawn")
-            with ctx.Pool(min(workers, len(jobs)), initializer=_worker_init,
-                          initargs=(task, image_size, options, pol)) as pool:
+            with ctx.Pool(
+                min(workers, len(jobs)), initializer=_worker_init, initargs=(task, image_size, options, pol)
+            ) as pool:
                 for r in pool.imap_unordered(_worker_run, jobs):
                     results.append(r)
                     if bar is not None:
@@ -289,16 +448,23 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
     index = write_index(out)
     attempts = [a for r in results for a in r["attempts"]]
     summary = dict(
-        task=task, out=out, requested=episodes, skipped_existing=skipped, removed_temp=stale,
+        task=task,
+        out=out,
+        requested=episodes,
+        skipped_existing=skipped,
+        removed_temp=stale,
         written=sum(r["written"] for r in results),
         not_written=sorted(r["index"] for r in results if not r["written"]),
         errors={r["index"]: r["error"] for r in results if "error" in r},
         expert_attempts=len(attempts),
         expert_success_rate=(sum(a["success"] for a in attempts) / len(attempts)) if attempts else None,
-        mean_steps=float(np.mean([r["steps"] for r in results if r["written"]])) if any(
-            r["written"] for r in results) else None,
-        seconds=time.perf_counter() - t0, index_episodes=index["num_episodes"])
-    if pol is not None:                          # the attempts are the policy's, not the expert's
+        mean_steps=float(np.mean([r["steps"] for r in results if r["written"]]))
+        if any(r["written"] for r in results)
+        else None,
+        seconds=time.perf_counter() - t0,
+        index_episodes=index["num_episodes"],
+    )
+    if pol is not None:  # the attempts are the policy's, not the expert's
         summary["expert_attempts"] = summary["expert_success_rate"] = None
         summary["policy"] = pol["checkpoint"]
         summary["policy_success_rate"] = (sum(r["success"] for r in results) / len(results)) if results else None
@@ -308,7 +474,7 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
 def run(args: argparse.Namespace) -> int:
     try:
         summary = _collect_from_args(args)
-    except ValueError as exc:        # bad arguments or checkpoint (CheckpointError is one): one line, no traceback
+    except ValueError as exc:  # bad arguments or checkpoint (CheckpointError is one): one line, no traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps(summary, indent=1, default=str))
@@ -319,9 +485,21 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _collect_from_args(args: argparse.Namespace) -> Dict[str, Any]:
-    return collect(args.task, args.episodes, args.out, seed=args.seed, workers=args.workers,
-                   image_size=args.image_size, max_steps=args.max_steps,
-                   keep_failures=args.keep_failures, retries=args.retries,
-                   depth_format=args.depth_format, noise=not args.no_noise, perturb=args.perturb,
-                   progress=not args.no_progress, policy=args.policy, open_loop_steps=args.open_loop_steps,
-                   threads=args.threads)
+    return collect(
+        args.task,
+        args.episodes,
+        args.out,
+        seed=args.seed,
+        workers=args.workers,
+        image_size=args.image_size,
+        max_steps=args.max_steps,
+        keep_failures=args.keep_failures,
+        retries=args.retries,
+        depth_format=args.depth_format,
+        noise=not args.no_noise,
+        perturb=args.perturb,
+        progress=not args.no_progress,
+        policy=args.policy,
+        open_loop_steps=args.open_loop_steps,
+        threads=args.threads,
+    )

@@ -15,14 +15,15 @@ whether the difference is more than layout-to-layout chance; `--better` says whi
 
 Pure Python (no numpy, no torch): it reads the JSON that `atlasvla eval --json` writes.
 """
+
 from __future__ import annotations
 
 import argparse
 import json
 from dataclasses import dataclass, replace
 from math import comb, inf
-from statistics import median
 from pathlib import Path
+from statistics import median
 
 
 def fisher_one_sided(k1: int, n1: int, k2: int, n2: int) -> float:
@@ -41,7 +42,7 @@ def mcnemar_one_sided(only_ref: int, only_other: int) -> float:
     n = only_ref + only_other
     if n == 0:
         return 1.0
-    return sum(comb(n, x) for x in range(only_ref, n + 1)) / 2 ** n
+    return sum(comb(n, x) for x in range(only_ref, n + 1)) / 2**n
 
 
 @dataclass(frozen=True)
@@ -51,8 +52,8 @@ class EvalRun:
     successes: int
     episodes: int
     ci95: tuple[float, float]
-    outcomes: dict[int, bool]          # episode seed -> success
-    records: dict[int, dict] | None = None   # episode seed -> the episode's JSON record
+    outcomes: dict[int, bool]  # episode seed -> success
+    records: dict[int, dict] | None = None  # episode seed -> the episode's JSON record
 
     @classmethod
     def load(cls, path: str | Path) -> "EvalRun":
@@ -60,11 +61,16 @@ class EvalRun:
             d = json.loads(Path(path).read_text())
             per = d.get("per_episode", [])
             outcomes = {int(e["seed"]): bool(e["success"]) for e in per}
-            return cls(label=str(d.get("policy") or Path(path).stem), task=str(d["task"]),
-                       successes=int(d["successes"]), episodes=int(d["episodes"]),
-                       ci95=(float(d["ci95"][0]), float(d["ci95"][1])), outcomes=outcomes,
-                       records={int(e["seed"]): e for e in per})
-        except (KeyError, TypeError, ValueError, AttributeError) as e:   # JSONDecodeError is a ValueError
+            return cls(
+                label=str(d.get("policy") or Path(path).stem),
+                task=str(d["task"]),
+                successes=int(d["successes"]),
+                episodes=int(d["episodes"]),
+                ci95=(float(d["ci95"][0]), float(d["ci95"][1])),
+                outcomes=outcomes,
+                records={int(e["seed"]): e for e in per},
+            )
+        except (KeyError, TypeError, ValueError, AttributeError) as e:  # JSONDecodeError is a ValueError
             raise ValueError(f"{path}: not an `atlasvla eval --json` file ({e!r})") from e
 
 
@@ -80,8 +86,12 @@ def compare(ref: EvalRun, other: EvalRun) -> dict:
         only_ref = sum(ref.outcomes[s] and not other.outcomes[s] for s in ref.outcomes)
         only_other = sum(other.outcomes[s] and not ref.outcomes[s] for s in ref.outcomes)
         both = sum(ref.outcomes[s] and other.outcomes[s] for s in ref.outcomes)
-        out["paired"] = {"both": both, "only_reference": only_ref, "only_other": only_other,
-                         "mcnemar_p_one_sided": mcnemar_one_sided(only_ref, only_other)}
+        out["paired"] = {
+            "both": both,
+            "only_reference": only_ref,
+            "only_other": only_other,
+            "mcnemar_p_one_sided": mcnemar_one_sided(only_ref, only_other),
+        }
     return out
 
 
@@ -112,16 +122,23 @@ def compare_metric(ref: EvalRun, other: EvalRun | None, key: str, lower_is_bette
     worst = inf if lower_is_better else -inf
     vals, missing = _filled(other if other is not None else ref, key, worst)
     med = median(vals.values()) if vals else None
-    out = {"metric": key, "median": None if med in (inf, -inf) else med,   # None: most episodes lack it
-           "missing": missing, "paired": None}
+    out = {
+        "metric": key,
+        "median": None if med in (inf, -inf) else med,  # None: most episodes lack it
+        "missing": missing,
+        "paired": None,
+    }
     if other is not None and ref.records and set(ref.records) == set(other.records):
         rv, _ = _filled(ref, key, worst)
         sign = 1.0 if lower_is_better else -1.0
         ref_better = sum(sign * (vals[s] - rv[s]) > 0 for s in rv)
         other_better = sum(sign * (rv[s] - vals[s]) > 0 for s in rv)
-        out["paired"] = {"reference_better": ref_better, "other_better": other_better,
-                         "ties": len(rv) - ref_better - other_better,
-                         "sign_p_one_sided": mcnemar_one_sided(ref_better, other_better)}
+        out["paired"] = {
+            "reference_better": ref_better,
+            "other_better": other_better,
+            "ties": len(rv) - ref_better - other_better,
+            "sign_p_one_sided": mcnemar_one_sided(ref_better, other_better),
+        }
     return out
 
 
@@ -130,14 +147,30 @@ def _p(p: float) -> str:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("files", nargs="+", metavar="EVAL_JSON",
-                   help="files written by `atlasvla eval --json`; the first is the reference")
-    p.add_argument("--label", action="append", default=[],
-                   help="a name per file, in order (default: the policy name the file records)")
-    p.add_argument("--metric", default=None, metavar="KEY",
-                   help="also compare this per-episode number (dotted key, e.g. task_state.closest_held_m)")
-    p.add_argument("--better", choices=("lower", "higher"), default="lower",
-                   help="which way --metric is better (default lower); absent values count as the worst")
+    p.add_argument(
+        "files",
+        nargs="+",
+        metavar="EVAL_JSON",
+        help="files written by `atlasvla eval --json`; the first is the reference",
+    )
+    p.add_argument(
+        "--label",
+        action="append",
+        default=[],
+        help="a name per file, in order (default: the policy name the file records)",
+    )
+    p.add_argument(
+        "--metric",
+        default=None,
+        metavar="KEY",
+        help="also compare this per-episode number (dotted key, e.g. task_state.closest_held_m)",
+    )
+    p.add_argument(
+        "--better",
+        choices=("lower", "higher"),
+        default="lower",
+        help="which way --metric is better (default lower); absent values count as the worst",
+    )
     p.add_argument("--json", default=None, help="also write the comparison here")
 
 
@@ -161,14 +194,17 @@ def run(args) -> int:
         low = args.better == "lower"
         try:
             metrics = [compare_metric(ref, None, args.metric, low)] + [
-                compare_metric(ref, r, args.metric, low) for r in runs[1:]]
+                compare_metric(ref, r, args.metric, low) for r in runs[1:]
+            ]
         except ValueError as e:
             raise SystemExit(f"atlasvla compare: {e}") from e
         if all(m["missing"] == len(r.records or {}) for m, r in zip(metrics, runs)):
             raise SystemExit(f"atlasvla compare: no episode of any file has --metric {args.metric}")
     w = max(len(r.label) for r in runs)
     print(f"task: {ref.task}   reference: {ref.label}")
-    print(f"{'policy':<{w}}  {'success':>9}  {'95% CI':>13}  {'ref - it':>8}  {'Fisher p':>8}  paired (ref only / it only, McNemar p)")
+    print(
+        f"{'policy':<{w}}  {'success':>9}  {'95% CI':>13}  {'ref - it':>8}  {'Fisher p':>8}  paired (ref only / it only, McNemar p)"
+    )
     for r, c in zip(runs, [None] + rows):
         lo, hi = r.ci95
         line = f"{r.label:<{w}}  {r.successes:>3}/{r.episodes:<5}  {100 * lo:>5.1f}-{100 * hi:<5.1f}%"
@@ -193,8 +229,11 @@ def run(args) -> int:
                 line += "  (different seeds: not paired)"
             print(line)
     if args.json:
-        doc = {"task": ref.task, "reference": {"label": ref.label, "successes": ref.successes, "episodes": ref.episodes},
-               "others": [dict(c, successes=r.successes, episodes=r.episodes) for r, c in zip(runs[1:], rows)]}
+        doc = {
+            "task": ref.task,
+            "reference": {"label": ref.label, "successes": ref.successes, "episodes": ref.episodes},
+            "others": [dict(c, successes=r.successes, episodes=r.episodes) for r, c in zip(runs[1:], rows)],
+        }
         if metrics:
             doc["reference"]["metric"] = metrics[0]
             for o, m in zip(doc["others"], metrics[1:]):

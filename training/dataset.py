@@ -55,6 +55,7 @@ directory and are renamed into place, so a reader never sees half a file.
 
 Imports numpy and h5py only (no torch).
 """
+
 from __future__ import annotations
 
 import json
@@ -62,15 +63,28 @@ import os
 import re
 import tempfile
 from dataclasses import dataclass, field
-from typing import Any, Dict, Iterable, List, Optional, Sequence
+from typing import Any, Dict, Iterable, List, Optional
 
 import h5py
 import numpy as np
 
 __all__ = [
-    "SCHEMA_VERSION", "FORMAT", "ACTION_NAMES", "DatasetError", "Episode", "write_episode",
-    "read_episode", "read_episode_attrs", "is_complete", "list_episodes", "trainable", "SOURCE_DAGGER", "episode_path",
-    "write_index", "load_index", "INDEX_NAME",
+    "SCHEMA_VERSION",
+    "FORMAT",
+    "ACTION_NAMES",
+    "DatasetError",
+    "Episode",
+    "write_episode",
+    "read_episode",
+    "read_episode_attrs",
+    "is_complete",
+    "list_episodes",
+    "trainable",
+    "SOURCE_DAGGER",
+    "episode_path",
+    "write_index",
+    "load_index",
+    "INDEX_NAME",
 ]
 
 SCHEMA_VERSION = 1
@@ -138,10 +152,27 @@ def _intrinsics_dict(intrinsics: Any) -> Dict[str, float]:
     return d
 
 
-def write_episode(path: str, *, wrist_rgb, depth, ee_pose, gripper, joints, actions, intrinsics,
-                  hand_to_camera, instruction: str, task: str, seed: int, success: bool,
-                  control_dt: float = 0.1, source: str = "", metadata: Optional[dict] = None,
-                  depth_format: str = "uint16", compression_level: int = 4) -> str:
+def write_episode(
+    path: str,
+    *,
+    wrist_rgb,
+    depth,
+    ee_pose,
+    gripper,
+    joints,
+    actions,
+    intrinsics,
+    hand_to_camera,
+    instruction: str,
+    task: str,
+    seed: int,
+    success: bool,
+    control_dt: float = 0.1,
+    source: str = "",
+    metadata: Optional[dict] = None,
+    depth_format: str = "uint16",
+    compression_level: int = 4,
+) -> str:
     """Validate and write one episode atomically (temp file in the same directory, then rename).
 
     ``depth`` is float metres [T,H,W]; ``depth_format`` "uint16" stores millimetres (rounded,
@@ -155,9 +186,12 @@ def write_episode(path: str, *, wrist_rgb, depth, ee_pose, gripper, joints, acti
         raise DatasetError(f"wrist_rgb must be uint8 [T,H,W,3], got {rgb.dtype} {rgb.shape}")
     T, H, W = rgb.shape[:3]
     arrays = dict(
-        depth=np.asarray(depth, dtype=np.float32), ee_pose=np.asarray(ee_pose, dtype=np.float64),
-        gripper=np.asarray(gripper, dtype=np.float32), joints=np.asarray(joints, dtype=np.float32),
-        actions=np.asarray(actions, dtype=np.float32))
+        depth=np.asarray(depth, dtype=np.float32),
+        ee_pose=np.asarray(ee_pose, dtype=np.float64),
+        gripper=np.asarray(gripper, dtype=np.float32),
+        joints=np.asarray(joints, dtype=np.float32),
+        actions=np.asarray(actions, dtype=np.float32),
+    )
     expect = dict(depth=(T, H, W), ee_pose=(T, 4, 4), gripper=(T,), joints=(T, 7), actions=(T, 7))
     for name, shape in expect.items():
         if arrays[name].shape != shape:
@@ -194,8 +228,7 @@ def write_episode(path: str, *, wrist_rgb, depth, ee_pose, gripper, joints, acti
             if depth_format == "uint16":
                 d = arrays["depth"]
                 mm = np.where(np.isfinite(d) & (d > 0), np.rint(d * 1000.0), 0.0)
-                ds = f.create_dataset("depth", data=np.clip(mm, 0, 65535).astype(np.uint16),
-                                      chunks=(1, H, W), **comp)
+                ds = f.create_dataset("depth", data=np.clip(mm, 0, 65535).astype(np.uint16), chunks=(1, H, W), **comp)
                 ds.attrs["units"] = "mm"
             else:
                 ds = f.create_dataset("depth", data=arrays["depth"], chunks=(1, H, W), **comp)
@@ -257,8 +290,10 @@ def read_episode_attrs(path: str) -> Dict[str, Any]:
     try:
         with h5py.File(path, "r") as f:
             _check_header(f, path)
-            attrs = {k: (_attr_str(v) if isinstance(v, (bytes, str)) else v.item() if hasattr(v, "item") else v)
-                     for k, v in f.attrs.items()}
+            attrs = {
+                k: (_attr_str(v) if isinstance(v, (bytes, str)) else v.item() if hasattr(v, "item") else v)
+                for k, v in f.attrs.items()
+            }
             attrs["image_size"] = [int(x) for x in f["wrist_rgb"].shape[1:3]] if "wrist_rgb" in f else None
     except OSError as exc:
         raise DatasetError(f"{path}: cannot open as HDF5 ({exc})") from exc
@@ -301,15 +336,25 @@ def read_episode(path: str, fields: Optional[Iterable[str]] = None) -> Episode:
         if len(rgb_shape) != 4 or rgb_shape[0] != T or rgb_shape[3] != 3:
             raise DatasetError(f"{path}: wrist_rgb has shape {list(rgb_shape)}, expected [{T}, H, W, 3]")
         H, W = int(rgb_shape[1]), int(rgb_shape[2])
-        expect = dict(wrist_rgb=(T, H, W, 3), depth=(T, H, W), ee_pose=(T, 4, 4), gripper=(T,),
-                      joints=(T, 7), actions=(T, 7), intrinsics=(6,), hand_to_camera=(4, 4))
+        expect = dict(
+            wrist_rgb=(T, H, W, 3),
+            depth=(T, H, W),
+            ee_pose=(T, 4, 4),
+            gripper=(T,),
+            joints=(T, 7),
+            actions=(T, 7),
+            intrinsics=(6,),
+            hand_to_camera=(4, 4),
+        )
         dtypes = dict(wrist_rgb=(np.uint8,), depth=(np.uint16, np.float32))
         for name, shape in expect.items():
             if f[name].shape != shape:
                 raise DatasetError(f"{path}: {name} has shape {list(f[name].shape)}, expected {list(shape)}")
             if name in dtypes and f[name].dtype not in dtypes[name]:
-                raise DatasetError(f"{path}: {name} has dtype {f[name].dtype}, expected one of "
-                                   f"{[np.dtype(d).name for d in dtypes[name]]}")
+                raise DatasetError(
+                    f"{path}: {name} has dtype {f[name].dtype}, expected one of "
+                    f"{[np.dtype(d).name for d in dtypes[name]]}"
+                )
         intr_arr = f["intrinsics"][()]
         intr = dict(zip(_INTR_KEYS, map(float, intr_arr)))
         intr["width"], intr["height"] = int(intr["width"]), int(intr["height"])
@@ -323,11 +368,19 @@ def read_episode(path: str, fields: Optional[Iterable[str]] = None) -> Episode:
                 arr = arr.astype(np.float32) / 1000.0 if units == "mm" else arr.astype(np.float32)
             out[name] = arr
         return Episode(
-            **out, intrinsics=intr, hand_to_camera=f["hand_to_camera"][()],
-            instruction=_attr_str(f.attrs["instruction"]), task=_attr_str(f.attrs["task"]),
-            seed=int(f.attrs["seed"]), success=bool(f.attrs["success"]), num_steps=T,
-            control_dt=float(f.attrs.get("control_dt", 0.1)), source=_attr_str(f.attrs.get("source", "")),
-            metadata=json.loads(_attr_str(f.attrs.get("metadata", "{}")) or "{}"), path=path)
+            **out,
+            intrinsics=intr,
+            hand_to_camera=f["hand_to_camera"][()],
+            instruction=_attr_str(f.attrs["instruction"]),
+            task=_attr_str(f.attrs["task"]),
+            seed=int(f.attrs["seed"]),
+            success=bool(f.attrs["success"]),
+            num_steps=T,
+            control_dt=float(f.attrs.get("control_dt", 0.1)),
+            source=_attr_str(f.attrs.get("source", "")),
+            metadata=json.loads(_attr_str(f.attrs.get("metadata", "{}")) or "{}"),
+            path=path,
+        )
 
 
 SOURCE_DAGGER = "dagger"
@@ -340,8 +393,9 @@ def trainable(attrs: Dict[str, Any]) -> bool:
     return bool(attrs["success"]) or attrs.get("source") == SOURCE_DAGGER
 
 
-def list_episodes(directory: str, success_only: bool = False, task: Optional[str] = None,
-                  trainable_only: bool = False) -> List[str]:
+def list_episodes(
+    directory: str, success_only: bool = False, task: Optional[str] = None, trainable_only: bool = False
+) -> List[str]:
     """Paths of the complete episode files in ``directory``, sorted by episode index.
 
     Temporary files of writes in progress are ignored; ``success_only`` / ``task`` /
@@ -349,8 +403,9 @@ def list_episodes(directory: str, success_only: bool = False, task: Optional[str
     file's header)."""
     if not os.path.isdir(directory):
         return []
-    names = sorted((n for n in os.listdir(directory) if _EPISODE_RE.match(n)),
-                   key=lambda n: int(_EPISODE_RE.match(n).group(1)))
+    names = sorted(
+        (n for n in os.listdir(directory) if _EPISODE_RE.match(n)), key=lambda n: int(_EPISODE_RE.match(n).group(1))
+    )
     paths = []
     for n in names:
         p = os.path.join(directory, n)
@@ -378,13 +433,26 @@ def write_index(directory: str) -> dict:
             a = read_episode_attrs(p)
         except DatasetError:
             continue
-        entries.append(dict(file=os.path.basename(p), task=a["task"], seed=int(a["seed"]),
-                            success=bool(a["success"]), num_steps=int(a["num_steps"]),
-                            instruction=a["instruction"], image_size=a["image_size"]))
+        entries.append(
+            dict(
+                file=os.path.basename(p),
+                task=a["task"],
+                seed=int(a["seed"]),
+                success=bool(a["success"]),
+                num_steps=int(a["num_steps"]),
+                instruction=a["instruction"],
+                image_size=a["image_size"],
+            )
+        )
         tasks[a["task"]] = tasks.get(a["task"], 0) + 1
-    index = dict(schema_version=SCHEMA_VERSION, num_episodes=len(entries),
-                 num_steps=int(sum(e["num_steps"] for e in entries)),
-                 num_successful=int(sum(e["success"] for e in entries)), tasks=tasks, episodes=entries)
+    index = dict(
+        schema_version=SCHEMA_VERSION,
+        num_episodes=len(entries),
+        num_steps=int(sum(e["num_steps"] for e in entries)),
+        num_successful=int(sum(e["success"] for e in entries)),
+        tasks=tasks,
+        episodes=entries,
+    )
     os.makedirs(directory, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix="." + INDEX_NAME + ".", suffix=".tmp", dir=directory)
     with os.fdopen(fd, "w") as fh:

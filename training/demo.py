@@ -3,6 +3,7 @@ in the simulator through gRPC, print the success rate and write a video.
 
     atlasvla demo [--task pick-place] [--episodes 3] [--video demo.gif] [--checkpoint CKPT]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -29,8 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def start_server(checkpoint: str | None, timeout_s: float) -> tuple[subprocess.Popen, str]:
     """`atlasvla serve --port 0` in a subprocess; returns (process, 'host:port') once it is ready."""
-    cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--host", "127.0.0.1", "--port", "0",
-           "--metrics-port", "-1"]
+    cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "-1"]
     if checkpoint:
         cmd += ["--checkpoint", checkpoint]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=None, text=True)
@@ -63,17 +63,27 @@ def run(args: argparse.Namespace) -> int:
         client = PolicyClient(target, image_encoding="png")
         info = client.server_info()
         print(f"atlasvla demo: serving preset {info.preset}, checkpoint {info.checkpoint_id}", flush=True)
-        res = evaluate(client, args.task, args.episodes, args.seed, open_loop_steps=args.open_loop_steps,
-                       max_steps=args.max_steps, video=args.video)
+        res = evaluate(
+            client,
+            args.task,
+            args.episodes,
+            args.seed,
+            open_loop_steps=args.open_loop_steps,
+            max_steps=args.max_steps,
+            video=args.video,
+        )
         client.close()
         res["policy"] = f"service {info.checkpoint_id}"
         if args.json:
             import json
+
             with open(args.json, "w") as f:
                 json.dump(res, f, indent=2)
         print_table(res, f"service {info.checkpoint_id}")
-        print(f"\nsuccess rate: {res['success_rate'] * 100:.0f}% ({res['successes']}/{res['episodes']}); "
-              f"video: {os.path.abspath(args.video) if args.video else '-'}")
+        print(
+            f"\nsuccess rate: {res['success_rate'] * 100:.0f}% ({res['successes']}/{res['episodes']}); "
+            f"video: {os.path.abspath(args.video) if args.video else '-'}"
+        )
     finally:
         proc.send_signal(signal.SIGTERM)
         try:

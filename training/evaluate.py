@@ -8,6 +8,7 @@ collected training layouts (seeds 0 .. N-1 and their retries). Success is judged
 Prints a table and optionally writes JSON: success rate with a 95% Wilson interval, steps to success,
 and step latency percentiles (inference steps, client side).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,27 +39,55 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--target", help="host:port of a running PolicyService")
     g.add_argument("--checkpoint", help="checkpoint folder, evaluated in-process (default: the bundled one)")
-    p.add_argument("--ablate", action="append", default=[], choices=list(ABLATIONS),
-                   help="inference-time ablation switch (with --checkpoint)")
+    p.add_argument(
+        "--ablate",
+        action="append",
+        default=[],
+        choices=list(ABLATIONS),
+        help="inference-time ablation switch (with --checkpoint)",
+    )
     p.add_argument("--token", default=None, help="bearer token for --target")
     p.add_argument("--open-loop-steps", type=int, default=8, help="steps between policy queries")
-    p.add_argument("--executor", default="open_loop", choices=["open_loop", "blend"],
-                   help="open_loop: run each chunk's first --open-loop-steps actions; blend: temporal ensembling "
-                        "of every chunk still covering the step (atlasvla_client.executor)")
-    p.add_argument("--blend-prefer", default="newer", choices=["older", "newer"],
-                   help="with --executor blend: which predictions weigh more (exp weights on their age)")
+    p.add_argument(
+        "--executor",
+        default="open_loop",
+        choices=["open_loop", "blend"],
+        help="open_loop: run each chunk's first --open-loop-steps actions; blend: temporal ensembling "
+        "of every chunk still covering the step (atlasvla_client.executor)",
+    )
+    p.add_argument(
+        "--blend-prefer",
+        default="newer",
+        choices=["older", "newer"],
+        help="with --executor blend: which predictions weigh more (exp weights on their age)",
+    )
     p.add_argument("--image-size", type=int, default=128, help="simulator wrist frame size, pixels")
     p.add_argument("--max-steps", type=int, default=None)
     p.add_argument("--video", default=None, help="write the first episode's video here (.gif/.mp4)")
     p.add_argument("--json", default=None, help="write the results as JSON to this file")
     p.add_argument("--threads", type=int, default=1, help="torch threads (in-process, per worker)")
-    p.add_argument("--workers", type=int, default=1,
-                   help="evaluation processes, each with its own simulator and policy (seeds interleaved)")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        help="evaluation processes, each with its own simulator and policy (seeds interleaved)",
+    )
 
 
-def _run_episodes(client, task: str, seeds: list[int], *, open_loop_steps: int, image_size: int,
-                  max_steps: int | None, video: str | None, progress: bool, total: int,
-                  executor: str = "open_loop", blend_prefer: str = "newer") -> list[dict]:
+def _run_episodes(
+    client,
+    task: str,
+    seeds: list[int],
+    *,
+    open_loop_steps: int,
+    image_size: int,
+    max_steps: int | None,
+    video: str | None,
+    progress: bool,
+    total: int,
+    executor: str = "open_loop",
+    blend_prefer: str = "newer",
+) -> list[dict]:
     from atlasvla_client.executor import ActionChunkExecutor
     from atlasvla_client.sim.bridge import run_episode
     from atlasvla_client.sim.env import PandaTabletopEnv
@@ -68,21 +97,39 @@ def _run_episodes(client, task: str, seeds: list[int], *, open_loop_steps: int, 
         for i, seed in enumerate(seeds):
             ex = ActionChunkExecutor(mode=executor, open_loop_steps=open_loop_steps, blend_prefer=blend_prefer)
             rec = video is not None and i == 0
-            r = run_episode(client, env, task, seed, ex, max_steps=max_steps, record=rec,
-                            video_path=video if rec else None)
+            r = run_episode(
+                client, env, task, seed, ex, max_steps=max_steps, record=rec, video_path=video if rec else None
+            )
             lat = [r.latencies[j] for j in range(len(r.latencies)) if j in set(r.inference_steps)]
-            results.append({"seed": seed, "success": bool(r.success), "steps": int(r.steps), "latency_ms": lat,
-                            "failed_early": bool(r.failed_early), "task_state": r.task_state})
+            results.append(
+                {
+                    "seed": seed,
+                    "success": bool(r.success),
+                    "steps": int(r.steps),
+                    "latency_ms": lat,
+                    "failed_early": bool(r.failed_early),
+                    "task_state": r.task_state,
+                }
+            )
             if progress:
                 k = sum(x["success"] for x in results)
                 where = f"episode {i + 1}/{total}" if len(seeds) == total else f"worker episode {i + 1}/{len(seeds)}"
-                print(f"  {where} seed {seed}: {'success' if r.success else 'fail'} in {r.steps} steps   "
-                      f"({k}/{i + 1})", flush=True)
+                print(
+                    f"  {where} seed {seed}: {'success' if r.success else 'fail'} in {r.steps} steps   ({k}/{i + 1})",
+                    flush=True,
+                )
     return results
 
 
-def summarize(task: str, results: list[dict], first_seed: int, open_loop_steps: int, wall_s: float,
-              executor: str = "open_loop", blend_prefer: str = "newer") -> dict:
+def summarize(
+    task: str,
+    results: list[dict],
+    first_seed: int,
+    open_loop_steps: int,
+    wall_s: float,
+    executor: str = "open_loop",
+    blend_prefer: str = "newer",
+) -> dict:
     """Success rate with a 95% Wilson interval, steps to success and latency percentiles."""
     results = sorted(results, key=lambda x: x["seed"])
     episodes = len(results)
@@ -91,23 +138,54 @@ def summarize(task: str, results: list[dict], first_seed: int, open_loop_steps: 
     steps_ok = [x["steps"] for x in results if x["success"]]
     lat = np.array([v for x in results for v in x["latency_ms"]] or [float("nan")])
     return {
-        "task": task, "episodes": episodes, "first_seed": first_seed, "successes": k, "success_rate": k / max(1, episodes),
-        "ci95": [lo, hi], "steps_to_success_mean": float(np.mean(steps_ok)) if steps_ok else None,
+        "task": task,
+        "episodes": episodes,
+        "first_seed": first_seed,
+        "successes": k,
+        "success_rate": k / max(1, episodes),
+        "ci95": [lo, hi],
+        "steps_to_success_mean": float(np.mean(steps_ok)) if steps_ok else None,
         "steps_to_success_median": float(np.median(steps_ok)) if steps_ok else None,
-        "latency_ms": {"p50": float(np.nanpercentile(lat, 50)), "p90": float(np.nanpercentile(lat, 90)),
-                       "p99": float(np.nanpercentile(lat, 99))},
-        "open_loop_steps": open_loop_steps, "executor": executor if executor == "open_loop" else f"{executor}-{blend_prefer}",
-        "wall_s": round(wall_s, 1), "per_episode": results,
+        "latency_ms": {
+            "p50": float(np.nanpercentile(lat, 50)),
+            "p90": float(np.nanpercentile(lat, 90)),
+            "p99": float(np.nanpercentile(lat, 99)),
+        },
+        "open_loop_steps": open_loop_steps,
+        "executor": executor if executor == "open_loop" else f"{executor}-{blend_prefer}",
+        "wall_s": round(wall_s, 1),
+        "per_episode": results,
     }
 
 
-def evaluate(client, task: str, episodes: int, seed: int, *, open_loop_steps: int = 8, image_size: int = 128,
-             max_steps: int | None = None, video: str | None = None, progress: bool = True,
-             executor: str = "open_loop", blend_prefer: str = "newer") -> dict:
+def evaluate(
+    client,
+    task: str,
+    episodes: int,
+    seed: int,
+    *,
+    open_loop_steps: int = 8,
+    image_size: int = 128,
+    max_steps: int | None = None,
+    video: str | None = None,
+    progress: bool = True,
+    executor: str = "open_loop",
+    blend_prefer: str = "newer",
+) -> dict:
     t0 = time.time()
-    results = _run_episodes(client, task, list(range(seed, seed + episodes)), open_loop_steps=open_loop_steps,
-                            image_size=image_size, max_steps=max_steps, video=video, progress=progress, total=episodes,
-                            executor=executor, blend_prefer=blend_prefer)
+    results = _run_episodes(
+        client,
+        task,
+        list(range(seed, seed + episodes)),
+        open_loop_steps=open_loop_steps,
+        image_size=image_size,
+        max_steps=max_steps,
+        video=video,
+        progress=progress,
+        total=episodes,
+        executor=executor,
+        blend_prefer=blend_prefer,
+    )
     return summarize(task, results, seed, open_loop_steps, time.time() - t0, executor, blend_prefer)
 
 
@@ -115,19 +193,24 @@ def print_table(res: dict, label: str) -> None:
     lo, hi = res["ci95"]
     print(f"\n{'policy':28s} {'task':18s} {'success':>9s} {'95% CI':>15s} {'steps':>7s} {'p50 ms':>8s} {'p99 ms':>8s}")
     st = res["steps_to_success_mean"]
-    print(f"{label[:28]:28s} {res['task']:18s} {res['successes']:>4d}/{res['episodes']:<4d} "
-          f"[{lo * 100:5.1f}, {hi * 100:5.1f}]% {(f'{st:.1f}' if st else '-'):>7s} "
-          f"{res['latency_ms']['p50']:8.1f} {res['latency_ms']['p99']:8.1f}")
+    print(
+        f"{label[:28]:28s} {res['task']:18s} {res['successes']:>4d}/{res['episodes']:<4d} "
+        f"[{lo * 100:5.1f}, {hi * 100:5.1f}]% {(f'{st:.1f}' if st else '-'):>7s} "
+        f"{res['latency_ms']['p50']:8.1f} {res['latency_ms']['p99']:8.1f}"
+    )
 
 
 def _make_client(args: argparse.Namespace):
     if args.target:
         from atlasvla_client import PolicyClient
+
         return PolicyClient(args.target, token=args.token, image_encoding="png"), f"service {args.target}"
     import torch
 
-    from .local_client import LocalPolicyClient
     from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy
+
+    from .local_client import LocalPolicyClient
+
     torch.set_num_threads(max(1, args.threads))
     ck = args.checkpoint or str(DEFAULT_CHECKPOINT)
     policy = AtlasPolicy.from_checkpoint(ck, ablations=args.ablate)
@@ -137,34 +220,57 @@ def _make_client(args: argparse.Namespace):
 def _worker(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
     """One evaluation process: its own simulator and (in-process) policy, a share of the seeds."""
     client, _ = _make_client(args)
-    return _run_episodes(client, args.task, seeds, open_loop_steps=args.open_loop_steps, image_size=args.image_size,
-                         max_steps=args.max_steps, video=None, progress=True, total=args.episodes,
-                         executor=args.executor, blend_prefer=args.blend_prefer)
+    return _run_episodes(
+        client,
+        args.task,
+        seeds,
+        open_loop_steps=args.open_loop_steps,
+        image_size=args.image_size,
+        max_steps=args.max_steps,
+        video=None,
+        progress=True,
+        total=args.episodes,
+        executor=args.executor,
+        blend_prefer=args.blend_prefer,
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     workers = max(1, min(args.workers, args.episodes))
     if workers == 1:
         client, label = _make_client(args)
-        res = evaluate(client, args.task, args.episodes, args.seed, open_loop_steps=args.open_loop_steps,
-                       image_size=args.image_size, max_steps=args.max_steps, video=args.video,
-                       executor=args.executor, blend_prefer=args.blend_prefer)
+        res = evaluate(
+            client,
+            args.task,
+            args.episodes,
+            args.seed,
+            open_loop_steps=args.open_loop_steps,
+            image_size=args.image_size,
+            max_steps=args.max_steps,
+            video=args.video,
+            executor=args.executor,
+            blend_prefer=args.blend_prefer,
+        )
     else:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        label = (f"service {args.target}" if args.target else
-                 Path(args.checkpoint or "bundled").name + (f" -{'-'.join(args.ablate)}" if args.ablate else ""))
+        label = (
+            f"service {args.target}"
+            if args.target
+            else Path(args.checkpoint or "bundled").name + (f" -{'-'.join(args.ablate)}" if args.ablate else "")
+        )
         seeds = list(range(args.seed, args.seed + args.episodes))
-        shards = [seeds[i::workers] for i in range(workers)]      # interleaved: similar work per worker
+        shards = [seeds[i::workers] for i in range(workers)]  # interleaved: similar work per worker
         t0 = time.time()
         with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
             futs = [pool.submit(_worker, args, sh) for sh in shards]
             results = [r for f in futs for r in f.result()]
         if args.video:
             print("note: --video is written only with --workers 1", flush=True)
-        res = summarize(args.task, results, args.seed, args.open_loop_steps, time.time() - t0,
-                        args.executor, args.blend_prefer)
+        res = summarize(
+            args.task, results, args.seed, args.open_loop_steps, time.time() - t0, args.executor, args.blend_prefer
+        )
         res["workers"] = workers
     res["policy"] = label
     print_table(res, label)

@@ -3,6 +3,7 @@ simulator bridge uses (start_episode / stream -> step, observe / end_episode), b
 `AtlasPolicy`. Used by `atlasvla eval --checkpoint` so evaluation needs no server; `--target`
 evaluates through the real gRPC service instead.
 """
+
 from __future__ import annotations
 
 import secrets
@@ -16,8 +17,8 @@ from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation
 
 @dataclass
 class LocalStepResult:
-    actions: np.ndarray        # float32 [chunk, 7]
-    action_steps: np.ndarray   # int64 [chunk]
+    actions: np.ndarray  # float32 [chunk, 7]
+    action_steps: np.ndarray  # int64 [chunk]
     timing: dict = field(default_factory=dict)
 
 
@@ -51,8 +52,17 @@ class LocalPolicyClient:
 
     def start_episode(self, instruction, intrinsics, hand_to_camera, robot_id="", seed=0) -> _Episode:
         i = intrinsics
-        spec = EpisodeSpec(instruction, float(i["fx"]), float(i["fy"]), float(i["cx"]), float(i["cy"]),
-                           int(i["width"]), int(i["height"]), np.asarray(hand_to_camera, np.float64), int(seed))
+        spec = EpisodeSpec(
+            instruction,
+            float(i["fx"]),
+            float(i["fy"]),
+            float(i["cx"]),
+            float(i["cy"]),
+            int(i["width"]),
+            int(i["height"]),
+            np.asarray(hand_to_camera, np.float64),
+            int(seed),
+        )
         ep = _Episode(secrets.token_urlsafe(12), self.policy.new_state([spec]), time.perf_counter())
         self._eps[ep.episode_id] = ep
         return ep
@@ -65,17 +75,30 @@ class LocalPolicyClient:
         if step_index != ep.next_step:
             raise ValueError(f"step_index {step_index} != expected {ep.next_step}")
         t0 = time.perf_counter()
-        out = self.policy.step(ep.state, [Observation(np.asarray(rgb), np.asarray(ee_pose), float(gripper),
-                                                       int(step_index), None if depth is None else np.asarray(depth, np.float32))],
-                               sample=sample)
+        out = self.policy.step(
+            ep.state,
+            [
+                Observation(
+                    np.asarray(rgb),
+                    np.asarray(ee_pose),
+                    float(gripper),
+                    int(step_index),
+                    None if depth is None else np.asarray(depth, np.float32),
+                )
+            ],
+            sample=sample,
+        )
         ep.state = out.state
         ep.next_step += 1
         ms = (time.perf_counter() - t0) * 1e3
         if sample:
             ep.latencies.append(ms)
         n = out.actions.shape[1]
-        return LocalStepResult(out.actions[0], np.arange(step_index, step_index + n, dtype=np.int64),
-                               {"total_ms": ms, "model_ms": out.model_ms})
+        return LocalStepResult(
+            out.actions[0],
+            np.arange(step_index, step_index + n, dtype=np.int64),
+            {"total_ms": ms, "model_ms": out.model_ms},
+        )
 
     def end_episode(self, episode_id, success=None) -> dict:
         ep = self._eps.pop(episode_id)

@@ -18,6 +18,7 @@ L_act (condition dropout, the subgoal condition dropped with it) plus the subgoa
 The encoder's weights are bit-identical to the parent's (tested), so on a demonstration's frames the
 served policy computes exactly the cached conditions (tested too).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -30,12 +31,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-TRAIN_STATE = "expert_train_state.pt"   # our own file: loaded with weights_only=True
+TRAIN_STATE = "expert_train_state.pt"  # our own file: loaded with weights_only=True
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--init-from", required=True, metavar="CKPT",
-                   help="checkpoint folder whose encoder is frozen and whose denoiser is fine-tuned")
+    p.add_argument(
+        "--init-from",
+        required=True,
+        metavar="CKPT",
+        help="checkpoint folder whose encoder is frozen and whose denoiser is fine-tuned",
+    )
     p.add_argument("--data", action="append", required=True, help="dataset folder (repeatable)")
     p.add_argument("--out", required=True, help="checkpoint folder to write")
     p.add_argument("--steps", type=int, default=3000, help="optimizer steps")
@@ -48,11 +53,17 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads")
     p.add_argument("--cache-batch", type=int, default=16, help="episodes rolled through the encoder at once")
     p.add_argument("--max-episodes", type=int, default=0, help="use at most N episodes per dataset (0 = all)")
-    p.add_argument("--no-subgoal", action="store_true",
-                   help="leave the subgoal head frozen too (by default it trains on its own loss)")
-    p.add_argument("--subgoal-final", action="store_true",
-                   help="regress where the demonstration ends after its last gripper event (config subgoal_final; "
-                        "recorded in the new checkpoint's config)")
+    p.add_argument(
+        "--no-subgoal",
+        action="store_true",
+        help="leave the subgoal head frozen too (by default it trains on its own loss)",
+    )
+    p.add_argument(
+        "--subgoal-final",
+        action="store_true",
+        help="regress where the demonstration ends after its last gripper event (config subgoal_final; "
+        "recorded in the new checkpoint's config)",
+    )
     p.add_argument("--save-every", type=int, default=500)
     p.add_argument("--resume", action="store_true", help="continue from --out if it holds a train state")
     p.add_argument("--no-progress", action="store_true")
@@ -61,12 +72,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 @dataclass
 class ConditionCache:
     """Every demonstration step's conditioning, from a frozen model (N cached steps)."""
-    ego: torch.Tensor        # C_ego   [N, n_q, d]  (Eq. 8)
-    world: torch.Tensor      # C_world [N, n_q, d]  (Eq. 9)
-    targets: torch.Tensor    # [N, chunk, A] normalised action chunk of the step
-    subgoal: torch.Tensor    # [N, 4] next-subgoal offset + valid flag (training.subgoal_targets)
-    episode: torch.Tensor    # long [N] index of the episode in the prepared list
-    step: torch.Tensor       # long [N] environment step within it
+
+    ego: torch.Tensor  # C_ego   [N, n_q, d]  (Eq. 8)
+    world: torch.Tensor  # C_world [N, n_q, d]  (Eq. 9)
+    targets: torch.Tensor  # [N, chunk, A] normalised action chunk of the step
+    subgoal: torch.Tensor  # [N, 4] next-subgoal offset + valid flag (training.subgoal_targets)
+    episode: torch.Tensor  # long [N] index of the episode in the prepared list
+    step: torch.Tensor  # long [N] environment step within it
 
     def __len__(self) -> int:
         return int(self.ego.shape[0])
@@ -86,19 +98,19 @@ def cache_conditions(model, prepared: list[dict], batch: int = 16, progress=None
     cols: dict[str, list[torch.Tensor]] = {k: [] for k in ("ego", "world", "targets", "subgoal", "episode", "step")}
     try:
         for i0 in range(0, len(prepared), batch):
-            grp = prepared[i0:i0 + batch]
+            grp = prepared[i0 : i0 + batch]
             T = max(p["rgb"].shape[0] for p in grp)
             clip = collate_clips(grp, T, cfg)
             mem = model.empty_memory(len(grp), dev)
             for t in range(T):
                 act = clip.active[:, t]
                 cond, mem, _ = model.observe(mem, clip.step_batch(t, dev, t), active=act.to(dev))
-                idx = act.nonzero()[:, 0]                                    # real steps only
+                idx = act.nonzero()[:, 0]  # real steps only
                 on_dev = idx.to(dev)
                 cols["ego"].append(cond.ego[on_dev].cpu())
                 cols["world"].append(cond.world[on_dev].cpu())
                 cols["targets"].append(clip.targets[idx, t])
-                cols["subgoal"].append(clip.subgoal[idx, t])                 # collate_clips always fills it
+                cols["subgoal"].append(clip.subgoal[idx, t])  # collate_clips always fills it
                 cols["episode"].append(idx + i0)
                 cols["step"].append(torch.full((len(idx),), t, dtype=torch.long))
             if progress is not None:
@@ -118,8 +130,13 @@ def expert_parameters(model, train_subgoal: bool = True) -> list[torch.nn.Parame
     return params
 
 
-def expert_loss(model, cache: ConditionCache, idx: torch.Tensor, generator: torch.Generator | None = None,
-                train_subgoal: bool = True) -> tuple[torch.Tensor, dict[str, float]]:
+def expert_loss(
+    model,
+    cache: ConditionCache,
+    idx: torch.Tensor,
+    generator: torch.Generator | None = None,
+    train_subgoal: bool = True,
+) -> tuple[torch.Tensor, dict[str, float]]:
     """L_act on cached steps `idx` (condition dropout and the subgoal condition as in
     AtlasVLA.diffusion_loss) plus, with a subgoal head, subgoal_loss_weight x its MSE."""
     from atlasvla.model.network import Conditions
@@ -138,19 +155,20 @@ def expert_loss(model, cache: ConditionCache, idx: torch.Tensor, generator: torc
 def train_expert(args: argparse.Namespace) -> dict:
     from atlasvla.model.checkpoint import load_weights, read_config, save_checkpoint
     from atlasvla.model.network import AtlasVLA
-    from .train import _lr_at, load_dataset, save_loss_curve   # the same warmup + cosine schedule
+
     from .clips import prepare_episode
+    from .train import _lr_at, load_dataset, save_loss_curve  # the same warmup + cosine schedule
 
     torch.set_num_threads(max(1, args.threads))
     out = Path(args.out)
     resume = args.resume and (out / TRAIN_STATE).is_file()
     src = out if resume else Path(args.init_from)
-    if resume:   # the run continues from its own folder: --init-from must still name the parent it started from
+    if resume:  # the run continues from its own folder: --init-from must still name the parent it started from
         parent = json.loads((out / "meta.json").read_text()).get("parent")
         if parent is not None and Path(parent) != Path(args.init_from):
             raise SystemExit(f"--init-from {args.init_from} is not the parent {parent} that {out} was started from")
     cfg, stats = read_config(src)
-    if args.subgoal_final and not cfg.subgoal_final:   # a training-target option: the network is unchanged
+    if args.subgoal_final and not cfg.subgoal_final:  # a training-target option: the network is unchanged
         cfg = cfg.replace(subgoal_final=True)
     model = AtlasVLA(cfg)
     load_weights(src, model)
@@ -160,8 +178,12 @@ def train_expert(args: argparse.Namespace) -> dict:
     t0 = time.time()
     episodes = load_dataset(args.data, args.max_episodes)
     prepared = [prepare_episode(e, cfg, stats) for e in episodes]
-    cache = cache_conditions(model, prepared, args.cache_batch,
-                             progress=None if args.no_progress else (lambda n: log(f"  cached {n}/{len(prepared)} episodes")))
+    cache = cache_conditions(
+        model,
+        prepared,
+        args.cache_batch,
+        progress=None if args.no_progress else (lambda n: log(f"  cached {n}/{len(prepared)} episodes")),
+    )
     cache_s = time.time() - t0
     log(f"cached the conditions of {len(cache)} steps from {len(prepared)} episodes in {cache_s:.0f} s")
 
@@ -180,6 +202,7 @@ def train_expert(args: argparse.Namespace) -> dict:
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
+
         bar = tqdm(total=args.steps, initial=start, desc="train-expert", dynamic_ncols=True)
     model.train()
     t_start = time.time()
@@ -200,25 +223,41 @@ def train_expert(args: argparse.Namespace) -> dict:
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{lr:.1e}")
         if (step + 1) % args.save_every == 0 or step + 1 == args.steps:
             meta = {
-                "command": "atlasvla train-expert " + " ".join(sys.argv[2:] if sys.argv[1:2] == ["train-expert"] else sys.argv[1:]),
-                "stage": "expert", "parent": str(args.init_from), "data": args.data, "episodes": len(prepared),
-                "cached_steps": len(cache), "seed": args.seed, "step": step + 1, "batch": args.batch, "lr": args.lr,
+                "command": "atlasvla train-expert "
+                + " ".join(sys.argv[2:] if sys.argv[1:2] == ["train-expert"] else sys.argv[1:]),
+                "stage": "expert",
+                "parent": str(args.init_from),
+                "data": args.data,
+                "episodes": len(prepared),
+                "cached_steps": len(cache),
+                "seed": args.seed,
+                "step": step + 1,
+                "batch": args.batch,
+                "lr": args.lr,
                 "trained": "denoiser" + ("+subgoal_head" if train_subgoal and model.subgoal_head is not None else ""),
-                "ablations": cfg.ablations(), "final_loss": float(np.mean(losses[-50:])),
+                "ablations": cfg.ablations(),
+                "final_loss": float(np.mean(losses[-50:])),
                 "final_parts": {k: round(v, 6) for k, v in parts.items()},
-                "cache_seconds": round(cache_s, 1), "train_seconds_this_run": round(time.time() - t_start, 1),
+                "cache_seconds": round(cache_s, 1),
+                "train_seconds_this_run": round(time.time() - t_start, 1),
             }
             model.eval()
             save_checkpoint(out, model, cfg, stats, meta)
             model.train()
-            torch.save({"optimizer": opt.state_dict(), "step": step + 1, "losses": losses}, out / (TRAIN_STATE + ".tmp"))
+            torch.save(
+                {"optimizer": opt.state_dict(), "step": step + 1, "losses": losses}, out / (TRAIN_STATE + ".tmp")
+            )
             (out / (TRAIN_STATE + ".tmp")).replace(out / TRAIN_STATE)
             (out / "losses.json").write_text(json.dumps([round(x, 6) for x in losses]))
             save_loss_curve(losses, out / "loss_curve.png")
     if bar is not None:
         bar.close()
-    return {"steps": args.steps, "cached_steps": len(cache),
-            "final_loss": float(np.mean(losses[-50:])) if losses else None, "out": str(out)}
+    return {
+        "steps": args.steps,
+        "cached_steps": len(cache),
+        "final_loss": float(np.mean(losses[-50:])) if losses else None,
+        "out": str(out),
+    }
 
 
 def run(args: argparse.Namespace) -> int:

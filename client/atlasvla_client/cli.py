@@ -90,9 +90,13 @@ def _cmd_smoke(args: argparse.Namespace) -> int:
             f"server {info.server_version or '?'} preset={info.preset or '?'} checkpoint={info.checkpoint_id or '?'} "
             f"chunk_length={info.chunk_length} encodings={list(info.image_encodings)}"
         )
-        ep = client.start_episode(args.instruction, SMOKE_INTRINSICS, SMOKE_HAND_TO_CAMERA, robot_id="smoke", seed=args.seed)
-        print(f"episode {ep.episode_id} (idle timeout {ep.idle_timeout_s:g} s), {args.steps} steps, "
-              f"{'stream' if args.stream else 'unary'}, {args.encoding}")
+        ep = client.start_episode(
+            args.instruction, SMOKE_INTRINSICS, SMOKE_HAND_TO_CAMERA, robot_id="smoke", seed=args.seed
+        )
+        print(
+            f"episode {ep.episode_id} (idle timeout {ep.idle_timeout_s:g} s), {args.steps} steps, "
+            f"{'stream' if args.stream else 'unary'}, {args.encoding}"
+        )
         rtt: List[float] = []
         server_total: List[float] = []
         model: List[float] = []
@@ -101,9 +105,14 @@ def _cmd_smoke(args: argparse.Namespace) -> int:
             for t in range(args.steps):
                 rgb = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
                 depth = rng.uniform(0.2, 1.5, size=(224, 224)).astype(np.float32) if args.depth else None
-                kwargs = dict(ee_pose=synthetic_ee_pose(t), gripper=float((t // 10) % 2), depth=depth,
-                              joint_positions=[0.0] * 7)
-                res = session.step(t, rgb, **kwargs) if session is not None else client.step(ep.episode_id, t, rgb, **kwargs)
+                kwargs = dict(
+                    ee_pose=synthetic_ee_pose(t), gripper=float((t // 10) % 2), depth=depth, joint_positions=[0.0] * 7
+                )
+                res = (
+                    session.step(t, rgb, **kwargs)
+                    if session is not None
+                    else client.step(ep.episode_id, t, rgb, **kwargs)
+                )
                 if res.actions.ndim != 2 or res.actions.shape[0] == 0:
                     print(f"step {t}: empty action chunk", file=sys.stderr)
                     return 1
@@ -111,9 +120,11 @@ def _cmd_smoke(args: argparse.Namespace) -> int:
                 server_total.append(res.timing["total_ms"])
                 model.append(res.timing["model_ms"])
                 if args.verbose:
-                    print(f"step {t:4d}  rtt {res.round_trip_ms:8.2f} ms  server {res.timing['total_ms']:8.2f} ms  "
-                          f"batch {res.timing['batch_size']}  world {res.memory['world_tokens']}/{res.memory['world_capacity']}  "
-                          f"a0 {np.array2string(res.actions[0], precision=3)}")
+                    print(
+                        f"step {t:4d}  rtt {res.round_trip_ms:8.2f} ms  server {res.timing['total_ms']:8.2f} ms  "
+                        f"batch {res.timing['batch_size']}  world {res.memory['world_tokens']}/{res.memory['world_capacity']}  "
+                        f"a0 {np.array2string(res.actions[0], precision=3)}"
+                    )
         finally:
             if session is not None:
                 session.close()
@@ -125,8 +136,10 @@ def _cmd_smoke(args: argparse.Namespace) -> int:
     print(f"server model ms      : {_percentiles(model)}")
     if len(rtt) > 1:
         print(f"round trip excl. first step ms: {_percentiles(rtt[1:])}")
-    print(f"server summary: steps={summary.steps} duration={summary.duration_s:.2f} s "
-          f"p50={summary.latency['p50_ms']:.2f} ms p99={summary.latency['p99_ms']:.2f} ms")
+    print(
+        f"server summary: steps={summary.steps} duration={summary.duration_s:.2f} s "
+        f"p50={summary.latency['p50_ms']:.2f} ms p99={summary.latency['p99_ms']:.2f} ms"
+    )
     return 0
 
 

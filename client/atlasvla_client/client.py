@@ -20,7 +20,8 @@ import queue
 import random
 import threading
 import time
-from dataclasses import dataclass, field as dc_field
+from dataclasses import dataclass
+from dataclasses import field as dc_field
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import grpc
@@ -180,7 +181,13 @@ def _parse_end(resp: policy_pb2.EndEpisodeResponse) -> EpisodeSummary:
         episode_id=resp.episode_id,
         steps=int(resp.steps),
         duration_s=resp.duration_s,
-        latency={"p50_ms": lat.p50_ms, "p90_ms": lat.p90_ms, "p99_ms": lat.p99_ms, "mean_ms": lat.mean_ms, "max_ms": lat.max_ms},
+        latency={
+            "p50_ms": lat.p50_ms,
+            "p90_ms": lat.p90_ms,
+            "p99_ms": lat.p99_ms,
+            "mean_ms": lat.mean_ms,
+            "max_ms": lat.max_ms,
+        },
         success=resp.success if resp.HasField("success") else None,
         raw=resp,
     )
@@ -194,7 +201,9 @@ def decode_world_state(ws: policy_pb2.WorldState) -> Dict[str, Any]:
     float32 [M, 3] (``None`` if the server did not send it). Raises ``ContractError`` on malformed
     or inconsistent tensors.
     """
-    centers = tensor_to_numpy(ws.centers, field="centers", allowed_dtypes=("DTYPE_FLOAT32",), shape=(None, 3), copy=True)
+    centers = tensor_to_numpy(
+        ws.centers, field="centers", allowed_dtypes=("DTYPE_FLOAT32",), shape=(None, 3), copy=True
+    )
     m = centers.shape[0]
     out: Dict[str, Any] = {
         "episode_id": ws.episode_id,
@@ -202,9 +211,15 @@ def decode_world_state(ws: policy_pb2.WorldState) -> Dict[str, Any]:
         "step_index": int(ws.step_index),
         "capacity": int(ws.capacity),
         "centers": centers,
-        "weights": tensor_to_numpy(ws.weights, field="weights", allowed_dtypes=("DTYPE_FLOAT32",), shape=(m,), copy=True),
-        "last_seen": tensor_to_numpy(ws.last_seen, field="last_seen", allowed_dtypes=("DTYPE_INT64",), shape=(m,), copy=True),
-        "anchored": tensor_to_numpy(ws.anchored, field="anchored", allowed_dtypes=("DTYPE_UINT8",), shape=(m,), copy=True),
+        "weights": tensor_to_numpy(
+            ws.weights, field="weights", allowed_dtypes=("DTYPE_FLOAT32",), shape=(m,), copy=True
+        ),
+        "last_seen": tensor_to_numpy(
+            ws.last_seen, field="last_seen", allowed_dtypes=("DTYPE_INT64",), shape=(m,), copy=True
+        ),
+        "anchored": tensor_to_numpy(
+            ws.anchored, field="anchored", allowed_dtypes=("DTYPE_UINT8",), shape=(m,), copy=True
+        ),
         "centroids": None,
     }
     if ws.HasField("centroids"):
@@ -311,7 +326,9 @@ class _ClientBase:
         if not use_tls and any(v is not None for v in (root, cert, key)):
             raise ValueError("TLS files given but tls=False")
         self._credentials: Optional[grpc.ChannelCredentials] = (
-            grpc.ssl_channel_credentials(root_certificates=root, private_key=key, certificate_chain=cert) if use_tls else None
+            grpc.ssl_channel_credentials(root_certificates=root, private_key=key, certificate_chain=cert)
+            if use_tls
+            else None
         )
         opts: List[Tuple[str, Any]] = [
             ("grpc.max_send_message_length", self.max_message_bytes),
@@ -467,8 +484,14 @@ class PolicyClient(_ClientBase):
     ) -> StepResult:
         """Unary ``Step``; see :meth:`build_step_request`. Retries on UNAVAILABLE are replay-safe."""
         req = self.build_step_request(
-            episode_id, step_index, rgb, ee_pose=ee_pose, gripper=gripper, depth=depth,
-            joint_positions=joint_positions, timestamp=timestamp,
+            episode_id,
+            step_index,
+            rgb,
+            ee_pose=ee_pose,
+            gripper=gripper,
+            depth=depth,
+            joint_positions=joint_positions,
+            timestamp=timestamp,
         )
         return self.step_request(req)
 
@@ -572,8 +595,14 @@ class StreamSession:
     ) -> StepResult:
         """Send one step on the stream and wait for its response; arguments as :meth:`PolicyClient.step`."""
         req = self._client.build_step_request(
-            self.episode_id, step_index, rgb, ee_pose=ee_pose, gripper=gripper, depth=depth,
-            joint_positions=joint_positions, timestamp=timestamp,
+            self.episode_id,
+            step_index,
+            rgb,
+            ee_pose=ee_pose,
+            gripper=gripper,
+            depth=depth,
+            joint_positions=joint_positions,
+            timestamp=timestamp,
         )
         return self.step_request(req)
 
@@ -700,8 +729,14 @@ class AsyncPolicyClient(_ClientBase):
     ) -> StepResult:
         """Unary ``Step``; arguments as :meth:`PolicyClient.step`."""
         req = self.build_step_request(
-            episode_id, step_index, rgb, ee_pose=ee_pose, gripper=gripper, depth=depth,
-            joint_positions=joint_positions, timestamp=timestamp,
+            episode_id,
+            step_index,
+            rgb,
+            ee_pose=ee_pose,
+            gripper=gripper,
+            depth=depth,
+            joint_positions=joint_positions,
+            timestamp=timestamp,
         )
         return await self.step_request(req)
 
@@ -768,8 +803,14 @@ class AsyncStreamSession:
     ) -> StepResult:
         """Send one step and await its response; arguments as :meth:`PolicyClient.step`."""
         req = self._client.build_step_request(
-            self.episode_id, step_index, rgb, ee_pose=ee_pose, gripper=gripper, depth=depth,
-            joint_positions=joint_positions, timestamp=timestamp,
+            self.episode_id,
+            step_index,
+            rgb,
+            ee_pose=ee_pose,
+            gripper=gripper,
+            depth=depth,
+            joint_positions=joint_positions,
+            timestamp=timestamp,
         )
         return await self.step_request(req)
 
@@ -816,7 +857,9 @@ class AsyncStreamSession:
                 raise PolicyError(grpc.StatusCode.UNKNOWN, f"stream already finished: {exc}", "StreamSteps") from exc
             if resp.step_index != request.step_index:
                 self._teardown()
-                raise ContractError("step_index", f"stream answered step {resp.step_index} to request {request.step_index}")
+                raise ContractError(
+                    "step_index", f"stream answered step {resp.step_index} to request {request.step_index}"
+                )
             return parse_step_response(resp, round_trip_ms=(time.perf_counter() - t0) * 1e3)
 
     async def close(self) -> None:

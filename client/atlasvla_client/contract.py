@@ -78,7 +78,9 @@ def check_intrinsics(
     for name, bound in (("cx", msg.width), ("cy", msg.height)):
         v = getattr(msg, name)
         if not (math.isfinite(v) and 0 <= v <= bound):
-            raise ContractError(f"{field}.{name}", f"principal point must be finite and in [0, {bound}] pixels, got {v}")
+            raise ContractError(
+                f"{field}.{name}", f"principal point must be finite and in [0, {bound}] pixels, got {v}"
+            )
     return msg.fx, msg.fy, msg.cx, msg.cy, int(msg.width), int(msg.height)
 
 

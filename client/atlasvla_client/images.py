@@ -262,7 +262,9 @@ def decode_image(
     if allowed_encodings is not None and kind not in allowed_encodings:
         raise ContractError(sub, f"encoding {kind!r} not accepted (server accepts {list(allowed_encodings)})")
     if kind == "raw":
-        hw: Sequence[Optional[int]] = (None, None) if expected_hw is None else (int(expected_hw[0]), int(expected_hw[1]))
+        hw: Sequence[Optional[int]] = (
+            (None, None) if expected_hw is None else (int(expected_hw[0]), int(expected_hw[1]))
+        )
         limit = None if expected_hw is not None else max_pixels * 3
         arr = tensor_to_numpy(
             img.raw, field=sub, allowed_dtypes=("DTYPE_UINT8",), ndim=3, shape=(hw[0], hw[1], 3), max_elements=limit

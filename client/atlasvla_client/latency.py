@@ -1,5 +1,6 @@
 """Latency percentiles, the one summary every report of this project uses (server episode summaries,
 the client's smoke test, the simulator bridge, evaluation and the benchmarks)."""
+
 from __future__ import annotations
 
 from typing import Dict, Iterable
@@ -20,5 +21,10 @@ def latency_summary(values_ms: Iterable[float], empty: float = 0.0) -> Dict[str,
     if a.size == 0:
         return {k: float(empty) for k in LATENCY_KEYS}
     p50, p90, p99 = np.percentile(a, [50, 90, 99])
-    return {"p50_ms": float(p50), "p90_ms": float(p90), "p99_ms": float(p99),
-            "mean_ms": float(a.mean()), "max_ms": float(a.max())}
+    return {
+        "p50_ms": float(p50),
+        "p90_ms": float(p90),
+        "p99_ms": float(p99),
+        "mean_ms": float(a.mean()),
+        "max_ms": float(a.max()),
+    }

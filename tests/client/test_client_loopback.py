@@ -154,7 +154,9 @@ def _free_port() -> int:
 def test_bearer_token_sent_on_every_call(fake) -> None:
     with _client(fake) as c:
         c.server_info()
-        ep = c.start_episode("pick", {"fx": 40, "fy": 40, "cx": 24, "cy": 16, "width": 48, "height": 32}, np.eye(4), seed=7)
+        ep = c.start_episode(
+            "pick", {"fx": 40, "fy": 40, "cx": 24, "cy": 16, "width": 48, "height": 32}, np.eye(4), seed=7
+        )
         assert ep.episode_id == "ep-7" and ep.idle_timeout_s == 60.0
         ep.step(0, _frame(), **_step_kwargs())
         with ep.stream() as s:
@@ -185,7 +187,13 @@ def test_step_request_and_result_decoding(fake) -> None:
     assert res.action_steps.dtype == np.int64 and res.action_steps.tolist() == list(range(4, 4 + CHUNK))
     assert res.actions[1, 6] == 1.0 and res.actions[1, 0] == pytest.approx(0.005)
     assert res.timing["total_ms"] == 1.5 and res.timing["batch_size"] == 1
-    assert res.memory == {"world_tokens": 5, "world_capacity": 2048, "world_anchored": 0, "ego_entries": 0, "ego_capacity": 0}
+    assert res.memory == {
+        "world_tokens": 5,
+        "world_capacity": 2048,
+        "world_anchored": 0,
+        "ego_entries": 0,
+        "ego_capacity": 0,
+    }
     assert res.replayed is False and res.round_trip_ms > 0
     ex = ActionChunkExecutor("open_loop", open_loop_steps=8, chunk_length=CHUNK)
     ex.add_step_result(res)
@@ -369,7 +377,9 @@ def test_async_client(fake) -> None:
         async with AsyncPolicyClient(fake.target, token=TOKEN, timeout_s=5.0, backoff_initial_s=0.01) as c:
             info = await c.server_info()
             assert info.chunk_length == CHUNK
-            ep = await c.start_episode("x", {"fx": 40, "fy": 40, "cx": 24, "cy": 16, "width": 48, "height": 32}, np.eye(4))
+            ep = await c.start_episode(
+                "x", {"fx": 40, "fy": 40, "cx": 24, "cy": 16, "width": 48, "height": 32}, np.eye(4)
+            )
             r = await ep.step(0, _frame(), **_step_kwargs())
             assert r.action_steps.tolist() == list(range(CHUNK))
             async with ep.stream() as s:
@@ -432,7 +442,14 @@ def test_cli_smoke_and_info(fake, capsys) -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"image_encoding": "webp"}, {"jpeg_quality": 0}, {"timeout_s": 0}, {"retries": -1}, {"token": "a\nb"}, {"token": ""}],
+    [
+        {"image_encoding": "webp"},
+        {"jpeg_quality": 0},
+        {"timeout_s": 0},
+        {"retries": -1},
+        {"token": "a\nb"},
+        {"token": ""},
+    ],
 )
 def test_constructor_validation(kwargs: dict) -> None:
     with pytest.raises(ValueError):

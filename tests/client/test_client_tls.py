@@ -25,13 +25,55 @@ def _run(*args: str, cwd: Path) -> None:
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("pki")
-    _run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
-         "-subj", "/CN=test-ca", cwd=d)
+    _run(
+        "req",
+        "-x509",
+        "-newkey",
+        "rsa:2048",
+        "-nodes",
+        "-keyout",
+        "ca.key",
+        "-out",
+        "ca.pem",
+        "-days",
+        "2",
+        "-subj",
+        "/CN=test-ca",
+        cwd=d,
+    )
     for name, cn in (("server", "policy.test"), ("client", "robot-1")):
-        _run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={cn}", cwd=d)
+        _run(
+            "req",
+            "-newkey",
+            "rsa:2048",
+            "-nodes",
+            "-keyout",
+            f"{name}.key",
+            "-out",
+            f"{name}.csr",
+            "-subj",
+            f"/CN={cn}",
+            cwd=d,
+        )
         (d / f"{name}.ext").write_text(f"subjectAltName=DNS:{cn}\n")
-        _run("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial",
-             "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext", cwd=d)
+        _run(
+            "x509",
+            "-req",
+            "-in",
+            f"{name}.csr",
+            "-CA",
+            "ca.pem",
+            "-CAkey",
+            "ca.key",
+            "-CAcreateserial",
+            "-out",
+            f"{name}.pem",
+            "-days",
+            "2",
+            "-extfile",
+            f"{name}.ext",
+            cwd=d,
+        )
     return d
 
 
@@ -58,10 +100,14 @@ def test_tls_with_root_cert_path_and_bytes(pki: Path) -> None:
     server, target = _server(pki, require_client_auth=False)
     try:
         for root in (str(pki / "ca.pem"), (pki / "ca.pem").read_bytes(), pki / "ca.pem"):
-            with PolicyClient(target, tls_root_cert=root, server_name_override="policy.test", timeout_s=5, retries=0) as c:
+            with PolicyClient(
+                target, tls_root_cert=root, server_name_override="policy.test", timeout_s=5, retries=0
+            ) as c:
                 assert c.server_info().server_version.startswith("tls:")
         # wrong expected name: the handshake fails -> UNAVAILABLE, surfaced as PolicyError
-        with PolicyClient(target, tls_root_cert=pki / "ca.pem", server_name_override="other.test", timeout_s=5, retries=0) as c:
+        with PolicyClient(
+            target, tls_root_cert=pki / "ca.pem", server_name_override="other.test", timeout_s=5, retries=0
+        ) as c:
             with pytest.raises(PolicyError) as ei:
                 c.server_info()
             assert ei.value.code == grpc.StatusCode.UNAVAILABLE
@@ -73,11 +119,18 @@ def test_mutual_tls(pki: Path) -> None:
     server, target = _server(pki, require_client_auth=True)
     try:
         with PolicyClient(
-            target, tls_root_cert=pki / "ca.pem", tls_client_cert=pki / "client.pem", tls_client_key=pki / "client.key",
-            server_name_override="policy.test", timeout_s=5, retries=0,
+            target,
+            tls_root_cert=pki / "ca.pem",
+            tls_client_cert=pki / "client.pem",
+            tls_client_key=pki / "client.key",
+            server_name_override="policy.test",
+            timeout_s=5,
+            retries=0,
         ) as c:
             assert c.server_info().server_version == "tls:robot-1"
-        with PolicyClient(target, tls_root_cert=pki / "ca.pem", server_name_override="policy.test", timeout_s=5, retries=0) as c:
+        with PolicyClient(
+            target, tls_root_cert=pki / "ca.pem", server_name_override="policy.test", timeout_s=5, retries=0
+        ) as c:
             with pytest.raises(PolicyError):
                 c.server_info()  # no client certificate
     finally:

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+import copy
 from types import SimpleNamespace
 
 import numpy as np
-import copy
-
 import pytest
 
 from atlasvla_client._proto import policy_pb2
@@ -35,8 +34,16 @@ def test_intrinsics_missing_key() -> None:
 
 @pytest.mark.parametrize(
     "key,value",
-    [("fx", 0.0), ("fy", -1.0), ("fx", float("nan")), ("cx", -0.5), ("cx", 225.0), ("cy", float("inf")),
-     ("width", 0), ("height", 100000)],
+    [
+        ("fx", 0.0),
+        ("fy", -1.0),
+        ("fx", float("nan")),
+        ("cx", -0.5),
+        ("cx", 225.0),
+        ("cy", float("inf")),
+        ("width", 0),
+        ("height", 100000),
+    ],
 )
 def test_intrinsics_errors_name_member(key: str, value: float) -> None:
     msg = intrinsics_to_proto(GOOD)

@@ -188,8 +188,14 @@ def test_add_step_result_duck_typed() -> None:
 
 @pytest.mark.parametrize(
     "kwargs",
-    [{"mode": "bogus"}, {"open_loop_steps": 0}, {"open_loop_steps": 17}, {"blend_decay": -1.0},
-     {"blend_prefer": "middle"}, {"chunk_length": 0}],
+    [
+        {"mode": "bogus"},
+        {"open_loop_steps": 0},
+        {"open_loop_steps": 17},
+        {"blend_decay": -1.0},
+        {"blend_prefer": "middle"},
+        {"chunk_length": 0},
+    ],
 )
 def test_constructor_validation(kwargs: dict) -> None:
     with pytest.raises(ValueError):

@@ -98,7 +98,12 @@ def test_header_parsers() -> None:
 
 @pytest.mark.parametrize(
     "arr",
-    [np.zeros((8, 8, 3), np.float32), np.zeros((8, 8), np.uint8), np.zeros((8, 8, 4), np.uint8), np.zeros((0, 8, 3), np.uint8)],
+    [
+        np.zeros((8, 8, 3), np.float32),
+        np.zeros((8, 8), np.uint8),
+        np.zeros((8, 8, 4), np.uint8),
+        np.zeros((0, 8, 3), np.uint8),
+    ],
 )
 def test_encode_rejects_non_rgb_uint8(arr: np.ndarray) -> None:
     with pytest.raises(ContractError) as ei:

@@ -1,4 +1,5 @@
 """Eq. 10-11: cosine schedule, DDIM, classifier-free guidance."""
+
 import math
 
 import torch
@@ -74,13 +75,13 @@ def test_cfg_guidance_extrapolates_from_the_null_branch():
 def _goal_model(seed: int = 0) -> AtlasVLA:
     torch.manual_seed(seed)
     m = AtlasVLA(get_preset("tiny").replace(subgoal_cond=True)).eval()
-    torch.nn.init.normal_(m.denoiser.goal[-1].weight, std=0.5)   # as if trained: the goal path is live
+    torch.nn.init.normal_(m.denoiser.goal[-1].weight, std=0.5)  # as if trained: the goal path is live
     return m
 
 
 def test_the_subgoal_condition_steers_the_conditional_branch_but_never_the_unconditional_one():
     m, other = _goal_model(), _goal_model()
-    with torch.no_grad():                                        # same model, another subgoal head
+    with torch.no_grad():  # same model, another subgoal head
         for p in other.subgoal_head.parameters():
             p.add_(torch.randn_like(p) * 0.5)
     cond = Conditions(torch.randn(2, 4, 128), torch.randn(2, 4, 128))
@@ -102,12 +103,13 @@ def test_the_denoiser_learns_to_act_on_the_goal_it_is_given():
     """Targets that depend only on the goal (contexts are noise): with the goal path the trained
     sampler follows the goal; zero-initialised, it starts blind to it."""
     from atlasvla.model.dit import ActionDenoiser
+
     torch.manual_seed(0)
     den = ActionDenoiser(7, 4, 16, 32, 1, 2, goal_dim=3)
     sch = DDIMScheduler(50)
     opt = torch.optim.AdamW(den.parameters(), lr=3e-3)
 
-    def target(g):                                  # [B, 3] -> chunk [B, 4, 7]: move toward the goal
+    def target(g):  # [B, 3] -> chunk [B, 4, 7]: move toward the goal
         a = torch.zeros(g.shape[0], 4, 7)
         a[..., :3] = (0.8 * g)[:, None, :]
         return a

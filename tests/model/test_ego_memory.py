@@ -1,4 +1,5 @@
 """Eq. 6-8: intent queries, ego bank consolidation, retrieval over an empty memory."""
+
 import pytest
 import torch
 
@@ -26,9 +27,9 @@ def test_full_bank_merges_the_most_similar_adjacent_pair_weighted_by_counts():
     assert torch.allclose(bank.entries[0, 1, 0], torch.tensor([0.05, 1.0]))
     assert bank.time[0].tolist() == pytest.approx([0, 1.5, 3])
     # the merged entry (count 2) now outweighs a new similar one 2:1
-    bank = consolidate(bank, torch.tensor([[[-0.9, 0.1]]]), torch.tensor([4]))   # merges with the last
-    bank = consolidate(bank, torch.tensor([[[0.0, 1.0]]]), torch.tensor([5]))    # similar to entry 1
-    assert bank.count.sum().item() == 6                                          # every step accounted for
+    bank = consolidate(bank, torch.tensor([[[-0.9, 0.1]]]), torch.tensor([4]))  # merges with the last
+    bank = consolidate(bank, torch.tensor([[[0.0, 1.0]]]), torch.tensor([5]))  # similar to entry 1
+    assert bank.count.sum().item() == 6  # every step accounted for
 
 
 def test_bank_length_is_bounded_and_counts_sum_to_steps():
@@ -38,7 +39,7 @@ def test_bank_length_is_bounded_and_counts_sum_to_steps():
         bank = consolidate(bank, torch.randn(3, 4, 8), torch.full((3,), t))
     assert (bank.filled() == 16).all()
     assert torch.allclose(bank.count.sum(1), torch.full((3,), 100.0))
-    assert (bank.time[:, 1:] > bank.time[:, :-1]).all()                          # time order kept
+    assert (bank.time[:, 1:] > bank.time[:, :-1]).all()  # time order kept
 
 
 def test_retrieval_over_an_empty_memory_is_defined():
@@ -60,6 +61,7 @@ def test_retrieval_ignores_masked_memory_entries():
 
 def test_absorbed_cross_attention_equals_projecting_the_context():
     from atlasvla.model.layers import Attention, absorbed_cross_attention
+
     torch.manual_seed(0)
     attn = Attention(32, 4)
     q, ctx = torch.randn(3, 4, 32), torch.randn(3, 200, 32)

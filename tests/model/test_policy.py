@@ -1,4 +1,5 @@
 """Policy-level behaviour: explicit state, batching, checkpoints, ablations, sizes."""
+
 import json
 
 import numpy as np
@@ -98,7 +99,7 @@ def test_checkpoint_loading_refuses_mismatched_or_foreign_files(tmp_path):
     p = AtlasPolicy.from_preset("tiny")
     ck = p.save(tmp_path / "ck")
     cfg = json.loads((ck / "config.json").read_text())
-    cfg["d_model"] = 64                                  # weights no longer fit
+    cfg["d_model"] = 64  # weights no longer fit
     (ck / "config.json").write_text(json.dumps(cfg))
     with pytest.raises(CheckpointError, match="does not match"):
         AtlasPolicy.from_checkpoint(ck)
@@ -110,7 +111,8 @@ def test_checkpoint_loading_refuses_mismatched_or_foreign_files(tmp_path):
     del cfg["bogus"]
     (ck / "config.json").write_text(json.dumps(cfg))
     import pickle
-    (ck / "model.safetensors").write_bytes(pickle.dumps({"x": 1}))   # a pickle is never unpickled
+
+    (ck / "model.safetensors").write_bytes(pickle.dumps({"x": 1}))  # a pickle is never unpickled
     with pytest.raises(CheckpointError, match="unreadable"):
         AtlasPolicy.from_checkpoint(ck)
     with pytest.raises(CheckpointError, match="missing"):
@@ -148,14 +150,14 @@ def test_config_validation_rejects_bad_values():
     with pytest.raises(ConfigError):
         get_preset("tiny").with_ablations(["nonsense"])
     with pytest.raises(Exception):
-        get_preset("tiny").image_size = 3                # frozen
+        get_preset("tiny").image_size = 3  # frozen
 
 
 def test_paper_preset_is_counted_on_the_meta_device_with_a_300m_dit():
     info = describe("paper")
     assert info["counted_on"] == "meta"
     assert 250e6 < info["parameters"]["action_dit"] < 350e6
-    assert 6.0e9 < info["parameters"]["backbone"] < 7.2e9             # LLaMA-2 7B-shaped
+    assert 6.0e9 < info["parameters"]["backbone"] < 7.2e9  # LLaMA-2 7B-shaped
     assert info["tokens_per_frame"] == 256
     tiny = describe("tiny")
     assert tiny["parameters"]["total"] < 20e6
@@ -165,6 +167,7 @@ def test_llama_weights_load_by_name_from_a_local_folder(tmp_path):
     from safetensors.torch import save_file
 
     from atlasvla.model.backbone import LlamaBackbone, load_llama_weights
+
     cfg = get_preset("tiny", backbone="llama2", d_model=64, backbone_heads=4, backbone_depth=2, retrieval_heads=4)
     torch.manual_seed(0)
     src = LlamaBackbone(cfg)
@@ -180,6 +183,7 @@ def test_llama_weights_load_by_name_from_a_local_folder(tmp_path):
 
 def test_half_precision_export_loads_and_acts_like_the_original(tmp_path):
     from atlasvla.model.checkpoint import export_checkpoint
+
     p = AtlasPolicy.from_preset("tiny", seed=2)
     src = p.save(tmp_path / "src")
     (src / "train_state.pt").write_bytes(b"optimizer state stays behind")
@@ -192,14 +196,19 @@ def test_half_precision_export_loads_and_acts_like_the_original(tmp_path):
     a = p.step(p.new_state([make_spec()]), [o]).actions
     b = q.step(q.new_state([make_spec()]), [o]).actions
     span = np.array(p.stats.q99[:6]) - np.array(p.stats.q01[:6])
-    assert (np.abs(a[..., :6] - b[..., :6]) < 0.01 * span).all()            # within 1% of the action range
+    assert (np.abs(a[..., :6] - b[..., :6]) < 0.01 * span).all()  # within 1% of the action range
     assert np.array_equal(a[..., 6], b[..., 6])
 
 
 def test_the_bundled_checkpoint_is_the_default_and_loads_strictly():
     from atlasvla.model.policy import DEFAULT_CHECKPOINT
+
     meta = json.loads((DEFAULT_CHECKPOINT / "meta.json").read_text())
-    assert meta["step"] > 0 and meta["final_loss"] > 0 and ("atlasvla train" in meta["command"] or "atlasvla.training.train" in meta["command"])
+    assert (
+        meta["step"] > 0
+        and meta["final_loss"] > 0
+        and ("atlasvla train" in meta["command"] or "atlasvla.training.train" in meta["command"])
+    )
     p = AtlasPolicy.default()
     assert not p.checkpoint_id.startswith("untrained") and p.config.preset == "tiny"
     out = p.step(p.new_state([make_spec()]), [make_obs(np.random.default_rng(0), 0)])
@@ -211,10 +220,11 @@ def test_the_bundled_checkpoint_is_the_default_and_loads_strictly():
 def test_a_warm_start_adds_the_keypoint_stem_without_changing_the_actions(tmp_path):
     from atlasvla.model.checkpoint import load_weights_for_finetuning, read_config
     from atlasvla.model.network import AtlasVLA
+
     old = AtlasPolicy.from_preset("tiny", seed=3, keypoints=0, subgoal_loss_weight=0.0, subgoal_cond=False)
     old.save(tmp_path / "old")
     cfg, stats = read_config(tmp_path / "old")
-    assert cfg.keypoints == 0                                   # an older checkpoint: no stem, no subgoal head
+    assert cfg.keypoints == 0  # an older checkpoint: no stem, no subgoal head
     new_model = AtlasVLA(cfg.replace(keypoints=8, subgoal_loss_weight=1.0))
     fresh = load_weights_for_finetuning(tmp_path / "old", new_model)
     assert fresh and {n.split(".")[0] for n in fresh} == {"keypoints", "kp_to_queries", "kp_to_cond", "subgoal_head"}
@@ -223,21 +233,26 @@ def test_a_warm_start_adds_the_keypoint_stem_without_changing_the_actions(tmp_pa
     frames = [[make_obs(rng, t)] for t in range(3)]
     a, _ = _run(old, [make_spec(4)], frames)
     b, _ = _run(new, [make_spec(4)], frames)
-    for x, y in zip(a, b):                                      # zero-initialised paths: same policy at step 0
+    for x, y in zip(a, b):  # zero-initialised paths: same policy at step 0
         np.testing.assert_allclose(x.actions, y.actions, atol=1e-5)
-    with pytest.raises(CheckpointError, match="cannot initialise"):   # shapes must still match
+    with pytest.raises(CheckpointError, match="cannot initialise"):  # shapes must still match
         load_weights_for_finetuning(tmp_path / "old", AtlasVLA(cfg.replace(d_model=64, backbone_heads=4)))
 
 
 def test_a_warm_start_adds_the_subgoal_condition_without_changing_the_actions(tmp_path):
     from atlasvla.model.checkpoint import load_weights_for_finetuning, read_config
     from atlasvla.model.network import AtlasVLA
+
     old = AtlasPolicy.from_preset("tiny", seed=5, subgoal_cond=False)
     old.save(tmp_path / "old")
     cfg, stats = read_config(tmp_path / "old")
     new_model = AtlasVLA(cfg.replace(subgoal_cond=True))
     assert load_weights_for_finetuning(tmp_path / "old", new_model) == [
-        "denoiser.goal.0.bias", "denoiser.goal.0.weight", "denoiser.goal.2.bias", "denoiser.goal.2.weight"]
+        "denoiser.goal.0.bias",
+        "denoiser.goal.0.weight",
+        "denoiser.goal.2.bias",
+        "denoiser.goal.2.weight",
+    ]
     new = AtlasPolicy(new_model, stats, "warm")
     rng = np.random.default_rng(1)
     frames = [[make_obs(rng, t)] for t in range(3)]
@@ -252,18 +267,19 @@ def test_the_subgoal_condition_needs_the_subgoal_loss():
 
 def test_an_instruction_longer_than_the_model_reads_is_reported_not_silently_cut(caplog):
     from atlasvla.model.policy import _warn_if_cut
-    _warn_if_cut.cache_clear()                       # said once per process and instruction
+
+    _warn_if_cut.cache_clear()  # said once per process and instruction
     policy = AtlasPolicy.from_preset("tiny", seed=0)
     limit = policy.config.max_text_tokens - 2
-    long = "put the yellow cube in the tray, then the green cube"            # 52 bytes > 46
+    long = "put the yellow cube in the tray, then the green cube"  # 52 bytes > 46
     assert len(long) > limit
     with caplog.at_level("WARNING", logger="atlasvla.model.policy"):
         state = policy.new_state([make_spec(instruction=long), make_spec(1)])
     msgs = [r.getMessage() for r in caplog.records]
     assert len(msgs) == 1 and "52 bytes" in msgs[0] and repr(long[:limit]) in msgs[0]
-    assert int(state.text_mask[0].sum()) == policy.config.max_text_tokens          # what it kept: the first 46 bytes
+    assert int(state.text_mask[0].sum()) == policy.config.max_text_tokens  # what it kept: the first 46 bytes
     caplog.clear()
     with caplog.at_level("WARNING", logger="atlasvla.model.policy"):
         policy.new_state([make_spec(instruction="put the red cube in the tray")])
-        policy.new_state([make_spec(instruction=long)])                     # the same one again: said once
+        policy.new_state([make_spec(instruction=long)])  # the same one again: said once
     assert not caplog.records

@@ -1,5 +1,6 @@
 """The paper preset's pretrained parts load from local Hugging Face-layout folders (small weights made
 here), strictly and frozen, and run inside the full AtlasVLA step."""
+
 import json
 
 import numpy as np
@@ -26,8 +27,9 @@ def _save(folder, model):
 
 
 def _dino_cfg(**kw):
-    args = dict(hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, image_size=S,
-                patch_size=PATCH)
+    args = dict(
+        hidden_size=32, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, image_size=S, patch_size=PATCH
+    )
     return transformers.Dinov2Config(**{**args, **kw})
 
 
@@ -36,12 +38,36 @@ def weights(tmp_path_factory):
     root = tmp_path_factory.mktemp("pretrained")
     torch.manual_seed(0)
     _save(root / "vision" / "dinov2", transformers.Dinov2Model(_dino_cfg()))
-    _save(root / "vision" / "siglip", transformers.SiglipVisionModel(transformers.SiglipVisionConfig(
-        hidden_size=48, num_hidden_layers=2, num_attention_heads=2, intermediate_size=64, image_size=S, patch_size=PATCH)))
-    bb = _dino_cfg(num_hidden_layers=4, out_features=["stage1", "stage2", "stage3", "stage4"], reshape_hidden_states=False)
-    _save(root / "depth", transformers.DepthAnythingForDepthEstimation(transformers.DepthAnythingConfig(
-        backbone_config=bb, reassemble_hidden_size=32, neck_hidden_sizes=[8, 16, 32, 32], fusion_hidden_size=16,
-        head_hidden_size=8, depth_estimation_type="metric", max_depth=3)))
+    _save(
+        root / "vision" / "siglip",
+        transformers.SiglipVisionModel(
+            transformers.SiglipVisionConfig(
+                hidden_size=48,
+                num_hidden_layers=2,
+                num_attention_heads=2,
+                intermediate_size=64,
+                image_size=S,
+                patch_size=PATCH,
+            )
+        ),
+    )
+    bb = _dino_cfg(
+        num_hidden_layers=4, out_features=["stage1", "stage2", "stage3", "stage4"], reshape_hidden_states=False
+    )
+    _save(
+        root / "depth",
+        transformers.DepthAnythingForDepthEstimation(
+            transformers.DepthAnythingConfig(
+                backbone_config=bb,
+                reassemble_hidden_size=32,
+                neck_hidden_sizes=[8, 16, 32, 32],
+                fusion_hidden_size=16,
+                head_hidden_size=8,
+                depth_estimation_type="metric",
+                max_depth=3,
+            )
+        ),
+    )
     return root
 
 
@@ -81,15 +107,25 @@ def test_atlasvla_steps_with_pretrained_vision_depth_and_llama_backbone(weights,
     torch.manual_seed(1)
     src = LlamaBackbone(llama_cfg)
     (tmp_path / "llama").mkdir()
-    save_file({"model." + k: v.contiguous() for k, v in src.state_dict().items()}, str(tmp_path / "llama" / "model.safetensors"))
-    cfg = llama_cfg.replace(image_size=S, patch_size=PATCH, vision_dim=80, vision_weights=str(weights / "vision"),
-                            depth_weights=str(weights / "depth"), backbone_weights=str(tmp_path / "llama"))
+    save_file(
+        {"model." + k: v.contiguous() for k, v in src.state_dict().items()},
+        str(tmp_path / "llama" / "model.safetensors"),
+    )
+    cfg = llama_cfg.replace(
+        image_size=S,
+        patch_size=PATCH,
+        vision_dim=80,
+        vision_weights=str(weights / "vision"),
+        depth_weights=str(weights / "depth"),
+        backbone_weights=str(tmp_path / "llama"),
+    )
     p = AtlasPolicy.from_config(cfg)
-    torch.testing.assert_close(p.model.backbone.state_dict()["layers.0.mlp.up_proj.weight"],
-                               src.state_dict()["layers.0.mlp.up_proj.weight"])
+    torch.testing.assert_close(
+        p.model.backbone.state_dict()["layers.0.mlp.up_proj.weight"], src.state_dict()["layers.0.mlp.up_proj.weight"]
+    )
     rng = np.random.default_rng(0)
     st = p.new_state([make_spec(size=S)])
-    for t in range(2):        # no sensor depth: the Depth Anything adapter supplies it
+    for t in range(2):  # no sensor depth: the Depth Anything adapter supplies it
         out = p.step(st, [make_obs(rng, t, size=S, depth=False)])
         st = out.state
     assert out.actions.shape == (1, 16, 7) and np.isfinite(out.actions).all()
@@ -97,5 +133,7 @@ def test_atlasvla_steps_with_pretrained_vision_depth_and_llama_backbone(weights,
     ck = p.save(tmp_path / "ck")
     assert json.loads((ck / "config.json").read_text())["vision_weights"] == str(weights / "vision")
     q = AtlasPolicy.from_checkpoint(ck)
-    assert np.array_equal(q.step(q.new_state([make_spec(size=S)]), [make_obs(np.random.default_rng(5), 0, size=S)]).actions,
-                          p.step(p.new_state([make_spec(size=S)]), [make_obs(np.random.default_rng(5), 0, size=S)]).actions)
+    assert np.array_equal(
+        q.step(q.new_state([make_spec(size=S)]), [make_obs(np.random.default_rng(5), 0, size=S)]).actions,
+        p.step(p.new_state([make_spec(size=S)]), [make_obs(np.random.default_rng(5), 0, size=S)]).actions,
+    )

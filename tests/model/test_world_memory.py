@@ -1,4 +1,5 @@
 """Eq. 4-5 and the temporal rules of the persistent world memory."""
+
 import tracemalloc
 
 import numpy as np
@@ -11,8 +12,9 @@ VOX = 0.025
 
 
 def _update(mem, feats, pts, conf, step, decay=0.9, window=5, naive=False):
-    return update_world_memory(mem, feats, pts, conf, torch.tensor(step), voxel_size=VOX, decay=decay,
-                               window=window, naive=naive)
+    return update_world_memory(
+        mem, feats, pts, conf, torch.tensor(step), voxel_size=VOX, decay=decay, window=window, naive=naive
+    )
 
 
 def _as_dict(mem, b=0):
@@ -20,8 +22,12 @@ def _as_dict(mem, b=0):
     for c in range(mem.capacity):
         k = int(mem.key[b, c])
         if k >= 0:
-            out[k] = (mem.feat[b, c].numpy(), float(mem.weight[b, c]), int(mem.last_seen[b, c]),
-                      bool(mem.anchored[b, c]))
+            out[k] = (
+                mem.feat[b, c].numpy(),
+                float(mem.weight[b, c]),
+                int(mem.last_seen[b, c]),
+                bool(mem.anchored[b, c]),
+            )
     return out
 
 
@@ -36,7 +42,7 @@ def reference_update(ref, feats, pts, conf, step, decay, window):
         k = int(keys[i])
         f, s = frame.get(k, (np.zeros_like(feats[i]), 0.0))
         frame[k] = (f + w * feats[i], s + w)
-    for k in ref:                                  # decay every slot: W = lambda W (+ w below)
+    for k in ref:  # decay every slot: W = lambda W (+ w below)
         ref[k][1] *= decay
     for k, (fsum, w) in frame.items():
         m = fsum / w
@@ -46,7 +52,7 @@ def reference_update(ref, feats, pts, conf, step, decay, window):
             ref[k] = [(W_old * f_old + w * m) / (W_old + w), decay * W_old + w, step, anch]
         else:
             ref[k] = [m, w, step, step == 0]
-    for k in list(ref):                            # sliding window, first frame anchored
+    for k in list(ref):  # sliding window, first frame anchored
         if not ref[k][3] and step - ref[k][2] >= window:
             del ref[k]
     return ref
@@ -58,11 +64,12 @@ def test_fusion_matches_pure_python_reference():
     ref = {}
     for t in range(12):
         P = 20
-        pts = rng.uniform(0, 0.1, (P, 3)).astype(np.float32)       # 4x4x4 voxels: many collisions
+        pts = rng.uniform(0, 0.1, (P, 3)).astype(np.float32)  # 4x4x4 voxels: many collisions
         feats = rng.normal(size=(P, 4)).astype(np.float32)
         conf = rng.choice([0.0, 0.5, 1.0], P).astype(np.float32)
-        mem = _update(mem, torch.from_numpy(feats)[None], torch.from_numpy(pts)[None],
-                      torch.from_numpy(conf)[None], [t])
+        mem = _update(
+            mem, torch.from_numpy(feats)[None], torch.from_numpy(pts)[None], torch.from_numpy(conf)[None], [t]
+        )
         ref = reference_update(ref, feats, pts, conf, t, 0.9, 5)
         got = _as_dict(mem)
         assert set(got) == set(ref), f"step {t}"
@@ -78,13 +85,13 @@ def test_confidence_weighted_running_mean_of_two_observations():
     mem = _update(mem, torch.tensor([[[2.0]]]), p, torch.tensor([[1.0]]), [0], decay=0.5)
     mem = _update(mem, torch.tensor([[[5.0]]]), p, torch.tensor([[0.5]]), [1], decay=0.5)
     c = int((mem.key[0] >= 0).nonzero()[0])
-    assert mem.feat[0, c, 0].item() == pytest.approx((1 * 2 + 0.5 * 5) / 1.5)    # Eq. 4 with W_{t-1}=1
-    assert mem.weight[0, c].item() == pytest.approx(0.5 * 1 + 0.5)               # Eq. 5
+    assert mem.feat[0, c, 0].item() == pytest.approx((1 * 2 + 0.5 * 5) / 1.5)  # Eq. 4 with W_{t-1}=1
+    assert mem.weight[0, c].item() == pytest.approx(0.5 * 1 + 0.5)  # Eq. 5
 
 
 def test_tokens_in_one_voxel_aggregate_within_the_frame():
     mem = empty_world_memory(1, 8, 1)
-    pts = torch.tensor([[[0.001, 0.001, 0.001], [0.02, 0.02, 0.02]]])              # same voxel
+    pts = torch.tensor([[[0.001, 0.001, 0.001], [0.02, 0.02, 0.02]]])  # same voxel
     mem = _update(mem, torch.tensor([[[1.0], [4.0]]]), pts, torch.tensor([[1.0, 3.0]]), [0])
     assert int(mem.num_tokens()) == 1
     c = int((mem.key[0] >= 0).nonzero()[0])
@@ -107,7 +114,7 @@ def test_first_frame_voxels_survive_the_window():
     first = torch.tensor([[[0.0, 0.0, 0.0], [0.1, 0.0, 0.0]]])
     mem = _update(mem, torch.randn(1, 2, 2), first, torch.ones(1, 2), [0], window=3)
     anchored_keys = set(_as_dict(mem))
-    for t in range(1, 30):                       # the arm looks elsewhere for 10x the window
+    for t in range(1, 30):  # the arm looks elsewhere for 10x the window
         pts = torch.tensor([[[1.0 + 0.1 * t, 1.0, 0.0], [1.0 + 0.1 * t, 1.1, 0.0]]])
         mem = _update(mem, torch.randn(1, 2, 2), pts, torch.ones(1, 2), [t], window=3)
     d = _as_dict(mem)
@@ -123,9 +130,8 @@ def test_capacity_is_never_exceeded_over_5000_steps_and_memory_stays_flat():
     sizes = None
     tracemalloc.start()
     for t in range(5000):
-        pts = torch.rand(2, P, 3, generator=g) * 2.0                       # mostly new voxels every step
-        mem = _update(mem, torch.randn(2, P, 8, generator=g), pts, torch.rand(2, P, generator=g), [t, t],
-                      window=1000)
+        pts = torch.rand(2, P, 3, generator=g) * 2.0  # mostly new voxels every step
+        mem = _update(mem, torch.randn(2, P, 8, generator=g), pts, torch.rand(2, P, generator=g), [t, t], window=1000)
         n = mem.num_tokens()
         assert (n <= C).all()
         if t == 0:
@@ -137,16 +143,18 @@ def test_capacity_is_never_exceeded_over_5000_steps_and_memory_stays_flat():
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     assert sizes == [x.numel() for x in (mem.key, mem.feat, mem.weight, mem.last_seen, mem.centroid)]
-    assert peak < 5 * 2 ** 20                   # Python-side allocations stay bounded (no growing lists)
-    assert set(anchored.tolist()) <= set(mem.key[mem.anchored].tolist())   # first frame kept at capacity
+    assert peak < 5 * 2**20  # Python-side allocations stay bounded (no growing lists)
+    assert set(anchored.tolist()) <= set(mem.key[mem.anchored].tolist())  # first frame kept at capacity
     assert (mem.num_tokens() == C).all()
 
 
 def test_eviction_never_drops_voxels_observed_this_step():
     C = 8
     mem = empty_world_memory(1, C, 1)
-    mem = _update(mem, torch.zeros(1, 2, 1), torch.tensor([[[5.0, 5, 5], [5.1, 5, 5]]]), torch.ones(1, 2), [0], window=100)
-    for t in range(1, 4):                       # fill up with other voxels
+    mem = _update(
+        mem, torch.zeros(1, 2, 1), torch.tensor([[[5.0, 5, 5], [5.1, 5, 5]]]), torch.ones(1, 2), [0], window=100
+    )
+    for t in range(1, 4):  # fill up with other voxels
         pts = torch.tensor([[[0.1 * t, 0.0, 0.0], [0.1 * t, 0.2, 0.0], [0.1 * t, 0.4, 0.0]]])
         mem = _update(mem, torch.zeros(1, 3, 1), pts, torch.ones(1, 3), [t], window=100)
     assert int(mem.num_tokens()) == C
@@ -157,12 +165,12 @@ def test_eviction_never_drops_voxels_observed_this_step():
     d = _as_dict(mem)
     k_old = int(voxel_keys(old[0], VOX)[0][0])
     assert len(d) == C and k_old in d and d[k_old][2] == 4
-    assert sum(v[3] for v in d.values()) == 2                  # anchored ones kept
+    assert sum(v[3] for v in d.values()) == 2  # anchored ones kept
 
 
 def test_naive_accumulation_keeps_every_token_without_fusion():
     mem = empty_world_memory(1, 16, 1)
-    p = torch.zeros(1, 2, 3)                                    # both tokens in the same voxel
+    p = torch.zeros(1, 2, 3)  # both tokens in the same voxel
     for t in range(3):
         mem = _update(mem, torch.ones(1, 2, 1), p, torch.ones(1, 2), [t], naive=True)
     assert int(mem.num_tokens()) == 6
@@ -178,6 +186,15 @@ def test_episodes_in_a_batch_do_not_share_voxels():
 def test_inactive_episode_is_left_untouched():
     mem = empty_world_memory(2, 8, 1)
     p = torch.zeros(2, 1, 3)
-    mem = update_world_memory(mem, torch.ones(2, 1, 1), p, torch.ones(2, 1), torch.tensor([0, 0]),
-                              voxel_size=VOX, decay=0.5, window=5, active=torch.tensor([True, False]))
+    mem = update_world_memory(
+        mem,
+        torch.ones(2, 1, 1),
+        p,
+        torch.ones(2, 1),
+        torch.tensor([0, 0]),
+        voxel_size=VOX,
+        decay=0.5,
+        window=5,
+        active=torch.tensor([True, False]),
+    )
     assert int(mem.num_tokens()[0]) == 1 and int(mem.num_tokens()[1]) == 0

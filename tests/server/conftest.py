@@ -1,4 +1,5 @@
 """Fixtures for the service tests: the real tiny policy, real servers on loopback port 0."""
+
 from __future__ import annotations
 
 import os

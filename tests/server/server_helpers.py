@@ -1,4 +1,5 @@
 """Request builders and small helpers shared by the service tests (raw gRPC stubs, no client library)."""
+
 from __future__ import annotations
 
 import math
@@ -19,8 +20,9 @@ IDENTITY16 = np.eye(4).reshape(-1).tolist()
 def make_settings(**overrides):
     from atlasvla.server.settings import ServerSettings
 
-    values = dict(host="127.0.0.1", port=0, metrics_port=-1, threads=2, max_batch=8, max_batch_wait_ms=10.0,
-                  drain_grace_s=2.0)
+    values = dict(
+        host="127.0.0.1", port=0, metrics_port=-1, threads=2, max_batch=8, max_batch_wait_ms=10.0, drain_grace_s=2.0
+    )
     values.update(overrides)
     return ServerSettings(**values)
 
@@ -34,7 +36,9 @@ def stub_for(target: str, credentials: Optional[grpc.ChannelCredentials] = None,
     return pbg.PolicyServiceStub(ch), ch
 
 
-def start_request(seed: int = 0, instruction: str = "put the red cube in the bowl", robot_id: str = "") -> pb.StartEpisodeRequest:
+def start_request(
+    seed: int = 0, instruction: str = "put the red cube in the bowl", robot_id: str = ""
+) -> pb.StartEpisodeRequest:
     h2c = np.eye(4)
     h2c[:3, 3] = [0.0, 0.05, 0.04]
     return pb.StartEpisodeRequest(
@@ -69,8 +73,9 @@ def depth_map(seed: int, step: int) -> np.ndarray:
     return d
 
 
-def step_request(episode_id: str, step: int, seed: int = 0, *, encoding: str = "jpeg", depth: bool = True,
-                 gripper: float = 0.0) -> pb.StepRequest:
+def step_request(
+    episode_id: str, step: int, seed: int = 0, *, encoding: str = "jpeg", depth: bool = True, gripper: float = 0.0
+) -> pb.StepRequest:
     req = pb.StepRequest(episode_id=episode_id, step_index=step, timestamp=1.7e9 + 0.1 * step)
     encode_image(frame(seed, step), encoding, out=req.wrist_rgb)
     if depth:

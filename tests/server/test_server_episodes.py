@@ -1,4 +1,5 @@
 """Episodes over a real loopback server with the real tiny policy: unary, stream, batching, retries, expiry."""
+
 from __future__ import annotations
 
 import threading
@@ -7,8 +8,6 @@ import time
 import grpc
 import numpy as np
 import pytest
-
-from atlasvla_client._proto import policy_pb2 as pb
 from server_helpers import (
     actions_of,
     rpc_error,
@@ -18,6 +17,8 @@ from server_helpers import (
     step_request,
     stub_for,
 )
+
+from atlasvla_client._proto import policy_pb2 as pb
 
 
 def check_response(resp: pb.StepResponse, eid: str, step: int, policy) -> None:
@@ -287,9 +288,9 @@ def test_client_disconnect_mid_stream_leaves_episode_usable(server):
 
 def test_with_the_client_library(make_server, tmp_path):
     """The thin client (atlasvla_client.PolicyClient) against the real server, token auth on."""
-    from atlasvla_client import PolicyClient
-
     from server_helpers import H, W, depth_map, ee_pose, frame
+
+    from atlasvla_client import PolicyClient
 
     tokens = tmp_path / "tokens.txt"
     tokens.write_text("tok-1 arm-1\n")
@@ -297,8 +298,9 @@ def test_with_the_client_library(make_server, tmp_path):
     with PolicyClient(srv.target, token="tok-1") as client:
         assert client.server_info().chunk_length == 16
         h2c = np.eye(4)
-        ep = client.start_episode("open the drawer", dict(fx=60.0, fy=60.0, cx=W / 2, cy=H / 2, width=W, height=H),
-                                  h2c, seed=9)
+        ep = client.start_episode(
+            "open the drawer", dict(fx=60.0, fy=60.0, cx=W / 2, cy=H / 2, width=W, height=H), h2c, seed=9
+        )
         first = ep.step(0, frame(9, 0), ee_pose=ee_pose(0), gripper=0.0, depth=depth_map(9, 0))
         assert first.actions.shape == (16, 7) and list(first.action_steps) == list(range(16))
         with ep.stream() as session:

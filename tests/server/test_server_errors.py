@@ -1,15 +1,16 @@
 """Every malformed request is rejected with INVALID_ARGUMENT naming the field, before the model; the
 episode keeps working afterwards (unary and stream)."""
+
 from __future__ import annotations
 
 import grpc
 import numpy as np
 import pytest
+from server_helpers import H, W, frame, rpc_error, start_request, step_request, stub_for
 
 from atlasvla_client._proto import policy_pb2 as pb
 from atlasvla_client.images import encode_image
 from atlasvla_client.tensors import numpy_to_tensor
-from server_helpers import H, W, frame, rpc_error, start_request, step_request, stub_for
 
 
 def _no_rgb(r):

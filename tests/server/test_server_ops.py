@@ -1,4 +1,5 @@
 """Operations: /metrics, health while loading and draining, reflection, SIGTERM drain, settings."""
+
 from __future__ import annotations
 
 import os
@@ -12,9 +13,9 @@ import urllib.request
 import grpc
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
+from server_helpers import families, make_settings, metric_samples, rpc_error, start_request, step_request, stub_for
 
 from atlasvla_client._proto import policy_pb2 as pb
-from server_helpers import families, make_settings, metric_samples, rpc_error, start_request, step_request, stub_for
 
 SERVING = health_pb2.HealthCheckResponse.SERVING
 NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
@@ -42,11 +43,19 @@ def test_metrics_histograms_move(server):
     text = scrape(server.metrics_port)
     after = metric_samples(text)
     fams = families(text)
-    for name in ("atlasvla_step_latency_seconds", "atlasvla_step_queue_seconds", "atlasvla_step_model_seconds",
-                 "atlasvla_batch_size"):
+    for name in (
+        "atlasvla_step_latency_seconds",
+        "atlasvla_step_queue_seconds",
+        "atlasvla_step_model_seconds",
+        "atlasvla_batch_size",
+    ):
         assert fams[name].type == "histogram", name
-    for name in ("atlasvla_episodes_started", "atlasvla_episodes_ended", "atlasvla_episodes_expired",
-                 "atlasvla_errors"):
+    for name in (
+        "atlasvla_episodes_started",
+        "atlasvla_episodes_ended",
+        "atlasvla_episodes_expired",
+        "atlasvla_errors",
+    ):
         assert fams[name].type == "counter", name
     for name in ("atlasvla_active_episodes", "atlasvla_world_memory_occupancy"):
         assert fams[name].type == "gauge", name
@@ -68,8 +77,11 @@ def test_metrics_histograms_move(server):
     assert 0 < after[("atlasvla_world_memory_occupancy", frozenset())] <= 1
     stub.EndEpisode(pb.EndEpisodeRequest(episode_id=eid))
     after2 = metric_samples(scrape(server.metrics_port))
-    assert after2[("atlasvla_episodes_ended_total", frozenset())] - before.get(
-        ("atlasvla_episodes_ended_total", frozenset()), 0.0) == 1
+    assert (
+        after2[("atlasvla_episodes_ended_total", frozenset())]
+        - before.get(("atlasvla_episodes_ended_total", frozenset()), 0.0)
+        == 1
+    )
     assert after2[("atlasvla_active_episodes", frozenset())] == after[("atlasvla_active_episodes", frozenset())] - 1
     ch.close()
 
@@ -184,10 +196,23 @@ def _read_until(proc, needle: str, timeout: float, lines: list) -> str:
 
 def test_sigterm_drains_and_exits(tmp_path):
     env = dict(os.environ, ATLASVLA_LOG_LEVEL="INFO", ATLASVLA_MAX_EPISODES="4")
-    cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--preset", "tiny", "--port", "0",
-           "--metrics-port", "-1", "--drain-delay-s", "30", "--drain-grace-s", "30"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(tmp_path / "stderr.log", "w"), text=True,
-                            env=env)
+    cmd = [
+        sys.executable,
+        "-m",
+        "atlasvla.cli",
+        "serve",
+        "--preset",
+        "tiny",
+        "--port",
+        "0",
+        "--metrics-port",
+        "-1",
+        "--drain-delay-s",
+        "30",
+        "--drain-grace-s",
+        "30",
+    ]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(tmp_path / "stderr.log", "w"), text=True, env=env)
     lines: list = []
     try:
         line = _read_until(proc, "listening on", 60, lines)
@@ -273,13 +298,23 @@ def test_deploy_files_match_the_metrics():
     assert used and used <= known, used - known
     port = ServerSettings.model_fields["metrics_port"].default
     assert f":{port}" in (root / "deploy/prometheus/prometheus.yml").read_text()
-    assert f"ATLASVLA_METRICS_PORT: \"{port}\"" in (root / "deploy/k8s/atlasvla.yaml").read_text()
+    assert f'ATLASVLA_METRICS_PORT: "{port}"' in (root / "deploy/k8s/atlasvla.yaml").read_text()
     assert f"EXPOSE 50051 {port}" in (root / "Dockerfile").read_text()
 
 
 def test_bad_checkpoint_exits_with_a_clear_error(tmp_path):
-    cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--checkpoint", str(tmp_path / "missing"),
-           "--port", "0", "--metrics-port", "-1"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "atlasvla.cli",
+        "serve",
+        "--checkpoint",
+        str(tmp_path / "missing"),
+        "--port",
+        "0",
+        "--metrics-port",
+        "-1",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
     assert "could not load the policy" in proc.stderr

@@ -1,4 +1,5 @@
 """run_episode: the closed loop through a duck-typed in-process policy and through the real gRPC service."""
+
 from __future__ import annotations
 
 import json
@@ -70,8 +71,9 @@ def test_bridge_closed_loop_with_in_process_policy(make_env, tmp_path):
     env = make_env("pick-place", image_size=128)
     client = ExpertPolicyClient(env)
     video = str(tmp_path / "ep.gif")
-    res = run_episode(client, env, "pick-place", seed=4, executor=ActionChunkExecutor("open_loop", 1),
-                      record=True, video_path=video)
+    res = run_episode(
+        client, env, "pick-place", seed=4, executor=ActionChunkExecutor("open_loop", 1), record=True, video_path=video
+    )
     assert isinstance(res, EpisodeResult)
     assert res.success and 20 < res.steps < 150
     assert len(res.latencies) == res.steps and res.server_latencies == [1.0] * res.steps
@@ -94,8 +96,7 @@ def test_bridge_open_loop_chunks_fail_and_report(make_env):
     the episode ends at the step limit and EndEpisode reports failure."""
     env = make_env("pick-place", image_size=128)
     client = ExpertPolicyClient(env)
-    res = run_episode(client, env, "pick-place", seed=4, executor=ActionChunkExecutor("open_loop", 16),
-                      max_steps=20)
+    res = run_episode(client, env, "pick-place", seed=4, executor=ActionChunkExecutor("open_loop", 16), max_steps=20)
     assert not res.success and res.steps == 20
     assert res.inference_steps == [0, 16]
     assert client.ended == [(res.episode_id, False)]
@@ -112,14 +113,16 @@ def test_bridge_against_the_real_service(make_env):
     from atlasvla.server.settings import ServerSettings
     from atlasvla_client.client import PolicyClient
 
-    settings = ServerSettings(host="127.0.0.1", port=0, metrics_port=-1, threads=2, max_batch=4,
-                              max_batch_wait_ms=5.0, drain_grace_s=2.0)
+    settings = ServerSettings(
+        host="127.0.0.1", port=0, metrics_port=-1, threads=2, max_batch=4, max_batch_wait_ms=5.0, drain_grace_s=2.0
+    )
     srv = BackgroundServer(settings, policy=AtlasPolicy.from_preset("tiny", seed=0)).start()
     try:
         env = make_env("pick-place-order", image_size=128)
         with PolicyClient(srv.target) as client:
-            res = run_episode(client, env, "pick-place-order", seed=1,
-                              executor=ActionChunkExecutor("open_loop", 2), max_steps=4)
+            res = run_episode(
+                client, env, "pick-place-order", seed=1, executor=ActionChunkExecutor("open_loop", 2), max_steps=4
+            )
         assert res.steps == 4 and not res.success
         assert res.inference_steps == [0, 2] and len(res.latencies) == 4
         assert len(res.server_latencies) == 4

@@ -1,4 +1,5 @@
 """PandaTabletopEnv: camera model, action convention, render time limit, several envs at once."""
+
 from __future__ import annotations
 
 import math
@@ -6,15 +7,24 @@ import math
 import numpy as np
 import pytest
 
-from atlasvla_client.sim.env import (DOWN, EE_LINK, HAND_LINK, PandaTabletopEnv, RenderTimeoutError,
-                                     default_hand_to_camera)
+from atlasvla_client.sim.env import (
+    DOWN,
+    HAND_LINK,
+    PandaTabletopEnv,
+    RenderTimeoutError,
+    default_hand_to_camera,
+)
 from atlasvla_client.sim.geometry import invert_pose, quat_to_matrix, rot_z, so3_exp, so3_log
 from atlasvla_client.sim.tasks import COLORS
 
 
 def _is_rigid(T):
-    return (T.shape == (4, 4) and np.allclose(T[3], [0, 0, 0, 1]) and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))
-            and np.isclose(np.linalg.det(T[:3, :3]), 1.0))
+    return (
+        T.shape == (4, 4)
+        and np.allclose(T[3], [0, 0, 0, 1])
+        and np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3))
+        and np.isclose(np.linalg.det(T[:3, :3]), 1.0)
+    )
 
 
 @pytest.mark.parametrize("size", [224, 128])
@@ -43,7 +53,7 @@ def test_reset_obs_format(make_env):
     assert np.all(obs["depth"] > 0.05) and np.all(obs["depth"] < 3.0)
     assert _is_rigid(obs["ee_pose"])
     assert obs["joints"].shape == (7,)
-    assert 0.0 <= obs["gripper"] <= 0.05          # starts open
+    assert 0.0 <= obs["gripper"] <= 0.05  # starts open
     assert obs["step"] == 0 and obs["success"] is False
     assert obs["instruction"].startswith("put the ") and obs["instruction"].endswith(" cube in the tray")
     assert {"cube", "tray"} <= set(obs["state"]["objects"])
@@ -51,8 +61,9 @@ def test_reset_obs_format(make_env):
     hand = env.bullet.getLinkState(env.robot, HAND_LINK, computeForwardKinematics=True)
     T_hand = np.eye(4)
     T_hand[:3, :3], T_hand[:3, 3] = quat_to_matrix(hand[5]), hand[4]
-    np.testing.assert_allclose(invert_pose(T_hand) @ obs["ee_pose"],
-                               [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.105], [0, 0, 0, 1]], atol=1e-5)
+    np.testing.assert_allclose(
+        invert_pose(T_hand) @ obs["ee_pose"], [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0.105], [0, 0, 0, 1]], atol=1e-5
+    )
     assert env.third_person_rgb().shape == (240, 320, 3)
 
 
@@ -80,7 +91,7 @@ def test_camera_projection_lands_on_the_cube(make_env, size, yaw):
     T_ex = env.ee_pose() @ env.hand_to_camera
     np.testing.assert_allclose(T_ex, env.camera_pose())
     K = env.intrinsics
-    top = cube + np.array([0, 0, 0.025])                 # centre of the top face
+    top = cube + np.array([0, 0, 0.025])  # centre of the top face
     p_cam = (invert_pose(T_ex) @ np.append(top, 1.0))[:3]
     assert p_cam[2] > 0
     u, v = K.project(p_cam[None])[0]
@@ -144,7 +155,7 @@ def test_several_envs_coexist_and_are_deterministic(make_env):
     assert a.client_id != b.client_id
     oa, ob = a.reset(5), b.reset(5)
     np.testing.assert_array_equal(oa["rgb"], ob["rgb"])
-    b.step([0.05, 0, 0, 0, 0, 0, 0])                  # moving b leaves a alone
+    b.step([0.05, 0, 0, 0, 0, 0, 0])  # moving b leaves a alone
     np.testing.assert_allclose(a.ee_pose(), oa["ee_pose"], atol=1e-4)
     for _ in range(2):
         oa = a.step([0.02, 0.01, -0.02, 0, 0, 0.05, 0])
@@ -157,7 +168,7 @@ def test_several_envs_coexist_and_are_deterministic(make_env):
         oc = c.step([0.02, 0.01, -0.02, 0, 0, 0.05, 0])
     np.testing.assert_allclose(oc["ee_pose"], oa["ee_pose"], atol=1e-6)
     np.testing.assert_array_equal(oc["rgb"], oa["rgb"])
-    assert c.reset(6)["instruction"] is not None       # reset again on the same client works
+    assert c.reset(6)["instruction"] is not None  # reset again on the same client works
 
 
 def test_render_time_limit(make_env):
@@ -168,7 +179,7 @@ def test_render_time_limit(make_env):
     obs = warn.reset(0)
     assert obs["rgb"].shape == (128, 128, 3)
     assert warn.slow_frames == 1 and len(warn.render_times) == 1
-    ok = make_env(image_size=128)      # default 2 s limit: frames are far below it
+    ok = make_env(image_size=128)  # default 2 s limit: frames are far below it
     ok.reset(0)
     for _ in range(5):
         ok.step([0.0, 0.0, -0.03, 0, 0, 0, 0])

@@ -1,14 +1,23 @@
 """The simulator bridge ships in the torch-free client; dataset/collect import no torch either."""
+
 from __future__ import annotations
 
 import json
 import subprocess
 import sys
 
-MODULES = ["atlasvla_client.sim", "atlasvla_client.sim.env", "atlasvla_client.sim.tasks",
-           "atlasvla_client.sim.expert", "atlasvla_client.sim.bridge", "atlasvla_client.sim.video",
-           "atlasvla_client.sim.geometry", "atlasvla_client.sim.bench",
-           "atlasvla.training.dataset", "atlasvla.training.collect"]
+MODULES = [
+    "atlasvla_client.sim",
+    "atlasvla_client.sim.env",
+    "atlasvla_client.sim.tasks",
+    "atlasvla_client.sim.expert",
+    "atlasvla_client.sim.bridge",
+    "atlasvla_client.sim.video",
+    "atlasvla_client.sim.geometry",
+    "atlasvla_client.sim.bench",
+    "atlasvla.training.dataset",
+    "atlasvla.training.collect",
+]
 
 SCRIPT = """
 import importlib, json, sys
@@ -19,6 +28,7 @@ print(json.dumps(sorted(m for m in sys.modules if m.split('.')[0] in ('torch', '
 
 
 def test_sim_and_dataset_imports_do_not_pull_torch():
-    out = subprocess.run([sys.executable, "-c", SCRIPT, json.dumps(MODULES)], check=True, capture_output=True,
-                         text=True, timeout=120)
+    out = subprocess.run(
+        [sys.executable, "-c", SCRIPT, json.dumps(MODULES)], check=True, capture_output=True, text=True, timeout=120
+    )
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []

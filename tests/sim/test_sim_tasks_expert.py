@@ -1,4 +1,5 @@
 """Tasks and scripted experts: success rates, success judged from simulator state, memory demands."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -23,7 +24,7 @@ def test_registry():
 @pytest.mark.slow
 @pytest.mark.parametrize("task", TASK_NAMES)
 def test_expert_success_rate_20_seeds(make_env, task):
-    env = make_env(task, image_size=64, render_wrist=False)   # success needs no rendering
+    env = make_env(task, image_size=64, render_wrist=False)  # success needs no rendering
     results = [run_expert_episode(env, task, seed)[:2] for seed in range(20)]
     rate = np.mean([ok for ok, _ in results])
     steps = [n for _, n in results]
@@ -119,7 +120,7 @@ def test_return_to_start_records_whether_the_cube_was_lifted_and_how_close_it_ca
     env = make_env("return-to-start", image_size=64, render_wrist=False)
     obs = env.reset(3)
     assert obs["state"]["task"]["lifted"] is False and obs["state"]["task"]["closest_held_m"] is None
-    for _ in range(5):                                   # holding still: nothing lifted
+    for _ in range(5):  # holding still: nothing lifted
         obs = env.step(np.zeros(7, np.float32))
     assert obs["state"]["task"]["lifted"] is False and obs["state"]["task"]["closest_held_m"] is None
     ok, _, obs = run_expert_episode(env, "return-to-start", 3)
@@ -149,6 +150,7 @@ def test_container_leaves_the_wrist_view(make_env, task):
 
 def test_dart_perturbation_drifts_only_the_open_gripper_window_and_is_seeded():
     from atlasvla_client.sim.expert import ApproachPerturbation
+
     p, q = ApproachPerturbation(5, sigma_m=0.02), ApproachPerturbation(5, sigma_m=0.02)
     assert p.active and 0 <= p.start < 15 and 3 <= p.stop - p.start <= 10
     open_a = np.array([0.01, -0.01, -0.02, 0, 0, 0, 0.0], np.float32)
@@ -157,28 +159,30 @@ def test_dart_perturbation_drifts_only_the_open_gripper_window_and_is_seeded():
     for t in range(p.stop + 3):
         a = open_a.copy()
         out = p.apply(t, a)
-        np.testing.assert_array_equal(a, open_a)                       # the recorded action is untouched
-        np.testing.assert_array_equal(out, q.apply(t, open_a))         # same seed, same drift
+        np.testing.assert_array_equal(a, open_a)  # the recorded action is untouched
+        np.testing.assert_array_equal(out, q.apply(t, open_a))  # same seed, same drift
         if p.start <= t < p.stop:
             assert np.abs(out[:2] - a[:2]).max() > 0 and np.array_equal(out[2:], a[2:])
         else:
             np.testing.assert_array_equal(out, a)
-    assert np.array_equal(ApproachPerturbation(5, 0.02).apply(p.start, closed_a), closed_a)   # never while grasping
+    assert np.array_equal(ApproachPerturbation(5, 0.02).apply(p.start, closed_a), closed_a)  # never while grasping
     assert not ApproachPerturbation(5, 0.02, prob=0.0).active
 
 
 @pytest.mark.slow
 def test_the_expert_recovers_from_dart_drift_and_records_its_clean_actions(make_env):
     from atlasvla_client.sim.expert import ApproachPerturbation
+
     env = make_env("pick-place", image_size=64, render_wrist=False)
 
     def rollout(seed, perturb):
         rec = []
-        success, _, _ = run_expert_episode(env, "pick-place", seed, on_step=lambda o, a: rec.append(
-            (o["ee_pose"][:3, 3].copy(), a)), perturb=perturb)
+        success, _, _ = run_expert_episode(
+            env, "pick-place", seed, on_step=lambda o, a: rec.append((o["ee_pose"][:3, 3].copy(), a)), perturb=perturb
+        )
         moved = np.array([rec[t + 1][0] - rec[t][0] for t in range(len(rec) - 1)])[:, :2]
         cmd = np.array([a[:2] for _, a in rec[:-1]])
-        return success, np.abs(np.cumsum(moved - cmd, 0)).max()   # executed vs recorded, accumulated (m)
+        return success, np.abs(np.cumsum(moved - cmd, 0)).max()  # executed vs recorded, accumulated (m)
 
     pushed = [rollout(seed, ApproachPerturbation(seed, sigma_m=0.012)) for seed in range(10)]
     plain = [rollout(seed, None)[1] for seed in range(6)]

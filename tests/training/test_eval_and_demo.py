@@ -1,5 +1,6 @@
 """`atlasvla eval` (in-process) and `atlasvla demo` (a real server subprocess + gRPC) run closed-loop
 simulator episodes end to end and report what the simulator judged."""
+
 import json
 import os
 import subprocess
@@ -9,8 +10,8 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from atlasvla.training.evaluate import wilson_interval  # noqa: E402
 from atlasvla.model.policy import AtlasPolicy  # noqa: E402
+from atlasvla.training.evaluate import wilson_interval  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -24,9 +25,25 @@ def _env():
 
 def _eval(checkpoint, out, *args):
     """`atlasvla eval --task pick-place` in a subprocess -> (completed process, the JSON it wrote)."""
-    r = subprocess.run([sys.executable, "-m", "atlasvla.cli", "eval", "--task", "pick-place",
-                        "--checkpoint", checkpoint, "--json", str(out), *args],
-                       env=_env(), timeout=300, capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "atlasvla.cli",
+            "eval",
+            "--task",
+            "pick-place",
+            "--checkpoint",
+            checkpoint,
+            "--json",
+            str(out),
+            *args,
+        ],
+        env=_env(),
+        timeout=300,
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     return r, json.loads(out.read_text())
 
@@ -40,19 +57,27 @@ def test_wilson_interval_brackets_the_rate():
 def test_eval_writes_json_with_simulator_judged_outcomes(checkpoint, tmp_path):
     r, res = _eval(checkpoint, tmp_path / "eval.json", "--episodes", "2", "--max-steps", "6", "--ablate", "world")
     assert res["episodes"] == 2 and [e["seed"] for e in res["per_episode"]] == [100000, 100001]
-    assert all(e["steps"] == 6 and e["success"] is False for e in res["per_episode"])   # untrained: no success in 6 steps
+    assert all(
+        e["steps"] == 6 and e["success"] is False for e in res["per_episode"]
+    )  # untrained: no success in 6 steps
     assert res["latency_ms"]["p50"] > 0 and "world" in res["policy"] and res["executor"] == "open_loop"
     assert all(e["task_state"]["name"] == "pick-place" and e["failed_early"] is False for e in res["per_episode"])
     assert "pick-place" in r.stdout
     # `atlasvla compare` reads what eval wrote: the run against itself agrees on every seed
-    c = subprocess.run([sys.executable, "-m", "atlasvla.cli", "compare", str(tmp_path / "eval.json"),
-                        str(tmp_path / "eval.json")], env=_env(), timeout=60, capture_output=True, text=True)
+    c = subprocess.run(
+        [sys.executable, "-m", "atlasvla.cli", "compare", str(tmp_path / "eval.json"), str(tmp_path / "eval.json")],
+        env=_env(),
+        timeout=60,
+        capture_output=True,
+        text=True,
+    )
     assert c.returncode == 0 and "0 / 0, p = 1.000" in c.stdout, c.stderr
 
 
 def test_eval_workers_split_the_seeds_and_merge_every_episode_once(checkpoint, tmp_path):
-    r, res = _eval(checkpoint, tmp_path / "eval.json", "--episodes", "3", "--max-steps", "4", "--workers", "2",
-                   "--seed", "500")
+    r, res = _eval(
+        checkpoint, tmp_path / "eval.json", "--episodes", "3", "--max-steps", "4", "--workers", "2", "--seed", "500"
+    )
     assert res["workers"] == 2 and res["episodes"] == 3 and res["first_seed"] == 500
     assert [e["seed"] for e in res["per_episode"]] == [500, 501, 502]
     assert all(e["steps"] == 4 and len(e["latency_ms"]) >= 1 for e in res["per_episode"])
@@ -60,17 +85,46 @@ def test_eval_workers_split_the_seeds_and_merge_every_episode_once(checkpoint, t
 
 
 def test_eval_blend_executor_queries_every_open_loop_steps_and_says_so(checkpoint, tmp_path):
-    _, res = _eval(checkpoint, tmp_path / "eval.json", "--episodes", "1", "--max-steps", "6", "--executor", "blend",
-                   "--open-loop-steps", "2")
+    _, res = _eval(
+        checkpoint,
+        tmp_path / "eval.json",
+        "--episodes",
+        "1",
+        "--max-steps",
+        "6",
+        "--executor",
+        "blend",
+        "--open-loop-steps",
+        "2",
+    )
     assert res["executor"] == "blend-newer" and res["open_loop_steps"] == 2
-    assert len(res["per_episode"][0]["latency_ms"]) == 3          # queried at steps 0, 2, 4 of 6
+    assert len(res["per_episode"][0]["latency_ms"]) == 3  # queried at steps 0, 2, 4 of 6
 
 
 def test_demo_serves_a_checkpoint_and_runs_episodes_through_grpc(checkpoint, tmp_path):
     video, out = tmp_path / "demo.gif", tmp_path / "demo.json"
-    r = subprocess.run([sys.executable, "-m", "atlasvla.cli", "demo", "--checkpoint", checkpoint, "--episodes", "1",
-                        "--max-steps", "5", "--video", str(video), "--json", str(out)],
-                       env=_env(), timeout=300, capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "atlasvla.cli",
+            "demo",
+            "--checkpoint",
+            checkpoint,
+            "--episodes",
+            "1",
+            "--max-steps",
+            "5",
+            "--video",
+            str(video),
+            "--json",
+            str(out),
+        ],
+        env=_env(),
+        timeout=300,
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
     res = json.loads(out.read_text())
     assert res["episodes"] == 1 and res["per_episode"][0]["steps"] == 5

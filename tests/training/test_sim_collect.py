@@ -1,4 +1,5 @@
 """`atlasvla collect`: real expert rollouts written as HDF5, resumable, via the CLI dispatcher."""
+
 from __future__ import annotations
 
 import os
@@ -14,8 +15,22 @@ def test_collect_twice_is_resumable(tmp_path, capsys):
     from atlasvla.cli import main
 
     out = str(tmp_path / "demos")
-    argv = ["collect", "--task", "pick-place", "--episodes", "2", "--out", out, "--seed", "7",
-            "--workers", "2", "--image-size", "128", "--no-progress"]
+    argv = [
+        "collect",
+        "--task",
+        "pick-place",
+        "--episodes",
+        "2",
+        "--out",
+        out,
+        "--seed",
+        "7",
+        "--workers",
+        "2",
+        "--image-size",
+        "128",
+        "--no-progress",
+    ]
     assert main(argv) == 0
     paths = list_episodes(out)
     assert [os.path.basename(p) for p in paths] == ["episode_000000.h5", "episode_000001.h5"]
@@ -57,16 +72,18 @@ def test_collect_with_perturb_records_clean_actions_of_a_pushed_arm(tmp_path):
     from atlasvla.training.collect import collect
     from atlasvla.training.dataset import read_episode
 
-    def drift(ep):          # how far the arm's path departs from what its recorded actions describe (m)
+    def drift(ep):  # how far the arm's path departs from what its recorded actions describe (m)
         return np.abs(np.cumsum(np.diff(ep.ee_pose[:, :3, 3], axis=0)[:, :2] - ep.actions[:-1, :2], axis=0)).max()
 
     eps = {}
     for name, sigma in (("dart", 0.02), ("plain", 0.0)):
         out = str(tmp_path / name)
-        assert collect("pick-place", 1, out, seed=3, workers=1, image_size=128, progress=False,
-                       perturb=sigma)["written"] == 1
+        assert (
+            collect("pick-place", 1, out, seed=3, workers=1, image_size=128, progress=False, perturb=sigma)["written"]
+            == 1
+        )
         eps[name] = read_episode(list_episodes(out)[0])
     ep = eps["dart"]
     assert ep.success and ep.metadata["perturb_sigma_m"] == 0.02 and eps["plain"].metadata["perturb_sigma_m"] == 0.0
-    assert np.all(np.abs(ep.actions[:, :3]) <= 0.05 + 1e-6)          # recorded: the expert's clean actions
+    assert np.all(np.abs(ep.actions[:, :3]) <= 0.05 + 1e-6)  # recorded: the expert's clean actions
     assert drift(ep) > drift(eps["plain"]) + 0.01

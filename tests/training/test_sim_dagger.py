@@ -1,6 +1,7 @@
 """On-policy (DAgger) data: the follow-mode expert labels states a policy visits without undoing the
 policy's progress, and `atlasvla collect --policy` writes those episodes (real simulator, a real
 checkpoint the test saves, the real CLI)."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -12,8 +13,9 @@ TASK_NAMES = ["pick-place", "pick-place-order", "return-to-start"]
 
 
 def _expert(env, seed, follow):
-    return ScriptedExpert(seed=seed, max_translation=env.max_translation_step,
-                          max_rotation=env.max_rotation_step, follow=follow)
+    return ScriptedExpert(
+        seed=seed, max_translation=env.max_translation_step, max_rotation=env.max_rotation_step, follow=follow
+    )
 
 
 def _drive_until(env, task, seed, stop):
@@ -52,8 +54,8 @@ def test_follow_expert_does_not_repick_a_delivered_cube(make_env):
     for ex in (follow, plain):
         ex.reset(obs)
     a_follow, a_plain = follow.act(obs), plain.act(obs)
-    assert follow.done and np.linalg.norm(a_follow[:3]) < 0.005       # the task is done: hold still
-    assert not plain.done and np.linalg.norm(a_plain[:3]) > 0.01     # the plain plan goes for the cube again
+    assert follow.done and np.linalg.norm(a_follow[:3]) < 0.005  # the task is done: hold still
+    assert not plain.done and np.linalg.norm(a_plain[:3]) > 0.01  # the plain plan goes for the cube again
 
 
 @pytest.mark.slow
@@ -83,15 +85,32 @@ def tiny_checkpoint(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_on_policy_collect_records_the_experts_labels_of_the_policys_states(tiny_checkpoint, tmp_path, make_env,
-                                                                            capsys):
+def test_on_policy_collect_records_the_experts_labels_of_the_policys_states(
+    tiny_checkpoint, tmp_path, make_env, capsys
+):
+    from atlasvla.cli import main
     from atlasvla.training.dataset import SOURCE_DAGGER, list_episodes, read_episode
     from atlasvla.training.train import load_dataset
-    from atlasvla.cli import main
 
     out = str(tmp_path / "dagger")
-    argv = ["collect", "--task", "return-to-start", "--episodes", "2", "--out", out, "--seed", "40",
-            "--image-size", "128", "--max-steps", "12", "--policy", tiny_checkpoint, "--no-progress"]
+    argv = [
+        "collect",
+        "--task",
+        "return-to-start",
+        "--episodes",
+        "2",
+        "--out",
+        out,
+        "--seed",
+        "40",
+        "--image-size",
+        "128",
+        "--max-steps",
+        "12",
+        "--policy",
+        tiny_checkpoint,
+        "--no-progress",
+    ]
     assert main(argv) == 0
     capsys.readouterr()
     paths = list_episodes(out)
@@ -118,8 +137,20 @@ def test_on_policy_collect_records_the_experts_labels_of_the_policys_states(tiny
 def test_collect_refuses_a_policy_that_is_not_a_checkpoint(tmp_path, capsys):
     from atlasvla.cli import main
 
-    rc = main(["collect", "--task", "pick-place", "--episodes", "1", "--out", str(tmp_path / "d"),
-               "--policy", str(tmp_path / "nothing-here"), "--no-progress"])
+    rc = main(
+        [
+            "collect",
+            "--task",
+            "pick-place",
+            "--episodes",
+            "1",
+            "--out",
+            str(tmp_path / "d"),
+            "--policy",
+            str(tmp_path / "nothing-here"),
+            "--no-progress",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 2 and "nothing-here" in err and "is not a checkpoint" in err and "Traceback" not in err
     assert not list((tmp_path / "d").glob("episode_*.h5"))
@@ -131,12 +162,12 @@ def test_follow_expert_realigns_a_low_hand_beside_the_cube_without_backing_up(ma
     env = make_env("pick-place", image_size=64, render_wrist=False)
     obs = env.reset(8, task="pick-place")
     c = obs["state"]["objects"]["cube"]["position"]
-    env.teleport_ee(np.array([c[0] + 0.03, c[1], c[2] + 0.05]), DOWN)     # 3 cm beside it, just over its top
+    env.teleport_ee(np.array([c[0] + 0.03, c[1], c[2] + 0.05]), DOWN)  # 3 cm beside it, just over its top
     obs = env.observe()
     follow, plain = _expert(env, 8, True), _expert(env, 8, False)
     for ex in (follow, plain):
         ex.reset(obs)
     a_follow, a_plain = follow.act(obs), plain.act(obs)
-    assert a_plain[2] > 0.01                        # the plain expert backs up to its approach height ...
-    assert abs(a_follow[2]) < 0.006                 # ... the follow-mode label stays low
-    assert a_follow[0] < -0.01 and a_follow[6] == 0.0   # and moves over the cube, gripper open
+    assert a_plain[2] > 0.01  # the plain expert backs up to its approach height ...
+    assert abs(a_follow[2]) < 0.006  # ... the follow-mode label stays low
+    assert a_follow[0] < -0.01 and a_follow[6] == 0.0  # and moves over the cube, gripper open

@@ -1,4 +1,5 @@
 """HDF5 episode dataset: exact round trip, validation errors, listing and index."""
+
 from __future__ import annotations
 
 import json
@@ -8,8 +9,18 @@ import h5py
 import numpy as np
 import pytest
 
-from atlasvla.training.dataset import (SCHEMA_VERSION, DatasetError, episode_path, is_complete, list_episodes,
-                                    load_index, read_episode, read_episode_attrs, write_episode, write_index)
+from atlasvla.training.dataset import (
+    SCHEMA_VERSION,
+    DatasetError,
+    episode_path,
+    is_complete,
+    list_episodes,
+    load_index,
+    read_episode,
+    read_episode_attrs,
+    write_episode,
+    write_index,
+)
 
 
 def _episode(T=5, H=24, W=32, seed=0):
@@ -19,26 +30,36 @@ def _episode(T=5, H=24, W=32, seed=0):
     return dict(
         wrist_rgb=rng.integers(0, 256, (T, H, W, 3), dtype=np.uint8),
         depth=rng.uniform(0.05, 2.0, (T, H, W)).astype(np.float32),
-        ee_pose=ee, gripper=rng.uniform(0, 1, T).astype(np.float32),
+        ee_pose=ee,
+        gripper=rng.uniform(0, 1, T).astype(np.float32),
         joints=rng.normal(size=(T, 7)).astype(np.float32),
         actions=np.concatenate([rng.normal(0, 0.02, (T, 6)), rng.integers(0, 2, (T, 1))], 1).astype(np.float32),
         intrinsics=dict(fx=30.0, fy=30.0, cx=W / 2, cy=H / 2, width=W, height=H),
         hand_to_camera=np.array([[0, 1, 0, 0.06], [-1, 0, 0, 0], [0, 0, 1, -0.08], [0, 0, 0, 1.0]]),
-        instruction="put the red cube in the tray", task="pick-place", seed=seed + 100, success=True,
+        instruction="put the red cube in the tray",
+        task="pick-place",
+        seed=seed + 100,
+        success=True,
     )
 
 
 def test_round_trip_exact(tmp_path):
     ep = _episode()
-    path = write_episode(str(tmp_path / "episode_000000.h5"), **ep, depth_format="float32",
-                         metadata={"note": "x", "arr": np.arange(3)})
+    path = write_episode(
+        str(tmp_path / "episode_000000.h5"), **ep, depth_format="float32", metadata={"note": "x", "arr": np.arange(3)}
+    )
     got = read_episode(path)
     for k in ("wrist_rgb", "depth", "ee_pose", "gripper", "joints", "actions", "hand_to_camera"):
         np.testing.assert_array_equal(getattr(got, k), ep[k], err_msg=k)
         assert getattr(got, k).dtype == np.asarray(ep[k]).dtype, k
     assert got.intrinsics == ep["intrinsics"]
     assert (got.instruction, got.task, got.seed, got.success, got.num_steps) == (
-        ep["instruction"], "pick-place", 100, True, 5)
+        ep["instruction"],
+        "pick-place",
+        100,
+        True,
+        5,
+    )
     assert got.metadata == {"note": "x", "arr": [0, 1, 2]}
     assert got.image_size == (24, 32) and len(got) == 5
     attrs = read_episode_attrs(path)
@@ -49,9 +70,9 @@ def test_round_trip_exact(tmp_path):
 
 def test_uint16_depth_is_millimetres(tmp_path):
     ep = _episode()
-    ep["depth"][0, 0, 0] = 0.0          # missing stays missing
+    ep["depth"][0, 0, 0] = 0.0  # missing stays missing
     ep["depth"][0, 0, 1] = np.nan
-    path = write_episode(str(tmp_path / "episode_000001.h5"), **ep)      # default: uint16 mm
+    path = write_episode(str(tmp_path / "episode_000001.h5"), **ep)  # default: uint16 mm
     with h5py.File(path) as f:
         assert f["depth"].dtype == np.uint16 and f["depth"].attrs["units"] == "mm"
         assert f["wrist_rgb"].chunks == (1, 24, 32, 3) and f["wrist_rgb"].compression == "gzip"
@@ -70,7 +91,7 @@ def test_write_validates_shapes(tmp_path):
     bad = dict(ep, intrinsics=dict(ep["intrinsics"], width=64))
     with pytest.raises(DatasetError, match="intrinsics"):
         write_episode(str(tmp_path / "episode_000000.h5"), **bad)
-    assert os.listdir(tmp_path) == []        # nothing half-written left behind
+    assert os.listdir(tmp_path) == []  # nothing half-written left behind
 
 
 def test_read_validates(tmp_path):
@@ -107,7 +128,10 @@ def test_list_and_index(tmp_path):
     (tmp_path / ".episode_000003.h5.abc.tmp").write_bytes(b"partial")
     (tmp_path / "notes.txt").write_text("x")
     assert [os.path.basename(p) for p in list_episodes(d)] == [
-        "episode_000000.h5", "episode_000001.h5", "episode_000002.h5"]
+        "episode_000000.h5",
+        "episode_000001.h5",
+        "episode_000002.h5",
+    ]
     assert len(list_episodes(d, success_only=True)) == 2
     assert list_episodes(d, task="other") == []
     index = write_index(d)

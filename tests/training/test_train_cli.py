@@ -1,4 +1,5 @@
 """`atlasvla train` on a real on-disk dataset: one process, resume, and torchrun with 2 processes (gloo)."""
+
 import json
 import os
 import subprocess
@@ -29,8 +30,26 @@ def _env():
 
 def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path):
     out = tmp_path / "ck"
-    cmd = [sys.executable, "-m", "atlasvla.cli", "train", "--data", str(dataset), "--out", str(out),
-           "--batch", "2", "--loss-steps", "2", "--threads", "1", "--no-progress", "--save-every", "2", *TINY]
+    cmd = [
+        sys.executable,
+        "-m",
+        "atlasvla.cli",
+        "train",
+        "--data",
+        str(dataset),
+        "--out",
+        str(out),
+        "--batch",
+        "2",
+        "--loss-steps",
+        "2",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--save-every",
+        "2",
+        *TINY,
+    ]
     subprocess.run(cmd + ["--steps", "2"], check=True, env=_env(), timeout=300)
     meta = json.loads((out / "meta.json").read_text())
     assert meta["step"] == 2 and np.isfinite(meta["final_loss"])
@@ -47,10 +66,34 @@ def test_torchrun_with_two_processes_trains_and_its_checkpoint_loads(dataset, tm
     # patch 8 -> 64 tokens per frame: the world memory outgrows the threshold of the absorbed
     # retrieval attention (whose key biases get no gradient), the case that once broke DDP.
     out = tmp_path / "ddp"
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
-           "-m", "atlasvla.training.train", "--data", str(dataset), "--out", str(out), "--steps", "3",
-           "--batch", "2", "--loss-steps", "3", "--diffusion-repeats", "2", "--threads", "1", "--no-progress",
-           *TINY, "--set", "patch_size=8"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node",
+        "2",
+        "-m",
+        "atlasvla.training.train",
+        "--data",
+        str(dataset),
+        "--out",
+        str(out),
+        "--steps",
+        "3",
+        "--batch",
+        "2",
+        "--loss-steps",
+        "3",
+        "--diffusion-repeats",
+        "2",
+        "--threads",
+        "1",
+        "--no-progress",
+        *TINY,
+        "--set",
+        "patch_size=8",
+    ]
     r = subprocess.run(cmd, env=_env(), timeout=400, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     meta = json.loads((out / "meta.json").read_text())

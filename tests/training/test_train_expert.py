@@ -1,4 +1,5 @@
 """`atlasvla train-expert`: the action expert fine-tuned on conditions cached from a frozen model."""
+
 import json
 import os
 import subprocess
@@ -12,8 +13,8 @@ from atlasvla.model.config import get_preset
 from atlasvla.model.network import AtlasVLA
 from atlasvla.model.normalize import ActionStats
 from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation
-from atlasvla.training.train_expert import cache_conditions, expert_loss, expert_parameters
 from atlasvla.training.clips import prepare_episode
+from atlasvla.training.train_expert import cache_conditions, expert_loss, expert_parameters
 
 from .test_training import synthetic_episode, write_synthetic_dataset
 
@@ -33,7 +34,7 @@ def test_cached_conditions_are_what_the_policy_computes_online():
     prepared = [prepare_episode(e, cfg, stats) for e in eps]
     cache = cache_conditions(pol.model, prepared, batch=2)
     assert len(cache) == 15 and cache.ego.shape[1:] == (cfg.ego_queries, cfg.d_model)
-    assert cache.episode.tolist() == [0, 1] * 6 + [0] * 3            # step-major, padding left out
+    assert cache.episode.tolist() == [0, 1] * 6 + [0] * 3  # step-major, padding left out
     seen = []
     pol.model.predict_subgoal = lambda c, orig=pol.model.predict_subgoal: (seen.append((c.ego, c.world)), orig(c))[1]
     for i, e in enumerate(eps):
@@ -63,7 +64,7 @@ def test_the_expert_stage_fits_the_cache_and_leaves_the_encoder_untouched():
     opt = torch.optim.AdamW(expert_parameters(model), lr=1e-3)
     everything = torch.arange(len(cache))
 
-    def held_out_loss():   # fixed noise draws, so before and after are comparable
+    def held_out_loss():  # fixed noise draws, so before and after are comparable
         with torch.no_grad():
             return float(expert_loss(model, cache, everything, torch.Generator().manual_seed(5))[0])
 
@@ -98,9 +99,25 @@ def test_train_expert_cli_writes_a_checkpoint_with_the_parents_encoder_and_resum
     stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
     save_checkpoint(tmp_path / "parent", parent_model, cfg, stats, {"note": "made by the test"})
     out = tmp_path / "expert"
-    cmd = [sys.executable, "-m", "atlasvla.cli", "train-expert", "--init-from", str(tmp_path / "parent"),
-           "--data", str(data), "--out", str(out), "--batch", "16", "--threads", "1", "--no-progress",
-           "--save-every", "3"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "atlasvla.cli",
+        "train-expert",
+        "--init-from",
+        str(tmp_path / "parent"),
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--batch",
+        "16",
+        "--threads",
+        "1",
+        "--no-progress",
+        "--save-every",
+        "3",
+    ]
     env = dict(os.environ, OMP_NUM_THREADS="1")
     subprocess.run(cmd + ["--steps", "3"], check=True, env=env, timeout=300)
     meta = json.loads((out / "meta.json").read_text())
@@ -111,10 +128,15 @@ def test_train_expert_cli_writes_a_checkpoint_with_the_parents_encoder_and_resum
     subprocess.run(cmd + ["--steps", "6", "--resume"], check=True, env=env, timeout=300)
     assert json.loads((out / "meta.json").read_text())["step"] == 6
     assert len(json.loads((out / "losses.json").read_text())) == 6
-    wrong = subprocess.run([*cmd[:5], str(tmp_path / "other"), *cmd[6:], "--steps", "9", "--resume"],
-                           env=env, timeout=300, capture_output=True, text=True)
+    wrong = subprocess.run(
+        [*cmd[:5], str(tmp_path / "other"), *cmd[6:], "--steps", "9", "--resume"],
+        env=env,
+        timeout=300,
+        capture_output=True,
+        text=True,
+    )
     assert wrong.returncode != 0 and "is not the parent" in wrong.stderr
-    assert json.loads((out / "meta.json").read_text())["step"] == 6          # nothing was overwritten
+    assert json.loads((out / "meta.json").read_text())["step"] == 6  # nothing was overwritten
     child = AtlasPolicy.from_checkpoint(out)
     assert child.stats == stats and child.config == cfg
     parent = dict(parent_model.named_parameters())
@@ -133,8 +155,30 @@ def test_train_expert_subgoal_final_is_recorded_in_the_new_config(tmp_path):
     stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
     save_checkpoint(tmp_path / "parent", AtlasVLA(cfg), cfg, stats, {"note": "made by the test"})
     out = tmp_path / "expert"
-    subprocess.run([sys.executable, "-m", "atlasvla.cli", "train-expert", "--init-from", str(tmp_path / "parent"),
-                    "--data", str(data), "--out", str(out), "--batch", "8", "--threads", "1", "--no-progress",
-                    "--steps", "1", "--subgoal-final"], check=True, env=dict(os.environ, OMP_NUM_THREADS="1"), timeout=300)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "atlasvla.cli",
+            "train-expert",
+            "--init-from",
+            str(tmp_path / "parent"),
+            "--data",
+            str(data),
+            "--out",
+            str(out),
+            "--batch",
+            "8",
+            "--threads",
+            "1",
+            "--no-progress",
+            "--steps",
+            "1",
+            "--subgoal-final",
+        ],
+        check=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+        timeout=300,
+    )
     child = AtlasPolicy.from_checkpoint(out)
     assert child.config == cfg.replace(subgoal_final=True)

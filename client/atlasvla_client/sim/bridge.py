@@ -30,6 +30,7 @@ Client interface used (duck-typed):
   optionally ``.timing["total_ms"]``
 * ``client.end_episode(episode_id, success=...)``
 """
+
 from __future__ import annotations
 
 import logging
@@ -90,14 +91,19 @@ class EpisodeResult:
         if not self.latencies:
             return {}
         a = np.asarray(self.latencies)
-        return dict(p50_ms=float(np.percentile(a, 50)), p90_ms=float(np.percentile(a, 90)),
-                    p99_ms=float(np.percentile(a, 99)), mean_ms=float(a.mean()), max_ms=float(a.max()))
+        return dict(
+            p50_ms=float(np.percentile(a, 50)),
+            p90_ms=float(np.percentile(a, 90)),
+            p99_ms=float(np.percentile(a, 99)),
+            mean_ms=float(a.mean()),
+            max_ms=float(a.max()),
+        )
 
 
 def _chunk_of(result: Any):
     steps = getattr(result, "action_steps", None)
     if steps is None:
-        steps = getattr(result, "step_indices")
+        steps = result.step_indices
     return np.asarray(steps), np.asarray(result.actions, dtype=np.float64)
 
 
@@ -107,12 +113,23 @@ def _default_executor():
     return ActionChunkExecutor(mode="open_loop", open_loop_steps=8)
 
 
-def run_episode(client: Any, env: Any, task: Any, seed: int, executor: Any = None,
-                max_steps: Optional[int] = None, record: bool = False, *,
-                video_path: Optional[str] = None, fps: float = 10.0, send_depth: bool = True,
-                robot_id: str = "sim", policy_seed: Optional[int] = None,
-                stop_on_failure: bool = True,
-                on_step: Optional[Callable[[int, dict, np.ndarray], None]] = None) -> EpisodeResult:
+def run_episode(
+    client: Any,
+    env: Any,
+    task: Any,
+    seed: int,
+    executor: Any = None,
+    max_steps: Optional[int] = None,
+    record: bool = False,
+    *,
+    video_path: Optional[str] = None,
+    fps: float = 10.0,
+    send_depth: bool = True,
+    robot_id: str = "sim",
+    policy_seed: Optional[int] = None,
+    stop_on_failure: bool = True,
+    on_step: Optional[Callable[[int, dict, np.ndarray], None]] = None,
+) -> EpisodeResult:
     """Run one closed-loop episode of ``task`` (name or Task) in ``env`` against ``client``.
 
     Args:
@@ -136,18 +153,30 @@ def run_episode(client: Any, env: Any, task: Any, seed: int, executor: Any = Non
     obs = env.reset(seed, task=task)
     task_obj = env.task
     limit = int(max_steps if max_steps is not None else task_obj.max_steps)
-    result = EpisodeResult(success=bool(obs["success"]), steps=0, instruction=env.instruction,
-                           task=getattr(task_obj, "name", str(task)), seed=int(seed))
+    result = EpisodeResult(
+        success=bool(obs["success"]),
+        steps=0,
+        instruction=env.instruction,
+        task=getattr(task_obj, "name", str(task)),
+        seed=int(seed),
+    )
 
-    ep = client.start_episode(env.instruction, env.intrinsics.as_dict(), env.hand_to_camera,
-                              robot_id=robot_id, seed=int(seed if policy_seed is None else policy_seed))
+    ep = client.start_episode(
+        env.instruction,
+        env.intrinsics.as_dict(),
+        env.hand_to_camera,
+        robot_id=robot_id,
+        seed=int(seed if policy_seed is None else policy_seed),
+    )
     result.episode_id = str(ep.episode_id)
     session = client.stream(ep.episode_id) if hasattr(client, "stream") else None
     if session is not None:
         step_fn = session.step
     else:
+
         def step_fn(step_index, rgb, **kw):
             return client.step(ep.episode_id, step_index, rgb, **kw)
+
     observe_fn = getattr(session, "observe", None)
 
     if record:
@@ -155,9 +184,12 @@ def run_episode(client: Any, env: Any, task: Any, seed: int, executor: Any = Non
     try:
         t = 0
         while not result.success and t < limit:
-            kwargs = dict(ee_pose=obs["ee_pose"], gripper=float(obs["gripper"]),
-                          depth=obs["depth"] if send_depth else None,
-                          joint_positions=[float(q) for q in obs["joints"]])
+            kwargs = dict(
+                ee_pose=obs["ee_pose"],
+                gripper=float(obs["gripper"]),
+                depth=obs["depth"] if send_depth else None,
+                joint_positions=[float(q) for q in obs["joints"]],
+            )
             need = executor.needs_inference(t)
             t0 = time.perf_counter()
             if need or observe_fn is None:

@@ -26,6 +26,7 @@ Frames and conventions (they match ``proto/atlasvla/v1/policy.proto``):
 
 Every env owns its own pybullet physics client (``p.DIRECT``), so several can live in one process.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -82,17 +83,23 @@ from .geometry import invert_pose, matrix_to_quat, pose_matrix, quat_to_matrix, 
 log = logging.getLogger(__name__)
 
 __all__ = [
-    "CameraIntrinsics", "PandaTabletopEnv", "RenderTimeoutError", "TABLE_Z", "HAND_LINK", "EE_LINK",
-    "FINGER_JOINTS", "ARM_JOINTS",
+    "CameraIntrinsics",
+    "PandaTabletopEnv",
+    "RenderTimeoutError",
+    "TABLE_Z",
+    "HAND_LINK",
+    "EE_LINK",
+    "FINGER_JOINTS",
+    "ARM_JOINTS",
 ]
 
-TABLE_Z = 0.0                   # table top height in the base frame
-HAND_LINK = 8                   # panda_hand
-EE_LINK = 11                    # panda_grasptarget: the reported end-effector frame
+TABLE_Z = 0.0  # table top height in the base frame
+HAND_LINK = 8  # panda_hand
+EE_LINK = 11  # panda_grasptarget: the reported end-effector frame
 FINGER_JOINTS = (9, 10)
 ARM_JOINTS = tuple(range(7))
-HAND_TO_EE_Z = 0.105            # panda_grasptarget is 0.105 m along hand z from the flange
-FINGER_MAX = 0.04               # per finger; fully open = 8 cm
+HAND_TO_EE_Z = 0.105  # panda_grasptarget is 0.105 m along hand z from the flange
+FINGER_MAX = 0.04  # per finger; fully open = 8 cm
 ARM_FORCES = (87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0)
 HOME_JOINTS = (0.0, -0.45, 0.0, -2.2, 0.0, 1.75, math.pi / 4)
 # Gripper pointing straight down, hand x along base +x (the camera side faces away from the robot).
@@ -109,7 +116,8 @@ class RenderTimeoutError(RuntimeError):
         super().__init__(
             f"wrist frame {width}x{height} took {seconds:.3f}s to render, over the {limit:.3f}s limit "
             "(TinyRenderer stalls when the camera sits in a mesh face's plane; check the camera mount, "
-            "or raise render_time_limit_s / use on_slow_render='warn')")
+            "or raise render_time_limit_s / use on_slow_render='warn')"
+        )
         self.seconds, self.limit = seconds, limit
 
 
@@ -140,12 +148,10 @@ class CameraIntrinsics:
     def project(self, points_cam: np.ndarray) -> np.ndarray:
         """Project camera-frame points [N,3] to pixel coordinates [N,2] (u, v)."""
         pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-        return np.stack([self.fx * pts[:, 0] / pts[:, 2] + self.cx,
-                         self.fy * pts[:, 1] / pts[:, 2] + self.cy], axis=1)
+        return np.stack([self.fx * pts[:, 0] / pts[:, 2] + self.cx, self.fy * pts[:, 1] / pts[:, 2] + self.cy], axis=1)
 
 
-def default_hand_to_camera(offset_x: float = 0.06, flange_offset: float = 0.025,
-                           pitch_deg: float = 10.0) -> np.ndarray:
+def default_hand_to_camera(offset_x: float = 0.06, flange_offset: float = 0.025, pitch_deg: float = 10.0) -> np.ndarray:
     """Camera pose in the end-effector (panda_grasptarget) frame.
 
     Camera axes in the hand frame before the pitch: x_cam = y_hand, y_cam = -x_hand, z_cam = z_hand
@@ -174,22 +180,32 @@ class PandaTabletopEnv:
 
     PHYSICS_HZ = 240
 
-    def __init__(self, task: Union[str, Any, None] = None, image_size: int = 224, *,
-                 width: Optional[int] = None, height: Optional[int] = None,
-                 render_wrist: bool = True, fov_deg: float = 60.0, near: float = 0.01, far: float = 3.0,
-                 hand_to_camera: Optional[np.ndarray] = None,
-                 control_dt: float = 0.1, max_translation_step: float = 0.05,
-                 max_rotation_step: float = 0.25,
-                 render_time_limit_s: float = 2.0, on_slow_render: str = "raise",
-                 third_person_size: tuple = (320, 240)):
+    def __init__(
+        self,
+        task: Union[str, Any, None] = None,
+        image_size: int = 224,
+        *,
+        width: Optional[int] = None,
+        height: Optional[int] = None,
+        render_wrist: bool = True,
+        fov_deg: float = 60.0,
+        near: float = 0.01,
+        far: float = 3.0,
+        hand_to_camera: Optional[np.ndarray] = None,
+        control_dt: float = 0.1,
+        max_translation_step: float = 0.05,
+        max_rotation_step: float = 0.25,
+        render_time_limit_s: float = 2.0,
+        on_slow_render: str = "raise",
+        third_person_size: tuple = (320, 240),
+    ):
         if on_slow_render not in ("raise", "warn"):
             raise ValueError("on_slow_render must be 'raise' or 'warn'")
         w = int(width or image_size)
         h = int(height or image_size)
         self._intrinsics = CameraIntrinsics.from_vertical_fov(fov_deg, w, h)
         self._fov, self._near, self._far = float(fov_deg), float(near), float(far)
-        self._T_h2e = np.array(default_hand_to_camera() if hand_to_camera is None else hand_to_camera,
-                               dtype=np.float64)
+        self._T_h2e = np.array(default_hand_to_camera() if hand_to_camera is None else hand_to_camera, dtype=np.float64)
         self.render_wrist_enabled = bool(render_wrist)
         self.control_dt = float(control_dt)
         self.substeps = max(1, int(round(self.control_dt * self.PHYSICS_HZ)))
@@ -198,7 +214,7 @@ class PandaTabletopEnv:
         self.render_time_limit_s = float(render_time_limit_s)
         self.on_slow_render = on_slow_render
         self.third_person_size = tuple(third_person_size)
-        self.render_times: list[float] = []     # seconds per wrist frame, since the last reset
+        self.render_times: list[float] = []  # seconds per wrist frame, since the last reset
         self.slow_frames = 0
 
         self._default_task = task
@@ -211,7 +227,7 @@ class PandaTabletopEnv:
 
         with _quiet_c_stdout():
             self._p = bullet_client.BulletClient(connection_mode=p.DIRECT)
-            self._kin = bullet_client.BulletClient(connection_mode=p.DIRECT)   # kinematics only
+            self._kin = bullet_client.BulletClient(connection_mode=p.DIRECT)  # kinematics only
         self._kin.setAdditionalSearchPath(pybullet_data.getDataPath())
         self._kin_robot = self._kin.loadURDF("franka_panda/panda.urdf", [0, 0, 0], useFixedBase=True)
         self._p.setAdditionalSearchPath(pybullet_data.getDataPath())
@@ -257,10 +273,12 @@ class PandaTabletopEnv:
         P.setTimeStep(1.0 / self.PHYSICS_HZ)
         P.loadURDF("plane.urdf", [0, 0, TABLE_Z - 0.625])
         self._table = P.loadURDF("table/table.urdf", [0.5, 0, TABLE_Z - 0.625], useFixedBase=True)
-        self._robot = P.loadURDF("franka_panda/panda.urdf", [0, 0, 0], useFixedBase=True,
-                                 flags=p.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT)
-        self._ndof = sum(1 for j in range(P.getNumJoints(self._robot))
-                         if P.getJointInfo(self._robot, j)[2] != p.JOINT_FIXED)
+        self._robot = P.loadURDF(
+            "franka_panda/panda.urdf", [0, 0, 0], useFixedBase=True, flags=p.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
+        )
+        self._ndof = sum(
+            1 for j in range(P.getNumJoints(self._robot)) if P.getJointInfo(self._robot, j)[2] != p.JOINT_FIXED
+        )
         infos = [P.getJointInfo(self._robot, j) for j in (*ARM_JOINTS, *FINGER_JOINTS)]
         self._ll = [i[8] for i in infos]
         self._ul = [i[9] for i in infos]
@@ -268,13 +286,11 @@ class PandaTabletopEnv:
         for f in FINGER_JOINTS:
             P.changeDynamics(self._robot, f, lateralFriction=2.0, spinningFriction=0.01)
 
-    def add_cube(self, name: str, xy, yaw: float = 0.0, color=(0.9, 0.1, 0.1, 1.0),
-                 size: float = 0.05) -> int:
+    def add_cube(self, name: str, xy, yaw: float = 0.0, color=(0.9, 0.1, 0.1, 1.0), size: float = 0.05) -> int:
         """A graspable cube resting on the table (``cube_small.urdf`` is 5 cm)."""
         scale = size / 0.05
         quat = self._p.getQuaternionFromEuler([0, 0, yaw])
-        body = self._p.loadURDF("cube_small.urdf", [xy[0], xy[1], TABLE_Z + size / 2], quat,
-                                globalScaling=scale)
+        body = self._p.loadURDF("cube_small.urdf", [xy[0], xy[1], TABLE_Z + size / 2], quat, globalScaling=scale)
         self._p.changeVisualShape(body, -1, rgbaColor=list(color))
         self._p.changeDynamics(body, -1, lateralFriction=2.0)
         self.objects[name] = body
@@ -282,8 +298,7 @@ class PandaTabletopEnv:
 
     def add_tray(self, name: str, xy, color=(0.15, 0.55, 0.2, 1.0), scale: float = 0.5) -> int:
         """A fixed open container (``tray/traybox.urdf``; at scale 0.5 its floor is 0.3 m square)."""
-        body = self._p.loadURDF("tray/traybox.urdf", [xy[0], xy[1], TABLE_Z], globalScaling=scale,
-                                useFixedBase=True)
+        body = self._p.loadURDF("tray/traybox.urdf", [xy[0], xy[1], TABLE_Z], globalScaling=scale, useFixedBase=True)
         self._p.changeVisualShape(body, -1, rgbaColor=list(color))
         self.objects[name] = body
         return body
@@ -301,8 +316,7 @@ class PandaTabletopEnv:
     def touching_fingers(self, name: str) -> int:
         """How many of the two fingers touch the object (0, 1 or 2)."""
         body = self.objects[name]
-        return sum(1 for f in FINGER_JOINTS
-                   if self._p.getContactPoints(bodyA=self._robot, bodyB=body, linkIndexA=f))
+        return sum(1 for f in FINGER_JOINTS if self._p.getContactPoints(bodyA=self._robot, bodyB=body, linkIndexA=f))
 
     def touching_robot(self, name: str) -> bool:
         return self.in_contact(self._robot, self.objects[name])
@@ -336,15 +350,25 @@ class PandaTabletopEnv:
             for j, v in zip(ARM_JOINTS, q):
                 K.resetJointState(self._kin_robot, j, float(v))
             sol = K.calculateInverseKinematics(
-                self._kin_robot, EE_LINK, target_pos, target_quat, lowerLimits=self._ll,
-                upperLimits=self._ul, jointRanges=self._jr, restPoses=rest, maxNumIterations=10,
-                residualThreshold=1e-6)
+                self._kin_robot,
+                EE_LINK,
+                target_pos,
+                target_quat,
+                lowerLimits=self._ll,
+                upperLimits=self._ul,
+                jointRanges=self._jr,
+                restPoses=rest,
+                maxNumIterations=10,
+                residualThreshold=1e-6,
+            )
             q = np.clip(np.array(sol[:7]), self._ll[:7], self._ul[:7])
             for j, v in zip(ARM_JOINTS, q):
                 K.resetJointState(self._kin_robot, j, float(v))
             ls = K.getLinkState(self._kin_robot, EE_LINK, computeForwardKinematics=True)
-            if (np.linalg.norm(np.array(ls[4]) - pos) < 1e-4
-                    and np.linalg.norm(so3_log(quat_to_matrix(ls[5]) @ np.asarray(R).T)) < 1e-3):
+            if (
+                np.linalg.norm(np.array(ls[4]) - pos) < 1e-4
+                and np.linalg.norm(so3_log(quat_to_matrix(ls[5]) @ np.asarray(R).T)) < 1e-3
+            ):
                 break
         return q
 
@@ -362,14 +386,21 @@ class PandaTabletopEnv:
 
     def _apply_arm(self, q) -> None:
         self._p.setJointMotorControlArray(
-            self._robot, ARM_JOINTS, p.POSITION_CONTROL, targetPositions=list(map(float, q)),
-            forces=list(ARM_FORCES), positionGains=[0.3] * 7, velocityGains=[1.0] * 7)
+            self._robot,
+            ARM_JOINTS,
+            p.POSITION_CONTROL,
+            targetPositions=list(map(float, q)),
+            forces=list(ARM_FORCES),
+            positionGains=[0.3] * 7,
+            velocityGains=[1.0] * 7,
+        )
 
     def _apply_gripper(self, cmd: float) -> None:
         target = 0.0 if cmd >= 0.5 else FINGER_MAX
         for f in FINGER_JOINTS:
-            self._p.setJointMotorControl2(self._robot, f, p.POSITION_CONTROL, targetPosition=target,
-                                          force=40.0, maxVelocity=0.3)
+            self._p.setJointMotorControl2(
+                self._robot, f, p.POSITION_CONTROL, targetPosition=target, force=40.0, maxVelocity=0.3
+            )
 
     # ------------------------------------------------------------------ episode API
     def reset(self, seed: int = 0, task: Union[str, Any, None] = None) -> dict:
@@ -383,7 +414,7 @@ class PandaTabletopEnv:
             raise ValueError("no task: pass task= to reset() or to the constructor")
         self.task = make_task(task) if isinstance(task, str) else task
         self.objects = {}
-        self._build()   # a fresh world each episode: nothing leaks from the previous one
+        self._build()  # a fresh world each episode: nothing leaks from the previous one
         self.seed = int(seed)
         self.rng = np.random.default_rng(self.seed)
         self.step_count = 0
@@ -391,7 +422,7 @@ class PandaTabletopEnv:
         self.slow_frames = 0
         self._gripper_cmd = 0.0
         self.set_joint_positions(HOME_JOINTS)
-        self.task.reset(self, self.rng)     # places objects, may move the arm to its start pose
+        self.task.reset(self, self.rng)  # places objects, may move the arm to its start pose
         # let objects settle with the arm holding still
         self._hold_q = self.joint_positions()
         self._apply_arm(self._hold_q)
@@ -432,9 +463,16 @@ class PandaTabletopEnv:
         if self.render_wrist_enabled:
             rgb, depth = self.render_wrist()
         return dict(
-            rgb=rgb, depth=depth, ee_pose=self.ee_pose(), gripper=self.gripper_state(),
-            joints=self.joint_positions(), step=self.step_count, success=self.success(),
-            instruction=self.instruction, state=self.privileged_state())
+            rgb=rgb,
+            depth=depth,
+            ee_pose=self.ee_pose(),
+            gripper=self.gripper_state(),
+            joints=self.joint_positions(),
+            step=self.step_count,
+            success=self.success(),
+            instruction=self.instruction,
+            state=self.privileged_state(),
+        )
 
     def success(self) -> bool:
         return bool(self.task is not None and self.task.success(self))
@@ -446,8 +484,12 @@ class PandaTabletopEnv:
             pos, orn = self._p.getBasePositionAndOrientation(body)
             objs[name] = dict(position=np.array(pos), quat=np.array(orn))
         held = {name: self.touching_fingers(name) == 2 for name in objs}
-        return dict(objects=objs, held=held, gripper_command=self._gripper_cmd,
-                    task=self.task.state() if self.task is not None else {})
+        return dict(
+            objects=objs,
+            held=held,
+            gripper_command=self._gripper_cmd,
+            task=self.task.state() if self.task is not None else {},
+        )
 
     # ------------------------------------------------------------------ rendering
     def render_wrist(self) -> tuple:
@@ -456,16 +498,23 @@ class PandaTabletopEnv:
         view = _CV_TO_GL @ invert_pose(self.camera_pose())
         t0 = time.perf_counter()
         _, _, rgba, zbuf, _ = self._p.getCameraImage(
-            K.width, K.height, view.T.reshape(-1).tolist(), self._proj,
-            renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK, shadow=0)
+            K.width,
+            K.height,
+            view.T.reshape(-1).tolist(),
+            self._proj,
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK,
+            shadow=0,
+        )
         dt = time.perf_counter() - t0
         self.render_times.append(dt)
         if dt > self.render_time_limit_s:
             self.slow_frames += 1
             if self.on_slow_render == "raise":
                 raise RenderTimeoutError(dt, self.render_time_limit_s, K.width, K.height)
-            log.warning("slow wrist frame: %.3fs (limit %.3fs) at step %d", dt,
-                        self.render_time_limit_s, self.step_count)
+            log.warning(
+                "slow wrist frame: %.3fs (limit %.3fs) at step %d", dt, self.render_time_limit_s, self.step_count
+            )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(K.height, K.width, 4)[..., :3].copy()
         zb = np.asarray(zbuf, dtype=np.float32).reshape(K.height, K.width)
         depth = (self._far * self._near / (self._far - (self._far - self._near) * zb)).astype(np.float32)
@@ -476,8 +525,8 @@ class PandaTabletopEnv:
         K = self._intrinsics
         view = _CV_TO_GL @ invert_pose(self.camera_pose())
         _, _, _, _, seg = self._p.getCameraImage(
-            K.width, K.height, view.T.reshape(-1).tolist(), self._proj,
-            renderer=p.ER_TINY_RENDERER, shadow=0)
+            K.width, K.height, view.T.reshape(-1).tolist(), self._proj, renderer=p.ER_TINY_RENDERER, shadow=0
+        )
         seg = np.asarray(seg, dtype=np.int32).reshape(K.height, K.width)
         return np.where(seg >= 0, seg & ((1 << 24) - 1), -1)
 
@@ -490,11 +539,12 @@ class PandaTabletopEnv:
         w = int(width or self.third_person_size[0])
         h = int(height or self.third_person_size[1])
         view = self._p.computeViewMatrixFromYawPitchRoll(
-            cameraTargetPosition=[0.45, 0.0, 0.05], distance=1.25, yaw=60, pitch=-35, roll=0,
-            upAxisIndex=2)
+            cameraTargetPosition=[0.45, 0.0, 0.05], distance=1.25, yaw=60, pitch=-35, roll=0, upAxisIndex=2
+        )
         proj = self._p.computeProjectionMatrixFOV(55, w / h, 0.05, 5.0)
-        _, _, rgba, _, _ = self._p.getCameraImage(w, h, view, proj, renderer=p.ER_TINY_RENDERER,
-                                                  flags=p.ER_NO_SEGMENTATION_MASK, shadow=0)
+        _, _, rgba, _, _ = self._p.getCameraImage(
+            w, h, view, proj, renderer=p.ER_TINY_RENDERER, flags=p.ER_NO_SEGMENTATION_MASK, shadow=0
+        )
         return np.asarray(rgba, dtype=np.uint8).reshape(h, w, 4)[..., :3].copy()
 
     # ------------------------------------------------------------------ lifetime

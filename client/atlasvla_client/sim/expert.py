@@ -20,6 +20,7 @@ progress the policy made by another path. (Without the low re-alignment, the pla
 "back up to the approach height" made 95-98% of the on-policy labels near the table rise, where the
 demonstrations' never do; with it 65-72%. Neither DAgger round helped grasping: see the README.)
 """
+
 from __future__ import annotations
 
 import math
@@ -46,8 +47,8 @@ def _wrap_quarter(a: float) -> float:
 
 @dataclass
 class _Sub:
-    kind: str            # "pick" | "place" | "goto"
-    target: str = ""     # object name (pick: the cube, place: the container)
+    kind: str  # "pick" | "place" | "goto"
+    target: str = ""  # object name (pick: the cube, place: the container)
     offset: Optional[np.ndarray] = None
     goal: Optional[np.ndarray] = None
 
@@ -61,8 +62,14 @@ class ScriptedExpert:
     rollouts are exactly as before.
     """
 
-    def __init__(self, seed: int = 0, noise: bool = True, max_translation: float = 0.05,
-                 max_rotation: float = 0.25, follow: bool = False):
+    def __init__(
+        self,
+        seed: int = 0,
+        noise: bool = True,
+        max_translation: float = 0.05,
+        max_rotation: float = 0.25,
+        follow: bool = False,
+    ):
         self.seed = int(seed)
         self.noise = bool(noise)
         self.follow = bool(follow)
@@ -76,7 +83,7 @@ class ScriptedExpert:
         rng = np.random.default_rng([self.seed, 7919])
         self.rng = rng
         n = self.noise
-        self.v_fast = rng.uniform(0.032, 0.045) if n else 0.04      # m per control step
+        self.v_fast = rng.uniform(0.032, 0.045) if n else 0.04  # m per control step
         self.v_slow = rng.uniform(0.018, 0.026) if n else 0.022
         self.sigma = 0.0025 if n else 0.0
         self.approach_h = TABLE_Z + (rng.uniform(0.09, 0.14) if n else 0.11)
@@ -125,7 +132,7 @@ class ScriptedExpert:
         return self._goto(obs, sub, pos, R)
 
     _last_grip = 0.0
-    CLEAR_DZ = 0.045     # follow mode: hand height over the cube's centre that clears its top (5 cm cube) by 2 cm
+    CLEAR_DZ = 0.045  # follow mode: hand height over the cube's centre that clears its top (5 cm cube) by 2 cm
 
     def _next_phase(self):
         self.phase += 1
@@ -162,9 +169,14 @@ class ScriptedExpert:
         """Follow mode: move the plan to where the state says the task is (see the module docstring)."""
         while self.sub < len(self.plan):
             sub, cube, box = self.plan[self.sub], self._cube_of(self.sub), self._container_of(self.sub)
-            if sub.kind in ("pick", "place") and cube and box and not self._holding(obs, cube) \
-                    and self._in_container(objs, cube, box):
-                self.sub += 2 if sub.kind == "pick" else 1        # delivered already: pick (+ place) done
+            if (
+                sub.kind in ("pick", "place")
+                and cube
+                and box
+                and not self._holding(obs, cube)
+                and self._in_container(objs, cube, box)
+            ):
+                self.sub += 2 if sub.kind == "pick" else 1  # delivered already: pick (+ place) done
                 self.phase = 0
                 self.phase_steps = 0
                 continue
@@ -174,19 +186,19 @@ class ScriptedExpert:
             return
         sub = self.plan[self.sub]
         if sub.kind == "pick" and self.phase < 3 and self._holding(obs, sub.target):
-            self.phase = 3                                       # grasped by another path: lift
+            self.phase = 3  # grasped by another path: lift
             self.phase_steps = 0
         elif sub.kind == "place" and self.phase == 3 and self._holding(obs, self._cube_of(self.sub)):
-            self.phase = 2                                       # still held after the release: open again
+            self.phase = 2  # still held after the release: open again
             self.phase_steps = 0
 
     def _pick(self, obs, sub, pos, R, objs):
         c = objs[sub.target]["position"]
         cube_yaw = _wrap_quarter(_yaw_of(quat_to_matrix(objs[sub.target]["quat"])))
         held = self._holding(obs, sub.target)
-        if self.phase == 0:      # above the cube, gripper open, yaw aligned
+        if self.phase == 0:  # above the cube, gripper open, yaw aligned
             goal = np.array([c[0], c[1], self.approach_h])
-            if self.follow:      # re-align from where the hand is: rise only to clear the cube, not to the approach
+            if self.follow:  # re-align from where the hand is: rise only to clear the cube, not to the approach
                 goal[2] = float(np.clip(pos[2], c[2] + self.CLEAR_DZ, self.approach_h))
             self.grasp_yaw = cube_yaw
             # descend only once nearly above: travel at approach height
@@ -194,19 +206,19 @@ class ScriptedExpert:
             if np.linalg.norm(pos[:2] - c[:2]) < 0.012 and abs(_yaw_of(R) - cube_yaw) < 0.06 and at_height:
                 self._next_phase()
             return self._action(pos, R, goal, cube_yaw, grip=0.0, fast=True)
-        if self.phase == 1:      # straight down to the grasp height
+        if self.phase == 1:  # straight down to the grasp height
             goal = np.array([c[0], c[1], c[2] + self.grasp_dz])
             if abs(pos[2] - goal[2]) < 0.006 and np.linalg.norm(pos[:2] - c[:2]) < 0.01:
                 self._next_phase()
-            if self.phase_steps > 25:          # stuck: start over
+            if self.phase_steps > 25:  # stuck: start over
                 self.phase = 0
                 self.phase_steps = 0
             return self._action(pos, R, goal, self.grasp_yaw, grip=0.0, fast=False)
-        if self.phase == 2:      # close
+        if self.phase == 2:  # close
             if self.phase_steps >= self.close_steps:
                 if held:
                     self._next_phase()
-                else:           # missed: open and retry
+                else:  # missed: open and retry
                     self.phase = 0
                     self.phase_steps = 0
                     return self._action(pos, R, pos + [0, 0, 0.03], self.grasp_yaw, grip=0.0, fast=False)
@@ -236,16 +248,16 @@ class ScriptedExpert:
             return self._action(pos, R, np.array([pos[0], pos[1], self.carry_h]), _yaw_of(R), 0.0, True)
         over = np.array([t[0] + sub.offset[0], t[1] + sub.offset[1], self.carry_h])
         yaw = _yaw_of(R)
-        if self.phase == 0:      # carry over the container
+        if self.phase == 0:  # carry over the container
             if np.linalg.norm(pos[:2] - over[:2]) < 0.02:
                 self._next_phase()
             return self._action(pos, R, over, yaw, grip=1.0, fast=True)
-        if self.phase == 1:      # lower into it
+        if self.phase == 1:  # lower into it
             goal = np.array([over[0], over[1], self.release_h])
             if abs(pos[2] - goal[2]) < 0.015:
                 self._next_phase()
             return self._action(pos, R, goal, yaw, grip=1.0, fast=False)
-        if self.phase == 2:      # open
+        if self.phase == 2:  # open
             if self.phase_steps >= 3:
                 self._next_phase()
             return self._action(pos, R, pos, yaw, grip=0.0, fast=False, noise=False)
@@ -263,8 +275,7 @@ class ScriptedExpert:
             self.phase_steps = 0
             return self._action(pos, R, np.array([pos[0], pos[1], self.carry_h]), _yaw_of(R), 0.0, True)
         err = np.linalg.norm(sub.goal - pos)
-        return self._action(pos, R, sub.goal, _yaw_of(R), grip=1.0, fast=err > 0.05,
-                            noise=err > 0.03)
+        return self._action(pos, R, sub.goal, _yaw_of(R), grip=1.0, fast=err > 0.05, noise=err > 0.03)
 
     def _action(self, pos, R, goal, yaw, grip, fast, noise=True) -> np.ndarray:
         d = np.asarray(goal, dtype=np.float64) - pos
@@ -316,8 +327,15 @@ class ApproachPerturbation:
         return out
 
 
-def run_expert_episode(env, task, seed: int, max_steps: Optional[int] = None, noise: bool = True,
-                       on_step=None, perturb: Optional[ApproachPerturbation] = None):
+def run_expert_episode(
+    env,
+    task,
+    seed: int,
+    max_steps: Optional[int] = None,
+    noise: bool = True,
+    on_step=None,
+    perturb: Optional[ApproachPerturbation] = None,
+):
     """Roll out the scripted expert; returns ``(success, steps, last_obs)``.
 
     ``on_step(obs, action)`` is called for every control step before the action is applied (the
@@ -327,8 +345,9 @@ def run_expert_episode(env, task, seed: int, max_steps: Optional[int] = None, no
     """
     obs = env.reset(seed, task=task)
     task = env.task
-    expert = ScriptedExpert(seed=seed, noise=noise, max_translation=env.max_translation_step,
-                            max_rotation=env.max_rotation_step)
+    expert = ScriptedExpert(
+        seed=seed, noise=noise, max_translation=env.max_translation_step, max_rotation=env.max_rotation_step
+    )
     expert.reset(obs)
     limit = int(max_steps or task.max_steps)
     steps = 0

@@ -2,13 +2,21 @@
 
 Quaternions follow pybullet's (x, y, z, w) order. Rotation vectors are axis * angle (radians).
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 __all__ = [
-    "so3_exp", "so3_log", "quat_to_matrix", "matrix_to_quat", "pose_matrix", "invert_pose",
-    "rot_x", "rot_y", "rot_z",
+    "so3_exp",
+    "so3_log",
+    "quat_to_matrix",
+    "matrix_to_quat",
+    "pose_matrix",
+    "invert_pose",
+    "rot_x",
+    "rot_y",
+    "rot_z",
 ]
 
 
@@ -49,11 +57,13 @@ def quat_to_matrix(q) -> np.ndarray:
     x, y, z, w = (float(c) for c in q)
     n = x * x + y * y + z * z + w * w
     s = 2.0 / n if n > 0 else 0.0
-    return np.array([
-        [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
-        [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
-        [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
+            [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
+            [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)],
+        ]
+    )
 
 
 def matrix_to_quat(R) -> np.ndarray:

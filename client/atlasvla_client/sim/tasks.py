@@ -15,6 +15,7 @@ simulator state:
   both fingers and the end effector is within 3 cm of its start position. The start pose is never
   marked in the scene: the policy has to remember it.
 """
+
 from __future__ import annotations
 
 import math
@@ -33,9 +34,9 @@ COLORS = {
     "yellow": (0.95, 0.85, 0.1, 1.0),
 }
 TRAY_COLOR = (0.2, 0.6, 0.25, 1.0)
-TRAY_INNER_HALF = 0.11          # half extent of the tray floor that counts as "inside" (scale 0.5)
-TRAY_ENTRY_Z = TABLE_Z + 0.09   # cube centre below this while over the floor = it entered the tray
-TRAY_REST_Z = TABLE_Z + 0.06    # cube centre below this = resting in the tray
+TRAY_INNER_HALF = 0.11  # half extent of the tray floor that counts as "inside" (scale 0.5)
+TRAY_ENTRY_Z = TABLE_Z + 0.09  # cube centre below this while over the floor = it entered the tray
+TRAY_REST_Z = TABLE_Z + 0.06  # cube centre below this = resting in the tray
 
 
 def inside_tray(cube_position, tray_position, z_max: float = TRAY_REST_Z) -> bool:
@@ -78,8 +79,9 @@ class Task:
 
     # shared helpers ------------------------------------------------------------------------
     @staticmethod
-    def _start_arm(env: PandaTabletopEnv, rng, center=(0.42, 0.0, 0.45), jitter=(0.03, 0.03, 0.03),
-                   yaw_jitter=0.15) -> np.ndarray:
+    def _start_arm(
+        env: PandaTabletopEnv, rng, center=(0.42, 0.0, 0.45), jitter=(0.03, 0.03, 0.03), yaw_jitter=0.15
+    ) -> np.ndarray:
         pos = np.asarray(center) + rng.uniform(-1, 1, 3) * np.asarray(jitter)
         pos[2] += TABLE_Z
         env.teleport_ee(pos, rot_z(rng.uniform(-yaw_jitter, yaw_jitter)) @ DOWN)
@@ -103,7 +105,7 @@ def _sample_side_layout(rng, n_cubes: int):
         for _ in range(n_cubes):
             cubes.append(np.array([rng.uniform(0.40, 0.62), side * rng.uniform(0.10, 0.26)]))
         ok = all(np.linalg.norm(c - tray) >= 0.40 for c in cubes)
-        ok &= all(np.linalg.norm(a - b) >= 0.10 for i, a in enumerate(cubes) for b in cubes[i + 1:])
+        ok &= all(np.linalg.norm(a - b) >= 0.10 for i, a in enumerate(cubes) for b in cubes[i + 1 :])
         if ok:
             return side, tray, cubes
     raise RuntimeError("could not sample a layout")
@@ -135,12 +137,12 @@ class PickPlaceOrder(Task):
         colors = [str(c) for c in rng.choice(sorted(COLORS), size=2, replace=False)]
         env.add_tray("tray", tray_xy, color=TRAY_COLOR)
         for color, xy in zip(colors, cubes):
-            env.add_cube(f"{color}_cube", xy, yaw=rng.uniform(-math.pi / 4, math.pi / 4),
-                         color=COLORS[color])
+            env.add_cube(f"{color}_cube", xy, yaw=rng.uniform(-math.pi / 4, math.pi / 4), color=COLORS[color])
         order = [colors[i] for i in rng.permutation(2)]
         self.instruction = f"put the {order[0]} cube in the tray, then the {order[1]} cube"
-        self.info = dict(order=[f"{c}_cube" for c in order], targets=[f"{c}_cube" for c in order],
-                         container="tray", entered=[])
+        self.info = dict(
+            order=[f"{c}_cube" for c in order], targets=[f"{c}_cube" for c in order], container="tray", entered=[]
+        )
         self._start_arm(env, rng)
 
     def update(self, env):
@@ -150,12 +152,13 @@ class PickPlaceOrder(Task):
                 entered.append(cube)
 
     def success(self, env):
-        return (self.info["entered"] == self.info["order"]
-                and all(self.resting_in_tray(env, c) for c in self.info["order"]))
+        return self.info["entered"] == self.info["order"] and all(
+            self.resting_in_tray(env, c) for c in self.info["order"]
+        )
 
     def failed(self, env):
         entered = self.info["entered"]
-        return len(entered) > 0 and entered != self.info["order"][:len(entered)]
+        return len(entered) > 0 and entered != self.info["order"][: len(entered)]
 
     def state(self):
         s = super().state()
@@ -174,14 +177,12 @@ class ReturnToStart(Task):
         color = str(rng.choice(sorted(COLORS)))
         env.add_cube("cube", cube_xy, yaw=rng.uniform(-math.pi / 4, math.pi / 4), color=COLORS[color])
         # a random start on the far side of the cube, high enough that the cube is in the first view
-        start = self._start_arm(env, rng, center=(0.44, -side * 0.03, 0.42),
-                                jitter=(0.04, 0.04, 0.04))
+        start = self._start_arm(env, rng, center=(0.44, -side * 0.03, 0.42), jitter=(0.04, 0.04, 0.04))
         self.instruction = f"pick up the {color} cube and bring it back to where you started"
         # lifted: the cube was held off the table at some step; closest_held_m: the end effector's
         # closest distance to the start while holding it (None until lifted). Bookkeeping for the
         # evaluation (a failure that never lifted vs one that lifted and went to the wrong place).
-        self.info = dict(cube_color=color, targets=["cube"], start_position=start,
-                         lifted=False, closest_held_m=None)
+        self.info = dict(cube_color=color, targets=["cube"], start_position=start, lifted=False, closest_held_m=None)
 
     @staticmethod
     def _held(env) -> bool:

@@ -1,4 +1,5 @@
 """Episode videos: wrist view beside the third-person view, saved as MP4 or GIF with imageio."""
+
 from __future__ import annotations
 
 import os
@@ -44,7 +45,7 @@ def save_video(path: str, frames: Sequence[np.ndarray], fps: float = 10.0) -> st
             frames_even = [f[: h - h % 2, : w - w % 2] for f in frames]
             imageio.mimsave(path, frames_even, fps=fps, macro_block_size=1)
             return path
-        except Exception:   # no ffmpeg backend: fall back to GIF
+        except Exception:  # no ffmpeg backend: fall back to GIF
             path = os.path.splitext(path)[0] + ".gif"
     imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
     return path
