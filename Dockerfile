@@ -26,8 +26,11 @@ COPY pyproject.toml README.md* ./
 COPY proto/ ./proto/
 COPY model/ ./model/
 COPY server/ ./server/
+COPY training/ ./training/
+COPY cli/ ./cli/
+# `.` is the server: no [train] extra (h5py, tqdm, matplotlib stay out of the image)
 RUN pip install -c constraints.txt ./client . \
-    && python -c "import atlasvla.server.service, atlasvla.model.policy, atlasvla_client" \
+    && python -c "import atlasvla.cli, atlasvla.server.serve, atlasvla.model.policy, atlasvla_client" \
     && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin atlasvla
 
 USER 10001

@@ -1,26 +1,26 @@
 # One command to serve, one to test; both install what they need into .venv first.
 #   make serve            start the policy service (bundled tiny checkpoint) on 127.0.0.1:50051, metrics on :9464
-#   make test             proto-stub check + the whole test suite
+#   make test             proto-stub check, lint + type check (scripts/lint.sh), the whole test suite
 #   make demo             serve + closed-loop simulator episodes, prints the success rate, writes a GIF
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup serve test demo bench proto check-proto
+.PHONY: setup serve test demo bench proto check-proto lint
 
 setup: $(STAMP)
 
 $(STAMP): pyproject.toml client/pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -c constraints.txt -e "./client[sim]" -e ".[dev]"
+	$(PY) -m pip install --quiet -c constraints.txt -e "./client[sim]" -e ".[dev,train]"
 	touch $(STAMP)
 
 serve: setup
 	$(VENV)/bin/atlasvla serve $(ARGS)
 
-test: setup check-proto
+test: setup check-proto lint
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q $(ARGS)
 
 demo: setup
@@ -32,6 +32,9 @@ bench: setup
 
 proto: setup
 	PYTHON=$(PY) scripts/gen_proto.sh
+
+lint: setup
+	VENV=$(VENV) scripts/lint.sh
 
 check-proto: setup
 	PYTHON=$(PY) scripts/gen_proto.sh --check

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from typing import NoReturn
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -30,20 +31,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
 _EXTRA_MODULES = {"h5py": "train", "tqdm": "train", "matplotlib": "train", "pybullet": "sim"}
 
 
-def _load(name: str):
-    try:
-        return importlib.import_module(COMMANDS[name][0])
-    except ModuleNotFoundError as exc:
-        extra = _EXTRA_MODULES.get((exc.name or "").split(".")[0])
-        if extra is None:
-            raise
-        where = "atlasvla-client[sim]" if extra == "sim" else "atlasvla[train]"
-        print(
-            f"atlasvla {name}: needs {exc.name!r}, which the server install leaves out; "
-            f"install it with: pip install '{where}'",
-            file=sys.stderr,
-        )
-        raise SystemExit(2) from exc
+def _exit_for_missing_extra(name: str, exc: ModuleNotFoundError) -> NoReturn:
+    """Turn a missing optional dependency into one line naming the extra to install (exit code 2)."""
+    extra = _EXTRA_MODULES.get((exc.name or "").split(".")[0])
+    if extra is None:
+        raise exc
+    where = "atlasvla-client[sim]" if extra == "sim" else "atlasvla[train]"
+    print(
+        f"atlasvla {name}: needs {exc.name!r}, which the server install leaves out; "
+        f"install it with: pip install '{where}'",
+        file=sys.stderr,
+    )
+    raise SystemExit(2) from exc
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,8 +56,11 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     name, rest = argv[0], argv[1:]
-    module = _load(name)
-    cmd_parser = argparse.ArgumentParser(prog=f"atlasvla {name}", description=COMMANDS[name][1])
-    module.add_arguments(cmd_parser)
-    args = cmd_parser.parse_args(rest)
-    return int(module.run(args) or 0)
+    try:
+        module = importlib.import_module(COMMANDS[name][0])
+        cmd_parser = argparse.ArgumentParser(prog=f"atlasvla {name}", description=COMMANDS[name][1])
+        module.add_arguments(cmd_parser)
+        args = cmd_parser.parse_args(rest)
+        return int(module.run(args) or 0)
+    except ModuleNotFoundError as exc:
+        _exit_for_missing_extra(name, exc)
