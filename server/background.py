@@ -8,30 +8,59 @@ from __future__ import annotations
 
 import asyncio
 import threading
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Callable, Coroutine, Optional, TypeVar
 
 from .settings import ServerSettings
+
+if TYPE_CHECKING:
+    from atlasvla.model.policy import AtlasPolicy
+
+    from .lifecycle import PolicyServer
+
+_T = TypeVar("_T")
 
 __all__ = ["BackgroundServer"]
 
 
 class BackgroundServer:
+    """A ``PolicyServer`` (``policy`` / ``loader`` as there) serving from its own event loop thread.
+
+    ``server`` and ``loop`` are set once ``start()`` returns.
+    """
+
     def __init__(
-        self, settings: ServerSettings, *, policy: Any = None, loader: Any = None, use_uvloop: bool = True
+        self,
+        settings: ServerSettings,
+        *,
+        policy: Optional[AtlasPolicy] = None,
+        loader: Optional[Callable[[], AtlasPolicy]] = None,
+        use_uvloop: bool = True,
     ) -> None:
         self.settings = settings
         self._policy = policy
         self._loader = loader
         self._use_uvloop = use_uvloop
-        self.loop: Optional[asyncio.AbstractEventLoop] = None
-        self.server = None
+        self._loop: Optional[asyncio.AbstractEventLoop] = None
+        self._server: Optional[PolicyServer] = None
         self._thread: Optional[threading.Thread] = None
         self._started = threading.Event()
         self._error: Optional[BaseException] = None
 
     @property
+    def server(self) -> PolicyServer:
+        if self._server is None:
+            raise RuntimeError("the background server is not started")
+        return self._server
+
+    @property
+    def loop(self) -> asyncio.AbstractEventLoop:
+        if self._loop is None:
+            raise RuntimeError("the background server is not started")
+        return self._loop
+
+    @property
     def port(self) -> int:
-        return int(self.server.port)
+        return int(self.server.port or 0)
 
     @property
     def target(self) -> str:
@@ -42,40 +71,44 @@ class BackgroundServer:
     def metrics_port(self) -> Optional[int]:
         return self.server.metrics_port
 
-    def _main(self) -> None:
+    def _new_loop(self) -> asyncio.AbstractEventLoop:
         if self._use_uvloop:
             try:
                 import uvloop
+            except ImportError:  # pragma: no cover - platforms without uvloop
+                return asyncio.new_event_loop()
+            return uvloop.new_event_loop()
+        return asyncio.new_event_loop()
 
-                self.loop = uvloop.new_event_loop()
-            except ImportError:  # pragma: no cover
-                self.loop = asyncio.new_event_loop()
-        else:
-            self.loop = asyncio.new_event_loop()
-        asyncio.set_event_loop(self.loop)
-        from .service import PolicyServer
+    def _main(self) -> None:
+        loop = self._new_loop()
+        self._loop = loop
+        asyncio.set_event_loop(loop)
+        from .lifecycle import PolicyServer
 
         async def boot() -> None:
-            self.server = PolicyServer(self.settings, policy=self._policy, loader=self._loader)
-            await self.server.start()
+            server = PolicyServer(self.settings, policy=self._policy, loader=self._loader)
+            self._server = server
+            await server.start()
 
         try:
-            self.loop.run_until_complete(boot())
-        except BaseException as exc:
+            loop.run_until_complete(boot())
+        except BaseException as exc:  # re-raised by start() in the caller's thread
             self._error = exc
             self._started.set()
             return
         self._started.set()
-        self.loop.run_forever()
+        loop.run_forever()
         # after stop(): let cancelled tasks unwind
-        pending = [t for t in asyncio.all_tasks(self.loop) if not t.done()]
+        pending = [t for t in asyncio.all_tasks(loop) if not t.done()]
         for t in pending:
             t.cancel()
         if pending:
-            self.loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
-        self.loop.close()
+            loop.run_until_complete(asyncio.gather(*pending, return_exceptions=True))
+        loop.close()
 
-    def run_coro(self, coro, timeout: Optional[float] = None) -> Any:
+    def run_coro(self, coro: Coroutine[Any, Any, _T], timeout: Optional[float] = None) -> _T:
+        """Run ``coro`` on the server's loop and wait for its result."""
         return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
 
     def start(self, wait_ready: bool = True, timeout: float = 120.0) -> "BackgroundServer":
@@ -92,17 +125,19 @@ class BackgroundServer:
         self.run_coro(self.server.drain(grace=grace, delay=delay), timeout)
 
     def stop(self, grace: float = 1.0) -> None:
-        if self.loop is None or self._thread is None:
+        loop = self._loop
+        if loop is None or self._thread is None:
             return
-        if self.loop.is_running():
+        if loop.is_running():
             try:
-                self.drain(grace=grace)
+                if self._server is not None:
+                    self.drain(grace=grace)
             finally:
-                self.loop.call_soon_threadsafe(self.loop.stop)
+                loop.call_soon_threadsafe(loop.stop)
         self._thread.join(30)
 
     def __enter__(self) -> "BackgroundServer":
         return self.start()
 
-    def __exit__(self, *exc) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()

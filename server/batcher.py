@@ -1,9 +1,11 @@
 """Cross-episode batching: one inference worker thread owns the model.
 
-Coroutines on the event loop submit steps (``await batcher.step(state, obs, key=episode_id)``); the worker
-thread takes the first waiting step, gathers more steps of other episodes (up to ``max_batch``, waiting at most
-``max_wait_ms`` after the first one was queued), stacks their states along the batch, runs one
-``policy.step``, unstacks, and resolves each caller's future with its slice and timings.
+Coroutines on the event loop submit steps (``await batcher.step(state, obs, key=episode_id, sample=...)``);
+the worker thread takes the first waiting step, gathers more steps of other episodes (up to ``max_batch``,
+waiting at most ``max_wait_ms`` after the first one was queued), and runs them: the steps that want an action
+chunk (``sample=True``) in one ``policy.step``, the memory-only steps (``sample=False``: both memories are
+updated, the action expert is skipped) in another. Each group's states are stacked along the batch and
+unstacked again, and each caller's future is resolved with its slice and timings.
 
 How long to wait: the worker only waits while it has reason to expect more steps soon — the number of
 episodes that stepped within the last second (or are being validated right now). A lone episode therefore
@@ -22,55 +24,79 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Optional
+from typing import Any, Callable, Generic, Optional, TypeVar, Union
+
+import numpy as np
+import torch
+
+from atlasvla.model.policy import AtlasPolicy, Observation, PolicyState
 
 __all__ = ["Batcher", "StepResult", "BatcherStopped"]
 
 log = logging.getLogger("atlasvla.server.batcher")
 
-_STOP = object()
+_STOP = None  # the stop sentinel on the queue
 _RECENT_WINDOW_S = 1.0
 
 
+_T = TypeVar("_T")
+
+
 class BatcherStopped(RuntimeError):
-    pass
+    """The inference worker is stopped (or the policy failed to load): no more steps or calls."""
 
 
 @dataclass
 class StepResult:
-    actions: Any  # np.float32 [chunk_len, action_dim]
-    state: Any  # new PolicyState (batch 1)
+    """One episode's share of a batched ``policy.step``."""
+
+    actions: np.ndarray  # float32 [chunk_len, action_dim]; [0, action_dim] for a memory-only step
+    state: PolicyState  # the new state (batch 1)
     world_tokens: int
     world_anchored: int
     ego_entries: int
     queue_s: float  # enqueued -> batch forward started
     model_s: float  # wall time of the batched forward (stack + step + unstack)
     model_preprocess_ms: float  # the model's own preprocess time for the whole batch
-    batch_size: int
+    batch_size: int  # episodes in the policy.step that served this one
 
 
 class _StepItem:
-    __slots__ = ("state", "obs", "key", "loop", "future", "enqueued")
+    __slots__ = ("state", "obs", "key", "sample", "loop", "future", "enqueued")
 
-    def __init__(self, state, obs, key, loop, future) -> None:
+    def __init__(
+        self,
+        state: PolicyState,
+        obs: Observation,
+        key: str,
+        sample: bool,
+        loop: asyncio.AbstractEventLoop,
+        future: asyncio.Future[StepResult],
+    ) -> None:
         self.state = state
         self.obs = obs
         self.key = key
+        self.sample = sample
         self.loop = loop
         self.future = future
         self.enqueued = time.perf_counter()
 
 
-class _CallItem:
+class _CallItem(Generic[_T]):
     __slots__ = ("fn", "loop", "future")
 
-    def __init__(self, fn, loop, future) -> None:
+    def __init__(
+        self, fn: Callable[[AtlasPolicy], _T], loop: asyncio.AbstractEventLoop, future: asyncio.Future[_T]
+    ) -> None:
         self.fn = fn
         self.loop = loop
         self.future = future
 
 
-def _resolve(future: asyncio.Future, result: Any, exc: Optional[BaseException]) -> None:
+_Item = Union[_StepItem, "_CallItem[Any]", None]  # None: _STOP
+
+
+def _resolve(future: asyncio.Future[Any], result: Any, exc: Optional[BaseException]) -> None:
     if future.done():
         return
     if exc is not None:
@@ -80,9 +106,11 @@ def _resolve(future: asyncio.Future, result: Any, exc: Optional[BaseException]) 
 
 
 class Batcher:
+    """The one inference worker thread: it loads the policy with ``loader`` and serves steps and calls."""
+
     def __init__(
         self,
-        loader: Callable[[], Any],
+        loader: Callable[[], AtlasPolicy],
         *,
         max_batch: int = 8,
         max_wait_ms: float = 10.0,
@@ -94,11 +122,10 @@ class Batcher:
         self.max_wait_s = max(0.0, float(max_wait_ms)) / 1000.0
         self.threads = int(threads)
         self.on_batch = on_batch  # called in the worker with (batch_size, model seconds)
-        self.policy: Any = None
-        self._state_cls: Any = None
-        self._q: "queue.SimpleQueue[Any]" = queue.SimpleQueue()
+        self.policy: Optional[AtlasPolicy] = None  # set on the worker once loaded
+        self._q: queue.SimpleQueue[_Item] = queue.SimpleQueue()
         self._thread: Optional[threading.Thread] = None
-        self._recent: dict[Any, float] = {}
+        self._recent: dict[str, float] = {}  # episode id -> when it last stepped (perf_counter)
         self._incoming = 0  # steps received but not yet queued (being validated); a batching hint
         self._lock = threading.Lock()
         self._stopped = False
@@ -110,10 +137,13 @@ class Batcher:
         self._thread = threading.Thread(target=self._run, name="atlasvla-inference", daemon=True)
         self._thread.start()
 
-    async def wait_loaded(self) -> Any:
+    async def wait_loaded(self) -> AtlasPolicy:
+        """The loaded policy; raises what the loader raised."""
         await asyncio.get_running_loop().run_in_executor(None, self.loaded.wait)
         if self.load_error is not None:
             raise self.load_error
+        if self.policy is None:  # loaded is set only after the policy or load_error
+            raise BatcherStopped("the inference worker ended before loading the policy")
         return self.policy
 
     def stop(self, timeout: Optional[float] = 30.0) -> None:
@@ -125,28 +155,32 @@ class Batcher:
 
     # -- hints -------------------------------------------------------------------------------------
     def incoming(self, delta: int) -> None:
+        """Steps being validated right now (+1 before, -1 after): the worker waits for them to batch."""
         with self._lock:
             self._incoming += delta
 
-    def forget(self, key: Any) -> None:
+    def forget(self, key: str) -> None:
+        """An episode ended: stop expecting steps from it."""
         with self._lock:
             self._recent.pop(key, None)
 
     # -- submission ------------------------------------------------------------------------------
-    async def step(self, state: Any, obs: Any, key: Any) -> StepResult:
+    async def step(self, state: PolicyState, obs: Observation, key: str, sample: bool = True) -> StepResult:
+        """Step episode ``key`` (state of batch 1) with ``obs``; ``sample=False`` updates the memories only
+        and returns no actions."""
         if self._stopped:
             raise BatcherStopped("inference worker stopped")
         loop = asyncio.get_running_loop()
-        fut = loop.create_future()
-        self._q.put(_StepItem(state, obs, key, loop, fut))
+        fut: asyncio.Future[StepResult] = loop.create_future()
+        self._q.put(_StepItem(state, obs, key, sample, loop, fut))
         return await fut
 
-    async def call(self, fn: Callable[[Any], Any]) -> Any:
+    async def call(self, fn: Callable[[AtlasPolicy], _T]) -> _T:
         """Run ``fn(policy)`` on the worker thread (between batches) and return its result."""
         if self._stopped:
             raise BatcherStopped("inference worker stopped")
         loop = asyncio.get_running_loop()
-        fut = loop.create_future()
+        fut: asyncio.Future[_T] = loop.create_future()
         self._q.put(_CallItem(fn, loop, fut))
         return await fut
 
@@ -165,29 +199,25 @@ class Batcher:
             return max(recent, self._incoming)
 
     def _run(self) -> None:
-        import torch
-
         torch.set_num_threads(self.threads)
         try:
             with torch.no_grad():
-                self.policy = self._loader()
-            from atlasvla.model.policy import PolicyState
-
-            self._state_cls = PolicyState
+                policy = self._loader()
         except BaseException as exc:  # reported to the server, which exits
             log.debug("loading the policy failed", exc_info=True)
             self.load_error = exc
             self.loaded.set()
-            self._drain_failed(exc)
+            self._drain_failed()
             return
+        self.policy = policy
         self.loaded.set()
-        deferred: list[_CallItem] = []
+        deferred: list[_CallItem[Any]] = []
         while True:
             item = self._q.get()
-            if item is _STOP:
+            if item is None:  # _STOP
                 break
             if isinstance(item, _CallItem):
-                self._run_call(item)
+                self._run_call(policy, item)
                 continue
             batch = [item]
             stop_after = False
@@ -205,35 +235,32 @@ class Batcher:
                         if len(batch) >= target or time.perf_counter() >= deadline:
                             break
                         continue
-                    if nxt is _STOP:
+                    if nxt is None:  # _STOP
                         stop_after = True
                         break
                     if isinstance(nxt, _CallItem):
                         deferred.append(nxt)
                         continue
                     batch.append(nxt)
-            self._run_batch(batch)
+            self._run_gathered(policy, batch)
             for c in deferred:
-                self._run_call(c)
+                self._run_call(policy, c)
             deferred.clear()
             if stop_after:
                 break
         # finish anything still queued after the stop sentinel (in-flight steps complete)
-        leftovers = []
         while True:
             try:
                 nxt = self._q.get_nowait()
             except queue.Empty:
                 break
-            if nxt is not _STOP:
-                leftovers.append(nxt)
-        for it in leftovers:
-            if isinstance(it, _CallItem):
-                self._run_call(it)
-            else:
-                self._run_batch([it])
+            if isinstance(nxt, _CallItem):
+                self._run_call(policy, nxt)
+            elif isinstance(nxt, _StepItem):
+                self._run_batch(policy, [nxt])
 
-    def _drain_failed(self, exc: BaseException) -> None:
+    def _drain_failed(self) -> None:
+        """After a failed load: fail every submission with BatcherStopped until stopped."""
         while True:
             try:
                 it = self._q.get(timeout=0.1 if not self._stopped else 0)
@@ -241,54 +268,54 @@ class Batcher:
                 if self._stopped:
                     return
                 continue
-            if it is _STOP:
+            if it is None:  # _STOP
                 return
             it.loop.call_soon_threadsafe(_resolve, it.future, None, BatcherStopped("the policy failed to load"))
 
-    def _run_call(self, item: _CallItem) -> None:
-        import torch
-
+    def _run_call(self, policy: AtlasPolicy, item: _CallItem[Any]) -> None:
         try:
             with torch.no_grad():
-                res = item.fn(self.policy)
-            item.loop.call_soon_threadsafe(_resolve, item.future, res, None)
-        except BaseException as exc:
+                res = item.fn(policy)
+        except BaseException as exc:  # handed to the caller
             item.loop.call_soon_threadsafe(_resolve, item.future, None, exc)
+            return
+        item.loop.call_soon_threadsafe(_resolve, item.future, res, None)
 
-    def _forward(self, batch: list[_StepItem]) -> list[StepResult]:
-        import torch
+    def _run_gathered(self, policy: AtlasPolicy, batch: list[_StepItem]) -> None:
+        """Run the steps that sample actions and the memory-only steps as two separate ``policy.step``s."""
+        sampling = [it for it in batch if it.sample]
+        memory_only = [it for it in batch if not it.sample]
+        for group in (sampling, memory_only):
+            if group:
+                self._run_batch(policy, group)
 
+    def _forward(self, policy: AtlasPolicy, batch: list[_StepItem]) -> list[StepResult]:
+        """One ``policy.step`` over ``batch`` (all with the same ``sample``)."""
         n = len(batch)
         t0 = time.perf_counter()
         with torch.no_grad():
-            if n == 1:
-                state = batch[0].state
-            else:
-                state = self._state_cls.stack([it.state for it in batch])
-            out = self.policy.step(state, [it.obs for it in batch])
+            state = batch[0].state if n == 1 else PolicyState.stack([it.state for it in batch])
+            out = policy.step(state, [it.obs for it in batch], sample=batch[0].sample)
             states = [out.state] if n == 1 else out.state.unstack()
-        t1 = time.perf_counter()
-        model_s = t1 - t0
-        results = []
-        for i, it in enumerate(batch):
-            results.append(
-                StepResult(
-                    actions=out.actions[i],
-                    state=states[i],
-                    world_tokens=int(out.world_tokens[i]),
-                    world_anchored=int(out.world_anchored[i]),
-                    ego_entries=int(out.ego_entries[i]),
-                    queue_s=max(0.0, t0 - it.enqueued),
-                    model_s=model_s,
-                    model_preprocess_ms=float(out.preprocess_ms),
-                    batch_size=n,
-                )
+        model_s = time.perf_counter() - t0
+        return [
+            StepResult(
+                actions=out.actions[i],
+                state=states[i],
+                world_tokens=int(out.world_tokens[i]),
+                world_anchored=int(out.world_anchored[i]),
+                ego_entries=int(out.ego_entries[i]),
+                queue_s=max(0.0, t0 - it.enqueued),
+                model_s=model_s,
+                model_preprocess_ms=float(out.preprocess_ms),
+                batch_size=n,
             )
-        return results
+            for i, it in enumerate(batch)
+        ]
 
-    def _run_batch(self, batch: list[_StepItem]) -> None:
+    def _run_batch(self, policy: AtlasPolicy, batch: list[_StepItem]) -> None:
         try:
-            results = self._forward(batch)
+            results = self._forward(policy, batch)
         except BaseException as exc:
             if len(batch) == 1:
                 it = batch[0]
@@ -297,7 +324,7 @@ class Batcher:
             # isolate the failure: step each episode alone so only the culprit fails
             log.warning("batched step of %d failed (%s); retrying one by one", len(batch), exc)
             for it in batch:
-                self._run_batch([it])
+                self._run_batch(policy, [it])
             return
         now = time.perf_counter()
         with self._lock:
@@ -308,5 +335,5 @@ class Batcher:
         if self.on_batch is not None:
             try:
                 self.on_batch(len(batch), results[0].model_s)
-            except Exception:  # pragma: no cover
-                log.debug("on_batch hook failed", exc_info=True)
+            except Exception:
+                log.warning("on_batch hook failed", exc_info=True)

@@ -12,32 +12,35 @@ import time
 from array import array
 from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, Callable, Optional
+from typing import Callable, Optional, TypeVar
 
 import grpc
-import numpy as np
+
+from atlasvla.model.policy import EpisodeSpec, PolicyState
+from atlasvla_client._proto import policy_pb2
 
 from .errors import ServiceError, not_found, permission_denied
 
-__all__ = ["Episode", "EpisodeStore", "latency_summary"]
+__all__ = ["Episode", "EpisodeStore"]
+
+_V = TypeVar("_V")
 
 
 @dataclass(eq=False)
 class Episode:
+    """One live episode: its constants, the policy state after its last committed step, and bookkeeping."""
+
     episode_id: str
     owner: str  # identity that started it (token's robot id, mTLS subject, or "anonymous")
     robot_id: str  # caller's label (== owner when token auth is on)
-    instruction: str
-    hw: tuple[int, int]  # (height, width) of the frames, from the intrinsics
-    spec: Any  # atlasvla.model.policy.EpisodeSpec
-    state: Any  # PolicyState of batch 1, after the last committed step
+    spec: EpisodeSpec
+    state: PolicyState  # batch 1, after the last committed step
     created: float  # monotonic seconds
-    created_wall: float  # Unix seconds
     last_seen: float  # monotonic seconds of the last call
-    next_step: int = 0  # the step_index the next new step must carry
-    last_response: Any = None  # StepResponse of step next_step - 1 (idempotent replay)
-    world_tokens: int = 0
     world_capacity: int = 1
+    next_step: int = 0  # the step_index the next new step must carry
+    last_response: Optional[policy_pb2.StepResponse] = None  # answer to step next_step - 1 (idempotent replay)
+    world_tokens: int = 0  # occupied world-memory slots after the last step
     latencies_ms: array = field(default_factory=lambda: array("d"))
     busy: int = 0  # calls in progress (the reaper never takes a busy episode)
     closed: bool = False  # ended or reaped: calls still waiting on the lock must not step it
@@ -46,14 +49,6 @@ class Episode:
     @property
     def steps(self) -> int:
         return self.next_step
-
-
-def latency_summary(values_ms) -> dict[str, float]:
-    if len(values_ms) == 0:
-        return dict(p50_ms=0.0, p90_ms=0.0, p99_ms=0.0, mean_ms=0.0, max_ms=0.0)
-    a = np.asarray(values_ms, dtype=np.float64)
-    p50, p90, p99 = np.percentile(a, [50, 90, 99])
-    return dict(p50_ms=float(p50), p90_ms=float(p90), p99_ms=float(p99), mean_ms=float(a.mean()), max_ms=float(a.max()))
 
 
 class EpisodeStore:
@@ -75,7 +70,7 @@ class EpisodeStore:
         self.on_change = on_change
         self._episodes: dict[str, Episode] = {}
         self._expired: OrderedDict[str, float] = OrderedDict()  # id -> idle seconds at expiry
-        self._ended: OrderedDict[str, None] = OrderedDict()
+        self._ended: OrderedDict[str, None] = OrderedDict()  # ids ended by EndEpisode
         self._reserved = 0
 
     # -- capacity ------------------------------------------------------------------------------
@@ -141,7 +136,7 @@ class EpisodeStore:
     def reap(self) -> list[Episode]:
         """Drop every idle, non-busy episode past the timeout; returns them."""
         now = self.clock()
-        gone = []
+        gone: list[Episode] = []
         for ep in list(self._episodes.values()):
             idle = now - ep.last_seen
             if ep.busy == 0 and not ep.lock.locked() and idle > self.idle_timeout_s:
@@ -153,7 +148,7 @@ class EpisodeStore:
             self._changed()
         return gone
 
-    def _remember(self, od: OrderedDict, key: str, value: Any) -> None:
+    def _remember(self, od: OrderedDict[str, _V], key: str, value: _V) -> None:
         if self.remember_expired <= 0:
             return
         od[key] = value

@@ -30,8 +30,11 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.tls_ca:
 
-        def read(p):
-            return open(p, "rb").read() if p else None
+        def read(path: str | None) -> bytes | None:
+            if not path:
+                return None
+            with open(path, "rb") as f:
+                return f.read()
 
         creds = grpc.ssl_channel_credentials(read(args.tls_ca), read(args.tls_key), read(args.tls_cert))
         opts = [("grpc.ssl_target_name_override", args.server_name)] if args.server_name else []

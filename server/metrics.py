@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import logging
 from typing import Optional
+from wsgiref.simple_server import WSGIServer
 
+import grpc
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
 
 __all__ = ["ServiceMetrics"]
@@ -92,9 +94,9 @@ class ServiceMetrics:
         self.serving = Gauge(
             "atlasvla_serving", "1 when the model is loaded and the server is not draining", registry=r
         )
-        self._http = None
+        self._http: Optional[WSGIServer] = None
 
-    def error(self, code) -> None:
+    def error(self, code: grpc.StatusCode) -> None:
         self.errors.labels(code=getattr(code, "name", str(code))).inc()
 
     def start_http(self, port: int, host: str) -> Optional[int]:
@@ -111,6 +113,6 @@ class ServiceMetrics:
             try:
                 self._http.shutdown()
                 self._http.server_close()
-            except Exception:  # pragma: no cover
-                log.debug("metrics server shutdown failed", exc_info=True)
+            except Exception:  # pragma: no cover - shutdown of a closed socket
+                log.warning("metrics server shutdown failed", exc_info=True)
             self._http = None

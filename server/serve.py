@@ -33,7 +33,7 @@ def _configure_logging(level: str) -> None:
 
 
 async def serve(settings: ServerSettings) -> int:
-    from .service import PolicyServer
+    from .lifecycle import PolicyServer
 
     try:
         server = PolicyServer(settings)
@@ -84,8 +84,8 @@ async def serve(settings: ServerSettings) -> int:
 def _quiet_openmp() -> None:
     """Make idle OpenMP (torch intra-op) threads sleep instead of spin, unless the user chose otherwise.
 
-    Must run before torch is imported. Measured on a 2-core VM shared with other jobs: with the default
-    (spinning) policy a tiny-preset step at 2 threads stalled for ~6.5 s at a time; PASSIVE kept it at ~60 ms.
+    Must run before torch is imported: spinning idle threads compete with the event loop and the inference
+    worker for the cores and stall steps on a machine shared with other work.
     """
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
@@ -99,9 +99,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     _configure_logging(settings.log_level)
     try:
-        import uvloop  # type: ignore[import-not-found]
+        import uvloop
     except ImportError:  # pragma: no cover - windows
-        uvloop = None
-    if uvloop is not None:
-        return int(uvloop.run(serve(settings)))
-    return int(asyncio.run(serve(settings)))
+        return int(asyncio.run(serve(settings)))
+    return int(uvloop.run(serve(settings)))

@@ -41,8 +41,7 @@ class ServerSettings(BaseSettings):
     max_batch_wait_ms: float = Field(
         10.0, ge=0, description="longest time the first step of a batch waits for more episodes"
     )
-    # 1 by default: on this 2-core machine 1 thread gave lower single-episode latency (47.8 vs 144.7 ms,
-    # benchmarks/bench_model.py) and steadier batches than 2; raise it on machines with more cores.
+    # 1 by default, for small machines shared with other work; raise it on machines with more cores.
     threads: int = Field(1, ge=1, description="torch intra-op threads of the inference worker")
     tls_cert: Optional[str] = Field(None, description="PEM server certificate (enables TLS)")
     tls_key: Optional[str] = Field(None, description="PEM private key of --tls-cert")

@@ -1,21 +1,22 @@
 """Request validation: everything a request carries is checked here, before anything touches the model.
 
-Every failure is a ``ServiceError(INVALID_ARGUMENT, "<field>: <reason>")`` naming the field, and nothing
-about the episode changes, so the caller can fix the request and carry on. The tensor / matrix checks
-are the client's wire-contract validators (``atlasvla_client.tensors``, ``atlasvla_client.images``):
-the server imports the contract, never the reverse.
+``validate_start`` turns a StartEpisodeRequest into the model's ``EpisodeSpec``; ``validate_step`` turns a
+StepRequest into the model's ``Observation`` (its ``step`` is the request's ``step_index``). Every failure is
+a ``ServiceError(INVALID_ARGUMENT, "<field>: <reason>")`` naming the field, and nothing about the episode
+changes, so the caller can fix the request and carry on. The tensor / matrix checks are the client's
+wire-contract validators (``atlasvla_client.tensors``, ``atlasvla_client.images``,
+``atlasvla_client.contract``): the server imports the contract, never the reverse.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Optional
 
 import numpy as np
 
+from atlasvla.model.policy import EpisodeSpec, Observation
 from atlasvla_client._proto import policy_pb2
-from atlasvla_client.contract import check_intrinsics, check_proprio
+from atlasvla_client.contract import MAX_IMAGE_SIDE, check_intrinsics, check_proprio
 from atlasvla_client.errors import ContractError
 from atlasvla_client.images import decode_image
 from atlasvla_client.tensors import proto_to_matrix, tensor_to_numpy
@@ -23,52 +24,30 @@ from atlasvla_client.tensors import proto_to_matrix, tensor_to_numpy
 from .errors import ServiceError, invalid
 
 __all__ = [
-    "ValidatedStart",
-    "ValidatedStep",
     "validate_start",
     "validate_step",
     "check_message_size",
     "decode_wrist_image",
     "RIGID_TOL",
     "MAX_IMAGE_SIDE",
+    "MAX_INSTRUCTION_CHARS",
+    "MAX_JOINTS",
 ]
 
 #: Pose rigidity tolerance (max |R^T R - I|, |det R - 1|, last-row deviation). Loose enough for
 #: float32 poses from simulators, tight enough to reject scaled or sheared matrices.
 RIGID_TOL = 1e-3
-#: Largest accepted frame side in pixels (intrinsics and decoded images).
-MAX_IMAGE_SIDE = 4096
 MAX_INSTRUCTION_CHARS = 2000
 MAX_JOINTS = 64
-
-
-@dataclass(frozen=True)
-class ValidatedStart:
-    instruction: str
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-    hand_to_camera: np.ndarray  # float64 [4, 4]
-    seed: int
-    robot_id: str
-
-
-@dataclass(frozen=True)
-class ValidatedStep:
-    rgb: np.ndarray  # uint8 [H, W, 3] RGB
-    depth: Optional[np.ndarray]  # float32 [H, W] metres (0 = missing) or None
-    ee_pose: np.ndarray  # float64 [4, 4]
-    gripper: float
 
 
 def _wrap(exc: ContractError) -> ServiceError:
     return invalid(exc.field, exc.message)
 
 
-def validate_start(req: policy_pb2.StartEpisodeRequest) -> ValidatedStart:
+def validate_start(req: policy_pb2.StartEpisodeRequest) -> EpisodeSpec:
+    """The episode's constants: the stripped instruction, the wrist camera's intrinsics (frame sides up to
+    ``MAX_IMAGE_SIDE``), its rigid pose in the end-effector frame and the seed."""
     instruction = req.instruction.strip()
     if not instruction:
         raise invalid("instruction", "must be a non-empty natural-language task")
@@ -86,7 +65,7 @@ def validate_start(req: policy_pb2.StartEpisodeRequest) -> ValidatedStart:
         T = proto_to_matrix(req.hand_to_camera, field="hand_to_camera", rigid=True, tol=RIGID_TOL)
     except ContractError as exc:
         raise _wrap(exc) from None
-    return ValidatedStart(
+    return EpisodeSpec(
         instruction=instruction,
         fx=float(fx),
         fy=float(fy),
@@ -96,7 +75,6 @@ def validate_start(req: policy_pb2.StartEpisodeRequest) -> ValidatedStart:
         height=int(height),
         hand_to_camera=T,
         seed=int(req.seed),
-        robot_id=req.robot_id,
     )
 
 
@@ -132,9 +110,12 @@ def decode_wrist_image(img: policy_pb2.Image, hw: tuple[int, int], field: str = 
 # --- steps -----------------------------------------------------------------------------------------
 
 
-def validate_step(req: policy_pb2.StepRequest, hw: tuple[int, int]) -> ValidatedStep:
-    """Decode and check one step's payload for an episode whose frames are ``hw`` = (height, width)."""
-    H, W = hw
+def validate_step(req: policy_pb2.StepRequest, spec: EpisodeSpec) -> Observation:
+    """Decode and check one step's payload for an episode whose frames are ``spec.height x spec.width``.
+
+    Depth may be float32 metres or uint16 millimetres; non-positive readings mean missing (0 in the result).
+    """
+    H, W = spec.height, spec.width
     try:
         if not req.HasField("wrist_rgb"):
             raise ContractError("wrist_rgb", "missing (wrist camera frame: jpeg, png or raw)")
@@ -156,13 +137,12 @@ def validate_step(req: policy_pb2.StepRequest, hw: tuple[int, int]) -> Validated
                 depth = d.astype(np.float32) * np.float32(1e-3)  # millimetres -> metres
             else:
                 depth = np.array(d, dtype=np.float32)  # writable copy, detached from the message buffer
-            # Non-positive = missing reading (confidence 0). NaN / inf are rejected above (the issue's
-            # contract: "NaN/inf in pose or depth -> INVALID_ARGUMENT"), stricter than the client's
-            # decode_depth, which maps NaN to missing.
+            # Non-positive = missing reading (confidence 0). NaN / inf are rejected above (INVALID_ARGUMENT),
+            # stricter than the client's decode_depth, which maps NaN to missing.
             np.maximum(depth, 0.0, out=depth)
         rgb = decode_wrist_image(req.wrist_rgb, (H, W))
     except ContractError as exc:
         raise _wrap(exc) from None
     if not rgb.flags.writeable or not rgb.flags.c_contiguous:
         rgb = np.array(rgb, dtype=np.uint8, order="C")
-    return ValidatedStep(rgb=rgb, depth=depth, ee_pose=ee, gripper=g)
+    return Observation(rgb=rgb, ee_pose=ee, gripper=float(g), step=int(req.step_index), depth=depth)

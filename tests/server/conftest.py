@@ -2,14 +2,9 @@
 
 from __future__ import annotations
 
-import os
-import sys
-
 import pytest
 
-sys.path.insert(0, os.path.dirname(__file__))
-
-from server_helpers import make_settings  # noqa: E402
+from .server_helpers import make_settings
 
 
 @pytest.fixture(scope="session")

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import math
-from typing import Iterable, Optional
+from typing import Any, Iterable, Optional
 
 import grpc
 import numpy as np
 
+from atlasvla.server.settings import ServerSettings
 from atlasvla_client._proto import policy_pb2 as pb
 from atlasvla_client._proto import policy_pb2_grpc as pbg
 from atlasvla_client.images import encode_image
@@ -17,10 +18,9 @@ H, W = 48, 64  # frames sent by the tests (the model resizes to its own input si
 IDENTITY16 = np.eye(4).reshape(-1).tolist()
 
 
-def make_settings(**overrides):
-    from atlasvla.server.settings import ServerSettings
-
-    values = dict(
+def make_settings(**overrides: Any) -> ServerSettings:
+    """Settings for a test server: loopback, a free port, metrics off, batching on."""
+    values: dict[str, Any] = dict(
         host="127.0.0.1", port=0, metrics_port=-1, threads=2, max_batch=8, max_batch_wait_ms=10.0, drain_grace_s=2.0
     )
     values.update(overrides)
@@ -53,7 +53,7 @@ def start_request(
 def ee_pose(step: int) -> np.ndarray:
     a = 0.05 * step
     T = np.eye(4)
-    T[:3, :3] = [[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]]
+    T[:3, :3] = np.array([[math.cos(a), -math.sin(a), 0.0], [math.sin(a), math.cos(a), 0.0], [0.0, 0.0, 1.0]])
     T[:3, 3] = [0.4 + 0.01 * step, 0.0, 0.3]
     # point the camera down: rotate 180 deg about x
     Rx = np.diag([1.0, -1.0, -1.0, 1.0])

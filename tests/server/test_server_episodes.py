@@ -8,7 +8,10 @@ import time
 import grpc
 import numpy as np
 import pytest
-from server_helpers import (
+
+from atlasvla_client._proto import policy_pb2 as pb
+
+from .server_helpers import (
     actions_of,
     rpc_error,
     run_stream,
@@ -17,8 +20,6 @@ from server_helpers import (
     step_request,
     stub_for,
 )
-
-from atlasvla_client._proto import policy_pb2 as pb
 
 
 def check_response(resp: pb.StepResponse, eid: str, step: int, policy) -> None:
@@ -288,9 +289,9 @@ def test_client_disconnect_mid_stream_leaves_episode_usable(server):
 
 def test_with_the_client_library(make_server, tmp_path):
     """The thin client (atlasvla_client.PolicyClient) against the real server, token auth on."""
-    from server_helpers import H, W, depth_map, ee_pose, frame
-
     from atlasvla_client import PolicyClient
+
+    from .server_helpers import H, W, depth_map, ee_pose, frame
 
     tokens = tmp_path / "tokens.txt"
     tokens.write_text("tok-1 arm-1\n")
@@ -321,10 +322,10 @@ def test_calls_waiting_on_an_ended_episode_do_not_step_it(server, policy):
     entered, release = threading.Event(), threading.Event()
     real_step = policy.step
 
-    def gated_step(state, obs):
+    def gated_step(state, obs, sample=True):
         entered.set()
         release.wait(30)
-        return real_step(state, obs)
+        return real_step(state, obs, sample=sample)
 
     out: dict = {}
 

@@ -6,11 +6,12 @@ from __future__ import annotations
 import grpc
 import numpy as np
 import pytest
-from server_helpers import H, W, frame, rpc_error, start_request, step_request, stub_for
 
 from atlasvla_client._proto import policy_pb2 as pb
 from atlasvla_client.images import encode_image
 from atlasvla_client.tensors import numpy_to_tensor
+
+from .server_helpers import H, W, frame, rpc_error, start_request, step_request, stub_for
 
 
 def _no_rgb(r):
@@ -273,7 +274,7 @@ def test_internal_error_is_short_and_episode_survives(make_server, policy, caplo
     real_step = policy.step
     calls = {"n": 0}
 
-    def exploding(state, obs):
+    def exploding(state, obs, sample=True):
         calls["n"] += 1
         raise RuntimeError("simulated model failure (secret detail)")
 

@@ -13,9 +13,10 @@ import urllib.request
 import grpc
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from server_helpers import families, make_settings, metric_samples, rpc_error, start_request, step_request, stub_for
 
 from atlasvla_client._proto import policy_pb2 as pb
+
+from .server_helpers import families, make_settings, metric_samples, rpc_error, start_request, step_request, stub_for
 
 SERVING = health_pb2.HealthCheckResponse.SERVING
 NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
@@ -151,13 +152,13 @@ def test_drain_in_process(make_server, policy):
     entered, release = threading.Event(), threading.Event()
     real_step = policy.step
 
-    def gated_step(state, obs):
+    def gated_step(state, obs, sample=True):
         entered.set()
         release.wait(30)
-        return real_step(state, obs)
+        return real_step(state, obs, sample=sample)
 
     policy.step = gated_step
-    result = {}
+    result: dict[str, pb.StepResponse] = {}
     try:
         t = threading.Thread(target=lambda: result.setdefault("r", stub.Step(step_request(eid, 2, 72), timeout=60)))
         t.start()
@@ -244,6 +245,7 @@ def test_sigterm_drains_and_exits(tmp_path):
         assert result["resp"].step_index == 1  # the in-flight step finished
         proc.send_signal(signal.SIGTERM)  # a second SIGTERM ends the drain delay early
         assert proc.wait(30) == 0
+        assert proc.stdout is not None
         rest = proc.stdout.read()
         assert "stopped" in rest
         ch.close()
@@ -269,9 +271,9 @@ def test_settings_flags_over_env(monkeypatch):
     s = settings_from_args(p.parse_args(["--port", "7000", "--preset", "tiny", "--max-batch-wait-ms", "2.5"]))
     assert s.port == 7000 and s.max_batch == 4 and s.host == "0.0.0.0"
     assert s.preset == "tiny" and s.max_batch_wait_ms == 2.5 and s.threads == 1
-    with pytest.raises(Exception):
+    with pytest.raises(ValueError):  # pydantic's ValidationError
         settings_from_args(p.parse_args(["--preset", "tiny", "--checkpoint", "/x"]))
-    with pytest.raises(Exception):
+    with pytest.raises(ValueError):
         settings_from_args(p.parse_args(["--tls-cert", "a.pem"]))
 
 

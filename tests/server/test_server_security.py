@@ -9,9 +9,10 @@ import subprocess
 import grpc
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
-from server_helpers import rpc_error, start_request, step_request, stub_for
 
 from atlasvla_client._proto import policy_pb2 as pb
+
+from .server_helpers import rpc_error, start_request, step_request, stub_for
 
 A = [("authorization", "Bearer token-alpha")]
 B = [("authorization", "Bearer token-bravo")]
