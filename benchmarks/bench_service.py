@@ -32,6 +32,7 @@ import numpy as np
 from atlasvla_client._proto import policy_pb2 as pb
 from atlasvla_client._proto import policy_pb2_grpc as pbg
 from atlasvla_client.images import encode_image
+from atlasvla_client.latency import latency_summary
 
 SIZE = 224
 
@@ -93,8 +94,9 @@ def step_requests(jpegs: list[bytes], n: int) -> list[pb.StepRequest]:
     return reqs
 
 
-def pct(values, q) -> float:
-    return float(np.percentile(np.asarray(values, dtype=np.float64), q)) if len(values) else float("nan")
+def summary(values) -> dict[str, float]:
+    """:func:`latency_summary` of ``values`` (ms), NaN for every key when there are none."""
+    return latency_summary(values, empty=float("nan"))
 
 
 # --- in-process baseline --------------------------------------------------------------------------
@@ -261,21 +263,20 @@ async def bench_latency(target: str, reqs: list[pb.StepRequest], warmup: int, in
     # paired, per step: round trip minus the server's forward time for that same step. Insensitive to
     # model-time noise; an upper bound on the overhead (it also counts the model's own resize/normalise).
     paired = np.asarray(rtts) - server_t[:, 2]
+    rt, pair, inp = summary(rtts), summary(paired), summary(base)
     stream = dict(
-        p50_ms=pct(rtts, 50),
-        p99_ms=pct(rtts, 99),
-        mean_ms=float(np.mean(rtts)),
+        p50_ms=rt["p50_ms"],
+        p99_ms=rt["p99_ms"],
+        mean_ms=rt["mean_ms"],
         n=len(rtts),
-        paired_overhead_p50_ms=pct(paired, 50),
-        paired_overhead_p99_ms=pct(paired, 99),
-        server_queue_p50_ms=pct(server_t[:, 0], 50),
-        server_preprocess_p50_ms=pct(server_t[:, 1], 50),
-        server_model_p50_ms=pct(server_t[:, 2], 50),
-        server_total_p50_ms=pct(server_t[:, 3], 50),
+        paired_overhead_p50_ms=pair["p50_ms"],
+        paired_overhead_p99_ms=pair["p99_ms"],
+        server_queue_p50_ms=summary(server_t[:, 0])["p50_ms"],
+        server_preprocess_p50_ms=summary(server_t[:, 1])["p50_ms"],
+        server_model_p50_ms=summary(server_t[:, 2])["p50_ms"],
+        server_total_p50_ms=summary(server_t[:, 3])["p50_ms"],
     )
-    in_process = dict(
-        p50_ms=pct(base, 50), p99_ms=pct(base, 99), mean_ms=float(np.mean(base)), n=len(base), **inproc.info
-    )
+    in_process = dict(p50_ms=inp["p50_ms"], p99_ms=inp["p99_ms"], mean_ms=inp["mean_ms"], n=len(base), **inproc.info)
     return dict(stream=stream, in_process=in_process)
 
 
@@ -398,9 +399,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         f"{'overhead (stream - in-process)':<34}{result['overhead_p50_ms']:>10.2f}{result['overhead_p99_ms']:>10.2f}"
         f"   target p50 <= 3 ms: {'met' if result['targets']['overhead_p50_le_3ms'] else 'NOT met'}"
     )
-    print(
-        f"{'paired overhead (rtt - model)':<34}{st['paired_overhead_p50_ms']:>10.2f}{st['paired_overhead_p99_ms']:>10.2f}"
-    )
+    paired_label = "paired overhead (rtt - model)"
+    print(f"{paired_label:<34}{st['paired_overhead_p50_ms']:>10.2f}{st['paired_overhead_p99_ms']:>10.2f}")
     print(
         f"  server side p50: queue {st['server_queue_p50_ms']:.2f} ms, preprocess {st['server_preprocess_p50_ms']:.2f}"
         f" ms, model {st['server_model_p50_ms']:.2f} ms, total {st['server_total_p50_ms']:.2f} ms"

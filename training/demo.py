@@ -17,6 +17,7 @@ import time
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The options of `atlasvla demo`."""
     p.add_argument("--task", default="pick-place")
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--seed", type=int, default=200000, help="first layout seed (unseen in training)")
@@ -28,21 +29,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--startup-timeout-s", type=float, default=120.0)
 
 
-def start_server(checkpoint: str | None, timeout_s: float) -> tuple[subprocess.Popen, str]:
+def start_server(checkpoint: str | None, timeout_s: float) -> tuple[subprocess.Popen[str], str]:
     """`atlasvla serve --port 0` in a subprocess; returns (process, 'host:port') once it is ready."""
     cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "-1"]
     if checkpoint:
         cmd += ["--checkpoint", checkpoint]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=None, text=True)
-    lines: queue.Queue = queue.Queue()
-    threading.Thread(target=lambda: [lines.put(l) for l in proc.stdout], daemon=True).start()
-    target, deadline = None, time.time() + timeout_s
+    lines: queue.Queue[str] = queue.Queue()
+    stdout = proc.stdout
+    assert stdout is not None  # stdout=PIPE
+
+    def pump() -> None:
+        for line in stdout:
+            lines.put(line)
+
+    threading.Thread(target=pump, daemon=True).start()
+    target: str | None = None
+    deadline = time.time() + timeout_s
     while time.time() < deadline:
         try:
             line = lines.get(timeout=0.5)
         except queue.Empty:
             if proc.poll() is not None:
-                raise RuntimeError(f"the server exited with code {proc.returncode} before it was ready")
+                raise RuntimeError(f"the server exited with code {proc.returncode} before it was ready") from None
             continue
         if "listening on" in line:
             target = line.rsplit(" ", 1)[-1].strip()
@@ -53,6 +62,7 @@ def start_server(checkpoint: str | None, timeout_s: float) -> tuple[subprocess.P
 
 
 def run(args: argparse.Namespace) -> int:
+    """`atlasvla demo`: serve, evaluate through gRPC, print the table, write the video and JSON."""
     from atlasvla_client import PolicyClient
 
     from .evaluate import evaluate, print_table
@@ -60,19 +70,18 @@ def run(args: argparse.Namespace) -> int:
     proc, target = start_server(args.checkpoint, args.startup_timeout_s)
     try:
         print(f"atlasvla demo: server at {target}; running {args.episodes} {args.task} episode(s)", flush=True)
-        client = PolicyClient(target, image_encoding="png")
-        info = client.server_info()
-        print(f"atlasvla demo: serving preset {info.preset}, checkpoint {info.checkpoint_id}", flush=True)
-        res = evaluate(
-            client,
-            args.task,
-            args.episodes,
-            args.seed,
-            open_loop_steps=args.open_loop_steps,
-            max_steps=args.max_steps,
-            video=args.video,
-        )
-        client.close()
+        with PolicyClient(target, image_encoding="png") as client:
+            info = client.server_info()
+            print(f"atlasvla demo: serving preset {info.preset}, checkpoint {info.checkpoint_id}", flush=True)
+            res = evaluate(
+                client,
+                args.task,
+                args.episodes,
+                args.seed,
+                open_loop_steps=args.open_loop_steps,
+                max_steps=args.max_steps,
+                video=args.video,
+            )
         res["policy"] = f"service {info.checkpoint_id}"
         if args.json:
             import json

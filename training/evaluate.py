@@ -16,13 +16,17 @@ import json
 import math
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from atlasvla.model.config import ABLATIONS
+from atlasvla_client.latency import latency_summary
+from atlasvla_client.protocol import EpisodeClient
 
 
 def wilson_interval(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a success rate ``k / n`` (``z = 1.96``: 95 %)."""
     if n == 0:
         return (0.0, 1.0)
     p = k / n
@@ -75,7 +79,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _run_episodes(
-    client,
+    client: EpisodeClient,
     task: str,
     seeds: list[int],
     *,
@@ -92,7 +96,7 @@ def _run_episodes(
     from atlasvla_client.sim.bridge import run_episode
     from atlasvla_client.sim.env import PandaTabletopEnv
 
-    results = []
+    results: list[dict[str, Any]] = []
     with PandaTabletopEnv(image_size=image_size, on_slow_render="warn") as env:
         for i, seed in enumerate(seeds):
             ex = ActionChunkExecutor(mode=executor, open_loop_steps=open_loop_steps, blend_prefer=blend_prefer)
@@ -100,7 +104,7 @@ def _run_episodes(
             r = run_episode(
                 client, env, task, seed, ex, max_steps=max_steps, record=rec, video_path=video if rec else None
             )
-            lat = [r.latencies[j] for j in range(len(r.latencies)) if j in set(r.inference_steps)]
+            lat = [r.latencies[t] for t in r.inference_steps]  # the steps that sampled a chunk
             results.append(
                 {
                     "seed": seed,
@@ -136,7 +140,7 @@ def summarize(
     k = sum(x["success"] for x in results)
     lo, hi = wilson_interval(k, episodes)
     steps_ok = [x["steps"] for x in results if x["success"]]
-    lat = np.array([v for x in results for v in x["latency_ms"]] or [float("nan")])
+    lat = latency_summary((v for x in results for v in x["latency_ms"]), empty=float("nan"))
     return {
         "task": task,
         "episodes": episodes,
@@ -146,11 +150,7 @@ def summarize(
         "ci95": [lo, hi],
         "steps_to_success_mean": float(np.mean(steps_ok)) if steps_ok else None,
         "steps_to_success_median": float(np.median(steps_ok)) if steps_ok else None,
-        "latency_ms": {
-            "p50": float(np.nanpercentile(lat, 50)),
-            "p90": float(np.nanpercentile(lat, 90)),
-            "p99": float(np.nanpercentile(lat, 99)),
-        },
+        "latency_ms": {"p50": lat["p50_ms"], "p90": lat["p90_ms"], "p99": lat["p99_ms"]},
         "open_loop_steps": open_loop_steps,
         "executor": executor if executor == "open_loop" else f"{executor}-{blend_prefer}",
         "wall_s": round(wall_s, 1),
@@ -159,7 +159,7 @@ def summarize(
 
 
 def evaluate(
-    client,
+    client: EpisodeClient,
     task: str,
     episodes: int,
     seed: int,
@@ -172,6 +172,7 @@ def evaluate(
     executor: str = "open_loop",
     blend_prefer: str = "newer",
 ) -> dict:
+    """``episodes`` closed-loop episodes of ``task`` on layout seeds ``seed, seed + 1, ...``, summarized."""
     t0 = time.time()
     results = _run_episodes(
         client,
@@ -190,6 +191,7 @@ def evaluate(
 
 
 def print_table(res: dict, label: str) -> None:
+    """One table row: success, its 95 % interval, mean steps to success and latency p50 / p99."""
     lo, hi = res["ci95"]
     print(f"\n{'policy':28s} {'task':18s} {'success':>9s} {'95% CI':>15s} {'steps':>7s} {'p50 ms':>8s} {'p99 ms':>8s}")
     st = res["steps_to_success_mean"]
@@ -200,7 +202,7 @@ def print_table(res: dict, label: str) -> None:
     )
 
 
-def _make_client(args: argparse.Namespace):
+def _make_client(args: argparse.Namespace) -> tuple[EpisodeClient, str]:
     if args.target:
         from atlasvla_client import PolicyClient
 
@@ -236,6 +238,7 @@ def _worker(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
 
 
 def run(args: argparse.Namespace) -> int:
+    """`atlasvla eval`: run, print the table, write the JSON."""
     workers = max(1, min(args.workers, args.episodes))
     if workers == 1:
         client, label = _make_client(args)

@@ -8,8 +8,10 @@ nothing (not even grpc) until something is used::
 
 Modules: ``errors`` (ContractError, PolicyError, ExecutorError), ``tensors`` (Tensor / Matrix4x4
 codecs and validators), ``images`` (Image codecs), ``contract`` (intrinsics / proprio / depth
-validators), ``client`` (PolicyClient, AsyncPolicyClient), ``executor`` (ActionChunkExecutor),
-``cli`` (the ``atlasvla-client`` command).
+validators), ``requests`` (StepInput, RequestBuilder), ``results`` (StepResult, EpisodeSummary),
+``retry`` (RetryPolicy), ``client`` (PolicyClient, StreamSession), ``aio`` (AsyncPolicyClient),
+``protocol`` (EpisodeClient: what the simulator bridge needs of a client), ``latency``
+(latency_summary), ``executor`` (ActionChunkExecutor), ``cli`` (the ``atlasvla-client`` command).
 """
 
 from __future__ import annotations
@@ -39,16 +41,25 @@ _EXPORTS: Dict[str, str] = {
     "check_intrinsics": "contract",
     "check_proprio": "contract",
     "decode_depth": "contract",
-    # client
+    # requests, results, retries
+    "StepInput": "requests",
+    "RequestBuilder": "requests",
+    "StepResult": "results",
+    "EpisodeSummary": "results",
+    "Episode": "results",
+    "parse_step_response": "results",
+    "decode_world_state": "results",
+    "RetryPolicy": "retry",
+    # clients
     "PolicyClient": "client",
-    "AsyncPolicyClient": "client",
     "StreamSession": "client",
-    "AsyncStreamSession": "client",
-    "Episode": "client",
-    "StepResult": "client",
-    "EpisodeSummary": "client",
-    "parse_step_response": "client",
-    "decode_world_state": "client",
+    "AsyncPolicyClient": "aio",
+    "AsyncStreamSession": "aio",
+    # what a controller needs of a client
+    "EpisodeClient": "protocol",
+    "EpisodeSession": "protocol",
+    # latency
+    "latency_summary": "latency",
     # executor
     "ActionChunkExecutor": "executor",
 }

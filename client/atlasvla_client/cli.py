@@ -45,11 +45,15 @@ def synthetic_ee_pose(step: int, period: int = 80) -> np.ndarray:
 
 
 def _percentiles(values: Sequence[float]) -> str:
-    v = np.asarray(values, dtype=np.float64)
-    if v.size == 0:
+    from atlasvla_client.latency import latency_summary
+
+    if len(values) == 0:
         return "n/a"
-    p50, p90, p99 = np.percentile(v, [50, 90, 99])
-    return f"p50 {p50:8.2f}  p90 {p90:8.2f}  p99 {p99:8.2f}  mean {v.mean():8.2f}  max {v.max():8.2f}  (n={v.size})"
+    s = latency_summary(values)
+    return (
+        f"p50 {s['p50_ms']:8.2f}  p90 {s['p90_ms']:8.2f}  p99 {s['p99_ms']:8.2f}  mean {s['mean_ms']:8.2f}  "
+        f"max {s['max_ms']:8.2f}  (n={len(values)})"
+    )
 
 
 def _client_kwargs(args: argparse.Namespace) -> Dict[str, Any]:
@@ -77,6 +81,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 def _cmd_smoke(args: argparse.Namespace) -> int:
     from atlasvla_client.client import PolicyClient
+    from atlasvla_client.requests import StepInput
 
     if args.steps < 1:
         print("--steps must be >= 1", file=sys.stderr)
@@ -105,14 +110,15 @@ def _cmd_smoke(args: argparse.Namespace) -> int:
             for t in range(args.steps):
                 rgb = rng.integers(0, 256, size=(224, 224, 3), dtype=np.uint8)
                 depth = rng.uniform(0.2, 1.5, size=(224, 224)).astype(np.float32) if args.depth else None
-                kwargs = dict(
-                    ee_pose=synthetic_ee_pose(t), gripper=float((t // 10) % 2), depth=depth, joint_positions=[0.0] * 7
+                inp = StepInput(
+                    t,
+                    rgb,
+                    ee_pose=synthetic_ee_pose(t),
+                    gripper=float((t // 10) % 2),
+                    depth=depth,
+                    joint_positions=[0.0] * 7,
                 )
-                res = (
-                    session.step(t, rgb, **kwargs)
-                    if session is not None
-                    else client.step(ep.episode_id, t, rgb, **kwargs)
-                )
+                res = session.step(inp) if session is not None else client.step(ep.episode_id, inp)
                 if res.actions.ndim != 2 or res.actions.shape[0] == 0:
                     print(f"step {t}: empty action chunk", file=sys.stderr)
                     return 1
@@ -120,9 +126,10 @@ def _cmd_smoke(args: argparse.Namespace) -> int:
                 server_total.append(res.timing["total_ms"])
                 model.append(res.timing["model_ms"])
                 if args.verbose:
+                    world = f"{res.memory['world_tokens']}/{res.memory['world_capacity']}"
                     print(
                         f"step {t:4d}  rtt {res.round_trip_ms:8.2f} ms  server {res.timing['total_ms']:8.2f} ms  "
-                        f"batch {res.timing['batch_size']}  world {res.memory['world_tokens']}/{res.memory['world_capacity']}  "
+                        f"batch {res.timing['batch_size']}  world {world}  "
                         f"a0 {np.array2string(res.actions[0], precision=3)}"
                     )
         finally:

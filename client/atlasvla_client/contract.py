@@ -24,8 +24,9 @@ __all__ = [
     "decode_depth",
 ]
 
-#: Largest width / height accepted by :func:`check_intrinsics`, pixels.
-MAX_IMAGE_SIDE = 8192
+#: Largest frame width / height of the service, pixels: the default bound of :func:`check_intrinsics`, which the
+#: server validates every episode against.
+MAX_IMAGE_SIDE = 4096
 
 
 def intrinsics_to_proto(intrinsics: Any, out: Optional[policy_pb2.Intrinsics] = None) -> policy_pb2.Intrinsics:

@@ -167,7 +167,8 @@ class ActionChunkExecutor:
             latest = self._chunks[-1]
             if start < latest.start:
                 raise ExecutorError(
-                    f"chunk starts at step {start}, before the newest chunk ({latest.start}); call reset() for a new episode"
+                    f"chunk starts at step {start}, before the newest chunk ({latest.start}); "
+                    "call reset() for a new episode"
                 )
             if start == latest.start:
                 self._chunks.pop()

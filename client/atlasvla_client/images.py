@@ -46,7 +46,7 @@ _SOF_MARKERS = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 
 
 def _cv2() -> Any:
     try:
-        import cv2  # type: ignore[import-not-found]
+        import cv2
     except ImportError:
         return None
     return cv2
@@ -54,7 +54,7 @@ def _cv2() -> Any:
 
 def _pil() -> Any:
     try:
-        from PIL import Image as PILImage  # type: ignore[import-not-found]
+        from PIL import Image as PILImage
     except ImportError:
         return None
     return PILImage

@@ -68,6 +68,8 @@ def numpy_to_dtype(dtype: DTypeLike) -> int:
         if code not in DTYPE_TO_NUMPY:
             raise ValueError(f"unsupported wire dtype {dtype!r}")
         return code
+    if isinstance(dtype, bool):
+        raise ValueError(f"not a dtype: {dtype!r}")
     try:
         dt = np.dtype(dtype)
     except TypeError as exc:
@@ -113,7 +115,7 @@ def numpy_to_tensor(
     arr = np.asarray(arr, dtype=le, order="C")  # byte-swaps non-LE input, C order; keeps 0-d shape
     msg = out if out is not None else policy_pb2.Tensor()
     msg.Clear()
-    msg.dtype = code
+    msg.dtype = code  # type: ignore[assignment]  # the stub types the enum as a class; the field holds its int value
     msg.shape.extend(int(s) for s in arr.shape)
     msg.data = arr.tobytes(order="C")
     return msg

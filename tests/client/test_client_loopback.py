@@ -1,5 +1,6 @@
 """Client-side transport behaviour against a tiny in-test gRPC server: bearer-token metadata,
-retries with backoff only on UNAVAILABLE, deadlines, error mapping, stream sessions, async client.
+retries with backoff only on UNAVAILABLE, deadlines, error mapping, stream sessions, memory-only
+steps (observe), the async client and the same requests from the sync and async paths.
 
 The fake servicer here only echoes deterministic responses; it says nothing about the real server's
 semantics (those are tested against the real server elsewhere).
@@ -19,10 +20,12 @@ import numpy as np
 import pytest
 
 from atlasvla_client._proto import policy_pb2, policy_pb2_grpc
-from atlasvla_client.client import AsyncPolicyClient, PolicyClient
+from atlasvla_client.aio import AsyncPolicyClient
+from atlasvla_client.client import PolicyClient
 from atlasvla_client.errors import ContractError, PolicyError
 from atlasvla_client.executor import ActionChunkExecutor
 from atlasvla_client.images import decode_image
+from atlasvla_client.requests import RequestBuilder, StepInput
 from atlasvla_client.tensors import numpy_to_tensor, proto_to_matrix
 
 TOKEN = "s3cret-token"
@@ -41,6 +44,7 @@ class FakeServicer(policy_pb2_grpc.PolicyServiceServicer):
         self.unavailable: Dict[str, int] = {}  # method -> remaining injected UNAVAILABLE failures
         self.slow_s = 1.0
         self.last_step_request: policy_pb2.StepRequest = policy_pb2.StepRequest()
+        self.step_requests: List[policy_pb2.StepRequest] = []
 
     def _enter(self, method: str, context: grpc.ServicerContext) -> None:
         with self.lock:
@@ -58,8 +62,9 @@ class FakeServicer(policy_pb2_grpc.PolicyServiceServicer):
         if req.step_index == SLOW_STEP:
             time.sleep(self.slow_s)
         self.last_step_request = req
+        self.step_requests.append(req)
         resp = policy_pb2.StepResponse(episode_id=req.episode_id, step_index=req.step_index)
-        for i in range(CHUNK):
+        for i in range(0 if req.memory_only else CHUNK):  # memory-only steps are answered without actions
             s = req.step_index + i
             resp.actions.add(step_index=s, values=[0.001 * s, 0.0, 0.0, 0.0, 0.0, 0.0, float(s % 2)])
         resp.timing.total_ms = 1.5
@@ -274,7 +279,7 @@ def test_backoff_grows_and_is_capped() -> None:
     c = PolicyClient("127.0.0.1:1", backoff_initial_s=0.1, backoff_max_s=0.5)
     try:
         for attempt, hi in [(0, 0.1), (1, 0.2), (2, 0.4), (3, 0.5), (10, 0.5)]:
-            b = c._backoff(attempt)
+            b = c.retry.delay(attempt)
             assert hi * 0.5 <= b <= hi
     finally:
         c.close()
@@ -365,6 +370,69 @@ def test_stream_per_step_deadline(fake) -> None:
         with pytest.raises(PolicyError):
             s.step(1, _frame(), **_step_kwargs())  # closed session
         s.close()  # idempotent
+
+
+# ---- memory-only steps (observe) -------------------------------------------------------------
+
+
+def test_observe_sends_memory_only_and_gets_no_actions(fake) -> None:
+    with _client(fake) as c:
+        r = c.observe("ep-o", 0, _frame(), **_step_kwargs())
+        assert fake.last_step_request.memory_only and r.step_index == 0
+        assert r.actions.shape[0] == 0 and r.action_steps.shape == (0,)
+        with c.stream("ep-o") as s:
+            r = s.observe(StepInput(1, _frame(), **_step_kwargs()))
+            assert fake.last_step_request.memory_only and r.actions.shape[0] == 0
+            r = s.step(StepInput(2, _frame(), **_step_kwargs()))  # the next full step on the same stream
+            assert not fake.last_step_request.memory_only
+            assert r.actions.shape == (CHUNK, 7) and r.action_steps[0] == 2
+        r = c.step("ep-o", 3, _frame(), **_step_kwargs())
+        assert not fake.last_step_request.memory_only and r.actions.shape == (CHUNK, 7)
+    assert fake.calls["StreamSteps"] == 1 and fake.calls["Step"] == 2
+
+
+def test_async_observe_sends_memory_only(fake) -> None:
+    async def main() -> None:
+        async with AsyncPolicyClient(fake.target) as c:
+            r = await c.observe("ep-o", StepInput(0, _frame(), **_step_kwargs()))
+            assert fake.last_step_request.memory_only and r.actions.shape[0] == 0
+            async with c.stream("ep-o") as s:
+                r = await s.observe(1, _frame(), **_step_kwargs())
+                assert fake.last_step_request.memory_only and r.actions.shape[0] == 0
+                r = await s.step(2, _frame(), **_step_kwargs())
+                assert not fake.last_step_request.memory_only and r.actions.shape == (CHUNK, 7)
+
+    asyncio.run(main())
+
+
+def test_sync_and_async_paths_send_the_same_request(fake) -> None:
+    """Unary and stream, sync and async, StepInput and keyword form: one request, byte for byte."""
+    depth = np.full((32, 48), 0.5, np.float32)
+    fields = dict(depth=depth, joint_positions=[0.1, -0.2], timestamp=1.7e9, **_step_kwargs())
+    inp = StepInput(5, _frame(), **fields)
+    kw = dict(image_encoding="png", token=None)
+    with _client(fake, **kw) as c:
+        c.step("ep-same", inp)
+        c.step("ep-same", 5, _frame(), **fields)
+        with c.stream("ep-same") as s:
+            s.step(inp)
+            s.observe(inp)
+
+    async def main() -> None:
+        async with AsyncPolicyClient(fake.target, image_encoding="png") as c:
+            await c.step("ep-same", inp)
+            async with c.stream("ep-same") as s:
+                await s.step(5, _frame(), **fields)
+                await s.observe(inp)
+
+    asyncio.run(main())
+    sent = [r.SerializeToString(deterministic=True) for r in fake.step_requests]
+    expected = RequestBuilder(image_encoding="png").step("ep-same", inp).SerializeToString(deterministic=True)
+    memory_only = RequestBuilder(image_encoding="png").step("ep-same", inp, memory_only=True)
+    assert len(sent) == 7
+    full = [sent[i] for i in (0, 1, 2, 4, 5)]
+    assert full == [expected] * 5
+    assert sent[3] == sent[6] == memory_only.SerializeToString(deterministic=True)
 
 
 # ---- async client ----------------------------------------------------------------------------

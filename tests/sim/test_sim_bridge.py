@@ -1,4 +1,4 @@
-"""run_episode: the closed loop through a duck-typed in-process policy and through the real gRPC service."""
+"""run_episode: the closed loop through an in-process EpisodeClient and through the real gRPC service."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from atlasvla_client.executor import ActionChunkExecutor
+from atlasvla_client.requests import StepInput
 from atlasvla_client.sim.bridge import EpisodeResult, run_episode
 from atlasvla_client.sim.expert import ScriptedExpert
 
@@ -22,13 +23,15 @@ class _Result:
 
 
 class ExpertPolicyClient:
-    """In-process stand-in for PolicyClient: answers each step with a 16-action chunk whose first
-    action is the scripted expert's (it peeks at the env's privileged state, which only a test may)."""
+    """In-process EpisodeClient: answers each step with a 16-action chunk whose first action is the
+    scripted expert's (it peeks at the env's privileged state, which only a test may); a memory-only
+    step (observe) advances the expert the same way and answers without actions."""
 
     def __init__(self, env):
         self.env = env
         self.calls = []
         self.ended = []
+        self.observed = []
 
     def start_episode(self, instruction, intrinsics, hand_to_camera, robot_id="", seed=0):
         self.calls.append(("start", instruction, dict(intrinsics), np.array(hand_to_camera), seed))
@@ -36,28 +39,36 @@ class ExpertPolicyClient:
         self.next_step = 0
         return type("Ep", (), {"episode_id": f"ep-{len(self.calls)}"})()
 
+    def _expert_action(self, inp: StepInput) -> np.ndarray:
+        assert inp.step_index == self.next_step, "steps must be consecutive"
+        self.next_step += 1
+        assert inp.rgb.shape == (self.env.intrinsics.height, self.env.intrinsics.width, 3)
+        assert inp.depth is not None and inp.depth.shape == inp.rgb.shape[:2]
+        obs = dict(ee_pose=inp.ee_pose, gripper=inp.gripper, state=self.env.privileged_state())
+        if self.expert is None:
+            self.expert = ScriptedExpert(seed=0)
+            self.expert.reset(obs)
+        return self.expert.act(obs)
+
     def stream(self, episode_id):
         client = self
 
         class Session:
             closed = False
 
-            def step(self, step_index, rgb, *, ee_pose, gripper, depth=None, joint_positions=()):
-                assert step_index == client.next_step, "steps must be consecutive"
-                client.next_step += 1
-                assert rgb.shape == (client.env.intrinsics.height, client.env.intrinsics.width, 3)
-                assert depth is not None and depth.shape == rgb.shape[:2]
-                obs = dict(ee_pose=ee_pose, gripper=gripper, state=client.env.privileged_state())
-                if client.expert is None:
-                    client.expert = ScriptedExpert(seed=0)
-                    client.expert.reset(obs)
-                a = client.expert.act(obs)
+            def step(self, inp: StepInput, /) -> _Result:
+                a = client._expert_action(inp)
                 chunk = np.zeros((16, 7), np.float32)
                 chunk[:, 6] = a[6]
                 chunk[0] = a
-                return _Result(chunk, step_index + np.arange(16), {"total_ms": 1.0})
+                return _Result(chunk, inp.step_index + np.arange(16), {"total_ms": 1.0})
 
-            def close(self):
+            def observe(self, inp: StepInput, /) -> _Result:
+                client._expert_action(inp)
+                client.observed.append(inp.step_index)
+                return _Result(np.zeros((0, 7), np.float32), np.zeros(0, np.int64), {"total_ms": 1.0})
+
+            def close(self) -> None:
                 self.closed = True
 
         return Session()
@@ -77,7 +88,7 @@ def test_bridge_closed_loop_with_in_process_policy(make_env, tmp_path):
     assert isinstance(res, EpisodeResult)
     assert res.success and 20 < res.steps < 150
     assert len(res.latencies) == res.steps and res.server_latencies == [1.0] * res.steps
-    assert res.inference_steps == list(range(res.steps))
+    assert res.inference_steps == list(range(res.steps)) and client.observed == []
     assert len(res.frames) == res.steps + 1 and res.frames[0].shape == (240, 240 + 320, 3)
     assert res.video_path == video and os.path.getsize(video) > 1000
     start = client.calls[0]
@@ -99,6 +110,7 @@ def test_bridge_open_loop_chunks_fail_and_report(make_env):
     res = run_episode(client, env, "pick-place", seed=4, executor=ActionChunkExecutor("open_loop", 16), max_steps=20)
     assert not res.success and res.steps == 20
     assert res.inference_steps == [0, 16]
+    assert client.observed == [t for t in range(20) if t not in (0, 16)]  # every other frame still goes out
     assert client.ended == [(res.episode_id, False)]
     with pytest.raises(ValueError, match="render"):
         run_episode(client, make_env("pick-place", render_wrist=False), "pick-place", seed=0)
@@ -119,7 +131,7 @@ def test_bridge_against_the_real_service(make_env):
     srv = BackgroundServer(settings, policy=AtlasPolicy.from_preset("tiny", seed=0)).start()
     try:
         env = make_env("pick-place-order", image_size=128)
-        with PolicyClient(srv.target) as client:
+        with PolicyClient(srv.target, timeout_s=60.0) as client:  # a generous deadline on a loaded machine
             res = run_episode(
                 client, env, "pick-place-order", seed=1, executor=ActionChunkExecutor("open_loop", 2), max_steps=4
             )

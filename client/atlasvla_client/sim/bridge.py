@@ -1,34 +1,24 @@
-"""Closed-loop episodes: simulator <-> policy (a gRPC :class:`~atlasvla_client.client.PolicyClient`
-or any object with the same interface, e.g. an in-process policy adapter).
+"""Closed-loop episodes: simulator <-> policy, through any :class:`~atlasvla_client.protocol.EpisodeClient`
+(the gRPC :class:`~atlasvla_client.client.PolicyClient`, or an in-process policy adapter).
 
 Protocol per episode::
 
     StartEpisode(instruction, env.intrinsics, env.hand_to_camera, robot_id, seed)
-    open StreamSteps
+    open a step session (StreamSteps)
     for t = 0, 1, ...:                       # every control step
-        StepRequest(step_index=t, wrist rgb, depth, ee_pose, gripper, joints) -> chunk of 16 actions
-        if executor.needs_inference(t): executor.add_chunk(chunk)     # else the frame only feeds memory
+        if executor.needs_inference(t):      # a new chunk is needed
+            session.step(t, wrist rgb, depth, ee_pose, gripper, joints) -> chunk of 16 actions
+            executor.add_chunk(chunk)
+        else:                                # the executor still runs an earlier chunk
+            session.observe(t, ...)          # memory update only, no actions
         env.step(executor.action_for(t))
         stop on task success, irrecoverable failure, or max_steps
     EndEpisode(success)
 
 The service contract numbers steps by environment step and requires every step in order
 (``step_index`` 0, 1, 2, ...), so a frame goes to the policy at EVERY control step: the policy's
-memory sees every frame, and the executor decides which chunk's actions run (open loop: a fresh
-chunk every ``open_loop_steps`` steps). A duck-typed session may offer
-``observe(step_index, rgb, *, ee_pose, gripper, depth, joint_positions)`` (memory update without
-sampling actions); when present it is used for the steps that need no new chunk.
-
-Client interface used (duck-typed):
-
-* ``client.start_episode(instruction, intrinsics, hand_to_camera, robot_id=..., seed=...)`` -> object
-  with ``.episode_id``
-* ``client.stream(episode_id)`` -> session with ``step(step_index, rgb, *, ee_pose, gripper, depth,
-  joint_positions)`` and optionally ``close()``; without ``stream`` the unary
-  ``client.step(episode_id, step_index, rgb, ...)`` is used
-* step results carry ``.actions`` float [N, 7] and ``.action_steps`` (or ``.step_indices``) int [N],
-  optionally ``.timing["total_ms"]``
-* ``client.end_episode(episode_id, success=...)``
+memory sees every frame, and the executor decides which steps need a new chunk (open loop: a fresh
+chunk every ``open_loop_steps`` steps).
 """
 
 from __future__ import annotations
@@ -36,11 +26,18 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, List, Optional
+from typing import TYPE_CHECKING, Any, Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
+from atlasvla_client.latency import latency_summary
+from atlasvla_client.protocol import EpisodeClient, StepOutput
+from atlasvla_client.requests import StepInput
+
 from .video import compose_frame, save_video
+
+if TYPE_CHECKING:
+    from atlasvla_client.executor import ActionChunkExecutor
 
 log = logging.getLogger(__name__)
 
@@ -87,38 +84,27 @@ class EpisodeResult:
     wall_s: float = 0.0
     task_state: dict = field(default_factory=dict)
 
-    def latency_percentiles(self) -> dict:
-        if not self.latencies:
-            return {}
-        a = np.asarray(self.latencies)
-        return dict(
-            p50_ms=float(np.percentile(a, 50)),
-            p90_ms=float(np.percentile(a, 90)),
-            p99_ms=float(np.percentile(a, 99)),
-            mean_ms=float(a.mean()),
-            max_ms=float(a.max()),
-        )
+    def latency_percentiles(self) -> Dict[str, float]:
+        """:func:`~atlasvla_client.latency.latency_summary` of ``latencies`` ({} when there are none)."""
+        return latency_summary(self.latencies) if self.latencies else {}
 
 
-def _chunk_of(result: Any):
-    steps = getattr(result, "action_steps", None)
-    if steps is None:
-        steps = result.step_indices
-    return np.asarray(steps), np.asarray(result.actions, dtype=np.float64)
+def _chunk_of(result: StepOutput) -> Tuple[np.ndarray, np.ndarray]:
+    return np.asarray(result.action_steps), np.asarray(result.actions, dtype=np.float64)
 
 
-def _default_executor():
+def _default_executor() -> ActionChunkExecutor:
     from atlasvla_client.executor import ActionChunkExecutor
 
     return ActionChunkExecutor(mode="open_loop", open_loop_steps=8)
 
 
 def run_episode(
-    client: Any,
+    client: EpisodeClient,
     env: Any,
     task: Any,
     seed: int,
-    executor: Any = None,
+    executor: Optional[ActionChunkExecutor] = None,
     max_steps: Optional[int] = None,
     record: bool = False,
     *,
@@ -133,7 +119,7 @@ def run_episode(
     """Run one closed-loop episode of ``task`` (name or Task) in ``env`` against ``client``.
 
     Args:
-        client: PolicyClient or duck-typed equivalent (see module docstring).
+        client: the policy, e.g. a PolicyClient (see :class:`~atlasvla_client.protocol.EpisodeClient`).
         env: a :class:`~atlasvla_client.sim.env.PandaTabletopEnv` (with wrist rendering on).
         task: task name or :class:`~atlasvla_client.sim.tasks.Task` instance.
         seed: layout seed (the env reset); ``policy_seed`` (default: ``seed``) seeds the server's noise.
@@ -169,22 +155,15 @@ def run_episode(
         seed=int(seed if policy_seed is None else policy_seed),
     )
     result.episode_id = str(ep.episode_id)
-    session = client.stream(ep.episode_id) if hasattr(client, "stream") else None
-    if session is not None:
-        step_fn = session.step
-    else:
-
-        def step_fn(step_index, rgb, **kw):
-            return client.step(ep.episode_id, step_index, rgb, **kw)
-
-    observe_fn = getattr(session, "observe", None)
-
+    session = client.stream(ep.episode_id)
     if record:
         result.frames.append(compose_frame(obs["rgb"], env.third_person_rgb()))
     try:
         t = 0
         while not result.success and t < limit:
-            kwargs = dict(
+            inp = StepInput(
+                t,
+                obs["rgb"],
                 ee_pose=obs["ee_pose"],
                 gripper=float(obs["gripper"]),
                 depth=obs["depth"] if send_depth else None,
@@ -192,14 +171,10 @@ def run_episode(
             )
             need = executor.needs_inference(t)
             t0 = time.perf_counter()
-            if need or observe_fn is None:
-                res = step_fn(t, obs["rgb"], **kwargs)
-            else:
-                res = observe_fn(t, obs["rgb"], **kwargs)
+            res = session.step(inp) if need else session.observe(inp)
             result.latencies.append((time.perf_counter() - t0) * 1e3)
-            timing = getattr(res, "timing", None)
-            if isinstance(timing, dict) and "total_ms" in timing:
-                result.server_latencies.append(float(timing["total_ms"]))
+            if "total_ms" in res.timing:
+                result.server_latencies.append(float(res.timing["total_ms"]))
             if need:
                 steps, actions = _chunk_of(res)
                 executor.add_chunk(steps, actions)
@@ -217,11 +192,10 @@ def run_episode(
                 result.failed_early = True
                 break
     finally:
-        if session is not None and hasattr(session, "close"):
-            try:
-                session.close()
-            except Exception:  # the episode outcome matters more than a half-closed stream
-                log.exception("closing the stream session failed")
+        try:
+            session.close()
+        except Exception:  # the episode outcome matters more than a half-closed stream
+            log.exception("closing the stream session failed")
         try:
             result.summary = client.end_episode(ep.episode_id, success=result.success)
         except Exception:

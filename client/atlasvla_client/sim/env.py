@@ -36,24 +36,31 @@ import os
 import sys
 import time
 from dataclasses import dataclass
-from typing import Any, Optional, Union
+from typing import TYPE_CHECKING, Any, Iterator, List, Optional, Tuple, Union
 
 import numpy as np
+import pybullet_data
+
+from .geometry import invert_pose, matrix_to_quat, pose_matrix, quat_to_matrix, rot_x, so3_exp, so3_log
+
+if TYPE_CHECKING:
+    from .tasks import Task
 
 
 def _c_fflush() -> None:
-    try:
-        import ctypes
+    """Flush C stdio buffers, so what C code printed lands before a file descriptor is swapped."""
+    import ctypes
 
+    try:
         ctypes.CDLL(None).fflush(None)
-    except Exception:
-        pass
+    except (OSError, AttributeError):  # no C library handle on this platform: nothing buffered to flush
+        return
 
 
 @contextlib.contextmanager
-def _quiet_c_stdout():
+def _quiet_c_stdout() -> Iterator[None]:
     """Silence what pybullet's C code prints ("pybullet build time" on stderr, "argv[0]=" on stdout)."""
-    saved = []
+    saved: List[Tuple[int, int]] = []
     try:
         for stream in (sys.stdout, sys.stderr):
             try:
@@ -75,10 +82,7 @@ def _quiet_c_stdout():
 
 with _quiet_c_stdout():
     import pybullet as p
-import pybullet_data
-from pybullet_utils import bullet_client
-
-from .geometry import invert_pose, matrix_to_quat, pose_matrix, quat_to_matrix, rot_x, so3_exp, so3_log
+    from pybullet_utils import bullet_client  # type: ignore[import-untyped]  # pybullet ships no type hints
 
 log = logging.getLogger(__name__)
 
@@ -218,7 +222,7 @@ class PandaTabletopEnv:
         self.slow_frames = 0
 
         self._default_task = task
-        self.task = None
+        self.task: Optional[Task] = None
         self.seed: Optional[int] = None
         self.rng = np.random.default_rng(0)
         self.step_count = 0
@@ -282,7 +286,7 @@ class PandaTabletopEnv:
         infos = [P.getJointInfo(self._robot, j) for j in (*ARM_JOINTS, *FINGER_JOINTS)]
         self._ll = [i[8] for i in infos]
         self._ul = [i[9] for i in infos]
-        self._jr = [u - l for l, u in zip(self._ll, self._ul)]
+        self._jr = [hi - lo for lo, hi in zip(self._ll, self._ul)]
         for f in FINGER_JOINTS:
             P.changeDynamics(self._robot, f, lateralFriction=2.0, spinningFriction=0.01)
 
@@ -412,7 +416,8 @@ class PandaTabletopEnv:
         task = task if task is not None else self._default_task
         if task is None:
             raise ValueError("no task: pass task= to reset() or to the constructor")
-        self.task = make_task(task) if isinstance(task, str) else task
+        task_obj = make_task(task) if isinstance(task, str) else task
+        self.task = task_obj
         self.objects = {}
         self._build()  # a fresh world each episode: nothing leaks from the previous one
         self.seed = int(seed)
@@ -422,13 +427,13 @@ class PandaTabletopEnv:
         self.slow_frames = 0
         self._gripper_cmd = 0.0
         self.set_joint_positions(HOME_JOINTS)
-        self.task.reset(self, self.rng)  # places objects, may move the arm to its start pose
+        task_obj.reset(self, self.rng)  # places objects, may move the arm to its start pose
         # let objects settle with the arm holding still
         self._hold_q = self.joint_positions()
         self._apply_arm(self._hold_q)
         for _ in range(24):
             self._p.stepSimulation()
-        self.task.update(self)
+        task_obj.update(self)
         return self.observe()
 
     def step(self, action) -> dict:
@@ -455,6 +460,8 @@ class PandaTabletopEnv:
             self._apply_arm(q0 + alpha * (q1 - q0))
             self._p.stepSimulation()
         self.step_count += 1
+        if self.task is None:
+            raise RuntimeError("step() before reset()")
         self.task.update(self)
         return self.observe()
 
@@ -554,8 +561,8 @@ class PandaTabletopEnv:
             for client in (self._p, self._kin):
                 try:
                     client.disconnect()
-                except Exception:  # already gone
-                    pass
+                except p.error as exc:  # the physics server is already gone
+                    log.debug("pybullet client already disconnected: %s", exc)
 
     def __enter__(self):
         return self
@@ -566,5 +573,5 @@ class PandaTabletopEnv:
     def __del__(self):
         try:
             self.close()
-        except Exception:
+        except Exception:  # a finalizer must not raise (e.g. at interpreter exit, or after a failed __init__)
             pass

@@ -280,7 +280,7 @@ class ScriptedExpert:
     def _action(self, pos, R, goal, yaw, grip, fast, noise=True) -> np.ndarray:
         d = np.asarray(goal, dtype=np.float64) - pos
         vmax = self.v_fast if fast else self.v_slow
-        n = np.linalg.norm(d)
+        n = float(np.linalg.norm(d))
         if n > vmax:
             d *= vmax / n
         if noise and self.sigma > 0:

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import logging
 import os
-from typing import Optional, Sequence
+from typing import List, Optional, Sequence
 
 import numpy as np
+import numpy.typing as npt
 
 __all__ = ["compose_frame", "save_video"]
+
+log = logging.getLogger(__name__)
 
 
 def _resize_to_height(img: np.ndarray, h: int) -> np.ndarray:
@@ -36,16 +40,19 @@ def save_video(path: str, frames: Sequence[np.ndarray], fps: float = 10.0) -> st
 
     if not frames:
         raise ValueError("no frames to save")
-    frames = [np.asarray(f, dtype=np.uint8) for f in frames]
+    arrays = [np.asarray(f, dtype=np.uint8) for f in frames]
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     if not path.lower().endswith(".gif"):
         try:
             # even frame sizes keep H.264 encoders happy
-            h, w = frames[0].shape[:2]
-            frames_even = [f[: h - h % 2, : w - w % 2] for f in frames]
+            h, w = arrays[0].shape[:2]
+            frames_even: List[npt.ArrayLike] = [f[: h - h % 2, : w - w % 2] for f in arrays]
             imageio.mimsave(path, frames_even, fps=fps, macro_block_size=1)
             return path
-        except Exception:  # no ffmpeg backend: fall back to GIF
-            path = os.path.splitext(path)[0] + ".gif"
-    imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
+        except Exception as exc:  # no ffmpeg backend: fall back to GIF
+            gif = os.path.splitext(path)[0] + ".gif"
+            log.warning("cannot write %s (%s); writing %s instead", path, exc, gif)
+            path = gif
+    gif_frames: List[npt.ArrayLike] = list(arrays)
+    imageio.mimsave(path, gif_frames, duration=1000.0 / fps, loop=0)
     return path

@@ -1,0 +1,151 @@
+"""What the sync and the async client share: configuration, channel credentials and options, the
+request builder and the retry policy."""
+
+from __future__ import annotations
+
+import math
+import os
+from typing import Any, List, Optional, Tuple, Union
+
+import grpc
+
+from atlasvla_client._proto import policy_pb2
+from atlasvla_client.errors import ContractError, PolicyError
+from atlasvla_client.requests import RequestBuilder, StepInput
+from atlasvla_client.retry import RetryPolicy
+from atlasvla_client.tensors import DEFAULT_RIGID_TOL
+
+__all__ = ["ClientBase", "DEFAULT_MAX_MESSAGE_BYTES", "PathOrBytes", "StreamErrors"]
+
+#: Default send / receive limit, bytes (a 224x224 raw frame plus depth is ~250 KB).
+DEFAULT_MAX_MESSAGE_BYTES = 32 * 1024 * 1024
+USER_AGENT = "atlasvla-client/0.1.0"
+
+PathOrBytes = Union[str, "os.PathLike[str]", bytes]
+
+
+def _read_pem(value: Optional[PathOrBytes], what: str) -> Optional[bytes]:
+    if value is None:
+        return None
+    if isinstance(value, (bytes, bytearray)):
+        return bytes(value)
+    path = os.fspath(value)
+    try:
+        with open(path, "rb") as fh:
+            return fh.read()
+    except OSError as exc:
+        raise ValueError(f"cannot read {what} from {path!r}: {exc}") from exc
+
+
+class StreamErrors:
+    """The client-side failures of a ``StreamSteps`` session, as :class:`PolicyError` / :class:`ContractError`."""
+
+    METHOD = "StreamSteps"
+
+    @classmethod
+    def closed(cls) -> PolicyError:
+        """The session was closed by the caller."""
+        return PolicyError(grpc.StatusCode.CANCELLED, "stream session is closed", cls.METHOD)
+
+    @classmethod
+    def no_answer(cls, request: policy_pb2.StepRequest, timeout_s: float) -> PolicyError:
+        """No response within the per-step deadline."""
+        return PolicyError(
+            grpc.StatusCode.DEADLINE_EXCEEDED,
+            f"no response to step {request.step_index} within {timeout_s:g} s",
+            cls.METHOD,
+        )
+
+    @staticmethod
+    def mismatch(request: policy_pb2.StepRequest, resp: policy_pb2.StepResponse) -> Optional[ContractError]:
+        """A stream answers its requests in order: the ``ContractError`` if ``resp`` is for another step."""
+        if resp.step_index == request.step_index:
+            return None
+        return ContractError("step_index", f"stream answered step {resp.step_index} to request {request.step_index}")
+
+
+class ClientBase:
+    """Configuration, channel credentials, request building and retrying shared by both clients.
+
+    Attributes:
+        requests: the :class:`~atlasvla_client.requests.RequestBuilder` (image encoding, validation).
+        retry: the :class:`~atlasvla_client.retry.RetryPolicy` of every call.
+    """
+
+    def __init__(
+        self,
+        target: str,
+        *,
+        token: Optional[str] = None,
+        tls_root_cert: Optional[PathOrBytes] = None,
+        tls_client_cert: Optional[PathOrBytes] = None,
+        tls_client_key: Optional[PathOrBytes] = None,
+        tls: Optional[bool] = None,
+        server_name_override: Optional[str] = None,
+        timeout_s: float = 10.0,
+        retries: int = 3,
+        backoff_initial_s: float = 0.05,
+        backoff_max_s: float = 2.0,
+        jpeg_quality: int = 90,
+        image_encoding: str = "jpeg",
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        validate: bool = True,
+        rigid_tol: float = DEFAULT_RIGID_TOL,
+    ) -> None:
+        """
+        Args:
+            target: ``host:port`` (any gRPC target string).
+            token: bearer token, sent as metadata ``authorization: Bearer <token>`` on every call.
+            tls_root_cert: PEM bytes, or a path to them, of the CA that signed the server cert.
+                Giving any TLS argument (or ``tls=True``) makes the channel TLS; with ``tls=True``
+                and no root cert the system roots are used.
+            tls_client_cert, tls_client_key: PEM bytes or paths, for mutual TLS (both or neither).
+            tls: force TLS on (True) or off (False); default: on iff a TLS file is given.
+            server_name_override: TLS name to verify instead of the target host (tests, IPs).
+            timeout_s: deadline of each call attempt (for streams: of each step), seconds.
+            retries: extra attempts on ``UNAVAILABLE`` (0 disables retrying).
+            backoff_initial_s, backoff_max_s: exponential backoff between attempts, seconds
+                (doubled per attempt, capped, with 50-100 % jitter).
+            jpeg_quality: 1..100, for ``image_encoding="jpeg"``.
+            image_encoding: how numpy frames are sent: ``"jpeg"``, ``"png"`` or ``"raw"``.
+            max_message_bytes: channel send / receive limit, bytes.
+            validate: check poses / gripper / intrinsics client-side before sending (fail fast).
+            rigid_tol: tolerance of the client-side pose rigidity check (see ``check_rigid``).
+        """
+        if not (timeout_s > 0 and math.isfinite(timeout_s)):
+            raise ValueError(f"timeout_s must be finite and > 0, got {timeout_s}")
+        if (tls_client_cert is None) != (tls_client_key is None):
+            raise ValueError("mutual TLS needs both tls_client_cert and tls_client_key")
+        if token is not None and (not token or any(c in token for c in "\r\n")):
+            raise ValueError("token must be a non-empty single-line string")
+        self.requests = RequestBuilder(image_encoding, int(jpeg_quality), bool(validate), float(rigid_tol))
+        self.retry = RetryPolicy(int(retries), float(backoff_initial_s), float(backoff_max_s))
+        self.target = target
+        self.timeout_s = float(timeout_s)
+        self.max_message_bytes = int(max_message_bytes)
+        self._metadata: Tuple[Tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
+        root = _read_pem(tls_root_cert, "tls_root_cert")
+        cert = _read_pem(tls_client_cert, "tls_client_cert")
+        key = _read_pem(tls_client_key, "tls_client_key")
+        use_tls = tls if tls is not None else any(v is not None for v in (root, cert, key))
+        if not use_tls and any(v is not None for v in (root, cert, key)):
+            raise ValueError("TLS files given but tls=False")
+        self._credentials: Optional[grpc.ChannelCredentials] = (
+            grpc.ssl_channel_credentials(root_certificates=root, private_key=key, certificate_chain=cert)
+            if use_tls
+            else None
+        )
+        opts: List[Tuple[str, Any]] = [
+            ("grpc.max_send_message_length", self.max_message_bytes),
+            ("grpc.max_receive_message_length", self.max_message_bytes),
+            ("grpc.primary_user_agent", USER_AGENT),
+        ]
+        if server_name_override:
+            opts.append(("grpc.ssl_target_name_override", server_name_override))
+        self._options = tuple(opts)
+
+    def build_step_request(
+        self, episode_id: str, inp: StepInput, *, memory_only: bool = False
+    ) -> policy_pb2.StepRequest:
+        """The ``StepRequest`` this client sends for ``inp`` (see :meth:`RequestBuilder.step`)."""
+        return self.requests.step(episode_id, inp, memory_only=memory_only)
