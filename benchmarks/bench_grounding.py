@@ -30,7 +30,7 @@ from atlasvla.model.config import get_preset  # noqa: E402
 from atlasvla.model.network import AtlasVLA  # noqa: E402
 from atlasvla.model.normalize import ActionStats  # noqa: E402
 from atlasvla.training.clips import clip_loss, collate_clips, param_groups, prepare_episode  # noqa: E402
-from atlasvla.training.train import load_dataset  # noqa: E402
+from atlasvla.training.loop import load_dataset  # noqa: E402
 
 VARIANTS = {
     "base": dict(keypoints=0, subgoal_loss_weight=0.0, subgoal_cond=False),
@@ -53,7 +53,10 @@ def _read_subgoal(model, train_clip, held_clip) -> np.ndarray:
         if model.subgoal_head is not None:
             return model.predict_subgoal(held).numpy()
         tr = _conditions(model, train_clip)  # linear probe on the conditions
-        feat = lambda c: np.c_[torch.cat([c.ego.flatten(1), c.world.flatten(1)], -1).numpy(), np.ones(c.ego.shape[0])]
+
+        def feat(c):
+            return np.c_[torch.cat([c.ego.flatten(1), c.world.flatten(1)], -1).numpy(), np.ones(c.ego.shape[0])]
+
         w, *_ = np.linalg.lstsq(feat(tr), train_clip.subgoal[:, 0, :3].numpy(), rcond=1e-3)
         return feat(held) @ w
     finally:

@@ -3,10 +3,9 @@ update at full capacity, and parameter counts. Prints a table and JSON (--json F
 
     python benchmarks/bench_model.py [--threads 1 2] [--repeats 30] [--checkpoint model/checkpoints/tiny-pick-place]
 
-Without --checkpoint it times the `tiny` preset; with it, that checkpoint's own config (the bundled one
-adds the keypoint stem and the subgoal-conditioned denoiser to `tiny`).
+Without --checkpoint it times the `tiny` preset; with it, that checkpoint's own config.
 
-Targets (issue 2): world-memory update at capacity <= 5% of a tiny step; a tiny step for one episode
+Targets: world-memory update at capacity <= 5% of a tiny step; a tiny step for one episode
 <= 60 ms on 2 cores with 10 DDIM steps and CFG.
 """
 
@@ -15,7 +14,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
 import time
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -26,6 +24,7 @@ import torch  # noqa: E402
 from atlasvla.model.info import count_parameters  # noqa: E402
 from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation  # noqa: E402
 from atlasvla.model.world_memory import empty_world_memory, update_world_memory  # noqa: E402
+from atlasvla_client.latency import latency_summary  # noqa: E402
 
 
 def _spec(i, size):
@@ -60,7 +59,7 @@ def bench_step(policy, B, repeats, size):
         state = out.state
         if t >= 5:
             times.append(dt * 1e3)
-    return statistics.median(times)
+    return latency_summary(times)["p50_ms"]
 
 
 def bench_world_update(cfg, B, repeats):
@@ -98,7 +97,7 @@ def bench_world_update(cfg, B, repeats):
         )
         times.append((time.perf_counter() - t0) * 1e3)
     assert int(mem.num_tokens().max()) <= C
-    return statistics.median(times)
+    return latency_summary(times)["p50_ms"]
 
 
 def main() -> None:
@@ -145,11 +144,13 @@ def main() -> None:
         "targets": {"step_ms_1ep": 60.0, "world_update_share": 0.05},
     }
     print(
-        f"{'threads':>7} {'step 1 ep':>10} {'step 8 ep':>10} {'per ep @8':>10} {'world@cap 1':>12} {'world@cap 8':>12} {'share 1':>8} {'share 8':>8}"
+        f"{'threads':>7} {'step 1 ep':>10} {'step 8 ep':>10} {'per ep @8':>10} "
+        f"{'world@cap 1':>12} {'world@cap 8':>12} {'share 1':>8} {'share 8':>8}"
     )
     for r in rows:
         print(
-            f"{r['threads']:>7} {r['step_ms_1ep']:>8.1f}ms {r['step_ms_8ep']:>8.1f}ms {r['step_ms_per_ep_at_8']:>8.1f}ms "
+            f"{r['threads']:>7} {r['step_ms_1ep']:>8.1f}ms {r['step_ms_8ep']:>8.1f}ms "
+            f"{r['step_ms_per_ep_at_8']:>8.1f}ms "
             f"{r['world_update_full_ms_1ep']:>10.2f}ms {r['world_update_full_ms_8ep']:>10.2f}ms "
             f"{r['world_update_share_1ep'] * 100:>7.1f}% {r['world_update_share_8ep'] * 100:>7.1f}%"
         )

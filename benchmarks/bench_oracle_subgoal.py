@@ -72,7 +72,7 @@ def _run(checkpoint: str, mode: str, seeds: list[int], image_size: int, task: st
             log = []
             first: list[str] = []
 
-            def on_step(t, obs, a):
+            def on_step(t, obs, a, first=first, log=log):
                 if not first:
                     first.append(env.task.info["targets"][0])
                 log.append((obs["ee_pose"][:3, 3].copy(), float(a[6]), env.object_position(first[0]).copy()))

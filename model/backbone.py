@@ -16,6 +16,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .config import AtlasConfig
 from .layers import EncoderBlock
 
 BOS, EOS, PAD = 256, 257, 258
@@ -36,7 +37,7 @@ def tokenize(texts: list[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor
 
 
 class TinyBackbone(nn.Module):
-    def __init__(self, cfg) -> None:
+    def __init__(self, cfg: AtlasConfig) -> None:
         super().__init__()
         d = cfg.d_model
         self.embed = nn.Embedding(cfg.vocab_size, d)
@@ -146,7 +147,7 @@ class LlamaLayer(nn.Module):
 class LlamaBackbone(nn.Module):
     """Decoder-only LLaMA-2 (causal). The intent queries come last, so they attend to every token."""
 
-    def __init__(self, cfg) -> None:
+    def __init__(self, cfg: AtlasConfig) -> None:
         super().__init__()
         d = cfg.d_model
         hidden = int(round(d * cfg.backbone_ffn_mult))
@@ -154,7 +155,16 @@ class LlamaBackbone(nn.Module):
         self.layers = nn.ModuleList([LlamaLayer(d, cfg.backbone_heads, hidden) for _ in range(cfg.backbone_depth)])
         self.norm = RMSNorm(d)
 
-    def forward(self, text_ids, text_mask, visual, world, proprio, queries) -> torch.Tensor:
+    def forward(
+        self,
+        text_ids: torch.Tensor,
+        text_mask: torch.Tensor,
+        visual: torch.Tensor,
+        world: torch.Tensor | None,
+        proprio: torch.Tensor | None,
+        queries: torch.Tensor,
+    ) -> torch.Tensor:
+        """As TinyBackbone.forward (text ids [B, Lt] embedded by LLaMA's own table) -> Z_ego [B, N, d]."""
         parts = [self.embed_tokens(text_ids), visual] + [p for p in (world, proprio) if p is not None] + [queries]
         x = torch.cat(parts, 1)
         B, L, _ = x.shape
@@ -166,7 +176,7 @@ class LlamaBackbone(nn.Module):
         return self.norm(x[:, -queries.shape[1] :])
 
 
-def load_llama_weights(module: LlamaBackbone, folder: str | Path) -> None:
+def load_llama_weights(module: nn.Module, folder: str | Path) -> None:
     """Load Hugging Face-layout LLaMA weights (`model.safetensors` or sharded with an index JSON)
     from a local folder into `module` by name. Strict: every tensor must be present with its shape."""
     from safetensors.torch import load_file
@@ -189,5 +199,5 @@ def load_llama_weights(module: LlamaBackbone, folder: str | Path) -> None:
     module.load_state_dict({k: state[k] for k in own}, strict=True)
 
 
-def build_backbone(cfg) -> nn.Module:
+def build_backbone(cfg: AtlasConfig) -> nn.Module:
     return TinyBackbone(cfg) if cfg.backbone == "transformer" else LlamaBackbone(cfg)

@@ -46,13 +46,33 @@ def save_checkpoint(
     return folder
 
 
+# Config fields that checkpoints written before the field existed lack, with the value those
+# checkpoints were trained with (their network had no keypoint stem, no subgoal head, no subgoal
+# condition). The dataclass defaults are the `tiny` preset's, which differ.
+LEGACY_CONFIG: dict[str, Any] = {
+    "keypoints": 0,
+    "subgoal_loss_weight": 0.0,
+    "subgoal_cond": False,
+    "subgoal_final": False,
+}
+
+
+def config_from_json(data: Any) -> AtlasConfig:
+    """A checkpoint's config.json (parsed) -> AtlasConfig; fields it lacks take their LEGACY_CONFIG
+    value, else the default. ConfigError on unknown fields, wrong types or invalid values."""
+    if not isinstance(data, dict):
+        raise ConfigError("config must be a JSON object")
+    return AtlasConfig.from_dict({**{k: v for k, v in LEGACY_CONFIG.items() if k not in data}, **data})
+
+
 def read_config(folder: str | Path) -> tuple[AtlasConfig, ActionStats]:
+    """The config and action statistics of the checkpoint in `folder`, or CheckpointError."""
     folder = Path(folder)
     for name in (WEIGHTS, CONFIG, NORM):
         if not (folder / name).is_file():
             raise CheckpointError(f"{folder} is not a checkpoint: missing {name}")
     try:
-        cfg = AtlasConfig.from_dict(json.loads((folder / CONFIG).read_text()))
+        cfg = config_from_json(json.loads((folder / CONFIG).read_text()))
         stats = ActionStats.from_dict(json.loads((folder / NORM).read_text()))
     except (json.JSONDecodeError, ConfigError, ValueError) as e:
         raise CheckpointError(f"{folder}: {e}") from e

@@ -1,12 +1,16 @@
 """One frozen, validated configuration for the AtlasVLA network, with named presets.
 
-Defaults follow the paper's Appendix (Table "Training and model hyperparameters"):
-chunk 16, DDIM 10 steps, CFG 1.5, condition dropout 0.1, world capacity 2048, voxel 0.025 m,
-2 ego-retrieval layers, 4 world-retrieval layers, 4 ego-working tokens; ego bank length 16
-(Appendix ablation "Memory length").
+The defaults are the `tiny` preset: a from-scratch network small enough to train and serve on a CPU.
+`paper` swaps in the paper's pretrained encoders and backbone sizes.
 
-Values the paper leaves open are our choices and say so below (window W, decay lambda, sizes
-of the `tiny` preset).
+Memory and action-expert values follow the paper's Appendix (Table "Training and model
+hyperparameters"): chunk 16, DDIM 10 steps, CFG 1.5, condition dropout 0.1, world capacity 2048,
+voxel 0.025 m, 2 ego-retrieval layers, 4 world-retrieval layers, 4 ego-working tokens; ego bank
+length 16 (Appendix ablation "Memory length"). Values the paper leaves open are our choices and say
+so below (window W, decay lambda, the sizes of `tiny`, the keypoint stem and the subgoal path).
+
+Checkpoints store every field; `checkpoint.read_config` fills fields that an older checkpoint's
+config.json lacks with the values that checkpoint was trained with.
 """
 
 from __future__ import annotations
@@ -33,6 +37,8 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class AtlasConfig:
+    """The network's hyperparameters; validated on construction (`ConfigError`). Defaults: `tiny`."""
+
     preset: str = "tiny"
 
     # --- observation -----------------------------------------------------------------------
@@ -46,9 +52,9 @@ class AtlasConfig:
     depth_weights: str = ""  # local Depth Anything folder (HF layout); "" = the learned depth head
     backbone_weights: str = ""  # local LLaMA folder (HF layout) for backbone="llama2"
     # Ours, not in the paper: n 3D spatial-softmax keypoints of the current frame (encoders.py) added to
-    # the intent queries Q_ego, relative to the end effector. For a from-scratch encoder (`tiny`: 8);
-    # 0 = off (class default: older checkpoints, and `paper`, whose pretrained encoders localise already).
-    keypoints: int = 0
+    # the intent queries Q_ego, relative to the end effector. For a from-scratch encoder; 0 = off
+    # (`paper`, whose pretrained encoders localise already).
+    keypoints: int = 8
     keypoint_stride: int = 2  # pixels per keypoint cell side (at image_size)
     depth_min_m: float = 0.02  # sensor depth outside [min, max] gets confidence 0
     depth_max_m: float = 3.0
@@ -94,23 +100,21 @@ class AtlasConfig:
     # be at the demonstration's next gripper event, relative to now, base frame) from (C_ego, C_world).
     # Derived from ee_pose + actions alone (no privileged state), so any dataset has it. It gives the
     # conditioning a direct, noise-free signal for "where is the object", which the diffusion loss
-    # alone teaches a from-scratch encoder only slowly. 0 = off (class default: older checkpoints and
-    # the `paper` preset); the `tiny` preset uses 1.0. Unused at inference.
-    subgoal_loss_weight: float = 0.0
+    # alone teaches a from-scratch encoder only slowly. 0 = off (`paper`). Unused at inference.
+    subgoal_loss_weight: float = 1.0
     subgoal_scale_m: float = 0.1  # metres per unit of the regressed subgoal offset
     # Ours: feed the predicted subgoal (detached, so only its own loss trains the head) into the action
     # denoiser as a global conditioning vector added to every action token, like the diffusion step
     # embedding. The DiT's cross-attention reads the subgoal from (C_ego, C_world) only slowly; this
     # hands it "where to go next" directly. Zero-initialised, so switching it on in a trained model
     # changes nothing until it trains; dropped together with the conditions (classifier-free
-    # guidance's unconditional branch sees none). Needs subgoal_loss_weight > 0. On in `tiny`, off in
-    # `paper` and in checkpoints that predate it.
-    subgoal_cond: bool = False
+    # guidance's unconditional branch sees none). Needs subgoal_loss_weight > 0. Off in `paper`.
+    subgoal_cond: bool = True
     # Ours: the subgoal after the demonstration's last gripper event is where the demonstration ends
     # (its final end-effector position) instead of none. A task whose last move has no gripper event
     # (return-to-start: grasp, then carry back to a pose that only memory holds) then still has a
     # target to regress, and the head (and the denoiser through subgoal_cond) is told where that move
-    # goes. Training targets only (training.subgoal_targets); off in checkpoints that predate it.
+    # goes. Training targets only (training.subgoal_targets).
     subgoal_final: bool = False
 
     # --- ablations (inference and training) ------------------------------------------------
@@ -221,12 +225,13 @@ def _validate(c: AtlasConfig) -> None:
 
 
 def _tiny() -> AtlasConfig:
-    return AtlasConfig(preset="tiny", subgoal_loss_weight=1.0, keypoints=8, subgoal_cond=True)
+    return AtlasConfig(preset="tiny")
 
 
 def _paper() -> AtlasConfig:
     # DINOv2 + SigLIP at 224 with patch 14 -> 16 x 16 = 256 patches; LLaMA-2 7B (OpenVLA) backbone;
-    # a DiT of ~300M parameters (d=1024, 14 blocks of self + ego + world attention + FFN).
+    # a DiT of ~300M parameters (d=1024, 14 blocks of self + ego + world attention + FFN). The paper's
+    # losses and conditioning only: no keypoint stem, no subgoal head or subgoal condition.
     return AtlasConfig(
         preset="paper",
         image_size=224,
@@ -247,6 +252,9 @@ def _paper() -> AtlasConfig:
         dit_depth=14,
         dit_heads=16,
         world_capacity=2048,
+        keypoints=0,
+        subgoal_loss_weight=0.0,
+        subgoal_cond=False,
     )
 
 

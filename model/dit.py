@@ -16,7 +16,7 @@ from __future__ import annotations
 import torch
 import torch.nn as nn
 
-from .layers import Attention, FeedForward, sinusoidal
+from .layers import Attention, FeedForward, sinusoidal, zero_init_mlp
 
 
 class DiTBlock(nn.Module):
@@ -58,16 +58,14 @@ class ActionDenoiser(nn.Module):
         self.t_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
         self.ctx_ego = nn.Linear(context_dim, dim)
         self.ctx_world = nn.Linear(context_dim, dim)
-        self.goal = None  # optional global condition g [B, goal_dim] (config: subgoal_cond)
-        if goal_dim > 0:
-            self.goal = nn.Sequential(nn.Linear(goal_dim, dim), nn.SiLU(), nn.Linear(dim, dim))
-            nn.init.zeros_(self.goal[-1].weight)  # starts as a no-op on a trained denoiser
-            nn.init.zeros_(self.goal[-1].bias)
-        self.blocks = nn.ModuleList([DiTBlock(dim, heads, mult, world_cond) for _ in range(depth)])
+        # optional global condition g [B, goal_dim] (config: subgoal_cond); a no-op on a trained denoiser at first
+        self.goal = zero_init_mlp(goal_dim, dim, dim, nn.SiLU()) if goal_dim > 0 else None
+        blocks = [DiTBlock(dim, heads, mult, world_cond) for _ in range(depth)]
+        self.blocks = nn.ModuleList(blocks)
         self.norm = nn.LayerNorm(dim)
         self.out = nn.Linear(dim, action_dim)  # the action decoder
-        for b in self.blocks:  # small residual outputs; Q/K/V keep their normal init
-            for m in (b.self_attn.out, b.ego_attn.out, b.world_attn.out, b.ffn.net[-1]):
+        for b in blocks:  # small residual outputs; Q/K/V keep their normal init
+            for m in (b.self_attn.out, b.ego_attn.out, b.world_attn.out, b.ffn.output_layer):
                 nn.init.normal_(m.weight, std=0.02 / (2 * depth) ** 0.5)
                 nn.init.zeros_(m.bias)
 

@@ -14,6 +14,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .config import AtlasConfig
 from .geometry import back_project, patch_centres
 from .layers import EncoderBlock
 
@@ -23,6 +24,9 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 class ViT(nn.Module):
     """Patch embedding + learned positions + pre-norm blocks: img [B,3,S,S] in [0,1] -> [B, P, dim]."""
+
+    mean: torch.Tensor  # buffers [1, 3, 1, 1]: ImageNet normalisation
+    std: torch.Tensor
 
     def __init__(self, image_size: int, patch: int, dim: int, depth: int, heads: int, mult: float = 4.0) -> None:
         super().__init__()
@@ -88,6 +92,8 @@ class SpatialKeypoints3D(nn.Module):
     -> keypoints [B, n, 3] metres, base frame.
     """
 
+    uv: torch.Tensor  # buffer [C, 2]: pixel centres of the cells
+
     def __init__(self, n: int, image_size: int, stride: int, hidden: int = 16) -> None:
         super().__init__()
         self.stride = stride
@@ -120,7 +126,7 @@ class SpatialKeypoints3D(nn.Module):
         return attn @ pts  # [B, n, 3]
 
 
-def build_vision(cfg) -> nn.Module:
+def build_vision(cfg: AtlasConfig) -> nn.Module:
     if cfg.vision == "vit":
         return ViT(cfg.image_size, cfg.patch_size, cfg.vision_dim, cfg.vision_depth, cfg.vision_heads)
     return DualViT(cfg.image_size, cfg.patch_size)

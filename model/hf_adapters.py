@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any, Callable
 
 import torch
 import torch.nn as nn
@@ -25,8 +26,15 @@ class AdapterError(ValueError):
 
 
 def _load_local(
-    folder: Path, config_cls, model_cls, *, sub_config: str | None = None, prefix_keep: str | None = None
+    folder: Path,
+    config_cls: Callable[..., Any],
+    model_cls: Callable[[Any], nn.Module],
+    *,
+    sub_config: str | None = None,
+    prefix_keep: str | None = None,
 ) -> nn.Module:
+    """A transformers model class built from `folder`/config.json, weights loaded strictly from
+    `folder`/model.safetensors (names mapped through `prefix_keep` when given)."""
     from safetensors.torch import load_file
 
     cfg_path, w_path = folder / "config.json", folder / "model.safetensors"
@@ -61,6 +69,11 @@ def _load_local(
 class PretrainedDualVision(nn.Module):
     """DINOv2 + SigLIP patch features: img [B, 3, S, S] in [0, 1] -> [B, P, D_dino + D_siglip] (frozen)."""
 
+    dino: Any  # transformers models (untyped)
+    siglip: Any
+    in_mean: torch.Tensor  # buffers [1, 3, 1, 1]: ImageNet normalisation
+    in_std: torch.Tensor
+
     def __init__(self, folder: str | Path) -> None:
         super().__init__()
         from transformers import Dinov2Config, Dinov2Model, SiglipVisionConfig, SiglipVisionModel
@@ -93,6 +106,10 @@ class PretrainedDualVision(nn.Module):
 
 class PretrainedDepth(nn.Module):
     """Depth Anything (metric head): img [B, 3, S, S] in [0, 1] -> (depth [B, S, S] metres, confidence)."""
+
+    net: Any  # a transformers model (untyped)
+    in_mean: torch.Tensor  # buffers [1, 3, 1, 1]: ImageNet normalisation
+    in_std: torch.Tensor
 
     def __init__(self, folder: str | Path) -> None:
         super().__init__()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import Any
 
 import torch
 
@@ -35,21 +36,26 @@ def count_parameters(model: torch.nn.Module) -> dict[str, int]:
     return counts
 
 
-def describe(preset: str | None = None, checkpoint: str | None = None, ablations: list[str] | None = None) -> dict:
+def describe(
+    preset: str | None = None, checkpoint: str | None = None, ablations: list[str] | None = None
+) -> dict[str, Any]:
+    """The resolved config and parameter counts of a preset or a checkpoint (with its action statistics)."""
     from .checkpoint import read_config
     from .config import get_preset
     from .network import AtlasVLA
 
+    normalization = None
     if checkpoint:
         cfg, stats = read_config(checkpoint)
+        normalization = stats.to_dict()
     else:
-        cfg, stats = get_preset(preset or "tiny"), None
+        cfg = get_preset(preset or "tiny")
     if ablations:
         cfg = cfg.with_ablations(ablations)
     device = "meta" if cfg.preset != "tiny" else "cpu"
     with torch.device(device):
         model = AtlasVLA(cfg)
-    out = {
+    out: dict[str, Any] = {
         "preset": cfg.preset,
         "config": cfg.to_dict(),
         "ablations": cfg.ablations(),
@@ -59,7 +65,7 @@ def describe(preset: str | None = None, checkpoint: str | None = None, ablations
     }
     if checkpoint:
         out["checkpoint"] = str(checkpoint)
-        out["normalization"] = stats.to_dict()
+        out["normalization"] = normalization
     return out
 
 
@@ -76,9 +82,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(info, indent=2))
         return 0
-    print(
-        f"preset: {info['preset']}   tokens/frame: {info['tokens_per_frame']}   ablations: {info['ablations'] or 'none'}"
-    )
+    ablations = info["ablations"] or "none"
+    print(f"preset: {info['preset']}   tokens/frame: {info['tokens_per_frame']}   ablations: {ablations}")
     for k, v in info["config"].items():
         print(f"  {k:24s} {v}")
     print("parameters:")

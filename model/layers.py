@@ -64,11 +64,27 @@ def absorbed_cross_attention(
     return attn.out(o.reshape(B, Lq, D))
 
 
+def zero_init_mlp(n_in: int, hidden: int, n_out: int, act: nn.Module) -> nn.Sequential:
+    """Linear -> act -> Linear whose output layer starts at zero: a path added to a trained network
+    that changes nothing until it trains."""
+    first, last = nn.Linear(n_in, hidden), nn.Linear(hidden, n_out)
+    nn.init.zeros_(last.weight)
+    nn.init.zeros_(last.bias)
+    return nn.Sequential(first, act, last)
+
+
 class FeedForward(nn.Module):
     def __init__(self, dim: int, mult: float = 4.0) -> None:
         super().__init__()
         hidden = int(dim * mult)
         self.net = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
+
+    @property
+    def output_layer(self) -> nn.Linear:
+        """The last projection (hidden -> dim)."""
+        layer = self.net[-1]
+        assert isinstance(layer, nn.Linear)
+        return layer
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.net(x)

@@ -19,7 +19,7 @@ from .dit import ActionDenoiser
 from .ego_memory import EgoBank, consolidate, empty_ego_bank
 from .encoders import DepthHead, SpatialKeypoints3D, build_vision
 from .geometry import back_project, camera_extrinsics, patch_centres, patch_depth, sensor_confidence
-from .layers import fourier3d, sinusoidal
+from .layers import fourier3d, sinusoidal, zero_init_mlp
 from .retrieval import MemoryRetrieval
 from .scheduler import DDIMScheduler
 from .world_memory import WorldMemory, empty_world_memory, update_world_memory
@@ -33,7 +33,7 @@ class MemoryState:
     def detach(self) -> "MemoryState":
         return MemoryState(self.world.detach(), self.ego.detach())
 
-    def select(self, idx) -> "MemoryState":
+    def select(self, idx: torch.Tensor | slice) -> "MemoryState":
         return MemoryState(self.world.select(idx), self.ego.select(idx))
 
     @staticmethod
@@ -43,7 +43,7 @@ class MemoryState:
 
 @dataclass
 class StepBatch:
-    """One observation per episode, already at model resolution S (see policy.preprocess)."""
+    """One observation per episode, already at model resolution S (preprocess.py, batched by policy.preprocess)."""
 
     image: torch.Tensor  # float [B, 3, S, S] in [0, 1], RGB
     depth: torch.Tensor  # float [B, S, S] metres along the optical axis (0 where missing / not sent)
@@ -64,6 +64,11 @@ class Conditions:
 
 
 class AtlasVLA(nn.Module):
+    """The whole network; `observe` is one observation step, `sample` the action chunk (DDIM + CFG)."""
+
+    uv: torch.Tensor  # buffer [P, 2]: pixel centres of the patches
+    vision: nn.Module
+
     def __init__(self, cfg: AtlasConfig) -> None:
         super().__init__()
         self.cfg = cfg
@@ -95,15 +100,9 @@ class AtlasVLA(nn.Module):
         self.keypoints = None  # ours (config.py)
         if cfg.keypoints > 0:
             self.keypoints = SpatialKeypoints3D(cfg.keypoints, cfg.image_size, cfg.keypoint_stride)
-            self.kp_to_queries = nn.Sequential(
-                nn.Linear(3 * cfg.keypoints, d), nn.GELU(), nn.Linear(d, cfg.ego_queries * d)
-            )
-            self.kp_to_cond = nn.Sequential(
-                nn.Linear(3 * cfg.keypoints, d), nn.GELU(), nn.Linear(d, cfg.ego_queries * d)
-            )
-            for m in (self.kp_to_queries[-1], self.kp_to_cond[-1]):  # zero-init: adding the stem to a
-                nn.init.zeros_(m.weight)  # trained model leaves it unchanged
-                nn.init.zeros_(m.bias)
+            # zero-initialised: adding the stem to a trained model leaves it unchanged
+            self.kp_to_queries = zero_init_mlp(3 * cfg.keypoints, d, cfg.ego_queries * d, nn.GELU())
+            self.kp_to_cond = zero_init_mlp(3 * cfg.keypoints, d, cfg.ego_queries * d, nn.GELU())
         self.q_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)  # Q_ego [N, d]
         self.ego_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.ego_retrieval_layers)  # Eq. 8
         self.world_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.world_retrieval_layers)  # Eq. 9
@@ -272,7 +271,9 @@ class AtlasVLA(nn.Module):
         ok = (den > 0.5) & b.has_depth[:, None, None]
         return torch.where(ok, num / den.clamp_min(1e-6), coarse)
 
-    def _depth_loss(self, d_pred, depth, conf_px, has_depth) -> torch.Tensor:
+    def _depth_loss(
+        self, d_pred: torch.Tensor, depth: torch.Tensor, conf_px: torch.Tensor, has_depth: torch.Tensor
+    ) -> torch.Tensor:
         """L1 of log-depth of the learned head against sensor depth (where sent and valid)."""
         s = depth.shape[-1] // d_pred.shape[-1]
         num = F.avg_pool2d((depth * conf_px).unsqueeze(1), s)[:, 0]

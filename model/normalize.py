@@ -7,6 +7,7 @@ Gripper dim 6: kept binary: 0 (open) -> -1, 1 (close) -> +1; decoding thresholds
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -37,11 +38,11 @@ class ActionStats:
         hi = np.maximum(hi, lo + 1e-4)
         return ActionStats(tuple(lo.tolist()) + (0.0,), tuple(hi.tolist()) + (1.0,))
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"names": list(ACTION_NAMES), "q01": list(self.q01), "q99": list(self.q99)}
 
     @staticmethod
-    def from_dict(d: dict) -> "ActionStats":
+    def from_dict(d: dict[str, Any]) -> "ActionStats":
         try:
             return ActionStats(tuple(float(x) for x in d["q01"]), tuple(float(x) for x in d["q99"]))
         except (KeyError, TypeError) as e:

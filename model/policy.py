@@ -18,6 +18,7 @@ import logging
 import time
 from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -27,6 +28,7 @@ from .checkpoint import CheckpointError, load_weights, read_config, save_checkpo
 from .config import AtlasConfig, get_preset
 from .network import AtlasVLA, MemoryState, StepBatch
 from .normalize import ACTION_NAMES, ActionStats
+from .preprocess import intrinsics_matrix, preprocess_frames
 from .world_memory import voxel_centres
 
 log = logging.getLogger(__name__)
@@ -100,13 +102,23 @@ class PolicyState:
 
     @staticmethod
     def stack(states: list["PolicyState"]) -> "PolicyState":
-        kw = {}
-        for f in fields(PolicyState):
-            vals = [getattr(s, f.name) for s in states]
-            kw[f.name] = MemoryState.cat(vals) if f.name == "memory" else torch.cat(vals)
-        return PolicyState(**kw)
+        """Episodes side by side, in order: the inverse of `unstack`."""
 
-    def select(self, idx) -> "PolicyState":
+        def cat(name: str) -> torch.Tensor:
+            return torch.cat([getattr(s, name) for s in states])
+
+        return PolicyState(
+            memory=MemoryState.cat([s.memory for s in states]),
+            text_ids=cat("text_ids"),
+            text_mask=cat("text_mask"),
+            K=cat("K"),
+            size=cat("size"),
+            hand_to_camera=cat("hand_to_camera"),
+            seed=cat("seed"),
+            step=cat("step"),
+        )
+
+    def select(self, idx: torch.Tensor | slice) -> "PolicyState":
         return PolicyState(
             **{
                 f.name: getattr(self, f.name).select(idx) if f.name == "memory" else getattr(self, f.name)[idx]
@@ -140,26 +152,22 @@ def noise_for(seed: int, step: int, shape: tuple[int, ...]) -> torch.Tensor:
     return torch.randn(shape, generator=g)
 
 
-def preprocess(cfg: AtlasConfig, state: PolicyState, obs: list[Observation], device) -> StepBatch:
-    """Resize frames (and depth, nearest) to the model's S x S and scale intrinsics to match."""
-    import cv2
-
+def preprocess(cfg: AtlasConfig, state: PolicyState, obs: list[Observation], device: torch.device) -> StepBatch:
+    """One observation per episode -> the network's input: each frame through `preprocess_frames`
+    (the function training uses too), then batched as tensors on `device`."""
     S = cfg.image_size
     B = len(obs)
     imgs = np.empty((B, S, S, 3), np.uint8)
     depth = np.zeros((B, S, S), np.float32)
     has = np.zeros(B, bool)
-    Ks = state.K.clone()
+    Ks = state.K.clone()  # float64 [B, 3, 3]
     for i, o in enumerate(obs):
-        H, W = o.rgb.shape[:2]
-        imgs[i] = o.rgb if (H, W) == (S, S) else cv2.resize(o.rgb, (S, S), interpolation=cv2.INTER_AREA)
-        if o.depth is not None:
-            d = np.nan_to_num(o.depth.astype(np.float32), nan=0.0, posinf=0.0, neginf=0.0)
-            depth[i] = d if (H, W) == (S, S) else cv2.resize(d, (S, S), interpolation=cv2.INTER_NEAREST)
+        f = preprocess_frames(o.rgb[None], None if o.depth is None else o.depth[None], Ks[i].numpy(), S)
+        imgs[i] = f.rgb[0]
+        if f.depth is not None:
+            depth[i] = f.depth[0]
             has[i] = True
-        sx, sy = S / W, S / H
-        Ks[i, 0] *= sx
-        Ks[i, 1] *= sy
+        Ks[i] = torch.from_numpy(f.K)
     return StepBatch(
         image=torch.from_numpy(imgs).to(device).permute(0, 3, 1, 2).float().div_(255.0),
         depth=torch.from_numpy(depth).to(device),
@@ -191,7 +199,7 @@ class AtlasPolicy:
         return cls(AtlasVLA(cfg), stats or ActionStats.default(), f"untrained:{cfg.preset}:{seed}", device)
 
     @classmethod
-    def from_preset(cls, name: str = "tiny", seed: int = 0, device: str = "cpu", **overrides) -> "AtlasPolicy":
+    def from_preset(cls, name: str = "tiny", seed: int = 0, device: str = "cpu", **overrides: Any) -> "AtlasPolicy":
         return cls.from_config(get_preset(name, **overrides), seed=seed, device=device)
 
     @classmethod
@@ -212,11 +220,11 @@ class AtlasPolicy:
             return cls.from_checkpoint(DEFAULT_CHECKPOINT, device)
         return cls.from_preset("tiny", device=device)
 
-    def save(self, folder: str | Path, meta: dict | None = None) -> Path:
+    def save(self, folder: str | Path, meta: dict[str, Any] | None = None) -> Path:
         return save_checkpoint(folder, self.model, self.config, self.stats, meta)
 
     # ---- description -----------------------------------------------------------------------------
-    def action_space(self) -> dict:
+    def action_space(self) -> dict[str, Any]:
         return {
             "names": list(ACTION_NAMES),
             "mode": "delta_ee",
@@ -235,7 +243,7 @@ class AtlasPolicy:
         ids, mask = tokenize([s.instruction for s in specs], self.config.max_text_tokens)
         K = torch.zeros(B, 3, 3, dtype=torch.float64)
         for i, s in enumerate(specs):
-            K[i] = torch.tensor([[s.fx, 0, s.cx], [0, s.fy, s.cy], [0, 0, 1]], dtype=torch.float64)
+            K[i] = torch.from_numpy(intrinsics_matrix(s.fx, s.fy, s.cx, s.cy))
         return PolicyState(
             memory=self.model.empty_memory(B, self.device),
             text_ids=ids.to(self.device),
@@ -295,7 +303,7 @@ class AtlasPolicy:
             model_ms=(t2 - t1) * 1e3,
         )
 
-    def world_map(self, state: PolicyState, i: int = 0) -> dict:
+    def world_map(self, state: PolicyState, i: int = 0) -> dict[str, Any]:
         """Episode i's world memory as drawable arrays (voxel centres, base frame)."""
         w = state.memory.world
         occ = w.key[i] >= 0

@@ -8,15 +8,18 @@ the memory carries on, detached, from one segment to the next.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
+from typing import Any, TypedDict
 
 import numpy as np
 import torch
 
 from atlasvla.model.backbone import tokenize
 from atlasvla.model.config import AtlasConfig
-from atlasvla.model.network import AtlasVLA, StepBatch
+from atlasvla.model.network import AtlasVLA, MemoryState, StepBatch
 from atlasvla.model.normalize import ActionStats
+from atlasvla.model.preprocess import intrinsics_matrix, preprocess_frames
 
 
 @dataclass
@@ -30,6 +33,20 @@ class EpisodeArrays:
     actions: np.ndarray  # float [T, 7] DELTA_EE + gripper command
     intrinsics: tuple[float, float, float, float, int, int]  # fx, fy, cx, cy, width, height
     hand_to_camera: np.ndarray  # [4, 4]
+    instruction: str
+
+
+class PreparedEpisode(TypedDict):
+    """One episode at model resolution S (`prepare_episode`), ready for `collate_clips`."""
+
+    rgb: np.ndarray  # uint8 [T, 3, S, S]
+    depth: np.ndarray | None  # float32 [T, S, S] metres, 0 = missing; None = no sensor depth
+    K: np.ndarray  # float32 [3, 3] intrinsics at S
+    hand_to_camera: np.ndarray  # float32 [4, 4]
+    ee_pose: np.ndarray  # float32 [T, 4, 4] base frame
+    gripper: np.ndarray  # float32 [T]
+    targets: np.ndarray  # float32 [T, chunk, 7] normalised action chunks
+    subgoal: np.ndarray  # float32 [T, 4] next-subgoal offset + valid flag (subgoal_targets)
     instruction: str
 
 
@@ -48,7 +65,7 @@ class ClipBatch:
     active: torch.Tensor  # bool [B, T] step exists in that episode
     text_ids: torch.Tensor
     text_mask: torch.Tensor
-    subgoal: torch.Tensor | None = None  # float [B, T, 4] next-subgoal offset + valid flag (subgoal_targets)
+    subgoal: torch.Tensor  # float [B, T, 4] next-subgoal offset + valid flag (subgoal_targets)
 
     def step_batch(self, t: int, device: torch.device, step: int) -> StepBatch:
         """Step t of every clip as the model's input, labelled environment step `step`."""
@@ -78,16 +95,14 @@ def chunk_targets(actions: np.ndarray, chunk: int) -> np.ndarray:
     return ext[idx]
 
 
-def param_groups(model: AtlasVLA, keypoint_lr_mult: float, goal_lr_mult: float = 1.0) -> list[dict]:
+def param_groups(model: AtlasVLA, keypoint_lr_mult: float, goal_lr_mult: float = 1.0) -> list[dict[str, Any]]:
     """AdamW parameter groups (key "lr_mult": the multiple of the base LR):
     the keypoint stem (config.keypoints) at `keypoint_lr_mult`: a few thousand conv weights behind a
-    softmax over 4096 cells; alone on the grasp target it found the cube within ~200 steps at 1e-2
-    and not in 300 at 3e-3;
-    the denoiser's subgoal-condition MLP (config.subgoal_cond) at `goal_lr_mult`: zero-initialised
-    and added to a trained DiT, at 1x it moved too little in a fine-tune's budget (80 steps at 5e-4:
-    the first chunk's x still nearly constant, though the subgoal it reads was within 2 cm);
+    softmax over every cell of the frame, slow to move at the base LR;
+    the denoiser's subgoal-condition MLP (config.subgoal_cond) at `goal_lr_mult`: zero-initialised, so
+    when it is added to a trained DiT it must grow from nothing within a fine-tune's few steps;
     everything else at 1x."""
-    groups: dict[str, list] = {"rest": [], "kp": [], "goal": []}
+    groups: dict[str, list[torch.nn.Parameter]] = {"rest": [], "kp": [], "goal": []}
     for n, p in model.named_parameters():
         groups["kp" if n.startswith("keypoints.") else "goal" if n.startswith("denoiser.goal.") else "rest"].append(p)
     mult = {"rest": 1.0, "kp": keypoint_lr_mult, "goal": goal_lr_mult}
@@ -117,26 +132,15 @@ def subgoal_targets(ee_pose: np.ndarray, actions: np.ndarray, scale_m: float, fi
     return out
 
 
-def prepare_episode(ep: EpisodeArrays, cfg: AtlasConfig, stats: ActionStats) -> dict[str, np.ndarray]:
-    """Resize once to the model resolution and normalise the action chunks."""
-    import cv2
-
-    S = cfg.image_size
-    T, H, W = ep.rgb.shape[:3]
-    rgb = (
-        ep.rgb if (H, W) == (S, S) else np.stack([cv2.resize(f, (S, S), interpolation=cv2.INTER_AREA) for f in ep.rgb])
-    )
-    depth = None
-    if ep.depth is not None:
-        d = np.nan_to_num(ep.depth.astype(np.float32))
-        depth = d if (H, W) == (S, S) else np.stack([cv2.resize(f, (S, S), interpolation=cv2.INTER_NEAREST) for f in d])
-    fx, fy, cx, cy, w, h = ep.intrinsics
-    sx, sy = S / w, S / h
-    K = np.array([[fx * sx, 0, cx * sx], [0, fy * sy, cy * sy], [0, 0, 1]], np.float32)
+def prepare_episode(ep: EpisodeArrays, cfg: AtlasConfig, stats: ActionStats) -> PreparedEpisode:
+    """Frames to the model resolution once (`preprocess_frames`, the function serving uses), the
+    action chunks normalised, and the subgoal targets."""
+    fx, fy, cx, cy, _, _ = ep.intrinsics
+    f = preprocess_frames(ep.rgb, ep.depth, intrinsics_matrix(fx, fy, cx, cy), cfg.image_size)
     return {
-        "rgb": rgb.transpose(0, 3, 1, 2).copy(),
-        "depth": depth,
-        "K": K,
+        "rgb": f.rgb.transpose(0, 3, 1, 2).copy(),
+        "depth": f.depth,
+        "K": f.K.astype(np.float32),
         "hand_to_camera": np.asarray(ep.hand_to_camera, np.float32),
         "ee_pose": np.asarray(ep.ee_pose, np.float32),
         "gripper": np.asarray(ep.gripper, np.float32),
@@ -148,7 +152,7 @@ def prepare_episode(ep: EpisodeArrays, cfg: AtlasConfig, stats: ActionStats) -> 
     }
 
 
-def collate_clips(prepared: list[dict], T: int, cfg: AtlasConfig, start: int = 0) -> ClipBatch:
+def collate_clips(prepared: list[PreparedEpisode], T: int, cfg: AtlasConfig, start: int = 0) -> ClipBatch:
     """Clips of T steps starting at step `start` (0 = the first, anchored frame)."""
     B = len(prepared)
     S = cfg.image_size
@@ -197,11 +201,11 @@ def clip_loss(
     tbptt: int | None = None,
     backward: bool = False,
     step_offset: int = 0,
-    memory=None,
+    memory: MemoryState | None = None,
     loss_steps: set[int] | None = None,
     net: torch.nn.Module | None = None,
     repeats: int = 1,
-) -> tuple[float, dict[str, float], object]:
+) -> tuple[float, dict[str, float], MemoryState]:
     """Run the clip step by step with carried memory. Returns (mean loss, parts, final memory).
 
     With backward=True, gradients are accumulated segment by segment (truncated BPTT every `tbptt`
@@ -215,8 +219,6 @@ def clip_loss(
     net: the module to call for loss steps (e.g. the DistributedDataParallel wrapper of `model`);
     gradients are synchronised only on the last backward of the clip (no_sync before it).
     """
-    import contextlib
-
     net = model if net is None else net
     last_loss_step = max(loss_steps) if loss_steps else None
     cfg = model.cfg
@@ -226,12 +228,14 @@ def clip_loss(
     seg = tbptt or T
     total, parts_sum, n_steps = 0.0, {"diffusion": 0.0, "depth": 0.0, "subgoal": 0.0}, 0
     weights = {"diffusion": 1.0, "depth": cfg.depth_loss_weight, "subgoal": cfg.subgoal_loss_weight}
+    n_active: float
     if loss_steps is not None:
         n_active = sum(int(clip.active[:, t].sum()) for t in loss_steps if t < T) or 1
         seg = 1
     else:
         n_active = clip.active.sum().clamp_min(1).item()
     per_step_backward = loss_steps is not None and backward
+    no_sync = getattr(net, "no_sync", None)  # DistributedDataParallel's
     for s0 in range(0, T, seg):
         seg_loss = torch.zeros((), device=dev)
         for t in range(s0, min(T, s0 + seg)):
@@ -243,9 +247,9 @@ def clip_loss(
                 with torch.no_grad():
                     _, mem, _ = model.observe(mem, b, active=act)
                 continue
-            sync = loss_steps is None or t == last_loss_step or not hasattr(net, "no_sync")
-            sub = clip.subgoal[:, t].to(dev) if clip.subgoal is not None else None
-            with contextlib.nullcontext() if sync else net.no_sync():
+            sync = loss_steps is None or t == last_loss_step or no_sync is None
+            sub = clip.subgoal[:, t].to(dev)
+            with contextlib.nullcontext() if sync or no_sync is None else no_sync():
                 losses, mem = net(mem, b, act, clip.targets[:, t].to(dev), generator, repeats, sub)
                 frac = int(act.sum()) / n_active
                 step_loss = sum(weights[k] * v for k, v in losses.items()) * frac
@@ -264,7 +268,12 @@ def clip_loss(
 
 @torch.no_grad()
 def conditioning_probe(
-    model: AtlasVLA, prepared: list[dict], stats: ActionStats, n: int = 16, horizon: int = 8, seed: int = 0
+    model: AtlasVLA,
+    prepared: list[PreparedEpisode],
+    stats: ActionStats,
+    n: int = 16,
+    horizon: int = 8,
+    seed: int = 0,
 ) -> dict[str, float]:
     """Does the first chunk depend on the first frame? (a cheap training-time diagnostic)
 
@@ -290,7 +299,7 @@ def conditioning_probe(
         pred = stats.unnormalize(model.sample(cond, noise).cpu().numpy())[:, :horizon, :3].mean(1)  # [B, 3]
         demo = stats.unnormalize(clip.targets[:, 0].numpy())[:, :horizon, :3].mean(1)
         sub = None
-        if model.subgoal_head is not None and clip.subgoal is not None:
+        if model.subgoal_head is not None:
             scale = cfg.subgoal_scale_m
             sub = (model.predict_subgoal(cond).cpu().numpy()[:, :2] * scale, clip.subgoal[:, 0, :2].numpy() * scale)
     finally:

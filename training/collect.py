@@ -28,15 +28,20 @@ episodes either way: :func:`atlasvla.training.dataset.trainable`), one attempt p
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
 import time
-from typing import Any, Dict, List, Optional
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Tuple
 
 import numpy as np
 
 from atlasvla.training.dataset import episode_path, is_complete, write_episode, write_index
+
+if TYPE_CHECKING:
+    from atlasvla_client.protocol import EpisodeClient
+    from atlasvla_client.sim.env import PandaTabletopEnv
 
 SEED_STRIDE = 1_000_003
 
@@ -97,11 +102,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _new_buffer() -> Dict[str, list]:
+def _new_buffer() -> Dict[str, List[Any]]:
     return {k: [] for k in ("rgb", "depth", "ee_pose", "gripper", "joints", "actions")}
 
 
-def _record(buf: Dict[str, list], obs: dict, action) -> None:
+def _record(buf: Dict[str, List[Any]], obs: Dict[str, Any], action: np.ndarray) -> None:
     """Row t of an episode: the observation at step t and the action recorded for it."""
     for k in ("rgb", "depth", "ee_pose", "gripper", "joints"):
         buf[k].append(obs[k])
@@ -110,8 +115,8 @@ def _record(buf: Dict[str, list], obs: dict, action) -> None:
 
 def _write_recorded(
     path: str,
-    buf: Dict[str, list],
-    env,
+    buf: Dict[str, List[Any]],
+    env: PandaTabletopEnv,
     task: str,
     seed: int,
     success: bool,
@@ -147,7 +152,7 @@ def _write_recorded(
 
 
 def collect_episode(
-    env,
+    env: PandaTabletopEnv,
     task: str,
     index: int,
     seed: int,
@@ -171,10 +176,7 @@ def collect_episode(
     for attempt in range(retries + 1 if not keep_failures else 1):
         s = int(seed + index + attempt * SEED_STRIDE)
         buf = _new_buffer()
-
-        def record(obs, action):
-            _record(buf, obs, action)
-
+        record = functools.partial(_record, buf)
         dart = ApproachPerturbation(s, sigma_m=perturb) if perturb > 0 else None
         success, steps, _ = run_expert_episode(
             env, task, s, max_steps=max_steps, noise=noise, on_step=record, perturb=dart
@@ -213,12 +215,12 @@ def collect_episode(
 
 
 def collect_on_policy_episode(
-    env,
+    env: PandaTabletopEnv,
     task: str,
     index: int,
     seed: int,
     out: str,
-    client,
+    client: EpisodeClient,
     *,
     open_loop_steps: int = 8,
     max_steps: Optional[int] = None,
@@ -242,7 +244,7 @@ def collect_on_policy_episode(
     )
     buf, executed_actions = _new_buffer(), []
 
-    def record(t, obs, executed):
+    def record(t: int, obs: Dict[str, Any], executed: np.ndarray) -> None:
         if t == 0:
             expert.reset(obs)
         _record(buf, obs, expert.act(obs))  # the label: what the expert would do here
@@ -297,7 +299,7 @@ def collect_on_policy_episode(
 _WORKER: Dict[str, Any] = {}
 
 
-def _worker_init(task: str, image_size: int, options: dict, policy: Optional[dict] = None) -> None:
+def _worker_init(task: str, image_size: int, options: Dict[str, Any], policy: Optional[Dict[str, Any]] = None) -> None:
     from atlasvla_client.sim.env import PandaTabletopEnv
 
     _WORKER["env"] = PandaTabletopEnv(task, image_size=image_size, on_slow_render="warn")
@@ -317,7 +319,7 @@ def _worker_init(task: str, image_size: int, options: dict, policy: Optional[dic
         )
 
 
-def _worker_run(job: tuple) -> Dict[str, Any]:
+def _worker_run(job: Tuple[int, int, str]) -> Dict[str, Any]:
     index, seed, out = job
     try:
         if "client" in _WORKER:

@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 from math import comb, inf
 from pathlib import Path
 from statistics import median
+from typing import Any
 
 
 def fisher_one_sided(k1: int, n1: int, k2: int, n2: int) -> float:
@@ -74,9 +75,9 @@ class EvalRun:
             raise ValueError(f"{path}: not an `atlasvla eval --json` file ({e!r})") from e
 
 
-def compare(ref: EvalRun, other: EvalRun) -> dict:
+def compare(ref: EvalRun, other: EvalRun) -> dict[str, Any]:
     """The reference against one other run (see the module docstring)."""
-    out = {
+    out: dict[str, Any] = {
         "label": other.label,
         "difference_points": 100.0 * (ref.successes / ref.episodes - other.successes / other.episodes),
         "fisher_p_one_sided": fisher_one_sided(ref.successes, ref.episodes, other.successes, other.episodes),
@@ -116,19 +117,19 @@ def _filled(run: EvalRun, key: str, worst: float) -> tuple[dict[int, float], int
     return {s: (worst if v is None else v) for s, v in vals.items()}, sum(v is None for v in vals.values())
 
 
-def compare_metric(ref: EvalRun, other: EvalRun | None, key: str, lower_is_better: bool = True) -> dict:
+def compare_metric(ref: EvalRun, other: EvalRun | None, key: str, lower_is_better: bool = True) -> dict[str, Any]:
     """Median of `key` over `other`'s episodes (`ref`'s when None; absent = worst), and, if `ref`
     ran the same seeds, the one-sided exact sign test that `ref` is better on more of them (ties dropped)."""
     worst = inf if lower_is_better else -inf
     vals, missing = _filled(other if other is not None else ref, key, worst)
     med = median(vals.values()) if vals else None
-    out = {
+    out: dict[str, Any] = {
         "metric": key,
         "median": None if med in (inf, -inf) else med,  # None: most episodes lack it
         "missing": missing,
         "paired": None,
     }
-    if other is not None and ref.records and set(ref.records) == set(other.records):
+    if other is not None and ref.records and other.records is not None and set(ref.records) == set(other.records):
         rv, _ = _filled(ref, key, worst)
         sign = 1.0 if lower_is_better else -1.0
         ref_better = sum(sign * (vals[s] - rv[s]) > 0 for s in rv)
@@ -174,7 +175,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", default=None, help="also write the comparison here")
 
 
-def run(args) -> int:
+def run(args: argparse.Namespace) -> int:
     if len(args.files) < 2:
         raise SystemExit("atlasvla compare: give at least two files (the first is the reference)")
     if args.label and len(args.label) != len(args.files):
@@ -203,9 +204,11 @@ def run(args) -> int:
     w = max(len(r.label) for r in runs)
     print(f"task: {ref.task}   reference: {ref.label}")
     print(
-        f"{'policy':<{w}}  {'success':>9}  {'95% CI':>13}  {'ref - it':>8}  {'Fisher p':>8}  paired (ref only / it only, McNemar p)"
+        f"{'policy':<{w}}  {'success':>9}  {'95% CI':>13}  {'ref - it':>8}  {'Fisher p':>8}"
+        "  paired (ref only / it only, McNemar p)"
     )
-    for r, c in zip(runs, [None] + rows):
+    against: list[dict[str, Any] | None] = [None, *rows]  # the reference has no comparison
+    for r, c in zip(runs, against):
         lo, hi = r.ci95
         line = f"{r.label:<{w}}  {r.successes:>3}/{r.episodes:<5}  {100 * lo:>5.1f}-{100 * hi:<5.1f}%"
         if c is not None:
@@ -224,12 +227,13 @@ def run(args) -> int:
             line = f"{r.label:<{w}}  {med:>9}  {m['missing']:>6}"
             if m["paired"]:
                 pr = m["paired"]
-                line += f"  {pr['reference_better']} / {pr['other_better']} / {pr['ties']}, p = {_p(pr['sign_p_one_sided'])}"
+                counts = f"{pr['reference_better']} / {pr['other_better']} / {pr['ties']}"
+                line += f"  {counts}, p = {_p(pr['sign_p_one_sided'])}"
             elif r is not ref:
                 line += "  (different seeds: not paired)"
             print(line)
     if args.json:
-        doc = {
+        doc: dict[str, Any] = {
             "task": ref.task,
             "reference": {"label": ref.label, "successes": ref.successes, "episodes": ref.episodes},
             "others": [dict(c, successes=r.successes, episodes=r.episodes) for r, c in zip(runs[1:], rows)],

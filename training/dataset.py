@@ -53,7 +53,7 @@ API: :func:`write_episode`, :func:`read_episode` (-> :class:`Episode`), :func:`r
 :class:`DatasetError` with the file name on any mismatch. Writes go to a temporary file in the same
 directory and are renamed into place, so a reader never sees half a file.
 
-Imports numpy and h5py only (no torch).
+Imports numpy and h5py only (no torch); the action names are the model's (`atlasvla.model.normalize`).
 """
 
 from __future__ import annotations
@@ -67,6 +67,9 @@ from typing import Any, Dict, Iterable, List, Optional
 
 import h5py
 import numpy as np
+from numpy.typing import ArrayLike
+
+from atlasvla.model.normalize import ACTION_NAMES
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -89,7 +92,6 @@ __all__ = [
 
 SCHEMA_VERSION = 1
 FORMAT = "atlasvla-episode"
-ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
 INDEX_NAME = "index.json"
 _EPISODE_RE = re.compile(r"^episode_(\d{6,})\.h5$")
 _INTR_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
@@ -155,21 +157,21 @@ def _intrinsics_dict(intrinsics: Any) -> Dict[str, float]:
 def write_episode(
     path: str,
     *,
-    wrist_rgb,
-    depth,
-    ee_pose,
-    gripper,
-    joints,
-    actions,
-    intrinsics,
-    hand_to_camera,
+    wrist_rgb: ArrayLike,
+    depth: ArrayLike,
+    ee_pose: ArrayLike,
+    gripper: ArrayLike,
+    joints: ArrayLike,
+    actions: ArrayLike,
+    intrinsics: Any,
+    hand_to_camera: ArrayLike,
     instruction: str,
     task: str,
     seed: int,
     success: bool,
     control_dt: float = 0.1,
     source: str = "",
-    metadata: Optional[dict] = None,
+    metadata: Optional[Dict[str, Any]] = None,
     depth_format: str = "uint16",
     compression_level: int = 4,
 ) -> str:
@@ -185,7 +187,7 @@ def write_episode(
     if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
         raise DatasetError(f"wrist_rgb must be uint8 [T,H,W,3], got {rgb.dtype} {rgb.shape}")
     T, H, W = rgb.shape[:3]
-    arrays = dict(
+    arrays: Dict[str, np.ndarray] = dict(
         depth=np.asarray(depth, dtype=np.float32),
         ee_pose=np.asarray(ee_pose, dtype=np.float64),
         gripper=np.asarray(gripper, dtype=np.float32),
@@ -257,7 +259,7 @@ def _umask() -> int:
     return mask
 
 
-def _json_default(o):
+def _json_default(o: Any) -> Any:
     if isinstance(o, np.ndarray):
         return o.tolist()
     if isinstance(o, (np.integer,)):
@@ -269,7 +271,7 @@ def _json_default(o):
     return str(o)
 
 
-def _attr_str(v) -> str:
+def _attr_str(v: Any) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
 
@@ -403,11 +405,12 @@ def list_episodes(
     file's header)."""
     if not os.path.isdir(directory):
         return []
-    names = sorted(
-        (n for n in os.listdir(directory) if _EPISODE_RE.match(n)), key=lambda n: int(_EPISODE_RE.match(n).group(1))
+    numbered = sorted(
+        ((int(m.group(1)), n) for n in os.listdir(directory) if (m := _EPISODE_RE.match(n)) is not None),
+        key=lambda item: item[0],
     )
     paths = []
-    for n in names:
+    for _, n in numbered:
         p = os.path.join(directory, n)
         if success_only or trainable_only or task is not None:
             try:

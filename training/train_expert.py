@@ -2,21 +2,18 @@
 
     atlasvla train-expert --init-from runs/ckpt --data data/pick-place --out runs/ckpt-expert --steps 3000
 
-Why (ours, not in the paper): in `atlasvla train` every optimizer step rolls the whole perception
-stack (vision, backbone, both memories) through whole-episode clips, ~9.5 s a step for 8 episodes
-under torchrun on two CPU cores; in the 280 steps of v4 (the only ones with the goal path) the DiT saw
-each demonstration step ~11 times. In closed loop v4 closed the gripper 3-8 cm beside the cube even
-when it was handed the true subgoal (benchmarks/bench_oracle_subgoal.py; the README's "Status"). The conditions the DiT reads,
-(C_ego, C_world) of Eq. 8-9, are only [N=4, d] each per step. So this stage freezes everything that
-produces them, rolls every demonstration through the frozen model ONCE (teacher-forced from the
-anchored first frame, memories carried exactly as online, eval mode as at inference), keeps
-(C_ego_t, C_world_t, target chunk_t, subgoal_t) for every step in memory (about 8 KB a step), and
-then trains only the DiT denoiser (and the subgoal head, config `subgoal_loss_weight`) on random
-mini-batches of those steps: 256 samples per step at ~0.3-0.5 s a step on one thread. The loss is the same
-L_act (condition dropout, the subgoal condition dropped with it) plus the subgoal term.
+In `atlasvla train` every optimizer step rolls the whole perception stack (vision, backbone, both
+memories) through whole-episode clips, so within a CPU budget the DiT sees each demonstration step
+only a few times. The conditions the DiT reads, (C_ego, C_world) of Eq. 8-9, are only [N, d] each
+per step. This stage freezes everything that produces them, rolls every demonstration through the
+frozen model once (teacher-forced from the anchored first frame, memories carried exactly as online,
+eval mode as at inference), keeps (C_ego_t, C_world_t, target chunk_t, subgoal_t) of every step in
+memory, and then trains only the DiT denoiser (and the subgoal head, config `subgoal_loss_weight`)
+on random mini-batches of those steps. The loss is the same L_act (condition dropout, the subgoal
+condition dropped with it) plus the subgoal term.
 
-The encoder's weights are bit-identical to the parent's (tested), so on a demonstration's frames the
-served policy computes exactly the cached conditions (tested too).
+The encoder's weights stay the parent checkpoint's, so on a demonstration's frames the served policy
+computes exactly the cached conditions.
 """
 
 from __future__ import annotations
@@ -25,48 +22,25 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 
-TRAIN_STATE = "expert_train_state.pt"  # our own file: loaded with weights_only=True
+from atlasvla.model.network import AtlasVLA
+
+from .clips import PreparedEpisode, collate_clips, prepare_episode
+from .config import ExpertTrainConfig, add_expert_arguments
+from .loop import Progress, RunFolder, is_save_step, load_dataset, lr_at, set_lr
+
+TRAIN_STATE = "expert_train_state.pt"  # optimizer + progress (training/loop.py)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument(
-        "--init-from",
-        required=True,
-        metavar="CKPT",
-        help="checkpoint folder whose encoder is frozen and whose denoiser is fine-tuned",
-    )
-    p.add_argument("--data", action="append", required=True, help="dataset folder (repeatable)")
-    p.add_argument("--out", required=True, help="checkpoint folder to write")
-    p.add_argument("--steps", type=int, default=3000, help="optimizer steps")
-    p.add_argument("--batch", type=int, default=256, help="cached steps per optimizer step")
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--weight-decay", type=float, default=0.01)
-    p.add_argument("--warmup", type=int, default=50)
-    p.add_argument("--clip-grad", type=float, default=1.0)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=2, help="torch threads")
-    p.add_argument("--cache-batch", type=int, default=16, help="episodes rolled through the encoder at once")
-    p.add_argument("--max-episodes", type=int, default=0, help="use at most N episodes per dataset (0 = all)")
-    p.add_argument(
-        "--no-subgoal",
-        action="store_true",
-        help="leave the subgoal head frozen too (by default it trains on its own loss)",
-    )
-    p.add_argument(
-        "--subgoal-final",
-        action="store_true",
-        help="regress where the demonstration ends after its last gripper event (config subgoal_final; "
-        "recorded in the new checkpoint's config)",
-    )
-    p.add_argument("--save-every", type=int, default=500)
-    p.add_argument("--resume", action="store_true", help="continue from --out if it holds a train state")
-    p.add_argument("--no-progress", action="store_true")
+    add_expert_arguments(p)
 
 
 @dataclass
@@ -85,12 +59,15 @@ class ConditionCache:
 
 
 @torch.no_grad()
-def cache_conditions(model, prepared: list[dict], batch: int = 16, progress=None) -> ConditionCache:
-    """Roll each prepared episode (training.prepare_episode) through `model.observe` from its first,
+def cache_conditions(
+    model: AtlasVLA,
+    prepared: list[PreparedEpisode],
+    batch: int = 16,
+    progress: Callable[[int], Any] | None = None,
+) -> ConditionCache:
+    """Roll each prepared episode (clips.prepare_episode) through `model.observe` from its first,
     anchored frame with memories carried step to step, in eval mode (sensor depth, as at inference),
     `batch` episodes at a time. Returns the conditions of every real step (padding excluded)."""
-    from .clips import collate_clips
-
     was_training = model.training
     model.eval()
     dev = next(model.parameters()).device
@@ -110,7 +87,7 @@ def cache_conditions(model, prepared: list[dict], batch: int = 16, progress=None
                 cols["ego"].append(cond.ego[on_dev].cpu())
                 cols["world"].append(cond.world[on_dev].cpu())
                 cols["targets"].append(clip.targets[idx, t])
-                cols["subgoal"].append(clip.subgoal[idx, t])  # collate_clips always fills it
+                cols["subgoal"].append(clip.subgoal[idx, t])
                 cols["episode"].append(idx + i0)
                 cols["step"].append(torch.full((len(idx),), t, dtype=torch.long))
             if progress is not None:
@@ -120,7 +97,7 @@ def cache_conditions(model, prepared: list[dict], batch: int = 16, progress=None
     return ConditionCache(**{k: torch.cat(v) for k, v in cols.items()})
 
 
-def expert_parameters(model, train_subgoal: bool = True) -> list[torch.nn.Parameter]:
+def expert_parameters(model: AtlasVLA, train_subgoal: bool = True) -> list[torch.nn.Parameter]:
     """What this stage trains: the DiT denoiser (with its subgoal-condition MLP) and, optionally,
     the subgoal head. Everything else stays frozen, the learned null conditions included (under
     the w/o world ablation `null_world` IS C_world, so it belongs to the encoder side)."""
@@ -131,7 +108,7 @@ def expert_parameters(model, train_subgoal: bool = True) -> list[torch.nn.Parame
 
 
 def expert_loss(
-    model,
+    model: AtlasVLA,
     cache: ConditionCache,
     idx: torch.Tensor,
     generator: torch.Generator | None = None,
@@ -152,114 +129,102 @@ def expert_loss(
     return loss, parts
 
 
-def train_expert(args: argparse.Namespace) -> dict:
-    from atlasvla.model.checkpoint import load_weights, read_config, save_checkpoint
-    from atlasvla.model.network import AtlasVLA
+def train_expert(tc: ExpertTrainConfig) -> dict[str, Any]:
+    """Run `atlasvla train-expert`; returns the summary it prints."""
+    from atlasvla.model.checkpoint import load_weights, read_config
 
-    from .clips import prepare_episode
-    from .train import _lr_at, load_dataset, save_loss_curve  # the same warmup + cosine schedule
-
-    torch.set_num_threads(max(1, args.threads))
-    out = Path(args.out)
-    resume = args.resume and (out / TRAIN_STATE).is_file()
-    src = out if resume else Path(args.init_from)
+    torch.set_num_threads(max(1, tc.threads))
+    run_dir = RunFolder(Path(tc.out), TRAIN_STATE)
+    resume = tc.resume and run_dir.can_resume()
+    src = run_dir.path if resume else Path(tc.init_from)
     if resume:  # the run continues from its own folder: --init-from must still name the parent it started from
-        parent = json.loads((out / "meta.json").read_text()).get("parent")
-        if parent is not None and Path(parent) != Path(args.init_from):
-            raise SystemExit(f"--init-from {args.init_from} is not the parent {parent} that {out} was started from")
+        parent = json.loads((run_dir.path / "meta.json").read_text()).get("parent")
+        if parent is not None and Path(parent) != Path(tc.init_from):
+            raise SystemExit(
+                f"--init-from {tc.init_from} is not the parent {parent} that {run_dir.path} was started from"
+            )
     cfg, stats = read_config(src)
-    if args.subgoal_final and not cfg.subgoal_final:  # a training-target option: the network is unchanged
+    if tc.subgoal_final and not cfg.subgoal_final:  # a training-target option: the network is unchanged
         cfg = cfg.replace(subgoal_final=True)
     model = AtlasVLA(cfg)
     load_weights(src, model)
-    train_subgoal = not args.no_subgoal
 
-    log = print if args.no_progress else (lambda m: print(m, file=sys.stderr, flush=True))
+    log = (lambda m: print(m, file=sys.stderr, flush=True)) if tc.progress else print
     t0 = time.time()
-    episodes = load_dataset(args.data, args.max_episodes)
+    episodes = load_dataset(tc.data, tc.max_episodes)
     prepared = [prepare_episode(e, cfg, stats) for e in episodes]
     cache = cache_conditions(
         model,
         prepared,
-        args.cache_batch,
-        progress=None if args.no_progress else (lambda n: log(f"  cached {n}/{len(prepared)} episodes")),
+        tc.cache_batch,
+        progress=(lambda n: log(f"  cached {n}/{len(prepared)} episodes")) if tc.progress else None,
     )
     cache_s = time.time() - t0
     log(f"cached the conditions of {len(cache)} steps from {len(prepared)} episodes in {cache_s:.0f} s")
 
     for p in model.parameters():
         p.requires_grad_(False)
-    params = expert_parameters(model, train_subgoal)
+    params = expert_parameters(model, tc.train_subgoal)
     for p in params:
         p.requires_grad_(True)
-    opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
-    start, losses = 0, []
-    if resume:
-        st = torch.load(out / TRAIN_STATE, map_location="cpu", weights_only=True)
-        opt.load_state_dict(st["optimizer"])
-        start, losses = int(st["step"]), list(st["losses"])
-    gen = torch.Generator().manual_seed(args.seed * 7 + 1 + start)
+    opt = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    progress = run_dir.resume(opt) if resume else Progress()
+    start, losses = progress.step, progress.losses
+    gen = torch.Generator().manual_seed(tc.seed * 7 + 1 + start)
     bar = None
-    if not args.no_progress:
+    if tc.progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=args.steps, initial=start, desc="train-expert", dynamic_ncols=True)
+        bar = tqdm(total=tc.steps, initial=start, desc="train-expert", dynamic_ncols=True)
     model.train()
     t_start = time.time()
     parts: dict[str, float] = {}
-    for step in range(start, args.steps):
-        lr = _lr_at(step, args.steps, args.lr, args.warmup)
-        for g in opt.param_groups:
-            g["lr"] = lr
-        idx = torch.randint(0, len(cache), (min(args.batch, len(cache)),), generator=gen)
-        loss, parts = expert_loss(model, cache, idx, gen, train_subgoal)
+    trained = "denoiser" + ("+subgoal_head" if tc.train_subgoal and model.subgoal_head is not None else "")
+    for step in range(start, tc.steps):
+        lr = lr_at(step, tc.steps, tc.lr, tc.warmup)
+        set_lr(opt, lr)
+        idx = torch.randint(0, len(cache), (min(tc.batch, len(cache)),), generator=gen)
+        loss, parts = expert_loss(model, cache, idx, gen, tc.train_subgoal)
         opt.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, args.clip_grad)
+        torch.nn.utils.clip_grad_norm_(params, tc.clip_grad)
         opt.step()
         losses.append(float(loss.detach()))
+        progress.step = step + 1
         if bar is not None:
             bar.update(1)
             bar.set_postfix(loss=f"{np.mean(losses[-50:]):.4f}", lr=f"{lr:.1e}")
-        if (step + 1) % args.save_every == 0 or step + 1 == args.steps:
+        if is_save_step(step + 1, tc.save_every, tc.steps):
             meta = {
                 "command": "atlasvla train-expert "
                 + " ".join(sys.argv[2:] if sys.argv[1:2] == ["train-expert"] else sys.argv[1:]),
                 "stage": "expert",
-                "parent": str(args.init_from),
-                "data": args.data,
+                "parent": tc.init_from,
+                "data": list(tc.data),
                 "episodes": len(prepared),
                 "cached_steps": len(cache),
-                "seed": args.seed,
-                "step": step + 1,
-                "batch": args.batch,
-                "lr": args.lr,
-                "trained": "denoiser" + ("+subgoal_head" if train_subgoal and model.subgoal_head is not None else ""),
+                "seed": tc.seed,
+                "step": progress.step,
+                "batch": tc.batch,
+                "lr": tc.lr,
+                "trained": trained,
                 "ablations": cfg.ablations(),
                 "final_loss": float(np.mean(losses[-50:])),
                 "final_parts": {k: round(v, 6) for k, v in parts.items()},
                 "cache_seconds": round(cache_s, 1),
                 "train_seconds_this_run": round(time.time() - t_start, 1),
             }
-            model.eval()
-            save_checkpoint(out, model, cfg, stats, meta)
-            model.train()
-            torch.save(
-                {"optimizer": opt.state_dict(), "step": step + 1, "losses": losses}, out / (TRAIN_STATE + ".tmp")
-            )
-            (out / (TRAIN_STATE + ".tmp")).replace(out / TRAIN_STATE)
-            (out / "losses.json").write_text(json.dumps([round(x, 6) for x in losses]))
-            save_loss_curve(losses, out / "loss_curve.png")
+            run_dir.save(model, cfg, stats, meta, opt, progress)
     if bar is not None:
         bar.close()
     return {
-        "steps": args.steps,
+        "steps": tc.steps,
         "cached_steps": len(cache),
         "final_loss": float(np.mean(losses[-50:])) if losses else None,
-        "out": str(out),
+        "out": str(run_dir.path),
     }
 
 
 def run(args: argparse.Namespace) -> int:
-    print(json.dumps(train_expert(args)))
+    print(json.dumps(train_expert(ExpertTrainConfig.from_args(args))))
     return 0

@@ -75,12 +75,16 @@ def test_cfg_guidance_extrapolates_from_the_null_branch():
 def _goal_model(seed: int = 0) -> AtlasVLA:
     torch.manual_seed(seed)
     m = AtlasVLA(get_preset("tiny").replace(subgoal_cond=True)).eval()
-    torch.nn.init.normal_(m.denoiser.goal[-1].weight, std=0.5)  # as if trained: the goal path is live
+    assert m.denoiser.goal is not None
+    out = m.denoiser.goal[-1]
+    assert isinstance(out, torch.nn.Linear)
+    torch.nn.init.normal_(out.weight, std=0.5)  # as if trained: the goal path is live
     return m
 
 
 def test_the_subgoal_condition_steers_the_conditional_branch_but_never_the_unconditional_one():
     m, other = _goal_model(), _goal_model()
+    assert other.subgoal_head is not None
     with torch.no_grad():  # same model, another subgoal head
         for p in other.subgoal_head.parameters():
             p.add_(torch.randn_like(p) * 0.5)
@@ -95,8 +99,11 @@ def test_the_diffusion_loss_does_not_train_the_subgoal_head_through_the_goal():
     m = _goal_model().train()
     cond = Conditions(torch.randn(3, 4, 128, requires_grad=True), torch.randn(3, 4, 128))
     m.diffusion_loss(cond, torch.rand(3, 16, 7) * 2 - 1).backward()
+    assert m.subgoal_head is not None and m.denoiser.goal is not None
     assert all(p.grad is None for p in m.subgoal_head.parameters())
-    assert m.denoiser.goal[0].weight.grad is not None and m.denoiser.goal[0].weight.grad.abs().sum() > 0
+    first = m.denoiser.goal[0]
+    assert isinstance(first, torch.nn.Linear)
+    assert first.weight.grad is not None and first.weight.grad.abs().sum() > 0
 
 
 def test_the_denoiser_learns_to_act_on_the_goal_it_is_given():

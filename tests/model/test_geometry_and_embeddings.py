@@ -128,7 +128,9 @@ def test_the_keypoint_stem_finds_a_coloured_block_in_3d_from_the_first_step():
         assert torch.linalg.norm(kp[0, 0] - centre[0]) < 0.01, (kp[0, 0], centre)  # the chroma channel
     # the stem is trained like every weight: gradients reach its conv and its chroma gain
     kp[0, 1].sum().backward()
-    assert stem.net[0].weight.grad.abs().sum() > 0 and stem.chroma_gain.grad is not None
+    conv = stem.net[0]
+    assert isinstance(conv, torch.nn.Conv2d) and conv.weight.grad is not None
+    assert conv.weight.grad.abs().sum() > 0 and stem.chroma_gain.grad is not None
 
 
 def test_tiny_has_keypoints_and_paper_and_old_configs_do_not():

@@ -1,5 +1,6 @@
 """Policy-level behaviour: explicit state, batching, checkpoints, ablations, sizes."""
 
+import dataclasses
 import json
 
 import numpy as np
@@ -149,8 +150,8 @@ def test_config_validation_rejects_bad_values():
         get_preset("huge")
     with pytest.raises(ConfigError):
         get_preset("tiny").with_ablations(["nonsense"])
-    with pytest.raises(Exception):
-        get_preset("tiny").image_size = 3  # frozen
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        get_preset("tiny").image_size = 3  # type: ignore[misc]  # frozen: the assignment must fail
 
 
 def test_paper_preset_is_counted_on_the_meta_device_with_a_300m_dit():
@@ -283,3 +284,53 @@ def test_an_instruction_longer_than_the_model_reads_is_reported_not_silently_cut
         policy.new_state([make_spec(instruction="put the red cube in the tray")])
         policy.new_state([make_spec(instruction=long)])  # the same one again: said once
     assert not caplog.records
+
+
+def test_the_config_defaults_are_the_tiny_preset_and_paper_keeps_the_papers_paths():
+    from atlasvla.model.config import AtlasConfig
+
+    assert AtlasConfig() == get_preset("tiny")
+    tiny = get_preset("tiny")
+    assert tiny.keypoints == 8 and tiny.subgoal_loss_weight == 1.0 and tiny.subgoal_cond and not tiny.subgoal_final
+    paper = get_preset("paper")
+    assert paper.keypoints == 0 and paper.subgoal_loss_weight == 0.0 and not paper.subgoal_cond
+
+
+def test_an_older_checkpoint_without_the_newer_fields_loads_as_it_was_trained(tmp_path):
+    from atlasvla.model.checkpoint import LEGACY_CONFIG, read_config
+
+    old = AtlasPolicy.from_preset("tiny", seed=4, keypoints=0, subgoal_loss_weight=0.0, subgoal_cond=False)
+    ck = old.save(tmp_path / "old")
+    cfg = json.loads((ck / "config.json").read_text())
+    for k in LEGACY_CONFIG:  # written before these fields existed
+        del cfg[k]
+    (ck / "config.json").write_text(json.dumps(cfg))
+    loaded, _ = read_config(ck)
+    assert loaded == old.config
+    assert {k: getattr(loaded, k) for k in LEGACY_CONFIG} == {
+        "keypoints": 0,
+        "subgoal_loss_weight": 0.0,
+        "subgoal_cond": False,
+        "subgoal_final": False,
+    }
+    again = AtlasPolicy.from_checkpoint(ck)  # strict: exactly the weights of that network
+    for k, v in old.model.state_dict().items():
+        assert torch.equal(v, again.model.state_dict()[k])
+
+
+def test_the_bundled_checkpoint_loads_its_recorded_config_and_exactly_its_stored_weights():
+    from safetensors.torch import load_file
+
+    from atlasvla.model.checkpoint import LEGACY_CONFIG
+    from atlasvla.model.policy import DEFAULT_CHECKPOINT
+
+    recorded = json.loads((DEFAULT_CHECKPOINT / "config.json").read_text())
+    p = AtlasPolicy.from_checkpoint(DEFAULT_CHECKPOINT)
+    expected = {**{k: v for k, v in LEGACY_CONFIG.items() if k not in recorded}, **recorded}
+    assert p.config.to_dict() == expected
+    assert p.config.keypoints == 8 and p.config.subgoal_cond and not p.config.subgoal_final
+    stored = load_file(str(DEFAULT_CHECKPOINT / "model.safetensors"))
+    state = p.model.state_dict()
+    assert set(stored) == set(state)
+    for k, v in stored.items():  # float16 storage, widened exactly to float32
+        assert torch.equal(state[k], v.to(state[k].dtype)), k

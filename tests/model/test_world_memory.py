@@ -34,7 +34,7 @@ def _as_dict(mem, b=0):
 def reference_update(ref, feats, pts, conf, step, decay, window):
     """Pure-Python voxel fusion (no capacity pressure): dict key -> [feat, W, last_seen, anchored]."""
     keys, ok = voxel_keys(torch.as_tensor(pts), VOX)
-    frame = {}
+    frame: dict[int, tuple[np.ndarray, float]] = {}
     for i in range(len(feats)):
         w = float(conf[i])
         if w <= 0 or not bool(ok[i]):
@@ -61,7 +61,7 @@ def reference_update(ref, feats, pts, conf, step, decay, window):
 def test_fusion_matches_pure_python_reference():
     rng = np.random.default_rng(0)
     mem = empty_world_memory(1, 256, 4)
-    ref = {}
+    ref: dict[int, list] = {}
     for t in range(12):
         P = 20
         pts = rng.uniform(0, 0.1, (P, 3)).astype(np.float32)  # 4x4x4 voxels: many collisions

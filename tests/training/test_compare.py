@@ -109,6 +109,7 @@ def test_metric_sign_test_counts_layouts_where_the_reference_is_better(tmp_path)
         _write_eval(tmp_path / "b.json", "return-to-start", [0, 0, 0, 0, 0], "noego"), [0.06, 0.09, 0.05, 0.10, None]
     )
     ref, other = EvalRun.load(a), EvalRun.load(b)
+    assert ref.records is not None
     assert metric_value(ref.records[100000], "task_state.closest_held_m") == 0.01
     assert metric_value(ref.records[100004], "task_state.closest_held_m") is None
     assert metric_value(ref.records[100000], "task_state.nope") is None

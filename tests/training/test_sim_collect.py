@@ -37,6 +37,7 @@ def test_collect_twice_is_resumable(tmp_path, capsys):
     mtimes = [os.stat(p).st_mtime_ns for p in paths]
     for i, p in enumerate(paths):
         ep = read_episode(p)
+        assert ep.wrist_rgb is not None and ep.actions is not None and ep.ee_pose is not None
         assert ep.success and ep.task == "pick-place" and ep.seed == 7 + i
         assert ep.wrist_rgb.shape[1:] == (128, 128, 3) and ep.intrinsics["width"] == 128
         assert 20 < ep.num_steps <= 150
@@ -84,6 +85,7 @@ def test_collect_with_perturb_records_clean_actions_of_a_pushed_arm(tmp_path):
         )
         eps[name] = read_episode(list_episodes(out)[0])
     ep = eps["dart"]
+    assert ep.actions is not None
     assert ep.success and ep.metadata["perturb_sigma_m"] == 0.02 and eps["plain"].metadata["perturb_sigma_m"] == 0.0
     assert np.all(np.abs(ep.actions[:, :3]) <= 0.05 + 1e-6)  # recorded: the expert's clean actions
     assert drift(ep) > drift(eps["plain"]) + 0.01

@@ -90,7 +90,7 @@ def test_on_policy_collect_records_the_experts_labels_of_the_policys_states(
 ):
     from atlasvla.cli import main
     from atlasvla.training.dataset import SOURCE_DAGGER, list_episodes, read_episode
-    from atlasvla.training.train import load_dataset
+    from atlasvla.training.loop import load_dataset
 
     out = str(tmp_path / "dagger")
     argv = [
@@ -118,12 +118,13 @@ def test_on_policy_collect_records_the_experts_labels_of_the_policys_states(
     env = make_env("return-to-start", image_size=128, render_wrist=False)
     for i, p in enumerate(paths):
         ep = read_episode(p)
+        assert ep.actions is not None and ep.ee_pose is not None
         # an untrained policy fails, and the episode is written anyway, as on-policy data
         assert ep.source == SOURCE_DAGGER and not ep.success and ep.num_steps == 12 and ep.seed == 40 + i
         assert ep.metadata["policy"] == tiny_checkpoint and ep.metadata["open_loop_steps"] == 8
         # the first label is the expert's own first action (same reset, same seed) ...
-        demo = []
-        run_expert_episode(env, "return-to-start", 40 + i, max_steps=1, on_step=lambda o, a: demo.append(a))
+        demo: list[np.ndarray] = []
+        run_expert_episode(env, "return-to-start", 40 + i, max_steps=1, on_step=lambda o, a, sink=demo: sink.append(a))
         np.testing.assert_allclose(ep.actions[0], demo[0], atol=1e-6)
         # ... but the policy drove: the recorded motion is not what the labels say
         dp = np.diff(ep.ee_pose[:, :3, 3], axis=0)

@@ -65,7 +65,7 @@ def test_round_trip_exact(tmp_path):
     attrs = read_episode_attrs(path)
     assert attrs["schema_version"] == SCHEMA_VERSION and attrs["action_names"][-1] == "gripper"
     part = read_episode(path, fields=["actions"])
-    assert part.wrist_rgb is None and part.actions.shape == (5, 7)
+    assert part.wrist_rgb is None and part.actions is not None and part.actions.shape == (5, 7)
 
 
 def test_uint16_depth_is_millimetres(tmp_path):
@@ -77,7 +77,7 @@ def test_uint16_depth_is_millimetres(tmp_path):
         assert f["depth"].dtype == np.uint16 and f["depth"].attrs["units"] == "mm"
         assert f["wrist_rgb"].chunks == (1, 24, 32, 3) and f["wrist_rgb"].compression == "gzip"
     got = read_episode(path)
-    assert got.depth.dtype == np.float32
+    assert got.depth is not None and got.depth.dtype == np.float32
     assert got.depth[0, 0, 0] == 0 and got.depth[0, 0, 1] == 0
     ok = np.isfinite(ep["depth"]) & (ep["depth"] > 0)
     assert np.abs(got.depth[ok] - ep["depth"][ok]).max() <= 0.0005 + 1e-6

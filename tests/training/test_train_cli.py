@@ -64,7 +64,7 @@ def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path):
 
 def test_torchrun_with_two_processes_trains_and_its_checkpoint_loads(dataset, tmp_path):
     # patch 8 -> 64 tokens per frame: the world memory outgrows the threshold of the absorbed
-    # retrieval attention (whose key biases get no gradient), the case that once broke DDP.
+    # retrieval attention (whose key biases get no gradient), which DDP must be told about.
     out = tmp_path / "ddp"
     cmd = [
         sys.executable,
@@ -102,3 +102,35 @@ def test_torchrun_with_two_processes_trains_and_its_checkpoint_loads(dataset, tm
     AtlasPolicy.from_checkpoint(out)
     probe = [json.loads(line) for line in (out / "probe.jsonl").read_text().splitlines()]
     assert probe[-1]["step"] == 3 and probe[-1]["demo_std_y"] > 0
+
+
+def test_the_train_options_parse_into_typed_configs_with_the_documented_defaults():
+    import argparse
+    import dataclasses
+
+    from atlasvla.training.config import ExpertTrainConfig, TrainConfig, add_expert_arguments, add_train_arguments
+
+    p = argparse.ArgumentParser()
+    add_train_arguments(p)
+    tc = TrainConfig.from_args(p.parse_args(["--data", "a", "--data", "b", "--out", "o", "--set", "image_size=64"]))
+    assert tc == TrainConfig(data=("a", "b"), out="o", overrides=("image_size=64",))
+    assert (tc.steps, tc.batch, tc.lr, tc.warmup, tc.save_every, tc.threads) == (400, 8, 5e-4, 20, 100, 2)
+    assert tc.progress and not tc.resume and tc.init_from == ""
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        tc.steps = 3  # type: ignore[misc]  # frozen: the assignment must fail
+    p = argparse.ArgumentParser()
+    add_expert_arguments(p)
+    ec = ExpertTrainConfig.from_args(
+        p.parse_args(["--init-from", "ck", "--data", "d", "--out", "o", "--no-subgoal", "--no-progress"])
+    )
+    assert ec == ExpertTrainConfig(init_from="ck", data=("d",), out="o", train_subgoal=False, progress=False)
+    assert (ec.steps, ec.batch, ec.lr, ec.warmup, ec.save_every, ec.cache_batch) == (3000, 256, 3e-4, 50, 500, 16)
+
+
+def test_the_learning_rate_warms_up_linearly_then_decays_to_a_tenth_by_cosine():
+    from atlasvla.training.loop import lr_at
+
+    assert lr_at(0, 100, 1.0, 10) == pytest.approx(0.1) and lr_at(9, 100, 1.0, 10) == pytest.approx(1.0)
+    assert lr_at(10, 100, 1.0, 10) == pytest.approx(1.0)
+    assert lr_at(55, 100, 1.0, 10) == pytest.approx(0.55)  # half way through the cosine: 0.1 + 0.45
+    assert lr_at(100, 100, 1.0, 10) == pytest.approx(0.1) and lr_at(500, 100, 1.0, 10) == pytest.approx(0.1)

@@ -35,18 +35,24 @@ def test_cached_conditions_are_what_the_policy_computes_online():
     cache = cache_conditions(pol.model, prepared, batch=2)
     assert len(cache) == 15 and cache.ego.shape[1:] == (cfg.ego_queries, cfg.d_model)
     assert cache.episode.tolist() == [0, 1] * 6 + [0] * 3  # step-major, padding left out
-    seen = []
-    pol.model.predict_subgoal = lambda c, orig=pol.model.predict_subgoal: (seen.append((c.ego, c.world)), orig(c))[1]
+    seen: list[torch.Tensor] = []  # what the subgoal head reads: (C_ego, C_world) flattened, side by side
+
+    def keep_input(module: torch.nn.Module, args: tuple[torch.Tensor, ...]) -> None:
+        seen.append(args[0])
+
+    assert pol.model.subgoal_head is not None
+    pol.model.subgoal_head.register_forward_pre_hook(keep_input)
     for i, e in enumerate(eps):
+        assert e.depth is not None
         fx, fy, cx, cy, w, h = e.intrinsics
         state = pol.new_state([EpisodeSpec(e.instruction, fx, fy, cx, cy, w, h, e.hand_to_camera, 0)])
         for t in range(len(e.actions)):
             seen.clear()
             state = pol.step(state, [Observation(e.rgb[t], e.ee_pose[t], float(e.gripper[t]), t, e.depth[t])]).state
             row = ((cache.episode == i) & (cache.step == t)).nonzero()[0, 0]
-            ego, world = seen[0]
-            torch.testing.assert_close(cache.ego[row], ego[0], atol=1e-5, rtol=1e-4)
-            torch.testing.assert_close(cache.world[row], world[0], atol=1e-5, rtol=1e-4)
+            ego, world = seen[0][0].view(2, cfg.ego_queries, cfg.d_model)
+            torch.testing.assert_close(cache.ego[row], ego, atol=1e-5, rtol=1e-4)
+            torch.testing.assert_close(cache.world[row], world, atol=1e-5, rtol=1e-4)
             assert torch.equal(cache.targets[row], torch.from_numpy(prepared[i]["targets"][t]))
 
 

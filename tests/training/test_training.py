@@ -17,7 +17,6 @@ from atlasvla.training.clips import (
 
 
 def synthetic_episode(seed: int, T: int = 12, size: int = 64) -> EpisodeArrays:
-    rng = np.random.default_rng(seed)
     rgb = np.zeros((T, size, size, 3), np.uint8)
     pose = np.tile(np.eye(4), (T, 1, 1))
     pose[:, :3, :3] = np.diag([1.0, -1.0, -1.0])
@@ -42,11 +41,12 @@ def synthetic_episode(seed: int, T: int = 12, size: int = 64) -> EpisodeArrays:
 
 
 def write_synthetic_dataset(folder, n: int = 3, T: int = 8) -> list[EpisodeArrays]:
-    """n synthetic episodes written as a real on-disk dataset (model/dataset.py); returns them."""
+    """n synthetic episodes written as a real on-disk dataset (training/dataset.py); returns them."""
     from atlasvla.training.dataset import write_episode
 
     eps = [synthetic_episode(i, T=T) for i in range(n)]
     for i, e in enumerate(eps):
+        assert e.depth is not None
         fx, fy, cx, cy, w, h = e.intrinsics
         write_episode(
             str(folder / f"episode_{i:06d}.h5"),
@@ -270,7 +270,34 @@ def test_param_groups_give_the_stem_and_the_goal_path_their_own_lr_and_miss_no_p
     ids = [id(p) for g in groups for p in g["params"]]
     assert len(ids) == len(set(ids)) == len(list(m.parameters()))
     by_mult = {g["lr_mult"]: {id(p) for p in g["params"]} for g in groups}
+    assert m.keypoints is not None
     assert by_mult[4.0] == {id(p) for p in m.denoiser.goal.parameters()}
     assert by_mult[10.0] == {id(p) for p in m.keypoints.parameters()}
     plain = AtlasVLA(get_preset("tiny", subgoal_cond=False))  # no goal path: no empty group for it
     assert [g["lr_mult"] for g in param_groups(plain, 10.0, 4.0)] == [1.0, 10.0]
+
+
+def test_training_and_serving_give_the_network_the_same_input_for_the_same_frame():
+    # frames of another size (resized), depth with holes: prepare_episode -> collate_clips -> step_batch
+    # must equal what the policy builds from the same frame in step() (one shared preprocess_frames)
+    from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation, preprocess
+
+    cfg = get_preset("tiny", image_size=64, ego_len=4, world_capacity=256)
+    ep = synthetic_episode(0, T=3, size=100)
+    ep.rgb[:] = np.random.default_rng(0).integers(0, 256, ep.rgb.shape, dtype=np.uint8)
+    assert ep.depth is not None
+    ep.depth[:] = np.random.default_rng(1).uniform(0.2, 0.6, ep.depth.shape)
+    ep.depth[1, 10:30, 40:60] = np.nan
+    stats = ActionStats.from_actions(ep.actions)
+    clip = collate_clips([prepare_episode(ep, cfg, stats)], 3, cfg)
+    policy = AtlasPolicy.from_config(cfg, stats)
+    fx, fy, cx, cy, w, h = ep.intrinsics
+    state = policy.new_state([EpisodeSpec(ep.instruction, fx, fy, cx, cy, w, h, ep.hand_to_camera)])
+    cpu = torch.device("cpu")
+    for t in range(3):
+        obs = Observation(ep.rgb[t], ep.ee_pose[t], float(ep.gripper[t]), t, ep.depth[t])
+        served, trained = preprocess(cfg, state, [obs], cpu), clip.step_batch(t, cpu, t)
+        for name in ("image", "depth", "has_depth", "K", "hand_to_camera", "ee_pose", "gripper", "step"):
+            a, b = getattr(served, name), getattr(trained, name)
+            assert a.dtype == b.dtype and torch.equal(a, b), (t, name)
+        assert torch.equal(served.text_ids[served.text_mask], trained.text_ids[trained.text_mask])

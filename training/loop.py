@@ -1,0 +1,147 @@
+"""What `atlasvla train` and `atlasvla train-expert` share around their optimizer steps.
+
+- `load_dataset`: the trainable episodes of dataset folders, as `EpisodeArrays`.
+- `lr_at` / `set_lr`: linear warmup, then a cosine decay to 10% of the base LR.
+- `RunFolder`: the output folder of a run. `save` writes the checkpoint (model.safetensors, config,
+  normalisation, meta), the train state (optimizer + step + losses, for `--resume`), losses.json and
+  loss_curve.png; `resume` restores the optimizer and returns the progress to continue from.
+  The train state is our own file, written with torch.save and read with weights_only=True.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from atlasvla.model.checkpoint import save_checkpoint
+from atlasvla.model.config import AtlasConfig
+from atlasvla.model.normalize import ActionStats
+
+from .clips import EpisodeArrays
+
+
+def load_dataset(folders: Sequence[str], max_episodes: int = 0) -> list[EpisodeArrays]:
+    """Every trainable episode (demonstrations and on-policy labelled ones, `dataset.trainable`) of
+    `folders`, at most `max_episodes` per folder (0 = all). SystemExit if there is none."""
+    from .dataset import list_episodes, read_episode
+
+    eps = []
+    for folder in folders:
+        files = list_episodes(folder, trainable_only=True)
+        if max_episodes:
+            files = files[:max_episodes]
+        for f in files:
+            e = read_episode(f)
+            assert e.wrist_rgb is not None and e.ee_pose is not None  # read_episode loads every field by default
+            assert e.gripper is not None and e.actions is not None
+            i = e.intrinsics
+            eps.append(
+                EpisodeArrays(
+                    e.wrist_rgb,
+                    e.depth,
+                    e.ee_pose,
+                    e.gripper,
+                    e.actions,
+                    (i["fx"], i["fy"], i["cx"], i["cy"], int(i["width"]), int(i["height"])),
+                    e.hand_to_camera,
+                    e.instruction,
+                )
+            )
+    if not eps:
+        raise SystemExit(f"no successful (or on-policy labelled) episodes found in {list(folders)}")
+    return eps
+
+
+def lr_at(step: int, total: int, base: float, warmup: int) -> float:
+    """The LR of optimizer step `step` of `total`: linear warmup over `warmup` steps, then cosine to 0.1 x base."""
+    if step < warmup:
+        return base * (step + 1) / warmup
+    t = (step - warmup) / max(1, total - warmup)
+    return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
+
+
+def set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
+    """Every parameter group at `lr` times its "lr_mult" (1 if it has none)."""
+    for g in opt.param_groups:
+        g["lr"] = lr * g.get("lr_mult", 1.0)
+
+
+def save_loss_curve(losses: Sequence[float], path: Path) -> None:
+    """The per-step losses (and a running mean) as a log-scale PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.plot(losses, lw=0.6, alpha=0.5, label="loss")
+    if len(losses) >= 10:
+        k = max(5, len(losses) // 30)
+        ax.plot(
+            np.arange(k - 1, len(losses)), np.convolve(losses, np.ones(k) / k, "valid"), lw=1.5, label=f"mean of {k}"
+        )
+    ax.set_xlabel("optimizer step")
+    ax.set_ylabel("diffusion + depth loss")
+    ax.set_yscale("log")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+@dataclass
+class Progress:
+    """Where a run stands: optimizer steps done and the loss of each."""
+
+    step: int = 0
+    losses: list[float] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class RunFolder:
+    """A training run's output folder; `state_name` is the file of its train state."""
+
+    path: Path
+    state_name: str
+
+    @property
+    def state_path(self) -> Path:
+        return self.path / self.state_name
+
+    def can_resume(self) -> bool:
+        return self.state_path.is_file()
+
+    def resume(self, opt: torch.optim.Optimizer) -> Progress:
+        """Load the optimizer state saved by `save` into `opt`; returns the saved progress."""
+        st = torch.load(self.state_path, map_location="cpu", weights_only=True)
+        opt.load_state_dict(st["optimizer"])
+        return Progress(int(st["step"]), [float(x) for x in st["losses"]])
+
+    def save(
+        self,
+        model: torch.nn.Module,
+        cfg: AtlasConfig,
+        stats: ActionStats,
+        meta: dict[str, Any],
+        opt: torch.optim.Optimizer,
+        progress: Progress,
+    ) -> None:
+        """Checkpoint, train state (atomically replaced), losses.json and loss_curve.png."""
+        save_checkpoint(self.path, model, cfg, stats, meta)
+        tmp = self.path / (self.state_name + ".tmp")
+        torch.save({"optimizer": opt.state_dict(), "step": progress.step, "losses": progress.losses}, tmp)
+        tmp.replace(self.state_path)
+        (self.path / "losses.json").write_text(json.dumps([round(x, 6) for x in progress.losses]))
+        save_loss_curve(progress.losses, self.path / "loss_curve.png")
+
+
+def is_save_step(step: int, every: int, total: int) -> bool:
+    """Whether the run saves after optimizer step `step` (1-based): every `every` steps and at the end."""
+    return step % every == 0 or step == total
