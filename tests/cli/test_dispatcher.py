@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import subprocess
 import sys
 from importlib import metadata
@@ -24,16 +23,19 @@ def test_server_distribution_requires_no_training_packages():
         assert all('extra == "train"' in r for r in entries), f"{name} is a base dependency: {entries}"
 
 
-def test_serving_imports_no_training_package():
+def test_serving_works_with_the_training_packages_absent():
+    # each training-only package set to None in sys.modules: importing it fails as if it were not installed
+    blocked = "".join(f"sys.modules[{m!r}] = None; " for m in TRAINING_ONLY)
     r = _run(
-        "import sys, json\n"
-        "import atlasvla.cli, atlasvla.server.serve, atlasvla.server.servicer, atlasvla.model.policy\n"
-        "from atlasvla.model.policy import AtlasPolicy\n"
-        "AtlasPolicy.from_preset('tiny')\n"
-        f"print(json.dumps([m for m in {TRAINING_ONLY!r} if m in sys.modules]))"
+        f"import sys; {blocked}\n"
+        "import atlasvla.cli, atlasvla.server.serve, atlasvla.server.servicer, atlasvla.server.lifecycle\n"
+        "from atlasvla.server.settings import ServerSettings\n"
+        "from atlasvla.server.lifecycle import load_policy\n"
+        "policy = load_policy(ServerSettings())\n"
+        "print('loaded', policy.config.preset)"
     )
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout.strip().splitlines()[-1]) == []
+    assert r.stdout.strip().splitlines()[-1] == "loaded tiny"
 
 
 @pytest.mark.parametrize(
