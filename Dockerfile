@@ -1,46 +1,73 @@
-# AtlasVLA policy server (CPU). Build from the repository root:
-#   docker build -t atlasvla:latest .
-#   docker run --rm -p 50051:50051 -p 9464:9464 atlasvla:latest --preset tiny
-# Settings come from flags after the image name or ATLASVLA_* environment variables (see `atlasvla serve --help`).
-FROM python:3.11-slim
+# AtlasVLA policy server. Build from the repository root, run with no arguments to serve the bundled checkpoint:
+#   docker build -t atlasvla-server .
+#   docker run --rm -p 50051:50051 -p 9464:9464 atlasvla-server
+# Settings: `atlasvla serve` flags after the image name, or ATLASVLA_* environment variables (see
+# `docker run --rm atlasvla-server --help`). Set the gRPC port with ATLASVLA_PORT (the health check reads it).
+# Read-only root filesystem: docker run --read-only --tmpfs /tmp ... (the server writes nothing else).
+#
+# Build arguments:
+#   BASE_IMAGE        a Python 3.11 image with `python` on PATH (default the official python:3.11-slim)
+#   TORCH_INDEX_URL   where the pinned torch comes from: PyTorch's CPU wheel index by default; for GPU hosts a
+#                     CUDA index, e.g. https://download.pytorch.org/whl/cu128 (run with --gpus all)
+#   PIP_INDEX_URL     every other dependency (default PyPI)
+ARG BASE_IMAGE=python:3.11-slim
 
-ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
-    PIP_NO_CACHE_DIR=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
+FROM ${BASE_IMAGE} AS build
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PYTHONDONTWRITEBYTECODE=1
+RUN python -m venv /opt/atlasvla
+ENV PATH=/opt/atlasvla/bin:$PATH
+WORKDIR /src
+ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
+ARG PIP_INDEX_URL=https://pypi.org/simple
 
-WORKDIR /app
-
-# 1. CPU-only torch, pinned by the repository's constraints (an unpinned torch pulls a multi-GB CUDA build).
-#    Pass PyTorch's CPU wheel index as TORCH_INDEX_URL to get the small CPU build; without it pip takes the
-#    default build of the pinned version from your configured index.
-ARG TORCH_INDEX_URL=""
+# 1. torch, the version pinned in constraints.txt, from TORCH_INDEX_URL (without it pip would take the default
+#    multi-GB CUDA build from PyPI); its dependencies from PIP_INDEX_URL. Headers, C++ test binaries and tools
+#    are only for building extensions, so they are removed (torch_shm_manager stays).
 COPY constraints.txt ./
-RUN if [ -n "$TORCH_INDEX_URL" ]; then \
-        pip install --index-url "$TORCH_INDEX_URL" "torch==$(grep '^torch==' constraints.txt | cut -d= -f3)"; \
-    else pip install -c constraints.txt torch; fi
+RUN torch="$(grep '^torch==' constraints.txt)" \
+    && pip install --no-deps --index-url "$TORCH_INDEX_URL" "$torch" \
+    && pip install --index-url "$PIP_INDEX_URL" -c constraints.txt "$torch" \
+    && site="$(python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" \
+    && rm -rf "$site/torch/include" "$site/torch/test" "$site/torch/share/cmake" \
+    && find "$site/torch/bin" -mindepth 1 -maxdepth 1 ! -name torch_shm_manager -exec rm -rf {} +
 
-# 2. The torch-free client (wire contract + generated stubs), then the server/model distribution.
+# 2. The torch-free client (wire contract + generated stubs), then the server. `.` without extras: the training
+#    tools' dependencies (the [train] extra: h5py, tqdm, matplotlib) stay out of the image.
 COPY client/ ./client/
-COPY pyproject.toml README.md* ./
-COPY proto/ ./proto/
+COPY pyproject.toml README.md ./
 COPY model/ ./model/
 COPY server/ ./server/
 COPY training/ ./training/
 COPY cli/ ./cli/
-# `.` is the server: no [train] extra (h5py, tqdm, matplotlib stay out of the image)
-RUN pip install -c constraints.txt ./client . \
+RUN pip install --index-url "$PIP_INDEX_URL" -c constraints.txt ./client . \
     && python -c "import atlasvla.cli, atlasvla.server.serve, atlasvla.model.policy, atlasvla_client" \
-    && useradd --system --uid 10001 --home-dir /app --shell /usr/sbin/nologin atlasvla
+    && if python -c "import h5py" 2>/dev/null; then echo "training extra leaked into the image" >&2; exit 1; fi \
+    && pip uninstall --yes --quiet pip
 
-USER 10001
+FROM ${BASE_IMAGE}
+LABEL org.opencontainers.image.title="atlasvla-server" \
+      org.opencontainers.image.description="AtlasVLA policy service (gRPC, Prometheus /metrics)" \
+      org.opencontainers.image.licenses="Apache-2.0"
+RUN groupadd --gid 10001 atlasvla \
+    && useradd --uid 10001 --gid 10001 --no-create-home --home-dir /nonexistent --shell /usr/sbin/nologin atlasvla
+COPY --from=build /opt/atlasvla /opt/atlasvla
 
-ENV ATLASVLA_HOST=0.0.0.0 \
+ENV PATH=/opt/atlasvla/bin:$PATH \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    HOME=/tmp \
+    ATLASVLA_HOST=0.0.0.0 \
     ATLASVLA_PORT=50051 \
     ATLASVLA_METRICS_PORT=9464 \
     ATLASVLA_THREADS=1 \
     ATLASVLA_DRAIN_DELAY_S=2 \
+    ATLASVLA_DRAIN_GRACE_S=5 \
     ATLASVLA_LOG_LEVEL=INFO
+
+USER 10001:10001
+WORKDIR /tmp
 
 # gRPC (PolicyService, grpc.health.v1, reflection) and Prometheus /metrics
 EXPOSE 50051 9464
@@ -49,7 +76,9 @@ EXPOSE 50051 9464
 HEALTHCHECK --interval=10s --timeout=5s --start-period=60s --retries=3 \
     CMD ["python", "-m", "atlasvla.server.healthcheck"]
 
+# SIGTERM drains: live episodes keep stepping for ATLASVLA_DRAIN_DELAY_S, in-flight calls get up to
+# ATLASVLA_DRAIN_GRACE_S, then the server exits 0; 2 + 5 s fit `docker stop`'s default 10 s. Raising either,
+# raise `docker stop -t` (Kubernetes: terminationGracePeriodSeconds) above their sum.
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["atlasvla", "serve"]
-# No arguments: serve the bundled checkpoint if present, else an untrained `tiny` (AtlasPolicy.default()).
 CMD []

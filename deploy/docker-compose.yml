@@ -9,7 +9,7 @@ services:
     build:
       context: ..
       dockerfile: Dockerfile
-    image: atlasvla:latest
+    image: atlasvla-server:latest
     # Flags after the image's entrypoint (`atlasvla serve`); everything can also be set as ATLASVLA_* below.
     command: []
     environment:
@@ -27,6 +27,9 @@ services:
       # ATLASVLA_AUTH_TOKENS_FILE: /run/secrets/atlasvla_tokens
       # ATLASVLA_TLS_CERT: /run/secrets/tls_cert
       # ATLASVLA_TLS_KEY: /run/secrets/tls_key
+    read_only: true                 # the server writes no file; /tmp is there for libraries
+    tmpfs:
+      - /tmp
     ports:
       - "50051:50051"
       - "9464:9464"
@@ -54,6 +57,7 @@ services:
       - --storage.tsdb.retention.time=7d
     volumes:
       - ./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./prometheus/alerts.yml:/etc/prometheus/alerts.yml:ro
     ports:
       - "9090:9090"
     depends_on:
