@@ -42,6 +42,7 @@ class Episode:
     last_response: Optional[policy_pb2.StepResponse] = None  # answer to step next_step - 1 (idempotent replay)
     world_tokens: int = 0  # occupied world-memory slots after the last step
     latencies_ms: array = field(default_factory=lambda: array("d"))
+    resumed_at: Optional[int] = None  # next_step when resumed from a snapshot by this server, else None
     busy: int = 0  # calls in progress (the reaper never takes a busy episode)
     closed: bool = False  # ended or reaped: calls still waiting on the lock must not step it
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)

@@ -7,13 +7,17 @@
 - ``grpc.health.v1`` reports NOT_SERVING while the model loads and while draining; reflection is on;
 - ``Batcher`` loads the policy and owns it on one worker thread; ``EpisodeStore`` holds the episodes and the
   reaper drops idle ones;
-- ``drain()`` (SIGTERM in ``atlasvla serve``): stop accepting episodes, finish in-flight steps, stop.
+- ``drain()`` (SIGTERM in ``atlasvla serve``): stop accepting episodes, finish in-flight steps, write every
+  live episode's snapshot to ``--state-dir`` (when set), stop;
+- with ``--state-dir``, a starting server resumes the episodes snapshotted there before it reports SERVING
+  (``snapshots``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import os
 import time
 from pathlib import Path
 from typing import Callable, Optional
@@ -27,23 +31,39 @@ from atlasvla_client._proto import policy_pb2_grpc
 
 from .auth import AuthInterceptor
 from .batcher import Batcher
-from .episodes import EpisodeStore
+from .episodes import Episode, EpisodeStore
+from .errors import ServiceError
 from .metrics import ServiceMetrics
+from .replica import ReplicaInterceptor
 from .servicer import SERVICE_NAME, PolicyServicer, ServedModel
 from .settings import ServerSettings, load_auth_tokens
+from .snapshots import LoadedSnapshot, SnapshotRejected, SnapshotStore, read_snapshot, rebuild_state
 
 __all__ = ["PolicyServer", "load_policy"]
 
 log = logging.getLogger("atlasvla.server")
 
 
+def resolve_device(name: str) -> str:
+    """``auto`` -> ``cuda`` when torch sees a GPU, else ``cpu``; a CUDA device that is not there is an error."""
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise RuntimeError(f"--device {name}: torch sees no CUDA device (this torch build: {torch.__version__})")
+    return name
+
+
 def load_policy(settings: ServerSettings) -> AtlasPolicy:
-    """The policy the settings ask for: ``checkpoint``, else an untrained ``preset``, else the bundled default."""
+    """The policy the settings ask for: ``checkpoint``, else an untrained ``preset``, else the bundled default,
+    on ``settings.device``."""
+    device = resolve_device(settings.device)
     if settings.checkpoint:
-        return AtlasPolicy.from_checkpoint(settings.checkpoint, device="cpu")
+        return AtlasPolicy.from_checkpoint(settings.checkpoint, device=device)
     if settings.preset:
-        return AtlasPolicy.from_preset(settings.preset, seed=settings.seed)
-    return AtlasPolicy.default()
+        return AtlasPolicy.from_preset(settings.preset, seed=settings.seed, device=device)
+    return AtlasPolicy.default(device=device)
 
 
 def _server_credentials(settings: ServerSettings) -> grpc.ServerCredentials:
@@ -54,6 +74,13 @@ def _server_credentials(settings: ServerSettings) -> grpc.ServerCredentials:
     cert = Path(settings.tls_cert).read_bytes()
     ca = Path(settings.tls_client_ca).read_bytes() if settings.tls_client_ca else None
     return grpc.ssl_server_credentials([(key, cert)], root_certificates=ca, require_client_auth=ca is not None)
+
+
+def _check_state_dir(directory: Path) -> None:
+    """Create ``--state-dir`` if needed; OSError when it cannot be written."""
+    directory.mkdir(parents=True, exist_ok=True)
+    if not os.access(directory, os.W_OK | os.X_OK):
+        raise PermissionError(f"--state-dir {directory} is not writable")
 
 
 class PolicyServer:
@@ -76,6 +103,7 @@ class PolicyServer:
     ) -> None:
         self.settings = settings
         self.metrics = ServiceMetrics()
+        self.metrics.max_episodes.set(settings.max_episodes)
         if policy is not None:
             built = policy
             self._loader: Callable[[], AtlasPolicy] = lambda: built
@@ -133,7 +161,10 @@ class PolicyServer:
             ("grpc.keepalive_permit_without_calls", 1),
             ("grpc.http2.min_ping_interval_without_data_ms", 5000),
         ]
-        interceptors = [AuthInterceptor(self.tokens, self.metrics, SERVICE_NAME)] if self.tokens is not None else []
+        # The replica interceptor comes first so that it also wraps the auth interceptor's denials.
+        interceptors: list[grpc.aio.ServerInterceptor] = [ReplicaInterceptor(s.replica_name)]
+        if self.tokens is not None:
+            interceptors.append(AuthInterceptor(self.tokens, self.metrics, SERVICE_NAME))
         server = grpc.aio.server(options=options, interceptors=interceptors)
         self.server = server
         policy_pb2_grpc.add_PolicyServiceServicer_to_server(self.servicer, server)
@@ -147,13 +178,17 @@ class PolicyServer:
             self.port = server.add_insecure_port(addr)
         if not self.port:
             raise RuntimeError(f"could not bind {addr}")
+        if s.state_dir:
+            _check_state_dir(Path(s.state_dir))
         self.metrics_port = self.metrics.start_http(s.metrics_port, s.metrics_host or s.host)
         await server.start()
         self.batcher.start()
         self._tasks.append(asyncio.ensure_future(self._load()))
         self._tasks.append(asyncio.ensure_future(self._reaper()))
         log.info(
-            "listening on %s (%s%s%s); metrics %s; max_batch=%d max_wait=%.1fms max_episodes=%d idle_timeout=%gs",
+            "replica %s listening on %s (%s%s%s); metrics %s; max_batch=%d max_wait=%.1fms max_episodes=%d "
+            "idle_timeout=%gs",
+            s.replica_name,
             self.address,
             "TLS" if s.tls else "plaintext",
             "+mTLS" if s.tls_client_ca else "",
@@ -175,6 +210,8 @@ class PolicyServer:
             log.error("could not load the policy: %s", exc)
             self._ready.set()
             return
+        if self.settings.state_dir:
+            await self._resume(model, self.settings.state_dir)
         self.servicer.model = model
         if not self.servicer.draining:
             await self._set_health(health_pb2.HealthCheckResponse.SERVING)
@@ -190,6 +227,119 @@ class PolicyServer:
         )
         self._ready.set()
 
+    def _snapshot_store(self, directory: str, checkpoint_id: str) -> SnapshotStore:
+        m = self.metrics
+
+        def written(size: int, seconds: float) -> None:
+            m.snapshots_written.inc()
+            m.snapshot_write.observe(seconds)
+
+        return SnapshotStore(
+            directory,
+            checkpoint_id,
+            clock=self.store.clock,
+            on_written=written,
+            on_failed=m.snapshot_failures.inc,
+        )
+
+    async def _resume(self, model: ServedModel, directory: str) -> None:
+        """Load every snapshot in ``directory`` into the store (refusing the bad ones), then hand the
+        snapshot store to the servicer. Runs before the servicer has the model: no call sees half of it."""
+        snaps = self._snapshot_store(directory, model.info.checkpoint_id)
+        loop = asyncio.get_running_loop()
+        t0 = time.perf_counter()
+        resumed = 0
+        try:
+            paths = await loop.run_in_executor(None, snaps.manifests)
+        except OSError as exc:
+            log.error("cannot list snapshots in %s: %s; starting without them", directory, exc)
+            paths = []
+        for path in paths:
+            try:
+                await self._resume_one(path, snaps, model)
+            except Exception as exc:
+                reason = str(exc) if isinstance(exc, SnapshotRejected) else f"{exc.__class__.__name__}: {exc}"
+                await loop.run_in_executor(None, snaps.reject, path, reason)
+                self.metrics.snapshots_rejected.inc()
+                continue
+            resumed += 1
+        await loop.run_in_executor(None, snaps.remove_strays)
+        self.servicer.snapshots = snaps
+        if paths:
+            log.info(
+                "resumed %d of %d snapshotted episode(s) from %s in %.2f s",
+                resumed,
+                len(paths),
+                directory,
+                time.perf_counter() - t0,
+            )
+
+    async def _resume_one(self, path: Path, snaps: SnapshotStore, model: ServedModel) -> None:
+        loop = asyncio.get_running_loop()
+        snap: LoadedSnapshot = await loop.run_in_executor(None, read_snapshot, path, snaps.checkpoint_id)
+        if snap.episode_id in self.store:
+            raise SnapshotRejected(f"episode {snap.episode_id} is already live")
+        try:
+            self.store.reserve()
+        except ServiceError:
+            raise SnapshotRejected(
+                f"the server already holds its maximum of {self.store.max_episodes} episodes (--max-episodes)"
+            ) from None
+        try:
+            state = await self.batcher.call(lambda p: rebuild_state(p.new_state([snap.spec]), snap.state_tensors))
+        except BaseException:
+            self.store.release_reservation()
+            raise
+        now = self.store.clock()
+        ep = Episode(
+            episode_id=snap.episode_id,
+            owner=snap.owner,
+            robot_id=snap.robot_id,
+            spec=snap.spec,
+            state=state,
+            created=now - snap.age_s,
+            last_seen=now,  # the idle clock restarts at resume
+            world_capacity=model.world_capacity,
+            next_step=snap.next_step,
+            last_response=snap.last_response,
+            world_tokens=snap.world_tokens,
+            latencies_ms=snap.latencies_ms,
+            resumed_at=snap.next_step,
+        )
+        self.store.add(ep)
+        self.metrics.episodes_resumed.inc()
+        log.info(
+            "episode %s of %s resumed from its snapshot: next step_index %d", ep.episode_id, ep.robot_id, ep.next_step
+        )
+
+    async def _write_snapshots(self, snaps: SnapshotStore, wait_s: float) -> None:
+        """Drain: every live episode's snapshot, after its in-flight step (waiting up to ``wait_s`` each)."""
+        t0 = time.perf_counter()
+        episodes = self.store.episodes()
+        for ep in episodes:
+            try:
+                await asyncio.wait_for(ep.lock.acquire(), wait_s)
+            except asyncio.TimeoutError:
+                log.warning(
+                    "episode %s still has a step in progress; snapshotting its last committed step %d",
+                    ep.episode_id,
+                    ep.next_step - 1,
+                )
+                snaps.save(ep)
+                continue
+            try:
+                snaps.save(ep)
+            finally:
+                ep.lock.release()
+        await snaps.close()
+        if episodes:
+            log.info(
+                "wrote %d episode snapshot(s) to %s in %.2f s",
+                len(episodes),
+                snaps.directory,
+                time.perf_counter() - t0,
+            )
+
     async def wait_ready(self) -> None:
         """Wait until the policy is loaded; RuntimeError if loading failed."""
         await self._ready.wait()
@@ -204,6 +354,8 @@ class PolicyServer:
                 for ep in self.store.reap():
                     self.metrics.episodes_expired.inc()
                     self.batcher.forget(ep.episode_id)
+                    if self.servicer.snapshots is not None:
+                        self.servicer.snapshots.delete(ep.episode_id)
                     log.info(
                         "episode %s expired after %g s idle (%d steps)",
                         ep.episode_id,
@@ -215,7 +367,8 @@ class PolicyServer:
 
     async def drain(self, grace: Optional[float] = None, delay: Optional[float] = None) -> None:
         """Graceful stop: NOT_SERVING + no new episodes; after ``delay`` s close streams once their current
-        step is answered; wait up to ``grace`` s for in-flight calls; stop the worker and the metrics server."""
+        step is answered; wait up to ``grace`` s for in-flight calls; write the live episodes' snapshots (with
+        ``--state-dir``); stop the worker and the metrics server."""
         if self.server is None or self._stopped.is_set():
             return
         grace = self.settings.drain_grace_s if grace is None else grace
@@ -236,6 +389,11 @@ class PolicyServer:
         await self.server.stop(grace)
         for t in self._tasks:
             t.cancel()
+        if self.servicer.snapshots is not None:
+            try:
+                await self._write_snapshots(self.servicer.snapshots, max(1.0, grace))
+            except Exception:
+                log.exception("writing the episode snapshots failed")
         await asyncio.get_running_loop().run_in_executor(None, self.batcher.stop)
         self.metrics.stop_http()
         log.info("drained and stopped")

@@ -81,6 +81,26 @@ class ServiceMetrics:
         self.episodes_expired = Counter(
             "atlasvla_episodes_expired_total", "Episodes reaped after the idle timeout", registry=r
         )
+        self.episodes_resumed = Counter(
+            "atlasvla_episodes_resumed_total", "Episodes resumed from --state-dir snapshots at start", registry=r
+        )
+        self.snapshots_written = Counter(
+            "atlasvla_snapshots_written_total", "Episode snapshots written to --state-dir", registry=r
+        )
+        self.snapshot_failures = Counter(
+            "atlasvla_snapshot_write_failures_total", "Episode snapshots that could not be written", registry=r
+        )
+        self.snapshots_rejected = Counter(
+            "atlasvla_snapshots_rejected_total",
+            "Snapshots refused at start (corrupt, truncated, other format version or checkpoint, over capacity)",
+            registry=r,
+        )
+        self.snapshot_write = Histogram(
+            "atlasvla_snapshot_write_seconds",
+            "Time to write one episode snapshot (serialise, checksum, fsync, rename), on the snapshot thread",
+            buckets=_LATENCY_BUCKETS,
+            registry=r,
+        )
         self.errors = Counter("atlasvla_errors_total", "Failed calls by gRPC status code", ["code"], registry=r)
         self.active_episodes = Gauge("atlasvla_active_episodes", "Episodes currently held", registry=r)
         self.world_occupancy = Gauge(
@@ -93,6 +113,9 @@ class ServiceMetrics:
         )
         self.serving = Gauge(
             "atlasvla_serving", "1 when the model is loaded and the server is not draining", registry=r
+        )
+        self.max_episodes = Gauge(
+            "atlasvla_max_episodes", "Configured episode capacity (--max-episodes) of this server", registry=r
         )
         self._http: Optional[WSGIServer] = None
 

@@ -32,6 +32,7 @@ from .episodes import Episode, EpisodeStore
 from .errors import ServiceError, unavailable
 from .metrics import ServiceMetrics
 from .settings import ServerSettings
+from .snapshots import SnapshotStore
 from .validation import check_message_size, validate_start, validate_step
 
 __all__ = ["PolicyServicer", "ServedModel", "SERVICE_NAME", "server_version"]
@@ -107,7 +108,8 @@ class ServedModel:
 
 class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
     """The RPC handlers. ``model`` is None until the policy has loaded (calls get UNAVAILABLE meanwhile);
-    ``draining`` refuses new episodes; ``streams_closing`` ends open streams after their current step."""
+    ``draining`` refuses new episodes; ``streams_closing`` ends open streams after their current step;
+    ``snapshots`` (with ``--state-dir``) gets every ``--snapshot-every-steps``-th step and the ended episodes."""
 
     def __init__(
         self,
@@ -123,6 +125,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         self.metrics = metrics
         self.tokens = tokens
         self.model: Optional[ServedModel] = None
+        self.snapshots: Optional[SnapshotStore] = None
         self.draining = False
         self.streams_closing = asyncio.Event()
         self._orphans: set[asyncio.Task[policy_pb2.StepResponse]] = set()
@@ -271,6 +274,8 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                 raise ServiceError(grpc.StatusCode.NOT_FOUND, f"episode {ep.episode_id} has ended")
             ep.closed = True
             self.store.remove(ep.episode_id)
+        if self.snapshots is not None:
+            self.snapshots.delete(ep.episode_id)
         self.batcher.forget(ep.episode_id)
         self.metrics.episodes_ended.inc()
         duration = self.store.clock() - ep.created
@@ -370,6 +375,11 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                         hint = "the first step_index must be 0"
                     else:
                         hint = f"expected {ep.next_step} (or {ep.next_step - 1} to replay the last response)"
+                    if ep.resumed_at is not None and idx > ep.next_step:
+                        hint += (
+                            f"; the server restarted and resumed this episode from its snapshot at step_index "
+                            f"{ep.resumed_at}: re-send the steps from {ep.next_step}"
+                        )
                     raise ServiceError(
                         grpc.StatusCode.FAILED_PRECONDITION,
                         f"step_index {idx} is out of order for episode {ep.episode_id}: {hint}",
@@ -405,6 +415,9 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         ep.world_tokens = res.world_tokens
         ep.latencies_ms.append(resp.timing.total_ms)
         self.store.touch_stats()  # occupancy gauges
+        every = self.settings.snapshot_every_steps
+        if self.snapshots is not None and every > 0 and ep.next_step % every == 0:
+            self.snapshots.save(ep)
         m = self.metrics
         m.steps.inc()
         m.step_latency.observe(resp.timing.total_ms / 1000.0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import socket
 from pathlib import Path
 from typing import Any, Optional
 
@@ -43,6 +44,11 @@ class ServerSettings(BaseSettings):
     )
     # 1 by default, for small machines shared with other work; raise it on machines with more cores.
     threads: int = Field(1, ge=1, description="torch intra-op threads of the inference worker")
+    device: str = Field(
+        "cpu",
+        pattern=r"^(cpu|auto|cuda(:[0-9]+)?)$",
+        description="torch device of the model: cpu, cuda, cuda:N, or auto (cuda when one is visible, else cpu)",
+    )
     tls_cert: Optional[str] = Field(None, description="PEM server certificate (enables TLS)")
     tls_key: Optional[str] = Field(None, description="PEM private key of --tls-cert")
     tls_client_ca: Optional[str] = Field(None, description="PEM CA bundle: require client certs signed by it (mTLS)")
@@ -54,8 +60,19 @@ class ServerSettings(BaseSettings):
     drain_delay_s: float = Field(
         0.0, ge=0, description="on SIGTERM: keep serving existing episodes (health NOT_SERVING) this long first"
     )
+    state_dir: Optional[str] = Field(
+        None, description="directory for episode snapshots: written on drain, resumed by the next server on it"
+    )
+    snapshot_every_steps: int = Field(
+        0, ge=0, description="also rewrite an episode's snapshot every N steps (survives kill -9); 0 = on drain only"
+    )
     expired_ids_remembered: int = Field(10000, ge=0, description="expired episode ids kept to answer 'expired'")
     log_level: str = Field("INFO", description="DEBUG, INFO, WARNING, ERROR")
+    replica_name: str = Field(
+        default_factory=socket.gethostname,
+        pattern=r"^[!-~]+$",
+        description="name sent as response metadata x-atlasvla-replica (a fleet's routing and logs)",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> "ServerSettings":
@@ -63,6 +80,8 @@ class ServerSettings(BaseSettings):
             raise ValueError("give either --checkpoint or --preset, not both")
         if bool(self.tls_cert) != bool(self.tls_key):
             raise ValueError("--tls-cert and --tls-key go together")
+        if self.snapshot_every_steps and not self.state_dir:
+            raise ValueError("--snapshot-every-steps needs --state-dir")
         if self.tls_client_ca and not self.tls_cert:
             raise ValueError("--tls-client-ca (mTLS) needs --tls-cert and --tls-key")
         return self
@@ -107,7 +126,7 @@ def add_settings_arguments(parser: argparse.ArgumentParser) -> None:
     for name, field in ServerSettings.model_fields.items():
         flag = "--" + name.replace("_", "-")
         env = "ATLASVLA_" + name.upper()
-        default = field.default
+        default = field.get_default(call_default_factory=True)
         annotation = field.annotation
         kind: Any = str
         if annotation in (int, Optional[int]):
