@@ -58,6 +58,9 @@ _EXPORTS: Dict[str, str] = {
     # what a controller needs of a client
     "EpisodeClient": "protocol",
     "EpisodeSession": "protocol",
+    # call metadata of a fleet: the routing key sent, the replica answering
+    "ROBOT_ID_METADATA_KEY": "base",
+    "REPLICA_METADATA_KEY": "base",
     # latency
     "latency_summary": "latency",
     # executor

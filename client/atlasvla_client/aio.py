@@ -49,7 +49,9 @@ class AsyncPolicyClient(ClientBase):
 
     async def _unary(self, method: str, request: Any) -> Any:
         fn = getattr(self._ensure(), method)
-        return await self.retry.call_async(lambda: fn(request, timeout=self.timeout_s, metadata=self._metadata), method)
+        return await self.retry.call_async(
+            lambda: fn(request, timeout=self.timeout_s, metadata=self.request_metadata(request)), method
+        )
 
     async def server_info(self) -> policy_pb2.ServerInfo:
         """``GetServerInfo``."""
@@ -61,6 +63,7 @@ class AsyncPolicyClient(ClientBase):
         """``StartEpisode``; returns an :class:`Episode` whose methods return awaitables."""
         req = self.requests.start_episode(instruction, intrinsics, hand_to_camera, robot_id, seed)
         resp = await self._unary("StartEpisode", req)
+        self._remember_route(resp.episode_id, req.robot_id)
         return Episode(resp.episode_id, resp.server, resp.idle_timeout_s, self, resp)
 
     async def step(self, episode_id: str, *args: Any, **kwargs: Any) -> StepResult:
@@ -84,7 +87,9 @@ class AsyncPolicyClient(ClientBase):
 
     async def end_episode(self, episode_id: str, success: Optional[bool] = None) -> EpisodeSummary:
         """``EndEpisode``."""
-        return parse_end_response(await self._unary("EndEpisode", self.requests.end_episode(episode_id, success)))
+        resp = await self._unary("EndEpisode", self.requests.end_episode(episode_id, success))
+        self._forget_route(episode_id)
+        return parse_end_response(resp)
 
     async def world_state(self, episode_id: str) -> Dict[str, Any]:
         """``GetWorldState`` decoded by :func:`~atlasvla_client.results.decode_world_state`."""
@@ -141,7 +146,7 @@ class AsyncStreamSession:
         """One attempt: (re)open the stream if needed, send, await the answer within ``timeout_s``."""
         if self._call is None:
             self._call = self._client._ensure().StreamSteps(
-                timeout=self._stream_timeout_s, metadata=self._client._metadata
+                timeout=self._stream_timeout_s, metadata=self._client.call_metadata(self.episode_id)
             )
         try:
             resp = await asyncio.wait_for(self._write_read(request), timeout=self._client.timeout_s)

@@ -1,11 +1,14 @@
 """What the sync and the async client share: configuration, channel credentials and options, the
-request builder and the retry policy."""
+request builder, the retry policy and the call metadata (bearer token, ``x-robot-id`` routing key)."""
 
 from __future__ import annotations
 
 import math
 import os
-from typing import Any, List, Optional, Tuple, Union
+import re
+import threading
+from typing import Any, Dict, List, Optional, Tuple, Union
+from urllib.parse import quote
 
 import grpc
 
@@ -15,11 +18,26 @@ from atlasvla_client.requests import RequestBuilder, StepInput
 from atlasvla_client.retry import RetryPolicy
 from atlasvla_client.tensors import DEFAULT_RIGID_TOL
 
-__all__ = ["ClientBase", "DEFAULT_MAX_MESSAGE_BYTES", "PathOrBytes", "StreamErrors"]
+__all__ = [
+    "ClientBase",
+    "DEFAULT_MAX_MESSAGE_BYTES",
+    "PathOrBytes",
+    "REPLICA_METADATA_KEY",
+    "ROBOT_ID_METADATA_KEY",
+    "StreamErrors",
+    "robot_id_metadata_value",
+]
 
 #: Default send / receive limit, bytes (a 224x224 raw frame plus depth is ~250 KB).
 DEFAULT_MAX_MESSAGE_BYTES = 32 * 1024 * 1024
 USER_AGENT = "atlasvla-client/0.1.0"
+#: Request metadata carrying the robot id on every call: a fleet's routing proxy hashes on it.
+ROBOT_ID_METADATA_KEY = "x-robot-id"
+#: Response (initial) metadata naming the server replica that answered.
+REPLICA_METADATA_KEY = "x-atlasvla-replica"
+#: Episodes whose routing key a client remembers at most (the oldest are forgotten first).
+MAX_REMEMBERED_ROUTES = 4096
+_METADATA_VALUE = re.compile(r"[!-~]*")
 
 PathOrBytes = Union[str, "os.PathLike[str]", bytes]
 
@@ -35,6 +53,14 @@ def _read_pem(value: Optional[PathOrBytes], what: str) -> Optional[bytes]:
             return fh.read()
     except OSError as exc:
         raise ValueError(f"cannot read {what} from {path!r}: {exc}") from exc
+
+
+def robot_id_metadata_value(robot_id: str) -> str:
+    """``robot_id`` as an ``x-robot-id`` metadata value: printable ASCII without spaces as it is, anything else
+    percent-encoded (UTF-8), so every robot id maps to one valid, stable value."""
+    if _METADATA_VALUE.fullmatch(robot_id):
+        return robot_id
+    return quote(robot_id, safe="")
 
 
 class StreamErrors:
@@ -67,9 +93,13 @@ class StreamErrors:
 class ClientBase:
     """Configuration, channel credentials, request building and retrying shared by both clients.
 
+    Every call carries metadata ``x-robot-id`` (see :meth:`routing_key`): behind a fleet's routing proxy
+    (``deploy/nginx/atlasvla.conf``) it sends all calls of one robot to the replica holding its episodes.
+
     Attributes:
         requests: the :class:`~atlasvla_client.requests.RequestBuilder` (image encoding, validation).
         retry: the :class:`~atlasvla_client.retry.RetryPolicy` of every call.
+        robot_id: the ``robot_id`` option (None: taken from :meth:`start_episode` calls).
     """
 
     def __init__(
@@ -91,6 +121,7 @@ class ClientBase:
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
         validate: bool = True,
         rigid_tol: float = DEFAULT_RIGID_TOL,
+        robot_id: Optional[str] = None,
     ) -> None:
         """
         Args:
@@ -111,6 +142,11 @@ class ClientBase:
             max_message_bytes: channel send / receive limit, bytes.
             validate: check poses / gripper / intrinsics client-side before sending (fail fast).
             rigid_tol: tolerance of the client-side pose rigidity check (see ``check_rigid``).
+            robot_id: the routing key sent as metadata ``x-robot-id`` on every call. With token auth give the
+                robot id the token maps to on the server (the client cannot know it from the token). Default:
+                the ``robot_id`` given to ``start_episode`` (per episode for its calls; the latest one for calls
+                of no known episode), else empty. A fleet proxy cannot keep calls with an empty key on one
+                replica, so clients behind one set either this option or ``start_episode(robot_id=...)``.
         """
         if not (timeout_s > 0 and math.isfinite(timeout_s)):
             raise ValueError(f"timeout_s must be finite and > 0, got {timeout_s}")
@@ -124,6 +160,11 @@ class ClientBase:
         self.timeout_s = float(timeout_s)
         self.max_message_bytes = int(max_message_bytes)
         self._metadata: Tuple[Tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
+        self.robot_id = robot_id
+        self._fixed_route = None if robot_id is None else robot_id_metadata_value(str(robot_id))
+        self._latest_route = ""
+        self._routes: Dict[str, str] = {}
+        self._routes_lock = threading.Lock()
         root = _read_pem(tls_root_cert, "tls_root_cert")
         cert = _read_pem(tls_client_cert, "tls_client_cert")
         key = _read_pem(tls_client_key, "tls_client_key")
@@ -143,6 +184,41 @@ class ClientBase:
         if server_name_override:
             opts.append(("grpc.ssl_target_name_override", server_name_override))
         self._options = tuple(opts)
+
+    def routing_key(self, episode_id: str = "") -> str:
+        """The ``x-robot-id`` value of a call for ``episode_id``: the ``robot_id`` option, else the robot id
+        that episode was started with, else that of the latest ``start_episode``, else empty."""
+        if self._fixed_route is not None:
+            return self._fixed_route
+        with self._routes_lock:
+            return self._routes.get(episode_id, self._latest_route)
+
+    def call_metadata(self, episode_id: str = "") -> Tuple[Tuple[str, str], ...]:
+        """The metadata of a call for ``episode_id``: the bearer token and ``x-robot-id``."""
+        return self._metadata + ((ROBOT_ID_METADATA_KEY, self.routing_key(episode_id)),)
+
+    def request_metadata(self, request: Any) -> Tuple[Tuple[str, str], ...]:
+        """The metadata of a unary call sending ``request``: :meth:`call_metadata` of its ``episode_id``; a
+        ``StartEpisodeRequest`` is routed by its own ``robot_id`` unless the ``robot_id`` option is set."""
+        if self._fixed_route is None and isinstance(request, policy_pb2.StartEpisodeRequest) and request.robot_id:
+            return self._metadata + ((ROBOT_ID_METADATA_KEY, robot_id_metadata_value(request.robot_id)),)
+        return self.call_metadata(str(getattr(request, "episode_id", "")))
+
+    def _remember_route(self, episode_id: str, robot_id: str) -> None:
+        """After ``StartEpisode``: later calls of ``episode_id`` are routed by ``robot_id``."""
+        if self._fixed_route is not None or not robot_id:
+            return
+        key = robot_id_metadata_value(robot_id)
+        with self._routes_lock:
+            self._latest_route = key
+            self._routes[episode_id] = key
+            while len(self._routes) > MAX_REMEMBERED_ROUTES:
+                del self._routes[next(iter(self._routes))]
+
+    def _forget_route(self, episode_id: str) -> None:
+        """After ``EndEpisode``: the episode is gone from the server."""
+        with self._routes_lock:
+            self._routes.pop(episode_id, None)
 
     def build_step_request(
         self, episode_id: str, inp: StepInput, *, memory_only: bool = False

@@ -71,7 +71,9 @@ class PolicyClient(ClientBase):
 
     def _unary(self, method: str, request: Any) -> Any:
         fn = getattr(self._stub, method)
-        return self.retry.call(lambda: fn(request, timeout=self.timeout_s, metadata=self._metadata), method)
+        return self.retry.call(
+            lambda: fn(request, timeout=self.timeout_s, metadata=self.request_metadata(request)), method
+        )
 
     def server_info(self) -> policy_pb2.ServerInfo:
         """``GetServerInfo``: model, action space, limits."""
@@ -84,6 +86,7 @@ class PolicyClient(ClientBase):
         <atlasvla_client.requests.RequestBuilder.start_episode>`. Returns an :class:`Episode`."""
         req = self.requests.start_episode(instruction, intrinsics, hand_to_camera, robot_id, seed)
         resp = self._unary("StartEpisode", req)
+        self._remember_route(resp.episode_id, req.robot_id)
         return Episode(resp.episode_id, resp.server, resp.idle_timeout_s, self, resp)
 
     def step(self, episode_id: str, *args: Any, **kwargs: Any) -> StepResult:
@@ -107,7 +110,9 @@ class PolicyClient(ClientBase):
 
     def end_episode(self, episode_id: str, success: Optional[bool] = None) -> EpisodeSummary:
         """``EndEpisode``; ``success`` is the controller's judgement if known."""
-        return parse_end_response(self._unary("EndEpisode", self.requests.end_episode(episode_id, success)))
+        resp = self._unary("EndEpisode", self.requests.end_episode(episode_id, success))
+        self._forget_route(episode_id)
+        return parse_end_response(resp)
 
     def world_state(self, episode_id: str) -> Dict[str, Any]:
         """``GetWorldState`` decoded by :func:`decode_world_state`."""
@@ -153,7 +158,9 @@ class StreamSession:
         requests: queue.Queue[Any] = queue.Queue()
         responses: queue.Queue[Any] = queue.Queue()
         call = self._client._stub.StreamSteps(
-            iter(requests.get, _END), timeout=self._stream_timeout_s, metadata=self._client._metadata
+            iter(requests.get, _END),
+            timeout=self._stream_timeout_s,
+            metadata=self._client.call_metadata(self.episode_id),
         )
         reader = threading.Thread(target=self._read, args=(call, responses), name="atlasvla-stream-reader", daemon=True)
         reader.start()

@@ -4,6 +4,10 @@ One policy for every call of both clients (unary calls and stream steps, sync an
 failing with ``UNAVAILABLE`` is retried up to ``retries`` times, any other ``grpc.RpcError`` (or the
 last ``UNAVAILABLE``) becomes a :class:`~atlasvla_client.errors.PolicyError`. Other exceptions
 (client-side ``PolicyError`` / ``ContractError``) pass through unretried.
+
+A call that an HTTP/2 proxy resets after the response has started (a routing proxy whose replica went away
+mid-stream) reaches grpc as status ``INTERNAL`` "Received RST_STREAM ..." instead of a server status; it counts
+as ``UNAVAILABLE`` here, like a lost connection to the server.
 """
 
 from __future__ import annotations
@@ -23,15 +27,26 @@ __all__ = ["RetryPolicy", "rpc_error"]
 T = TypeVar("T")
 
 
-def rpc_error(exc: grpc.RpcError, method: str) -> PolicyError:
-    """The :class:`PolicyError` of a failed call: its status code and the server's message."""
-    code = exc.code() if hasattr(exc, "code") else None
+#: grpc's text for a stream reset by the peer (``INTERNAL`` from the transport, never from the server).
+_STREAM_RESET = "RST_STREAM"
+
+
+def _details(exc: grpc.RpcError) -> str:
     details = exc.details() if hasattr(exc, "details") else None
-    return PolicyError(code, details or str(exc), method, cause=exc)
+    return str(details or "")
 
 
 def _code(exc: grpc.RpcError) -> object:
-    return exc.code() if hasattr(exc, "code") else None
+    """The status code of ``exc``; a stream reset by a proxy (see the module docstring) is ``UNAVAILABLE``."""
+    code = exc.code() if hasattr(exc, "code") else None
+    if code == grpc.StatusCode.INTERNAL and _STREAM_RESET in _details(exc):
+        return grpc.StatusCode.UNAVAILABLE
+    return code
+
+
+def rpc_error(exc: grpc.RpcError, method: str) -> PolicyError:
+    """The :class:`PolicyError` of a failed call: its status code and the server's message."""
+    return PolicyError(_code(exc), _details(exc) or str(exc), method, cause=exc)
 
 
 @dataclass(frozen=True)

@@ -1,9 +1,9 @@
 # AtlasVLA policy service on Kubernetes (>= 1.27 for native gRPC probes).
 #   kubectl apply -f deploy/k8s/atlasvla.yaml
 #
-# Episodes live in one server process (world memory + ego bank per episode), so a robot must keep talking to
-# the replica that started its episode: with more than one replica, route by connection (one long-lived gRPC
-# channel per robot, as the client does) and avoid L7 per-request load balancing, or use one Service per replica.
+# One server. Episodes live in one server process (world memory + ego bank per episode), so a robot must keep
+# talking to the replica that started its episode: for more than one replica use atlasvla-fleet.yaml (a
+# StatefulSet behind a routing proxy that hashes each robot's x-robot-id onto one replica) instead of this file.
 # The readiness probe is the standard grpc.health.v1 service: NOT_SERVING while the model loads and while
 # draining after SIGTERM, so endpoints are removed before the pod stops accepting calls.
 apiVersion: v1
@@ -66,7 +66,7 @@ spec:
         fsGroup: 10001
       containers:
         - name: atlasvla
-          image: atlasvla:latest
+          image: atlasvla-server:latest
           imagePullPolicy: IfNotPresent
           args: []                        # e.g. ["--checkpoint", "/checkpoints/tiny-pick-place"]
           envFrom:
