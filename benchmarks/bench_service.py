@@ -29,6 +29,7 @@ from typing import Optional
 
 import numpy as np
 
+from atlasvla.training.demo import start_server, stop_server
 from atlasvla_client._proto import policy_pb2 as pb
 from atlasvla_client._proto import policy_pb2_grpc as pbg
 from atlasvla_client.images import encode_image
@@ -146,20 +147,12 @@ class InProcessPolicy:
 
 
 class ServerProcess:
+    """``atlasvla serve`` (tiny preset, 127.0.0.1, port 0) in its own process with these batching settings."""
+
     def __init__(self, max_batch: int, max_wait_ms: float, threads: int) -> None:
-        cmd = [
-            sys.executable,
-            "-m",
-            "atlasvla.cli",
-            "serve",
+        args = [
             "--preset",
             "tiny",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            "0",
-            "--metrics-port",
-            "-1",
             "--max-batch",
             str(max_batch),
             "--max-batch-wait-ms",
@@ -173,27 +166,21 @@ class ServerProcess:
             "--drain-grace-s",
             "2",
         ]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        self.target: Optional[str] = None
-        deadline = time.time() + 120
-        while time.time() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                if self.proc.poll() is not None:
-                    raise RuntimeError("server exited during start-up")
-                continue
-            if "listening on" in line:
-                self.target = line.strip().rsplit(" ", 1)[-1]
-            if line.strip().endswith("ready"):
-                return
-        raise RuntimeError("server did not become ready")
+        self.proc, self.target = start_server(None, 120, serve_args=args, stderr=subprocess.DEVNULL)
 
     def close(self) -> None:
-        self.proc.terminate()
-        try:
-            self.proc.wait(30)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
+        stop_server(self.proc)
+
+
+async def _timed_step(call, template: pb.StepRequest, episode_id: str) -> tuple[pb.StepResponse, float]:
+    """Sends a copy of ``template`` for ``episode_id`` on an open StreamSteps ``call``: (response, round trip ms)."""
+    req = pb.StepRequest()
+    req.CopyFrom(template)
+    req.episode_id = episode_id
+    t0 = time.perf_counter()
+    await call.write(req)
+    resp = await call.read()
+    return resp, (time.perf_counter() - t0) * 1e3
 
 
 async def _episode_stream(
@@ -209,13 +196,7 @@ async def _episode_stream(
     call = stub.StreamSteps()
     t_first_done = None
     for i, base in enumerate(reqs):
-        req = pb.StepRequest()
-        req.CopyFrom(base)
-        req.episode_id = eid
-        t0 = time.perf_counter()
-        await call.write(req)
-        resp = await call.read()
-        dt = (time.perf_counter() - t0) * 1e3
+        resp, dt = await _timed_step(call, base, eid)
         if rtts is not None:
             rtts.append(dt)
         if server_t is not None:
@@ -247,13 +228,8 @@ async def bench_latency(target: str, reqs: list[pb.StepRequest], warmup: int, in
         eid = (await stub.StartEpisode(start_request(0))).episode_id
         call = stub.StreamSteps()
         for i, template in enumerate(reqs):
-            req = pb.StepRequest()
-            req.CopyFrom(template)
-            req.episode_id = eid
-            t0 = time.perf_counter()
-            await call.write(req)
-            resp = await call.read()
-            rtts.append((time.perf_counter() - t0) * 1e3)
+            resp, dt = await _timed_step(call, template, eid)
+            rtts.append(dt)
             t = resp.timing
             server_t.append((t.queue_ms, t.preprocess_ms, t.model_ms, t.total_ms))
             base.append(inproc.step(i))

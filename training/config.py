@@ -9,10 +9,13 @@ sees an `argparse.Namespace`.
 from __future__ import annotations
 
 import argparse
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, Any, TypeVar
 
 from atlasvla.model.config import ABLATIONS, AtlasConfig
+
+if TYPE_CHECKING:
+    from _typeshed import DataclassInstance
 
 
 def _positive_int(text: str) -> int:
@@ -30,6 +33,15 @@ def parse_overrides(items: tuple[str, ...], cfg: AtlasConfig) -> dict[str, Any]:
         cur = getattr(cfg, k)
         out[k] = (v.lower() in ("1", "true", "yes")) if isinstance(cur, bool) else type(cur)(v)
     return out
+
+
+_Config = TypeVar("_Config", bound="DataclassInstance")
+
+
+def _from_namespace(cls: type[_Config], args: argparse.Namespace, **derived: Any) -> _Config:
+    """``cls`` with each field from the attribute of ``args`` of the same name, except the ``derived`` ones."""
+    values = {f.name: getattr(args, f.name) for f in fields(cls) if f.name not in derived}
+    return cls(**values, **derived)
 
 
 @dataclass(frozen=True)
@@ -63,29 +75,12 @@ class TrainConfig:
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "TrainConfig":
-        return cls(
+        return _from_namespace(
+            cls,
+            args,
             data=tuple(args.data),
             out=str(args.out),
-            preset=args.preset,
-            steps=args.steps,
-            batch=args.batch,
-            loss_steps=args.loss_steps,
-            diffusion_repeats=args.diffusion_repeats,
-            max_clip=args.max_clip,
-            lr=args.lr,
-            weight_decay=args.weight_decay,
-            keypoint_lr_mult=args.keypoint_lr_mult,
-            goal_lr_mult=args.goal_lr_mult,
-            warmup=args.warmup,
-            clip_grad=args.clip_grad,
-            seed=args.seed,
             ablate=tuple(args.ablate),
-            threads=args.threads,
-            save_every=args.save_every,
-            resume=args.resume,
-            init_from=args.init_from,
-            max_episodes=args.max_episodes,
-            probe_episodes=args.probe_episodes,
             progress=not args.no_progress,
             overrides=tuple(args.set),
         )
@@ -116,24 +111,13 @@ class ExpertTrainConfig:
 
     @classmethod
     def from_args(cls, args: argparse.Namespace) -> "ExpertTrainConfig":
-        return cls(
+        return _from_namespace(
+            cls,
+            args,
             init_from=str(args.init_from),
             data=tuple(args.data),
             out=str(args.out),
-            steps=args.steps,
-            batch=args.batch,
-            lr=args.lr,
-            weight_decay=args.weight_decay,
-            warmup=args.warmup,
-            clip_grad=args.clip_grad,
-            seed=args.seed,
-            threads=args.threads,
-            cache_batch=args.cache_batch,
-            max_episodes=args.max_episodes,
             train_subgoal=not args.no_subgoal,
-            subgoal_final=args.subgoal_final,
-            save_every=args.save_every,
-            resume=args.resume,
             progress=not args.no_progress,
         )
 

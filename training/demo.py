@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from typing import IO, Any, Sequence
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -29,12 +30,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--startup-timeout-s", type=float, default=120.0)
 
 
-def start_server(checkpoint: str | None, timeout_s: float) -> tuple[subprocess.Popen[str], str]:
-    """`atlasvla serve --port 0` in a subprocess; returns (process, 'host:port') once it is ready."""
+def start_server(
+    checkpoint: str | None, timeout_s: float, *, serve_args: Sequence[str] = (), stderr: int | IO[Any] | None = None
+) -> tuple[subprocess.Popen[str], str]:
+    """`atlasvla serve` on 127.0.0.1, port 0, no metrics (then `--checkpoint` if given, then `serve_args`) in a
+    subprocess; returns (process, 'host:port') once it is ready.
+
+    A thread reads the server's stdout; its stderr goes to `stderr` (a `subprocess.Popen` value; default: this
+    process's). Raises RuntimeError if the server exits first or is not ready within `timeout_s` (then it is killed).
+    """
     cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--host", "127.0.0.1", "--port", "0", "--metrics-port", "-1"]
     if checkpoint:
         cmd += ["--checkpoint", checkpoint]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=None, text=True)
+    cmd += serve_args
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=stderr, text=True)
     lines: queue.Queue[str] = queue.Queue()
     stdout = proc.stdout
     assert stdout is not None  # stdout=PIPE
@@ -59,6 +68,15 @@ def start_server(checkpoint: str | None, timeout_s: float) -> tuple[subprocess.P
             return proc, target
     proc.kill()
     raise RuntimeError(f"the server was not ready within {timeout_s} s")
+
+
+def stop_server(proc: subprocess.Popen[str], timeout_s: float = 30.0) -> None:
+    """SIGTERM (the server drains), then SIGKILL if it has not exited within `timeout_s`."""
+    proc.send_signal(signal.SIGTERM)
+    try:
+        proc.wait(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
 
 
 def run(args: argparse.Namespace) -> int:
@@ -94,9 +112,5 @@ def run(args: argparse.Namespace) -> int:
             f"video: {os.path.abspath(args.video) if args.video else '-'}"
         )
     finally:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+        stop_server(proc)
     return 0

@@ -4,7 +4,6 @@ server_name_override), against a tiny in-test server. Skipped without the openss
 from __future__ import annotations
 
 import shutil
-import subprocess
 from concurrent import futures
 from pathlib import Path
 
@@ -14,67 +13,18 @@ import pytest
 from atlasvla_client._proto import policy_pb2, policy_pb2_grpc
 from atlasvla_client.client import PolicyClient
 from atlasvla_client.errors import PolicyError
+from tests.tls_helpers import make_pki
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl CLI not installed")
 
 
-def _run(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=60)
-
-
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory) -> Path:
-    d = tmp_path_factory.mktemp("pki")
-    _run(
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-keyout",
-        "ca.key",
-        "-out",
-        "ca.pem",
-        "-days",
-        "2",
-        "-subj",
-        "/CN=test-ca",
-        cwd=d,
-    )
-    for name, cn in (("server", "policy.test"), ("client", "robot-1")):
-        _run(
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            f"{name}.key",
-            "-out",
-            f"{name}.csr",
-            "-subj",
-            f"/CN={cn}",
-            cwd=d,
-        )
-        (d / f"{name}.ext").write_text(f"subjectAltName=DNS:{cn}\n")
-        _run(
-            "x509",
-            "-req",
-            "-in",
-            f"{name}.csr",
-            "-CA",
-            "ca.pem",
-            "-CAkey",
-            "ca.key",
-            "-CAcreateserial",
-            "-out",
-            f"{name}.pem",
-            "-days",
-            "2",
-            "-extfile",
-            f"{name}.ext",
-            cwd=d,
-        )
-    return d
+    leaves = {
+        "server": ("policy.test", "subjectAltName=DNS:policy.test"),
+        "client": ("robot-1", "subjectAltName=DNS:robot-1"),
+    }
+    return make_pki(tmp_path_factory.mktemp("pki"), ca_cn="test-ca", leaves=leaves)
 
 
 class Info(policy_pb2_grpc.PolicyServiceServicer):

@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
-from typing import Any, Iterable, Optional
+import os
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Mapping, Optional
 
 import grpc
 import numpy as np
@@ -138,3 +145,78 @@ def chunks(it: Iterable, n: int):
             buf = []
     if buf:
         yield buf
+
+
+@contextlib.contextmanager
+def gated_policy_step(policy: Any) -> Iterator[threading.Event]:
+    """Holds every ``policy.step`` call (the real model, once released) until the block ends.
+
+    Yields the event set when a step has entered the model; at exit the held steps run and ``policy.step`` is the
+    class's again.
+    """
+    entered, release = threading.Event(), threading.Event()
+    real_step = policy.step
+
+    def gated_step(state, obs, sample=True):
+        entered.set()
+        release.wait(30)
+        return real_step(state, obs, sample=sample)
+
+    policy.step = gated_step
+    try:
+        yield entered
+    finally:
+        release.set()
+        del policy.step
+
+
+TINY_SERVE_ARGS = ("--preset", "tiny", "--port", "0", "--metrics-port", "-1")
+
+
+def serve_command(*args: str) -> list[str]:
+    """``atlasvla serve ARGS`` run by this interpreter."""
+    return [sys.executable, "-m", "atlasvla.cli", "serve", *args]
+
+
+def read_until(proc: subprocess.Popen[str], needle: str, timeout: float, seen: list[str]) -> str:
+    """Reads ``proc``'s stdout line by line (appending to ``seen``) until a line contains ``needle``; that line."""
+    assert proc.stdout is not None  # stdout=PIPE
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            if proc.poll() is not None:
+                break
+            continue
+        seen.append(line)
+        if needle in line:
+            return line
+    raise AssertionError(f"never saw {needle!r}; stdout so far: {''.join(seen)}")
+
+
+@contextlib.contextmanager
+def serve_subprocess(
+    *args: str, stderr_path: Path, env: Optional[Mapping[str, str]] = None
+) -> Iterator[tuple[subprocess.Popen[str], str]]:
+    """``atlasvla serve`` (tiny preset, port 0, no metrics, then ``args``) in a subprocess, once it is ready.
+
+    Yields (process, 'host:port'); stdout stays a pipe, INFO logs are appended to ``stderr_path``, ``env`` adds
+    to the environment. A process still running at exit is killed.
+    """
+    with open(stderr_path, "a") as stderr:
+        proc = subprocess.Popen(
+            serve_command(*TINY_SERVE_ARGS, *args),
+            stdout=subprocess.PIPE,
+            stderr=stderr,
+            text=True,
+            env={**os.environ, "ATLASVLA_LOG_LEVEL": "INFO", **(env or {})},
+        )
+    try:
+        seen: list[str] = []
+        target = read_until(proc, "listening on", 60, seen).strip().rsplit(" ", 1)[-1]
+        read_until(proc, "ready", 60, seen)
+        yield proc, target
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)

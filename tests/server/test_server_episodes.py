@@ -13,6 +13,7 @@ from atlasvla_client._proto import policy_pb2 as pb
 
 from .server_helpers import (
     actions_of,
+    gated_policy_step,
     rpc_error,
     run_stream,
     run_unary,
@@ -319,14 +320,6 @@ def test_calls_waiting_on_an_ended_episode_do_not_step_it(server, policy):
     stub, ch = stub_for(server.target)
     eid = stub.StartEpisode(start_request(31)).episode_id
     stub.Step(step_request(eid, 0, 31))
-    entered, release = threading.Event(), threading.Event()
-    real_step = policy.step
-
-    def gated_step(state, obs, sample=True):
-        entered.set()
-        release.wait(30)
-        return real_step(state, obs, sample=sample)
-
     out: dict = {}
 
     def call(name, fn):
@@ -335,8 +328,7 @@ def test_calls_waiting_on_an_ended_episode_do_not_step_it(server, policy):
         except grpc.RpcError as exc:
             out[name] = exc
 
-    policy.step = gated_step
-    try:
+    with gated_policy_step(policy) as entered:
         ta = threading.Thread(target=call, args=("a", lambda: stub.Step(step_request(eid, 1, 31), timeout=60)))
         ta.start()
         assert entered.wait(30)
@@ -346,9 +338,6 @@ def test_calls_waiting_on_an_ended_episode_do_not_step_it(server, policy):
         tb = threading.Thread(target=call, args=("b", lambda: stub.Step(step_request(eid, 2, 31), timeout=60)))
         tb.start()
         time.sleep(0.3)
-    finally:
-        release.set()
-        del policy.step
     for t in (ta, te, tb):
         t.join(60)
     assert out["a"].step_index == 1

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
-import sys
 import threading
 import time
 import urllib.request
@@ -16,7 +14,18 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from atlasvla_client._proto import policy_pb2 as pb
 
-from .server_helpers import families, make_settings, metric_samples, rpc_error, start_request, step_request, stub_for
+from .server_helpers import (
+    families,
+    gated_policy_step,
+    make_settings,
+    metric_samples,
+    rpc_error,
+    serve_command,
+    serve_subprocess,
+    start_request,
+    step_request,
+    stub_for,
+)
 
 SERVING = health_pb2.HealthCheckResponse.SERVING
 NOT_SERVING = health_pb2.HealthCheckResponse.NOT_SERVING
@@ -149,17 +158,8 @@ def test_drain_in_process(make_server, policy):
     assert next(stream).step_index == 1  # open streams too, until the drain delay is over
 
     # hold the (real) model inside a step, then end the delay: the drain must wait for that step
-    entered, release = threading.Event(), threading.Event()
-    real_step = policy.step
-
-    def gated_step(state, obs, sample=True):
-        entered.set()
-        release.wait(30)
-        return real_step(state, obs, sample=sample)
-
-    policy.step = gated_step
     result: dict[str, pb.StepResponse] = {}
-    try:
+    with gated_policy_step(policy) as entered:
         t = threading.Thread(target=lambda: result.setdefault("r", stub.Step(step_request(eid, 2, 72), timeout=60)))
         t.start()
         assert entered.wait(30)
@@ -169,9 +169,6 @@ def test_drain_in_process(make_server, policy):
         assert ei.value.code() == grpc.StatusCode.UNAVAILABLE and "draining" in ei.value.details()
         time.sleep(0.3)
         assert not fut.done()  # still waiting for the in-flight step
-    finally:
-        release.set()
-        del policy.step
     t.join(60)
     assert result["r"].step_index == 2  # the in-flight step completed
     fut.result(30)
@@ -181,44 +178,10 @@ def test_drain_in_process(make_server, policy):
     ch.close()
 
 
-def _read_until(proc, needle: str, timeout: float, lines: list) -> str:
-    deadline = time.time() + timeout
-    while time.time() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            if proc.poll() is not None:
-                break
-            continue
-        lines.append(line)
-        if needle in line:
-            return line
-    raise AssertionError(f"never saw {needle!r}; stdout so far: {''.join(lines)}")
-
-
 def test_sigterm_drains_and_exits(tmp_path):
-    env = dict(os.environ, ATLASVLA_LOG_LEVEL="INFO", ATLASVLA_MAX_EPISODES="4")
-    cmd = [
-        sys.executable,
-        "-m",
-        "atlasvla.cli",
-        "serve",
-        "--preset",
-        "tiny",
-        "--port",
-        "0",
-        "--metrics-port",
-        "-1",
-        "--drain-delay-s",
-        "30",
-        "--drain-grace-s",
-        "30",
-    ]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(tmp_path / "stderr.log", "w"), text=True, env=env)
-    lines: list = []
-    try:
-        line = _read_until(proc, "listening on", 60, lines)
-        target = line.strip().rsplit(" ", 1)[-1]
-        _read_until(proc, "ready", 60, lines)
+    stderr_path = tmp_path / "stderr.log"
+    args = ("--drain-delay-s", "30", "--drain-grace-s", "30")
+    with serve_subprocess(*args, stderr_path=stderr_path, env={"ATLASVLA_MAX_EPISODES": "4"}) as (proc, target):
         stub, ch = stub_for(target)
         info = stub.GetServerInfo(pb.GetServerInfoRequest())
         assert info.max_episodes == 4  # from the environment
@@ -249,11 +212,7 @@ def test_sigterm_drains_and_exits(tmp_path):
         rest = proc.stdout.read()
         assert "stopped" in rest
         ch.close()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
-    log = (tmp_path / "stderr.log").read_text()
+    log = stderr_path.read_text()
     assert "draining" in log and "Traceback" not in log
 
 
@@ -305,18 +264,7 @@ def test_deploy_files_match_the_metrics():
 
 
 def test_bad_checkpoint_exits_with_a_clear_error(tmp_path):
-    cmd = [
-        sys.executable,
-        "-m",
-        "atlasvla.cli",
-        "serve",
-        "--checkpoint",
-        str(tmp_path / "missing"),
-        "--port",
-        "0",
-        "--metrics-port",
-        "-1",
-    ]
+    cmd = serve_command("--checkpoint", str(tmp_path / "missing"), "--port", "0", "--metrics-port", "-1")
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1
     assert "could not load the policy" in proc.stderr

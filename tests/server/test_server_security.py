@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import subprocess
 
 import grpc
 import pytest
@@ -12,6 +11,7 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from atlasvla_client._proto import policy_pb2 as pb
 
+from ..tls_helpers import make_pki
 from .server_helpers import rpc_error, start_request, step_request, stub_for
 
 A = [("authorization", "Bearer token-alpha")]
@@ -75,67 +75,16 @@ def test_tokens_file_text_format(tmp_path):
         load_auth_tokens(p)
 
 
-def _openssl(*args, cwd):
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True)
-
-
 @pytest.fixture(scope="module")
 def pki(tmp_path_factory):
     """A CA, a server cert for localhost/127.0.0.1 and a client cert, made with the openssl CLI."""
     if shutil.which("openssl") is None:
         pytest.skip("openssl CLI not available")
-    d = tmp_path_factory.mktemp("pki")
-    _openssl(
-        "req",
-        "-x509",
-        "-newkey",
-        "rsa:2048",
-        "-nodes",
-        "-keyout",
-        "ca.key",
-        "-out",
-        "ca.crt",
-        "-days",
-        "2",
-        "-subj",
-        "/CN=atlasvla-test-ca",
-        cwd=d,
-    )
-    (d / "server.ext").write_text("subjectAltName=DNS:localhost,IP:127.0.0.1\n")
-    (d / "client.ext").write_text("extendedKeyUsage=clientAuth\n")
-    for name, ext in (("server", "server.ext"), ("client", "client.ext")):
-        _openssl(
-            "req",
-            "-newkey",
-            "rsa:2048",
-            "-nodes",
-            "-keyout",
-            f"{name}.key",
-            "-out",
-            f"{name}.csr",
-            "-subj",
-            f"/CN={'localhost' if name == 'server' else 'robot-mtls'}",
-            cwd=d,
-        )
-        _openssl(
-            "x509",
-            "-req",
-            "-in",
-            f"{name}.csr",
-            "-CA",
-            "ca.crt",
-            "-CAkey",
-            "ca.key",
-            "-CAcreateserial",
-            "-out",
-            f"{name}.crt",
-            "-days",
-            "2",
-            "-extfile",
-            ext,
-            cwd=d,
-        )
-    return d
+    leaves = {
+        "server": ("localhost", "subjectAltName=DNS:localhost,IP:127.0.0.1"),
+        "client": ("robot-mtls", "extendedKeyUsage=clientAuth"),
+    }
+    return make_pki(tmp_path_factory.mktemp("pki"), ca_cn="atlasvla-test-ca", leaves=leaves, suffix=".crt")
 
 
 def test_tls(make_server, pki):

@@ -7,12 +7,11 @@ so the same DDIM noise) on a server that never restarted: the actions must be eq
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
-import os
 import signal
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,7 +22,17 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 
 from atlasvla_client._proto import policy_pb2 as pb
 
-from .server_helpers import actions_of, make_settings, rpc_error, start_request, step_request, stub_for
+from .server_helpers import (
+    TINY_SERVE_ARGS,
+    actions_of,
+    make_settings,
+    rpc_error,
+    serve_command,
+    serve_subprocess,
+    start_request,
+    step_request,
+    stub_for,
+)
 
 A = [("authorization", "Bearer token-alpha")]
 B = [("authorization", "Bearer token-bravo")]
@@ -248,50 +257,15 @@ def test_snapshot_settings(monkeypatch):
 def test_unwritable_state_dir_stops_the_start(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
-    cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--preset", "tiny", "--port", "0", "--metrics-port", "-1"]
-    proc = subprocess.run([*cmd, "--state-dir", str(blocker / "state")], capture_output=True, text=True, timeout=120)
+    cmd = serve_command(*TINY_SERVE_ARGS, "--state-dir", str(blocker / "state"))
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 1 and "could not start" in proc.stderr, proc.stderr
 
 
-def _read_until(proc, needle: str, timeout: float) -> str:
-    deadline = time.time() + timeout
-    seen = []
-    while time.time() < deadline:
-        line = proc.stdout.readline()
-        if not line:
-            if proc.poll() is not None:
-                break
-            continue
-        seen.append(line)
-        if needle in line:
-            return line
-    raise AssertionError(f"never saw {needle!r}; stdout: {''.join(seen)}")
-
-
-def _serve(state_dir: Path, log_path: Path) -> tuple[subprocess.Popen, str]:
-    cmd = [
-        sys.executable,
-        "-m",
-        "atlasvla.cli",
-        "serve",
-        "--preset",
-        "tiny",
-        "--port",
-        "0",
-        "--metrics-port",
-        "-1",
-        "--max-batch",
-        "1",
-        "--state-dir",
-        str(state_dir),
-        "--snapshot-every-steps",
-        "3",
-    ]
-    env = dict(os.environ, ATLASVLA_LOG_LEVEL="INFO")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=open(log_path, "a"), text=True, env=env)
-    target = _read_until(proc, "listening on", 60).strip().rsplit(" ", 1)[-1]
-    _read_until(proc, "ready", 60)
-    return proc, target
+def _serve(state_dir: Path, log_path: Path) -> contextlib.AbstractContextManager[tuple[subprocess.Popen[str], str]]:
+    """A ready ``atlasvla serve`` subprocess snapshotting every 3 steps into ``state_dir``: (process, target)."""
+    args = ("--max-batch", "1", "--state-dir", str(state_dir), "--snapshot-every-steps", "3")
+    return serve_subprocess(*args, stderr_path=log_path)
 
 
 def _wait_for_snapshot(state_dir: Path, episode_id: str, next_step: int, timeout: float = 30.0) -> None:
@@ -307,8 +281,7 @@ def _wait_for_snapshot(state_dir: Path, episode_id: str, next_step: int, timeout
 def test_kill_9_resumes_from_the_last_periodic_snapshot(tmp_path):
     state_dir = tmp_path / "state"
     log_path = tmp_path / "stderr.log"
-    proc, target = _serve(state_dir, log_path)
-    try:
+    with _serve(state_dir, log_path) as (proc, target):
         stub, ch = stub_for(target)
         eid = stub.StartEpisode(start_request(60)).episode_id
         for i in range(7):  # snapshots after steps 2 and 5 (next step_index 3 and 6)
@@ -320,13 +293,8 @@ def test_kill_9_resumes_from_the_last_periodic_snapshot(tmp_path):
         ch.close()
         proc.send_signal(signal.SIGKILL)
         assert proc.wait(30) == -signal.SIGKILL
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
 
-    proc, target = _serve(state_dir, log_path)
-    try:
+    with _serve(state_dir, log_path) as (proc, target):
         stub, ch = stub_for(target)
         err = rpc_error(stub.Step, step_request(eid, 7, 60))  # step 6 was lost with the process
         assert err.code() == grpc.StatusCode.FAILED_PRECONDITION
@@ -337,9 +305,5 @@ def test_kill_9_resumes_from_the_last_periodic_snapshot(tmp_path):
         ch.close()
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(60) == 0
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(10)
     text = log_path.read_text()
     assert "Traceback" not in text and "resumed from its snapshot" in text

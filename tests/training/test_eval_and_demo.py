@@ -23,29 +23,23 @@ def _env():
     return dict(os.environ, OMP_NUM_THREADS="1")
 
 
-def _eval(checkpoint, out, *args):
-    """`atlasvla eval --task pick-place` in a subprocess -> (completed process, the JSON it wrote)."""
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "atlasvla.cli",
-            "eval",
-            "--task",
-            "pick-place",
-            "--checkpoint",
-            checkpoint,
-            "--json",
-            str(out),
-            *args,
-        ],
-        env=_env(),
-        timeout=300,
-        capture_output=True,
-        text=True,
+def _cli(*args, timeout=300):
+    """`atlasvla ARGS` in a subprocess, output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "atlasvla.cli", *args], env=_env(), timeout=timeout, capture_output=True, text=True
     )
+
+
+def _cli_json(out, *args):
+    """`atlasvla ARGS --json OUT`, which must succeed -> (completed process, the JSON it wrote)."""
+    r = _cli(*args, "--json", str(out))
     assert r.returncode == 0, r.stderr[-2000:]
     return r, json.loads(out.read_text())
+
+
+def _eval(checkpoint, out, *args):
+    """`atlasvla eval --task pick-place` in a subprocess -> (completed process, the JSON it wrote)."""
+    return _cli_json(out, "eval", "--task", "pick-place", "--checkpoint", checkpoint, *args)
 
 
 def test_wilson_interval_brackets_the_rate():
@@ -64,13 +58,7 @@ def test_eval_writes_json_with_simulator_judged_outcomes(checkpoint, tmp_path):
     assert all(e["task_state"]["name"] == "pick-place" and e["failed_early"] is False for e in res["per_episode"])
     assert "pick-place" in r.stdout
     # `atlasvla compare` reads what eval wrote: the run against itself agrees on every seed
-    c = subprocess.run(
-        [sys.executable, "-m", "atlasvla.cli", "compare", str(tmp_path / "eval.json"), str(tmp_path / "eval.json")],
-        env=_env(),
-        timeout=60,
-        capture_output=True,
-        text=True,
-    )
+    c = _cli("compare", str(tmp_path / "eval.json"), str(tmp_path / "eval.json"), timeout=60)
     assert c.returncode == 0 and "0 / 0, p = 1.000" in c.stdout, c.stderr
 
 
@@ -103,30 +91,8 @@ def test_eval_blend_executor_queries_every_open_loop_steps_and_says_so(checkpoin
 
 def test_demo_serves_a_checkpoint_and_runs_episodes_through_grpc(checkpoint, tmp_path):
     video, out = tmp_path / "demo.gif", tmp_path / "demo.json"
-    r = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "atlasvla.cli",
-            "demo",
-            "--checkpoint",
-            checkpoint,
-            "--episodes",
-            "1",
-            "--max-steps",
-            "5",
-            "--video",
-            str(video),
-            "--json",
-            str(out),
-        ],
-        env=_env(),
-        timeout=300,
-        capture_output=True,
-        text=True,
-    )
-    assert r.returncode == 0, r.stderr[-2000:]
-    res = json.loads(out.read_text())
+    args = ("--checkpoint", checkpoint, "--episodes", "1", "--max-steps", "5", "--video", str(video))
+    r, res = _cli_json(out, "demo", *args)
     assert res["episodes"] == 1 and res["per_episode"][0]["steps"] == 5
     assert res["policy"].startswith("service ") and "untrained" not in res["policy"]
     assert video.stat().st_size > 1000 and "success rate" in r.stdout

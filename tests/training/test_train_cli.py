@@ -28,13 +28,10 @@ def _env():
     return env
 
 
-def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path):
-    out = tmp_path / "ck"
-    cmd = [
-        sys.executable,
-        "-m",
-        "atlasvla.cli",
-        "train",
+def _train_args(dataset, out, loss_steps: int, *args: str) -> list[str]:
+    """The flags of a small `atlasvla train` run on ``dataset`` into ``out`` (2 episodes a batch, one thread, the
+    TINY config), then ``args``."""
+    return [
         "--data",
         str(dataset),
         "--out",
@@ -42,14 +39,18 @@ def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path):
         "--batch",
         "2",
         "--loss-steps",
-        "2",
+        str(loss_steps),
         "--threads",
         "1",
         "--no-progress",
-        "--save-every",
-        "2",
         *TINY,
+        *args,
     ]
+
+
+def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path):
+    out = tmp_path / "ck"
+    cmd = [sys.executable, "-m", "atlasvla.cli", "train", *_train_args(dataset, out, 2, "--save-every", "2")]
     subprocess.run(cmd + ["--steps", "2"], check=True, env=_env(), timeout=300)
     meta = json.loads((out / "meta.json").read_text())
     assert meta["step"] == 2 and np.isfinite(meta["final_loss"])
@@ -75,24 +76,7 @@ def test_torchrun_with_two_processes_trains_and_its_checkpoint_loads(dataset, tm
         "2",
         "-m",
         "atlasvla.training.train",
-        "--data",
-        str(dataset),
-        "--out",
-        str(out),
-        "--steps",
-        "3",
-        "--batch",
-        "2",
-        "--loss-steps",
-        "3",
-        "--diffusion-repeats",
-        "2",
-        "--threads",
-        "1",
-        "--no-progress",
-        *TINY,
-        "--set",
-        "patch_size=8",
+        *_train_args(dataset, out, 3, "--steps", "3", "--diffusion-repeats", "2", "--set", "patch_size=8"),
     ]
     r = subprocess.run(cmd, env=_env(), timeout=400, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]

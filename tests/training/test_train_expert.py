@@ -4,12 +4,13 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from atlasvla.model.checkpoint import save_checkpoint
-from atlasvla.model.config import get_preset
+from atlasvla.model.config import AtlasConfig, get_preset
 from atlasvla.model.network import AtlasVLA
 from atlasvla.model.normalize import ActionStats
 from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation
@@ -21,6 +22,39 @@ from .test_training import synthetic_episode, write_synthetic_dataset
 
 def _small():
     return get_preset("tiny", image_size=64, ego_len=4, world_capacity=256)
+
+
+def _data_and_parent(tmp_path: Path, cfg: AtlasConfig, episodes: int, T: int) -> tuple[Path, AtlasVLA, ActionStats]:
+    """``episodes`` synthetic episodes in ``tmp_path/data``, an untrained parent checkpoint in ``tmp_path/parent``."""
+    data = tmp_path / "data"
+    data.mkdir()
+    eps = write_synthetic_dataset(data, episodes, T=T)
+    model = AtlasVLA(cfg)
+    stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
+    save_checkpoint(tmp_path / "parent", model, cfg, stats, {"note": "made by the test"})
+    return data, model, stats
+
+
+def _train_expert_cmd(parent: Path, data: Path, out: Path, batch: int, *args: str) -> list[str]:
+    """``atlasvla train-expert`` of ``parent`` on ``data`` into ``out``, one thread, no progress bar, then ``args``."""
+    return [
+        sys.executable,
+        "-m",
+        "atlasvla.cli",
+        "train-expert",
+        "--init-from",
+        str(parent),
+        "--data",
+        str(data),
+        "--out",
+        str(out),
+        "--batch",
+        str(batch),
+        "--threads",
+        "1",
+        "--no-progress",
+        *args,
+    ]
 
 
 def test_cached_conditions_are_what_the_policy_computes_online():
@@ -98,32 +132,9 @@ def test_expert_parameters_can_leave_the_subgoal_head_frozen():
 def test_train_expert_cli_writes_a_checkpoint_with_the_parents_encoder_and_resumes(tmp_path):
     torch.manual_seed(0)
     cfg = _small()
-    data = tmp_path / "data"
-    data.mkdir()
-    eps = write_synthetic_dataset(data, 3, T=8)
-    parent_model = AtlasVLA(cfg)
-    stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
-    save_checkpoint(tmp_path / "parent", parent_model, cfg, stats, {"note": "made by the test"})
+    data, parent_model, stats = _data_and_parent(tmp_path, cfg, 3, T=8)
     out = tmp_path / "expert"
-    cmd = [
-        sys.executable,
-        "-m",
-        "atlasvla.cli",
-        "train-expert",
-        "--init-from",
-        str(tmp_path / "parent"),
-        "--data",
-        str(data),
-        "--out",
-        str(out),
-        "--batch",
-        "16",
-        "--threads",
-        "1",
-        "--no-progress",
-        "--save-every",
-        "3",
-    ]
+    cmd = _train_expert_cmd(tmp_path / "parent", data, out, 16, "--save-every", "3")
     env = dict(os.environ, OMP_NUM_THREADS="1")
     subprocess.run(cmd + ["--steps", "3"], check=True, env=env, timeout=300)
     meta = json.loads((out / "meta.json").read_text())
@@ -135,7 +146,7 @@ def test_train_expert_cli_writes_a_checkpoint_with_the_parents_encoder_and_resum
     assert json.loads((out / "meta.json").read_text())["step"] == 6
     assert len(json.loads((out / "losses.json").read_text())) == 6
     wrong = subprocess.run(
-        [*cmd[:5], str(tmp_path / "other"), *cmd[6:], "--steps", "9", "--resume"],
+        _train_expert_cmd(tmp_path / "other", data, out, 16, "--save-every", "3", "--steps", "9", "--resume"),
         env=env,
         timeout=300,
         capture_output=True,
@@ -155,33 +166,10 @@ def test_train_expert_subgoal_final_is_recorded_in_the_new_config(tmp_path):
     torch.manual_seed(0)
     cfg = _small()
     assert not cfg.subgoal_final
-    data = tmp_path / "data"
-    data.mkdir()
-    eps = write_synthetic_dataset(data, 2, T=6)
-    stats = ActionStats.from_actions(np.concatenate([e.actions for e in eps]))
-    save_checkpoint(tmp_path / "parent", AtlasVLA(cfg), cfg, stats, {"note": "made by the test"})
+    data, _, _ = _data_and_parent(tmp_path, cfg, 2, T=6)
     out = tmp_path / "expert"
     subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "atlasvla.cli",
-            "train-expert",
-            "--init-from",
-            str(tmp_path / "parent"),
-            "--data",
-            str(data),
-            "--out",
-            str(out),
-            "--batch",
-            "8",
-            "--threads",
-            "1",
-            "--no-progress",
-            "--steps",
-            "1",
-            "--subgoal-final",
-        ],
+        _train_expert_cmd(tmp_path / "parent", data, out, 8, "--steps", "1", "--subgoal-final"),
         check=True,
         env=dict(os.environ, OMP_NUM_THREADS="1"),
         timeout=300,
