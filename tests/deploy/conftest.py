@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -19,22 +18,10 @@ from typing import Callable, Iterator, Optional
 
 import pytest
 
+from tests.tooling import missing
+
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
-REQUIRED = os.environ.get("ATLASVLA_DEPLOY_TESTS") == "1"
-
-
-def missing(reason: str) -> None:
-    """Skip the test, or fail it when the deployment tests are required (``ATLASVLA_DEPLOY_TESTS=1``)."""
-    if REQUIRED:
-        pytest.fail(f"ATLASVLA_DEPLOY_TESTS=1 but {reason}", pytrace=False)
-    pytest.skip(reason)
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(predicate: Callable[[], bool], timeout: float, what: str, interval: float = 0.2) -> float:

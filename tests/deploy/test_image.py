@@ -15,7 +15,9 @@ from typing import Iterator
 
 import pytest
 
-from .conftest import ROOT, free_port, health_status, missing, run_episode, wait_for
+from tests.tooling import free_port, missing
+
+from .conftest import ROOT, health_status, run_episode, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 

@@ -17,7 +17,9 @@ from typing import Any, Callable, Iterator
 
 import pytest
 
-from .conftest import DEPLOY, ServeProcess, free_port, run_episode, wait_for
+from tests.tooling import free_port
+
+from .conftest import DEPLOY, ServeProcess, run_episode, wait_for
 
 pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
 

@@ -22,30 +22,18 @@ from typing import Any, Callable, Iterator, Optional, Sequence
 import numpy as np
 import pytest
 
+from tests.tooling import free_port, missing
+
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
 NGINX_CONF = DEPLOY / "nginx" / "atlasvla.conf"
 #: The listen line of the shipped proxy config; the tests bind 127.0.0.1 on a free port instead.
 SHIPPED_LISTEN = "listen 8080 http2;"
-REQUIRED = os.environ.get("ATLASVLA_DEPLOY_TESTS") == "1"
 SERVICE_PREFIX = "/atlasvla.v1.PolicyService/"
 
 # Frames the fleet's robots send (the model resizes them to its own input size).
 H, W = 48, 64
 INTRINSICS = {"fx": 60.0, "fy": 60.0, "cx": W / 2, "cy": H / 2, "width": W, "height": H}
-
-
-def missing(reason: str) -> None:
-    """Skip the test, or fail it when the deployment tests are required (``ATLASVLA_DEPLOY_TESTS=1``)."""
-    if REQUIRED:
-        pytest.fail(f"ATLASVLA_DEPLOY_TESTS=1 but {reason}", pytrace=False)
-    pytest.skip(reason)
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def accepts(port: int) -> bool:

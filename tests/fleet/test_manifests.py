@@ -11,8 +11,9 @@ import pytest
 import yaml
 
 from atlasvla.server.settings import ServerSettings
+from tests.tooling import missing
 
-from .conftest import DEPLOY, NGINX_CONF, missing
+from .conftest import DEPLOY, NGINX_CONF
 
 K8S = DEPLOY / "k8s"
 FLEET = K8S / "atlasvla-fleet.yaml"
