@@ -16,6 +16,10 @@ from typing import NoReturn
 COMMANDS: dict[str, tuple[str, str]] = {
     "info": ("atlasvla.model.info", "print the resolved model config and parameter counts"),
     "serve": ("atlasvla.server.serve", "start the gRPC policy service"),
+    "export-onnx": (
+        "atlasvla.model.onnx_export",
+        "export a checkpoint's per-step parts to ONNX (serve --runtime onnx)",
+    ),
     "collect": ("atlasvla.training.collect", "collect scripted-expert demonstrations in the simulator"),
     "train": ("atlasvla.training.train", "train a policy on a demonstration dataset"),
     "train-expert": (

@@ -58,12 +58,28 @@ def resolve_device(name: str) -> str:
 def load_policy(settings: ServerSettings) -> AtlasPolicy:
     """The policy the settings ask for: ``checkpoint``, else an untrained ``preset``, else the bundled default,
     on ``settings.device``."""
-    device = resolve_device(settings.device)
+    if settings.runtime == "onnx" and settings.device not in ("cpu", "auto"):
+        raise RuntimeError(f"--runtime onnx runs on ONNX Runtime's CPU provider; got --device {settings.device}")
+    device = "cpu" if settings.runtime == "onnx" else resolve_device(settings.device)
     if settings.checkpoint:
-        return AtlasPolicy.from_checkpoint(settings.checkpoint, device=device)
-    if settings.preset:
-        return AtlasPolicy.from_preset(settings.preset, seed=settings.seed, device=device)
-    return AtlasPolicy.default(device=device)
+        policy = AtlasPolicy.from_checkpoint(settings.checkpoint, device=device)
+    elif settings.preset:
+        policy = AtlasPolicy.from_preset(settings.preset, seed=settings.seed, device=device)
+    else:
+        policy = AtlasPolicy.default(device=device)
+    if settings.runtime == "torch":
+        return policy
+    from atlasvla.model.onnx_runtime import with_runtime
+
+    folder = Path(settings.onnx_dir) if settings.onnx_dir else default_onnx_dir(policy.checkpoint_id)
+    log.info("runtime onnx: export of checkpoint %s in %s", policy.checkpoint_id, folder)
+    return with_runtime(policy, "onnx", folder, threads=settings.threads)
+
+
+def default_onnx_dir(checkpoint_id: str) -> Path:
+    """``$XDG_CACHE_HOME/atlasvla/onnx/<checkpoint id>`` (``~/.cache`` when unset)."""
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache) / "atlasvla" / "onnx" / checkpoint_id
 
 
 def _server_credentials(settings: ServerSettings) -> grpc.ServerCredentials:
@@ -207,7 +223,7 @@ class PolicyServer:
             model = ServedModel.describe(await self.batcher.wait_loaded(), self.settings)
         except BaseException as exc:
             self.load_error = exc
-            log.error("could not load the policy: %s", exc)
+            log.error("could not load the policy: %r", exc, exc_info=exc)
             self._ready.set()
             return
         if self.settings.state_dir:

@@ -40,10 +40,21 @@ class ServerSettings(BaseSettings):
     episode_idle_timeout_s: float = Field(300.0, gt=0, description="an episode without a call expires after this")
     max_batch: int = Field(8, ge=1, description="episodes stepped together in one forward pass at most")
     max_batch_wait_ms: float = Field(
-        10.0, ge=0, description="longest time the first step of a batch waits for more episodes"
+        2.0, ge=0, description="longest time the first step of a batch waits for more episodes"
     )
     # 1 by default, for small machines shared with other work; raise it on machines with more cores.
     threads: int = Field(1, ge=1, description="torch intra-op threads of the inference worker")
+    runtime: str = Field(
+        "torch",
+        pattern=r"^(torch|onnx)$",
+        description="per-step inference runtime: torch, or onnx (ONNX Runtime for vision, backbone, retrieval and "
+        "the DiT; the memory updates stay in torch)",
+    )
+    onnx_dir: Optional[str] = Field(
+        None,
+        description="with --runtime onnx: folder of an `atlasvla export-onnx` export of the served checkpoint; "
+        "exported there on start when empty (default: a folder per checkpoint under $XDG_CACHE_HOME/atlasvla/onnx)",
+    )
     device: str = Field(
         "cpu",
         pattern=r"^(cpu|auto|cuda(:[0-9]+)?)$",

@@ -1,0 +1,379 @@
+"""ONNX export of the per-step parts of a policy: vision encoder, backbone, the two retrievals, the DiT.
+
+    folder = export_onnx(policy, "build/onnx/tiny")        # or: python -m atlasvla.model.onnx_export --out DIR
+    policy = attach_onnx(policy, folder)                   # onnx_runtime.py: the same step, these parts in ORT
+
+The folder holds one `<part>.onnx` per part and `manifest.json`: the checkpoint id and config the graphs
+were traced from, the opset, and each file's sha256. The manifest is written last, so a folder whose
+export did not finish has none and is refused. Exporting the same checkpoint twice writes the same bytes.
+
+Parts: `vision`, `backbone`, `ego_retrieval`, `world_retrieval` (each as the torch module is called),
+`denoiser` (one call of the DiT) and `sampler` (the whole DDIM loop with guidance and the subgoal head at
+the config's steps and scale: C_ego, C_world, noise -> normalised actions; one graph, so ORT computes the
+conditions' keys and values and the step embeddings once instead of once per step).
+
+What stays in torch, and why:
+- the memory updates (world-memory voxel fusion, ego consolidation): hashing, sorting and scatter into
+  slots whose count depends on the data; no GEMMs, so little for a graph runtime to gain, and their state
+  is torch tensors the server keeps and snapshots;
+- the small glue between the parts (patch projection, depth head, 3D positions, keypoint stem, proprio
+  token);
+- compacting a memory to its valid entries (`retrieval.compact`, a data-dependent length): the ORT
+  retrieval graphs take the compacted memory with a dynamic length.
+
+Graphs come from the TorchScript exporter (`dynamo=False`). The torch.export-based one needs the
+`onnxscript` package and stops at the data-dependent lengths (memory compaction, the DDIM loop's guards:
+GuardOnDataDependentSymNode), where this export relies on the tracer recording them as constants of a
+full-length, all-valid example. Every input has a dynamic batch axis; the text (backbone) and memory
+(retrievals) lengths are dynamic too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import torch
+import torch.nn as nn
+from torch.onnx import symbolic_helper
+
+from .backbone import TinyBackbone
+from .dit import ActionDenoiser
+from .network import AtlasVLA, Conditions
+
+if TYPE_CHECKING:
+    from .policy import AtlasPolicy
+
+__all__ = [
+    "FORMAT",
+    "MANIFEST",
+    "OPSET",
+    "PARTS",
+    "OnnxExportError",
+    "PartSpec",
+    "export_onnx",
+    "read_manifest",
+    "check_manifest",
+]
+
+FORMAT, VERSION, MANIFEST = "atlasvla-onnx", 1, "manifest.json"
+OPSET = 20  # the first with a Gelu operator (the tanh GELU of the FFNs is one node, not six)
+PARTS = ("vision", "backbone", "ego_retrieval", "world_retrieval", "denoiser", "sampler")
+EXAMPLE_BATCH = 2  # traced at 2 so that no size-1 axis is mistaken for a broadcast
+
+
+class OnnxExportError(ValueError):
+    """An ONNX folder is missing, incomplete, altered, or was exported from another checkpoint or config."""
+
+
+@dataclass(frozen=True)
+class PartSpec:
+    """One exported part: its graph's input and output names, in call order."""
+
+    name: str
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+
+    @property
+    def file(self) -> str:
+        return f"{self.name}.onnx"
+
+
+class _Backbone(nn.Module):
+    """The backbone with exactly the inputs the config gives it (world and proprio tokens are optional)."""
+
+    def __init__(self, backbone: nn.Module, world: bool, proprio: bool) -> None:
+        super().__init__()
+        self.backbone, self.world, self.proprio = backbone, world, proprio
+
+    def forward(
+        self, text_ids: torch.Tensor, text_mask: torch.Tensor, visual: torch.Tensor, *rest: torch.Tensor
+    ) -> torch.Tensor:
+        it = iter(rest)
+        world = next(it) if self.world else None
+        proprio = next(it) if self.proprio else None
+        return self.backbone(text_ids, text_mask, visual, world, proprio, next(it))
+
+
+class _Denoiser(nn.Module):
+    """One denoiser call; with a goal head, the goal and its keep flag are inputs."""
+
+    def __init__(self, denoiser: nn.Module, goal: bool) -> None:
+        super().__init__()
+        self.denoiser, self.goal = denoiser, goal
+
+    def forward(
+        self, a_k: torch.Tensor, k: torch.Tensor, c_ego: torch.Tensor, c_world: torch.Tensor, *goal: torch.Tensor
+    ) -> torch.Tensor:
+        return self.denoiser(a_k, k, c_ego, c_world, *goal) if self.goal else self.denoiser(a_k, k, c_ego, c_world)
+
+
+class _Sampler(nn.Module):
+    """The whole DDIM loop with guidance at the config's steps and scale: (C_ego, C_world, noise) -> actions."""
+
+    def __init__(self, model: AtlasVLA) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, c_ego: torch.Tensor, c_world: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+        return self.model.sample(Conditions(c_ego, c_world), noise)
+
+
+def _graphs(
+    policy: AtlasPolicy,
+) -> list[tuple[PartSpec, nn.Module, tuple[torch.Tensor, ...], dict[str, dict[int, str]]]]:
+    """Each part: its spec, the module to trace, an example input and its dynamic axes."""
+    m, c = policy.model, policy.config
+    B, d, P, N = EXAMPLE_BATCH, c.d_model, c.tokens_per_frame, c.ego_queries
+    g = torch.Generator().manual_seed(0)
+
+    def rand(*shape: int) -> torch.Tensor:
+        return torch.randn(*shape, generator=g)
+
+    batch = {0: "batch"}
+    world, proprio = not c.no_world, c.use_proprio_token
+    bb_in = ("text_ids", "text_mask", "visual") + (("world",) if world else ()) + (("proprio",) if proprio else ())
+    bb_in += ("queries",)
+    # full-length text, all valid: the backbone's padding trim is then a no-op at any shorter length
+    bb_ex: tuple[torch.Tensor, ...] = (
+        torch.randint(0, 256, (B, c.max_text_tokens), generator=g),
+        torch.ones(B, c.max_text_tokens, dtype=torch.bool),
+    )
+    bb_ex += (rand(B, P, d),) + ((rand(B, P, d),) if world else ()) + ((rand(B, 1, d),) if proprio else ())
+    bb_ex += (rand(B, N, d),)
+    bb_axes = {n: batch for n in bb_in} | {"text_ids": {0: "batch", 1: "text"}, "text_mask": {0: "batch", 1: "text"}}
+
+    def retrieval(
+        name: str, module: nn.Module, m_len: int
+    ) -> tuple[PartSpec, nn.Module, tuple[torch.Tensor, ...], Any]:
+        # every example entry valid: the graph keeps no compaction (the caller compacts)
+        ex = (rand(B, N, d), rand(B, m_len, d), torch.ones(B, m_len, dtype=torch.bool))
+        axes = {"queries": batch, "memory": {0: "batch", 1: "memory"}, "valid": {0: "batch", 1: "memory"}}
+        return PartSpec(name, ("queries", "memory", "valid"), ("context",)), module, ex, axes | {"context": batch}
+
+    goal = m.denoiser.goal is not None
+    dn_in = ("a_k", "k", "c_ego", "c_world") + (("goal", "goal_keep") if goal else ())
+    dn_ex: tuple[torch.Tensor, ...] = (
+        rand(B, c.chunk_len, c.action_dim),
+        torch.tensor([90, 0]),
+        rand(B, N, d),
+        rand(B, N, d),
+    )
+    dn_ex += (rand(B, 3), torch.tensor([True, False])) if goal else ()
+    return [
+        (
+            PartSpec("vision", ("image",), ("tokens",)),
+            m.vision,
+            (torch.rand(B, 3, c.image_size, c.image_size, generator=g),),
+            {"image": batch, "tokens": batch},
+        ),
+        (
+            PartSpec("backbone", bb_in, ("z_ego",)),
+            _Backbone(m.backbone, world, proprio),
+            bb_ex,
+            bb_axes | {"z_ego": batch},
+        ),
+        # the ego bank holds at most ego_len * N entries; the world memory is long: the lengths traced are
+        # the ones each retrieval mostly sees (the cross-attention picks its form by context length)
+        retrieval("ego_retrieval", m.ego_retrieval, min(8, c.ego_len * N)),
+        retrieval("world_retrieval", m.world_retrieval, min(512, c.world_capacity)),
+        (
+            PartSpec("denoiser", dn_in, ("eps",)),
+            _Denoiser(m.denoiser, goal),
+            dn_ex,
+            {n: batch for n in dn_in + ("eps",)},
+        ),
+        (
+            PartSpec("sampler", ("c_ego", "c_world", "noise"), ("actions",)),
+            _Sampler(m),
+            (rand(B, N, d), rand(B, N, d), rand(B, c.chunk_len, c.action_dim)),
+            {"c_ego": batch, "c_world": batch, "noise": batch, "actions": batch},
+        ),
+    ]
+
+
+def _attention(
+    g: Any,
+    query: Any,
+    key: Any,
+    value: Any,
+    attn_mask: Any = None,
+    dropout_p: float = 0.0,
+    is_causal: bool = False,
+    scale: Any = None,
+    enable_gqa: bool = False,
+) -> Any:
+    """ONNX for `F.scaled_dot_product_attention` as these modules call it (q, k, v [B, h, L, dh], a bool or
+    float mask, no dropout, not causal, default scale): MatMul, scale, mask bias, Softmax, MatMul.
+
+    A masked key gets the lowest finite float32 as its bias, so its weight underflows to exactly 0 as with
+    -inf; the exporter's own version adds a NaN guard over every attention weight for rows whose keys are
+    all masked, and such rows cannot occur here (each retrieval keeps its null key, the backbone its
+    visual tokens, the DiT has no mask)."""
+    none = lambda v: v is None or v.node().mustBeNone()  # noqa: E731
+    if dropout_p != 0.0 or is_causal or enable_gqa or not none(scale):
+        raise OnnxExportError("attention with dropout, is_causal, enable_gqa or a scale is not exported")
+    last = g.op(
+        "Slice",
+        g.op("Shape", query),
+        g.op("Constant", value_t=torch.tensor([-1])),
+        g.op("Constant", value_t=torch.tensor([2**62])),
+    )
+    inv_sqrt = g.op("Div", g.op("Constant", value_t=torch.tensor([1.0])), g.op("Sqrt", g.op("Cast", last, to_i=1)))
+    scores = g.op("Mul", g.op("MatMul", query, g.op("Transpose", key, perm_i=[0, 1, 3, 2])), inv_sqrt)
+    if not none(attn_mask):
+        if attn_mask.type().scalarType() == "Bool":
+            low = torch.tensor(torch.finfo(torch.float32).min)
+            attn_mask = g.op(
+                "Where", attn_mask, g.op("Constant", value_t=torch.tensor(0.0)), g.op("Constant", value_t=low)
+            )
+        scores = g.op("Add", scores, attn_mask)
+    return g.op("MatMul", g.op("Softmax", scores, axis_i=-1), value)
+
+
+_attention_symbolic = symbolic_helper.parse_args("v", "v", "v", "v", "f", "b", "v", "b")(_attention)
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _export_part(
+    folder: Path, spec: PartSpec, module: nn.Module, example: tuple[torch.Tensor, ...], axes: Any, opset: int
+) -> dict[str, Any]:
+    """Trace one part into folder/<part>.onnx; its manifest entry."""
+    path, tmp = folder / spec.file, folder / (spec.file + ".tmp")
+    torch.onnx.export(
+        module,
+        example,
+        str(tmp),
+        dynamo=False,
+        opset_version=opset,
+        input_names=list(spec.inputs),
+        output_names=list(spec.outputs),
+        dynamic_axes=axes,
+        do_constant_folding=True,
+    )
+    tmp.replace(path)  # a reader sees a whole file, the old one or this one
+    return {"file": spec.file, "sha256": _sha256(path), "inputs": list(spec.inputs), "outputs": list(spec.outputs)}
+
+
+def export_onnx(policy: AtlasPolicy, folder: str | Path, opset: int = OPSET) -> Path:
+    """Trace the per-step parts of `policy` (on the CPU, in eval mode) into `folder`; returns the folder."""
+    if policy.device.type != "cpu":
+        raise OnnxExportError(f"export runs on the CPU; this policy is on {policy.device}")
+    if not isinstance(policy.model.denoiser, ActionDenoiser):
+        raise OnnxExportError("export traces a torch policy; this one runs its parts elsewhere already")
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / MANIFEST).unlink(missing_ok=True)  # until the new one is written, the folder is incomplete
+    policy.model.eval()
+    with torch.no_grad(), warnings.catch_warnings():
+        # the tracer records the shape-dependent Python branches as constants on purpose (module docstring)
+        warnings.simplefilter("ignore", torch.jit.TracerWarning)
+        # and this exporter is the TorchScript one on purpose (module docstring): its deprecation notices go
+        warnings.filterwarnings(
+            "ignore", message=".*legacy TorchScript-based ONNX export.*", category=DeprecationWarning
+        )
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.onnx\.")
+        torch.onnx.register_custom_op_symbolic("aten::scaled_dot_product_attention", _attention_symbolic, opset)
+        try:
+            parts = {
+                spec.name: _export_part(folder, spec, module, example, axes, opset)
+                for spec, module, example, axes in _graphs(policy)
+            }
+        finally:
+            torch.onnx.unregister_custom_op_symbolic("aten::scaled_dot_product_attention", opset)
+    manifest = {
+        "format": FORMAT,
+        "version": VERSION,
+        "checkpoint_id": policy.checkpoint_id,
+        "config": policy.config.to_dict(),
+        "opset": opset,
+        "exporter": f"torch.onnx (TorchScript), torch {torch.__version__.split('+')[0]}",
+        # the torch backbone drops trailing text padding before its blocks; the caller does it for the graph
+        "trim_text": isinstance(policy.model.backbone, TinyBackbone),
+        "parts": parts,
+    }
+    tmp = folder / (MANIFEST + ".tmp")
+    tmp.write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    tmp.replace(folder / MANIFEST)
+    return folder
+
+
+def read_manifest(folder: str | Path, verify: bool = True) -> dict[str, Any]:
+    """The folder's manifest, checked: format, every part present, and (verify) each file's sha256."""
+    folder = Path(folder)
+    path = folder / MANIFEST
+    if not path.is_file():
+        raise OnnxExportError(f"{folder} is not an ONNX export of a policy: no {MANIFEST} (export_onnx writes it last)")
+    try:
+        manifest = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise OnnxExportError(f"{path}: unreadable manifest: {e}") from e
+    if not isinstance(manifest, dict) or manifest.get("format") != FORMAT or manifest.get("version") != VERSION:
+        raise OnnxExportError(f"{path}: not a {FORMAT} v{VERSION} manifest")
+    parts = manifest.get("parts")
+    if not isinstance(parts, dict):
+        raise OnnxExportError(f"{path}: no parts")
+    missing = [p for p in PARTS if p not in parts]
+    if missing:
+        raise OnnxExportError(f"{path}: parts {missing} missing")
+    for name in PARTS:
+        if parts[name].get("file") != f"{name}.onnx":  # a name in this folder, never a path elsewhere
+            raise OnnxExportError(f"{path}: part {name} must be {name}.onnx, not {parts[name].get('file')!r}")
+        f = folder / parts[name]["file"]
+        if not f.is_file():
+            raise OnnxExportError(f"{folder}: {parts[name]['file']} is missing")
+        if verify and _sha256(f) != parts[name].get("sha256"):
+            raise OnnxExportError(f"{f}: contents differ from the manifest's sha256 (altered or partly written)")
+    return manifest
+
+
+def check_manifest(manifest: dict[str, Any], policy: AtlasPolicy) -> None:
+    """Refuse an export traced from another checkpoint, or from the same weights under another config."""
+    if manifest.get("checkpoint_id") != policy.checkpoint_id:
+        raise OnnxExportError(
+            f"this ONNX export is of checkpoint {manifest.get('checkpoint_id')!r}, the policy is"
+            f" {policy.checkpoint_id!r}: export this policy's own (export_onnx)"
+        )
+    own = policy.config.to_dict()
+    theirs = manifest.get("config", {})
+    diff = sorted(k for k in own if theirs.get(k) != own[k])
+    if diff:
+        raise OnnxExportError(f"this ONNX export was traced under another config (fields {diff[:5]} differ)")
+
+
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the bundled one)")
+    ap.add_argument("--out", required=True, help="folder to write the .onnx files and manifest.json to")
+    ap.add_argument("--opset", type=int, default=OPSET)
+
+
+def run(a: argparse.Namespace) -> int:
+    from .policy import AtlasPolicy
+
+    policy = AtlasPolicy.from_checkpoint(a.checkpoint) if a.checkpoint else AtlasPolicy.default()
+    folder = export_onnx(policy, a.out, a.opset)
+    print(f"exported checkpoint {policy.checkpoint_id} to {folder}")
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description="Export a checkpoint's per-step parts to ONNX.")
+    add_arguments(ap)
+    raise SystemExit(run(ap.parse_args(argv)))
+
+
+if __name__ == "__main__":
+    main()

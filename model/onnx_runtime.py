@@ -1,0 +1,252 @@
+"""Run a policy's per-step parts in ONNX Runtime (CPU execution provider).
+
+    policy = AtlasPolicy.default()
+    onnx_policy = attach_onnx(policy, folder, threads=1)   # folder from onnx_export.export_onnx
+    out = onnx_policy.step(state, obs)                       # same API, same state, same noise
+
+`attach_onnx` returns a new `AtlasPolicy` whose vision encoder, backbone, retrievals and DDIM loop (the
+exported `sampler`; the `denoiser` part for other step counts or guidance scales) run in ORT sessions;
+everything else (preprocessing, memory updates, the glue between the parts) is the torch policy's own code
+and weights, shared with `policy`, which is left as it was. Only the CPU is supported.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, cast
+
+import numpy as np
+import onnxruntime as ort
+import torch
+import torch.nn as nn
+
+from .network import AtlasVLA, Conditions
+from .onnx_export import MANIFEST, PARTS, OnnxExportError, check_manifest, export_onnx, read_manifest
+from .retrieval import compact
+
+if TYPE_CHECKING:
+    from .policy import AtlasPolicy
+
+__all__ = ["ONNX_PARTS", "RUNTIMES", "OnnxAtlasVLA", "OrtPart", "attach_onnx", "describe", "runtime_of", "with_runtime"]
+
+RUNTIMES = ("torch", "onnx")
+ONNX_PARTS: tuple[str, ...] = PARTS
+
+
+def session_options(threads: int) -> ort.SessionOptions:
+    """Sequential execution, `threads` intra-op threads (not spinning while idle), all graph optimisations."""
+    if threads < 1:
+        raise ValueError(f"threads must be >= 1, got {threads}")
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    so.log_severity_level = 3  # errors only
+    # torch runs between the ORT calls of a step: idle ORT workers sleep instead of spinning on its cores
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    return so
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    return t.detach().cpu().contiguous().numpy()
+
+
+class OrtPart:
+    """One exported graph in an ORT session: named torch tensors in, torch tensors out."""
+
+    def __init__(self, path: str | Path, inputs: list[str], threads: int = 1) -> None:
+        self.path = Path(path)
+        self.session = ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
+        have = [i.name for i in self.session.get_inputs()]
+        if have != list(inputs):
+            raise OnnxExportError(f"{path}: inputs {have} differ from the manifest's {inputs}")
+        self.inputs = list(inputs)
+
+    def __call__(self, *tensors: torch.Tensor) -> list[torch.Tensor]:
+        feeds = {n: _np(t) for n, t in zip(self.inputs, tensors, strict=True)}
+        return [torch.from_numpy(np.asarray(y)) for y in self.session.run(None, feeds)]
+
+
+class OrtVision(nn.Module):
+    """The vision encoder: image [B, 3, S, S] in [0, 1] -> tokens [B, P, Dv]."""
+
+    def __init__(self, part: OrtPart) -> None:
+        super().__init__()
+        self.part = part
+
+    def forward(self, img: torch.Tensor) -> torch.Tensor:
+        return self.part(img)[0]
+
+
+class OrtBackbone(nn.Module):
+    """The backbone, called as the torch one (text, visual, world | None, proprio | None, queries) -> Z_ego."""
+
+    def __init__(self, part: OrtPart, trim_text: bool) -> None:
+        super().__init__()
+        self.part, self.trim_text = part, trim_text
+
+    def forward(
+        self,
+        text_ids: torch.Tensor,
+        text_mask: torch.Tensor,
+        visual: torch.Tensor,
+        world: torch.Tensor | None,
+        proprio: torch.Tensor | None,
+        queries: torch.Tensor,
+    ) -> torch.Tensor:
+        if self.trim_text:  # as the torch backbone does: trailing padding columns (masked anyway) dropped
+            n = int(text_mask.sum(1).max())
+            text_ids, text_mask = text_ids[:, :n], text_mask[:, :n]
+        xs = [text_ids, text_mask, visual] + [x for x in (world, proprio) if x is not None] + [queries]
+        return self.part(*xs)[0]
+
+
+class OrtRetrieval(nn.Module):
+    """A memory retrieval: queries [B, Nq, D], memory [B, M, D], valid [B, M] -> [B, Nq, D]. The memory is
+    compacted to its valid entries here (exact: masked keys add nothing), at least one slot kept."""
+
+    def __init__(self, part: OrtPart) -> None:
+        super().__init__()
+        self.part = part
+
+    def forward(self, queries: torch.Tensor, memory: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        memory, valid = compact(memory, valid)
+        if memory.shape[1] == 0:  # nothing valid anywhere: one masked slot (the graph's null token answers)
+            memory = memory.new_zeros(memory.shape[0], 1, memory.shape[2])
+            valid = valid.new_zeros(valid.shape[0], 1)
+        return self.part(queries, memory, valid)[0]
+
+
+class OrtDenoiser(nn.Module):
+    """The DiT denoiser, called as the torch one: (a_k, k, c_ego, c_world, goal, goal_keep) -> eps."""
+
+    def __init__(self, part: OrtPart, goal: bool) -> None:
+        super().__init__()
+        self.part, self.goal = part, goal
+
+    def forward(
+        self,
+        a_k: torch.Tensor,
+        k: torch.Tensor,
+        c_ego: torch.Tensor,
+        c_world: torch.Tensor,
+        goal: torch.Tensor | None = None,
+        goal_keep: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        xs = [a_k, k, c_ego, c_world]
+        if self.goal:
+            if goal is None:
+                raise ValueError("this denoiser was exported with a goal input")
+            keep = torch.ones(a_k.shape[0], dtype=torch.bool) if goal_keep is None else goal_keep.bool()
+            xs += [goal, keep]
+        return self.part(*xs)[0]
+
+
+class OnnxAtlasVLA(AtlasVLA):
+    """An `AtlasVLA` whose per-step parts are ORT stand-ins (`attach_onnx` builds it). `sample` at the
+    config's DDIM steps and guidance scale runs the exported `sampler` graph; other settings loop in torch
+    over the `denoiser` part."""
+
+    onnx_sampler: OrtPart | None
+
+    @torch.no_grad()
+    def sample(
+        self, cond: Conditions, noise: torch.Tensor, steps: int | None = None, cfg_scale: float | None = None
+    ) -> torch.Tensor:
+        same = steps in (None, self.cfg.ddim_steps) and cfg_scale in (None, self.cfg.cfg_scale)
+        if self.onnx_sampler is None or not same:
+            return super().sample(cond, noise, steps, cfg_scale)
+        return self.onnx_sampler(cond.ego, cond.world, noise)[0].to(noise.device)
+
+
+def attach_onnx(
+    policy: AtlasPolicy,
+    folder: str | Path,
+    threads: int = 1,
+    export_if_missing: bool = False,
+    parts: Sequence[str] = ONNX_PARTS,
+) -> AtlasPolicy:
+    """A policy that runs the per-step parts exported in `folder` in ORT (`threads` intra-op threads each).
+
+    parts: which of them (default all; `sampler` is the DDIM loop, `denoiser` its per-call fallback).
+    Refuses (OnnxExportError) a folder exported from another checkpoint or config, or altered since.
+    export_if_missing: export `policy` into `folder` first when the folder holds no export yet."""
+    from .policy import AtlasPolicy
+
+    unknown = sorted(set(parts) - set(ONNX_PARTS))
+    if unknown:
+        raise ValueError(f"unknown parts {unknown}; choose from {list(ONNX_PARTS)}")
+    if policy.device.type != "cpu":
+        raise OnnxExportError(f"the ONNX runtime runs on the CPU; this policy is on {policy.device}")
+    folder = Path(folder)
+    if export_if_missing and not (folder / MANIFEST).exists():
+        export_onnx(policy, folder)
+    manifest = read_manifest(folder)
+    check_manifest(manifest, policy)
+
+    def part(name: str) -> OrtPart:
+        p = manifest["parts"][name]
+        return OrtPart(folder / p["file"], p["inputs"], threads)
+
+    model = cast(OnnxAtlasVLA, copy.copy(policy.model))  # shares every parameter and buffer with policy.model
+    model.__class__ = OnnxAtlasVLA
+    model._modules = dict(policy.model._modules)  # its own table of submodules: the swap leaves policy as it was
+    stand_ins: dict[str, Callable[[], nn.Module]] = {
+        "vision": lambda: OrtVision(part("vision")),
+        "backbone": lambda: OrtBackbone(part("backbone"), bool(manifest["trim_text"])),
+        "ego_retrieval": lambda: OrtRetrieval(part("ego_retrieval")),
+        "world_retrieval": lambda: OrtRetrieval(part("world_retrieval")),
+        "denoiser": lambda: OrtDenoiser(part("denoiser"), "goal" in manifest["parts"]["denoiser"]["inputs"]),
+    }
+    for name, make in stand_ins.items():
+        if name in parts:
+            model.add_module(name, make())
+    model.onnx_sampler = part("sampler") if "sampler" in parts else None
+    return AtlasPolicy(model, policy.stats, policy.checkpoint_id, "cpu")
+
+
+def runtime_of(policy: AtlasPolicy) -> str:
+    """'onnx' for a policy from `attach_onnx`, else 'torch'."""
+    return "onnx" if isinstance(policy.model, OnnxAtlasVLA) else "torch"
+
+
+def with_runtime(
+    policy: AtlasPolicy,
+    runtime: str,
+    folder: str | Path | None = None,
+    threads: int = 1,
+    parts: Sequence[str] = ONNX_PARTS,
+) -> AtlasPolicy:
+    """`policy` itself for runtime 'torch'; for 'onnx' the `attach_onnx` policy over `folder` (required),
+    exported there first if it holds no export yet."""
+    if runtime not in RUNTIMES:
+        raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
+    if runtime == "torch":
+        return policy
+    if folder is None:
+        raise ValueError("runtime 'onnx' needs the folder of an ONNX export (or one to export into)")
+    return attach_onnx(policy, folder, threads, export_if_missing=True, parts=parts)
+
+
+def describe(policy: AtlasPolicy) -> dict[str, Any]:
+    """The runtime and, for ONNX, each part's graph file and intra-op threads."""
+    m = policy.model
+    if not isinstance(m, OnnxAtlasVLA):
+        return {"runtime": "torch"}
+    found: dict[str, OrtPart] = {}
+    for name, module in m.named_children():
+        p = getattr(module, "part", None)
+        if isinstance(p, OrtPart):
+            found[name] = p
+    if m.onnx_sampler is not None:
+        found["sampler"] = m.onnx_sampler
+    return {
+        "runtime": "onnx",
+        "parts": {
+            k: {"file": str(p.path), "threads": p.session.get_session_options().intra_op_num_threads}
+            for k, p in found.items()
+        },
+    }

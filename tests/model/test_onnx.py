@@ -1,0 +1,131 @@
+"""ONNX export of the per-step parts and the ORT-backed policy: parity with torch, determinism, refusals."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from atlasvla.model.network import Conditions
+from atlasvla.model.onnx_export import MANIFEST, PARTS, OnnxExportError, export_onnx, read_manifest
+from atlasvla.model.onnx_runtime import attach_onnx, describe, runtime_of, with_runtime
+from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy
+
+from .conftest import make_obs, make_spec
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return AtlasPolicy.default()
+
+
+@pytest.fixture(scope="module")
+def exported(policy, tmp_path_factory):
+    return export_onnx(policy, tmp_path_factory.mktemp("onnx"))
+
+
+def _assert_same_memory(a, b):
+    wa, wb = a.memory.world, b.memory.world
+    assert torch.equal(wa.key, wb.key)
+    assert torch.equal(wa.last_seen, wb.last_seen)
+    assert torch.equal(wa.anchored, wb.anchored)
+    for name in ("feat", "weight", "centroid"):
+        torch.testing.assert_close(getattr(wa, name), getattr(wb, name), atol=1e-4, rtol=1e-4)
+    ea, eb = a.memory.ego, b.memory.ego
+    torch.testing.assert_close(ea.entries, eb.entries, atol=1e-4, rtol=1e-4)
+    assert torch.equal(ea.count, eb.count)
+    torch.testing.assert_close(ea.time, eb.time)
+
+
+def test_export_writes_every_part_and_a_manifest_naming_the_checkpoint(policy, exported):
+    manifest = read_manifest(exported)
+    assert manifest["checkpoint_id"] == policy.checkpoint_id
+    assert manifest["config"] == policy.config.to_dict()
+    assert sorted(manifest["parts"]) == sorted(PARTS)
+    assert all((exported / f"{p}.onnx").is_file() for p in PARTS)
+
+
+@pytest.mark.parametrize("batch", [1, 3])
+def test_onnx_steps_match_torch_for_the_same_noise(policy, exported, batch):
+    onnx_policy = attach_onnx(policy, exported)
+    assert runtime_of(onnx_policy) == "onnx" and runtime_of(policy) == "torch"  # the torch policy is untouched
+    specs = [make_spec(seed=i + 1, instruction="put the red cube in the tray"[: 10 + 6 * i]) for i in range(batch)]
+    s_torch, s_onnx = policy.new_state(specs), onnx_policy.new_state(specs)
+    rng = np.random.default_rng(batch)
+    for t in range(4):
+        # the last episode sends no depth: its depth comes from the learned head on the ORT vision tokens
+        obs = [make_obs(rng, t, depth=(i < batch - 1 or batch == 1)) for i in range(batch)]
+        sample = t != 2  # one memory-only step (no DDIM) on the way
+        a, b = policy.step(s_torch, obs, sample=sample), onnx_policy.step(s_onnx, obs, sample=sample)
+        assert a.actions.shape == b.actions.shape
+        np.testing.assert_allclose(b.actions, a.actions, atol=1e-4, rtol=0)
+        _assert_same_memory(a.state, b.state)
+        s_torch, s_onnx = a.state, b.state
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [{"no_world": True, "use_proprio_token": False}, {"subgoal_cond": False, "keypoints": 0, "no_ego": True}],
+)
+def test_optional_inputs_of_other_configs_export_and_match(overrides, tmp_path):
+    policy = AtlasPolicy.from_preset("tiny", seed=3, **overrides)  # untrained: random weights, same graphs
+    onnx_policy = attach_onnx(policy, export_onnx(policy, tmp_path))
+    specs = [make_spec(seed=1), make_spec(seed=2, instruction="stack")]
+    s_torch, s_onnx = policy.new_state(specs), onnx_policy.new_state(specs)
+    rng = np.random.default_rng(0)
+    for t in range(2):
+        obs = [make_obs(rng, t), make_obs(rng, t, depth=False)]
+        a, b = policy.step(s_torch, obs), onnx_policy.step(s_onnx, obs)
+        np.testing.assert_allclose(b.actions, a.actions, atol=1e-4, rtol=0)
+        _assert_same_memory(a.state, b.state)
+        s_torch, s_onnx = a.state, b.state
+
+
+def test_other_ddim_settings_use_the_denoiser_part(policy, exported):
+    onnx_policy = attach_onnx(policy, exported, parts=("denoiser",))
+    assert {*describe(onnx_policy)["parts"]} == {"denoiser"}
+    g = torch.Generator().manual_seed(0)
+    c = policy.config
+    cond = Conditions(*(torch.randn(3, c.ego_queries, c.d_model, generator=g) for _ in range(2)))
+    noise = torch.randn(3, c.chunk_len, c.action_dim, generator=g)
+    for steps, scale in ((None, None), (5, 2.0)):
+        a = policy.model.sample(cond, noise, steps, scale)
+        b = onnx_policy.model.sample(cond, noise, steps, scale)
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=0)
+
+
+def test_export_is_deterministic_and_runtime_selection(policy, exported, tmp_path):
+    assert with_runtime(policy, "torch") is policy
+    with pytest.raises(ValueError, match="runtime"):
+        with_runtime(policy, "tensorrt", exported)
+    fresh = with_runtime(policy, "onnx", tmp_path / "fresh", threads=2)  # an empty folder gets an export first
+    assert runtime_of(fresh) == "onnx"
+    assert {p["threads"] for p in describe(fresh)["parts"].values()} == {2}
+    for f in sorted(p.name for p in exported.iterdir()):
+        assert (tmp_path / "fresh" / f).read_bytes() == (exported / f).read_bytes(), f
+
+
+def test_an_export_of_another_checkpoint_or_config_is_refused(exported):
+    with pytest.raises(OnnxExportError, match="checkpoint"):
+        attach_onnx(AtlasPolicy.from_preset("tiny"), exported)
+    ablated = AtlasPolicy.from_checkpoint(DEFAULT_CHECKPOINT, ablations=["world_cond"])  # same weights
+    with pytest.raises(OnnxExportError, match="config"):
+        attach_onnx(ablated, exported)
+
+
+def test_an_incomplete_or_altered_export_is_refused(policy, exported, tmp_path):
+    folder = shutil.copytree(exported, tmp_path / "copy")
+    data = bytearray((folder / "denoiser.onnx").read_bytes())
+    data[-1] ^= 1
+    (folder / "denoiser.onnx").write_bytes(bytes(data))
+    with pytest.raises(OnnxExportError, match="sha256"):
+        attach_onnx(policy, folder)
+    manifest = json.loads((folder / MANIFEST).read_text())
+    (folder / MANIFEST).unlink()
+    with pytest.raises(OnnxExportError, match="manifest"):
+        attach_onnx(policy, folder)
+    manifest["format"] = "something-else"
+    (folder / MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(OnnxExportError, match="manifest"):
+        attach_onnx(policy, folder)
