@@ -113,7 +113,7 @@ class Batcher:
         loader: Callable[[], AtlasPolicy],
         *,
         max_batch: int = 8,
-        max_wait_ms: float = 10.0,
+        max_wait_ms: float = 2.0,
         threads: int = 2,
         on_batch: Optional[Callable[[int, float], None]] = None,
     ) -> None:

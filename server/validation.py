@@ -113,6 +113,7 @@ def decode_wrist_image(img: policy_pb2.Image, hw: tuple[int, int], field: str = 
 def validate_step(req: policy_pb2.StepRequest, spec: EpisodeSpec) -> Observation:
     """Decode and check one step's payload for an episode whose frames are ``spec.height x spec.width``.
 
+    The RGB frame is C-contiguous uint8 [H, W, 3]; a raw frame is a read-only view of the request's bytes.
     Depth may be float32 metres or uint16 millimetres; non-positive readings mean missing (0 in the result).
     """
     H, W = spec.height, spec.width
@@ -143,6 +144,5 @@ def validate_step(req: policy_pb2.StepRequest, spec: EpisodeSpec) -> Observation
         rgb = decode_wrist_image(req.wrist_rgb, (H, W))
     except ContractError as exc:
         raise _wrap(exc) from None
-    if not rgb.flags.writeable or not rgb.flags.c_contiguous:
-        rgb = np.array(rgb, dtype=np.uint8, order="C")
+    # A raw frame stays a read-only view of the request's bytes (the model only reads it): no copy.
     return Observation(rgb=rgb, ee_pose=ee, gripper=float(g), step=int(req.step_index), depth=depth)

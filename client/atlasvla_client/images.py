@@ -207,7 +207,9 @@ def _decode_compressed(data: bytes, kind: str, field: str) -> np.ndarray:
             raise ContractError(field, f"undecodable {kind}: {exc}") from exc
         if dec is None:
             raise ContractError(field, f"undecodable {kind} bytes")
-        if dec.ndim == 3 and dec.shape[2] == 3:
+        if dec.ndim == 3 and dec.shape[2] == 3 and dec.dtype == np.uint8:
+            dec = cv2.cvtColor(dec, cv2.COLOR_BGR2RGB)  # a new C-contiguous array, no further copy
+        elif dec.ndim == 3 and dec.shape[2] == 3:
             dec = dec[:, :, ::-1]  # BGR -> RGB
         return dec
     pil = _pil()

@@ -1,0 +1,426 @@
+"""Serving overhead: what the service adds to a step on top of the model, against two transport floors.
+
+    python benchmarks/bench_overhead.py --openpi-python /tmp/openpi-venv/bin/python
+    python benchmarks/bench_overhead.py --steps 300 --json out/bench_overhead.json
+
+For a raw 224 x 224 frame and a JPEG 224 x 224 frame, one episode streams ``--steps`` full steps through
+``StreamSteps`` of ``atlasvla serve`` (its own process, the bundled checkpoint). The overhead of a step is its
+client round trip minus the model time the server reports for it (``timing.model_ms``): decoding and
+validation, the model's resize to its input size, the queue, the thread hop to the inference worker and
+back, building the response and the transport. The server's own split comes from the same responses
+(``preprocess_ms`` = validation + resize, ``queue_ms``, ``total_ms``); the pieces it cannot report are timed
+here in-process on the same payload with the server's own functions: ``validate_step`` (decode + checks),
+``preprocess_frames`` (the resize), the ``Batcher`` thread hop (a no-op call round trip) and
+``PolicyServicer._response`` (building the response).
+
+Two floors run in the same run, on the same payload, interleaved round by round with the service:
+
+- openpi's websocket policy server (``openpi_server.WebsocketPolicyServer``, msgpack-numpy) serving a policy
+  that does no work and answers a zero 16 x 7 chunk, driven by openpi's ``WebsocketClientPolicy``. openpi
+  pins numpy 1.x, so it runs from its own interpreter: ``--openpi-python`` (a venv with
+  ``pip install openpi-client openpi-server``); without it that column is skipped;
+- a bare ``grpc.aio`` bidi stream that echoes the request bytes (no protobuf parsing, no work).
+
+Target: service overhead p50 <= openpi's no-work round trip p50. Prints a table and a JSON document (also
+written to ``--json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+from atlasvla.training.demo import start_server, stop_server
+from atlasvla_client._proto import policy_pb2 as pb
+from atlasvla_client._proto import policy_pb2_grpc as pbg
+from atlasvla_client.images import decode_image, encode_image
+from atlasvla_client.latency import latency_summary
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_service import intrinsics, make_frames, pose, start_request  # noqa: E402
+
+SIZE = 224
+ECHO_METHOD = "/bench.Echo/Stream"
+
+# The openpi side, run by --openpi-python: a no-work policy behind openpi's own server class (only `run` is
+# overridden, to bind port 0 and print the port), and openpi's own client timing `infer` round trips.
+OPENPI_SERVER = r"""
+import asyncio, sys
+import numpy as np
+import websockets.asyncio.server as _server
+from openpi_server.websocket_policy_server import WebsocketPolicyServer, _health_check
+
+class NoWork:
+    def infer(self, obs):
+        return {"actions": np.zeros((16, 7), np.float32)}
+    def reset(self):
+        pass
+
+class Server(WebsocketPolicyServer):
+    async def run(self):
+        async with _server.serve(self._handler, "127.0.0.1", 0, compression=None, max_size=None,
+                                 process_request=_health_check) as server:
+            print(server.sockets[0].getsockname()[1], flush=True)
+            await server.serve_forever()
+
+Server(NoWork(), host="127.0.0.1", port=0).serve_forever()
+"""
+
+OPENPI_CLIENT = r"""
+import json, sys, time
+import numpy as np
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+port, kind, path, n = int(sys.argv[1]), sys.argv[2], sys.argv[3], int(sys.argv[4])
+data = open(path, "rb").read()
+image = np.frombuffer(data, np.uint8).reshape(224, 224, 3) if kind == "raw" else data
+obs = {"observation/wrist_image": image, "observation/state": np.zeros(8, np.float32),
+       "prompt": "put the red cube in the bowl"}
+client = WebsocketClientPolicy(host="127.0.0.1", port=port)
+for _ in range(5):
+    client.infer(obs)
+out = []
+for _ in range(n):
+    t0 = time.perf_counter()
+    client.infer(obs)
+    out.append((time.perf_counter() - t0) * 1e3)
+print(json.dumps(out))
+"""
+
+
+def summary(values: Any) -> dict[str, float]:
+    return latency_summary(values, empty=float("nan"))
+
+
+# --- payloads ---------------------------------------------------------------------------------------
+
+
+def payloads(quality: int) -> dict[str, pb.Image]:
+    frame = make_frames(1)[0]
+    return {"raw": encode_image(frame, "raw"), "jpeg": encode_image(frame, "jpeg", quality=quality)}
+
+
+def image_bytes(img: pb.Image) -> bytes:
+    return img.raw.data if img.WhichOneof("data") == "raw" else img.jpeg
+
+
+def step_request(img: pb.Image, episode_id: str, i: int) -> pb.StepRequest:
+    r = pb.StepRequest(episode_id=episode_id, step_index=i)
+    r.wrist_rgb.CopyFrom(img)
+    r.proprio.ee_pose.values.extend(pose(i).reshape(-1).tolist())
+    r.proprio.gripper = 0.0
+    return r
+
+
+# --- the service --------------------------------------------------------------------------------------
+
+
+async def service_round(target: str, img: pb.Image, n: int, seed: int) -> list[tuple[float, ...]]:
+    """One episode of ``n`` full steps on one stream: (round trip, model, preprocess, queue, total) ms each."""
+    import grpc
+
+    rows = []
+    async with grpc.aio.insecure_channel(target) as ch:
+        stub = pbg.PolicyServiceStub(ch)
+        eid = (await stub.StartEpisode(start_request(seed))).episode_id
+        call = stub.StreamSteps()
+        reqs = [step_request(img, eid, i) for i in range(n)]
+        for req in reqs:
+            t0 = time.perf_counter()
+            await call.write(req)
+            resp = await call.read()
+            rtt = (time.perf_counter() - t0) * 1e3
+            t = resp.timing
+            rows.append((rtt, t.model_ms, t.preprocess_ms, t.queue_ms, t.total_ms))
+        await call.done_writing()
+        while await call.read() is not grpc.aio.EOF:
+            pass
+        await stub.EndEpisode(pb.EndEpisodeRequest(episode_id=eid))
+    return rows
+
+
+# --- the bare grpc.aio echo ------------------------------------------------------------------------------
+
+
+def run_echo_server() -> None:
+    """``--echo-server``: a grpc.aio server with one bidi method that writes back each request's bytes."""
+    import grpc
+
+    async def echo(request_iterator: Any, context: Any) -> Any:
+        async for msg in request_iterator:
+            yield msg
+
+    async def main() -> None:
+        server = grpc.aio.server(options=[("grpc.max_receive_message_length", 64 << 20)])
+        handler = grpc.method_handlers_generic_handler(
+            "bench.Echo", {"Stream": grpc.stream_stream_rpc_method_handler(echo)}
+        )
+        server.add_generic_rpc_handlers((handler,))
+        port = server.add_insecure_port("127.0.0.1:0")
+        await server.start()
+        print(port, flush=True)
+        await server.wait_for_termination()
+
+    asyncio.run(main())
+
+
+async def echo_round(target: str, data: bytes, n: int) -> list[float]:
+    import grpc
+
+    out = []
+    async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 64 << 20)]) as ch:
+        call = ch.stream_stream(ECHO_METHOD)()
+        for _ in range(n):
+            t0 = time.perf_counter()
+            await call.write(data)
+            await call.read()
+            out.append((time.perf_counter() - t0) * 1e3)
+        await call.done_writing()
+    return out
+
+
+def spawn_port_printer(cmd: list[str]) -> tuple[subprocess.Popen[str], int]:
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    assert proc.stdout is not None
+    line = proc.stdout.readline()
+    if not line.strip().isdigit():
+        proc.kill()
+        raise RuntimeError(f"{cmd[0]} did not print its port (got {line!r})")
+    return proc, int(line)
+
+
+# --- in-process split ----------------------------------------------------------------------------------
+
+
+def inprocess_split(imgs: dict[str, pb.Image], reps: int) -> dict[str, dict[str, float]]:
+    """p50 ms of the server-side pieces, with the server's own functions on the same payloads."""
+    from atlasvla.model.policy import AtlasPolicy, EpisodeSpec
+    from atlasvla.model.preprocess import preprocess_frames
+    from atlasvla.server.batcher import Batcher, StepResult
+    from atlasvla.server.episodes import Episode
+    from atlasvla.server.servicer import PolicyServicer, ServedModel
+    from atlasvla.server.settings import ServerSettings
+    from atlasvla.server.validation import validate_step
+
+    policy = AtlasPolicy.default()
+    S = policy.config.image_size
+    i = intrinsics()
+    spec = EpisodeSpec("put the red cube in the bowl", i.fx, i.fy, i.cx, i.cy, SIZE, SIZE, np.eye(4), 0)
+    state = policy.new_state([spec])
+    model = ServedModel.describe(policy, ServerSettings())
+    out: dict[str, dict[str, float]] = {}
+    for kind, img in imgs.items():
+        req = step_request(img, "ep", 1)
+        val, res = [], []
+        obs = validate_step(req, spec)
+        K = state.K[0].numpy()
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            obs = validate_step(req, spec)
+            t1 = time.perf_counter()
+            preprocess_frames(obs.rgb[None], None, K, S)
+            t2 = time.perf_counter()
+            val.append((t1 - t0) * 1e3)
+            res.append((t2 - t1) * 1e3)
+        out[kind] = dict(validate_decode_ms=summary(val)["p50_ms"], resize_ms=summary(res)["p50_ms"])
+    # building a full response (16 actions) from a StepResult
+    sr = StepResult(
+        actions=np.zeros((policy.config.chunk_len, policy.config.action_dim), np.float32),
+        state=state,
+        world_tokens=1,
+        world_anchored=1,
+        ego_entries=1,
+        queue_s=0.0,
+        model_s=0.01,
+        model_preprocess_ms=0.1,
+        batch_size=1,
+    )
+    ep = Episode(
+        episode_id="ep", owner="x", robot_id="x", spec=spec, state=state, created=0.0, last_seen=0.0, world_capacity=1
+    )
+    build = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        PolicyServicer._response(model, ep, 1, sr, t0, t0)
+        build.append((time.perf_counter() - t0) * 1e3)
+
+    # the worker thread hop: a no-op Batcher.call from the event loop and back
+    async def hop() -> list[float]:
+        b = Batcher(lambda: policy, threads=1)
+        b.start()
+        await b.wait_loaded()
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            await b.call(lambda p: None)
+            ts.append((time.perf_counter() - t0) * 1e3)
+        b.stop()
+        return ts
+
+    hops = asyncio.run(hop())
+    out["common"] = dict(response_build_ms=summary(build)["p50_ms"], thread_hop_round_trip_ms=summary(hops)["p50_ms"])
+    return out
+
+
+# --- main ---------------------------------------------------------------------------------------------
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--steps", type=int, default=200, help="measured steps per payload and system")
+    ap.add_argument("--rounds", type=int, default=4, help="the steps are split into this many interleaved rounds")
+    ap.add_argument("--warmup", type=int, default=5, help="unmeasured steps at the start of each round")
+    ap.add_argument("--jpeg-quality", type=int, default=90)
+    ap.add_argument("--threads", type=int, default=1, help="server torch threads")
+    ap.add_argument("--openpi-python", default=os.environ.get("OPENPI_PYTHON"), help="interpreter with openpi")
+    ap.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the bundled one)")
+    ap.add_argument("--json", default=None, help="also write the JSON result here")
+    ap.add_argument("--echo-server", action="store_true", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.echo_server:
+        run_echo_server()
+        return 0
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    if args.checkpoint is None:
+        from atlasvla.model.policy import DEFAULT_CHECKPOINT
+
+        args.checkpoint = str(DEFAULT_CHECKPOINT)
+    imgs = payloads(args.jpeg_quality)
+    for img in imgs.values():  # the payloads decode as the server will decode them
+        decode_image(img, expected_hw=(SIZE, SIZE))
+    per_round = max(1, args.steps // args.rounds)
+    result: dict[str, Any] = dict(
+        benchmark="bench_overhead",
+        frame=f"{SIZE}x{SIZE}",
+        payload_bytes={k: len(image_bytes(v)) for k, v in imgs.items()},
+        steps=per_round * args.rounds,
+        threads=args.threads,
+        cpu_count=os.cpu_count(),
+        python=platform.python_version(),
+        load_avg_start=list(os.getloadavg()),
+    )
+    serve = ["--threads", str(args.threads), "--log-level", "WARNING", "--drain-grace-s", "2"]
+    srv, target = start_server(args.checkpoint, 180, serve_args=serve, stderr=subprocess.DEVNULL)
+    echo, echo_port = spawn_port_printer([sys.executable, os.path.abspath(__file__), "--echo-server"])
+    openpi: Optional[subprocess.Popen[str]] = None
+    openpi_port = 0
+    files: dict[str, str] = {}
+    if args.openpi_python:
+        openpi, openpi_port = spawn_port_printer([args.openpi_python, "-c", OPENPI_SERVER])
+        import tempfile
+
+        tmp = tempfile.mkdtemp(prefix="bench_overhead_")
+        for k, v in imgs.items():
+            files[k] = os.path.join(tmp, f"{k}.bin")
+            Path(files[k]).write_bytes(image_bytes(v))
+    service: dict[str, list[tuple[float, ...]]] = {k: [] for k in imgs}
+    openpi_rtt: dict[str, list[float]] = {k: [] for k in imgs}
+    echo_rtt: dict[str, list[float]] = {k: [] for k in imgs}
+    try:
+        for r in range(args.rounds):
+            for kind, img in imgs.items():
+                print(f"round {r + 1}/{args.rounds} {kind} ...", file=sys.stderr, flush=True)
+                rows = asyncio.run(service_round(target, img, per_round + args.warmup, seed=r))
+                service[kind] += rows[args.warmup :]
+                echo_rtt[kind] += asyncio.run(
+                    echo_round(f"127.0.0.1:{echo_port}", step_request(img, "e", 0).SerializeToString(), per_round)
+                )
+                if openpi is not None:
+                    cmd = [args.openpi_python, "-c", OPENPI_CLIENT, str(openpi_port), kind, files[kind], str(per_round)]
+                    openpi_rtt[kind] += json.loads(
+                        subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
+                    )
+    finally:
+        stop_server(srv)
+        for p in (echo, openpi):
+            if p is not None:
+                p.terminate()
+                p.wait(10)
+    print("in-process split ...", file=sys.stderr, flush=True)
+    split = inprocess_split(imgs, reps=200)
+    result["in_process_split_p50_ms"] = split
+    table = {}
+    for kind in imgs:
+        a = np.asarray(service[kind])
+        rtt, model, pre, queue, total = a.T
+        overhead = rtt - model
+        row = dict(
+            round_trip=summary(rtt),
+            model=summary(model),
+            overhead=summary(overhead),
+            server_preprocess=summary(pre),
+            server_queue=summary(queue),
+            server_total=summary(total),
+            server_total_minus_model=summary(total - model),
+            round_trip_minus_server_total=summary(rtt - total),
+            server_after_model=summary(total - model - pre - queue),  # hop back + response build
+            grpc_echo_round_trip=summary(echo_rtt[kind]),
+        )
+        if openpi is not None:
+            row["openpi_no_work_round_trip"] = summary(openpi_rtt[kind])
+            row["overhead_over_openpi_p50"] = row["overhead"]["p50_ms"] / row["openpi_no_work_round_trip"]["p50_ms"]
+            row["target_overhead_le_openpi"] = bool(row["overhead_over_openpi_p50"] <= 1.0)
+        table[kind] = row
+    result["results"] = table
+    result["load_avg_end"] = list(os.getloadavg())
+
+    print()
+    print(
+        f"AtlasVLA serving overhead: {SIZE}x{SIZE} frames (raw {result['payload_bytes']['raw']} B, JPEG q"
+        f"{args.jpeg_quality} {result['payload_bytes']['jpeg']} B) over StreamSteps, loopback, "
+        f"{result['steps']} steps each, {os.cpu_count()} CPUs; p50 / p99 ms"
+    )
+    keys = [
+        ("round_trip", "service round trip"),
+        ("model", "  model (reported)"),
+        ("overhead", "service overhead (rtt - model)"),
+        ("server_preprocess", "  server: validation + resize"),
+        ("server_queue", "  server: queue + hop in"),
+        ("server_after_model", "  server: hop back + response"),
+        ("round_trip_minus_server_total", "  transport (rtt - server total)"),
+        ("openpi_no_work_round_trip", "openpi websocket, no work"),
+        ("grpc_echo_round_trip", "bare grpc.aio bidi echo"),
+    ]
+    print(f"{'':<34}" + "".join(f"{k:>18}" for k in imgs))
+    for key, label in keys:
+        if key not in table["raw"]:
+            continue
+        cells = "".join(f"{table[k][key]['p50_ms']:>9.2f} /{table[k][key]['p99_ms']:>7.2f}" for k in imgs)
+        print(f"{label:<34}{cells}")
+    if openpi is not None:
+        print(
+            f"{'overhead / openpi (p50)':<34}"
+            + "".join(f"{table[k]['overhead_over_openpi_p50']:>17.2f}x" for k in imgs)
+            + "   target <= 1"
+        )
+    c = split["common"]
+    print(
+        "in-process p50: "
+        + ", ".join(
+            f"{k}: validate+decode {v['validate_decode_ms']:.3f}, resize {v['resize_ms']:.3f}"
+            for k, v in split.items()
+            if k != "common"
+        )
+        + f"; response build {c['response_build_ms']:.3f}; worker hop round trip {c['thread_hop_round_trip_ms']:.3f} ms"
+    )
+    print()
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            f.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,433 @@
+"""Robots per server: how many robots can step at 10 Hz through one ``atlasvla serve`` with p99 <= 100 ms.
+
+    python benchmarks/bench_robots.py                          # bundled checkpoint, search N up to 32
+    python benchmarks/bench_robots.py --counts 1,4,8,16 --seconds 8 --json out/bench_robots.json
+    python benchmarks/bench_robots.py --sweep-batch 4,8,16,32 --sweep-wait-ms 2,5,10  # batching settings
+
+Each robot is a ``grpc.aio`` client (all in this process, one channel per robot) with its own episode and
+``StreamSteps`` stream, stepping at ``--hz`` (10) from its own random start phase. Like a robot whose
+``ActionChunkExecutor(mode="open_loop", open_loop_steps=8)`` runs the actions of each chunk for 8 steps, it
+sends a full step when ``needs_inference(t)`` and a memory-only step (``memory_only=True``, no actions)
+otherwise. A step that is not answered before the next tick delays that robot (ticks it missed are dropped,
+as a real control loop would), so the achieved rate falls below ``--hz`` when the server cannot keep up.
+
+Per robot count N it reports the p50 / p99 step latency (client round trip) of the full steps, the
+memory-only steps and all steps, the achieved step rate per robot, and the mean batch of the server's
+forward passes. "Robots per server" is the largest N whose p99 over all steps is <= ``--p99-ms`` (100)
+and whose achieved rate is >= 95% of ``--hz``: found by doubling N from 1 up to ``--max-robots`` and then
+bisecting between the last N that met it and the first that did not. The same search is repeated with every
+step a full step (``--no-memory-only`` alone runs only that), which shows what memory-only steps buy.
+
+The server runs in its own process (``atlasvla serve`` on 127.0.0.1, port 0); frames are raw 128 x 128 RGB
+(the model's input size, so the server does not resize). Prints a table and a JSON document (also written
+to ``--json``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Optional
+
+import numpy as np
+
+from atlasvla.training.demo import start_server, stop_server
+from atlasvla_client._proto import policy_pb2 as pb
+from atlasvla_client._proto import policy_pb2_grpc as pbg
+from atlasvla_client.executor import ActionChunkExecutor
+from atlasvla_client.images import encode_image
+from atlasvla_client.latency import latency_summary
+
+SIZE = 128
+CHUNK = 16
+OPEN_LOOP_STEPS = 8
+
+
+def default_checkpoint() -> str:
+    """The bundled checkpoint folder (``atlasvla.model.policy.DEFAULT_CHECKPOINT``)."""
+    from atlasvla.model.policy import DEFAULT_CHECKPOINT
+
+    return str(DEFAULT_CHECKPOINT)
+
+
+# --- inputs ---------------------------------------------------------------------------------------
+
+
+def make_frames(n: int, seed: int = 0) -> list[np.ndarray]:
+    """Smooth synthetic scenes (blobs on a gradient), ``SIZE`` x ``SIZE`` RGB."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:SIZE, 0:SIZE].astype(np.float32)
+    frames = []
+    for _ in range(n):
+        img = (xx / SIZE)[..., None] * rng.uniform(40, 120, 3)
+        for _ in range(6):
+            cx, cy, r = rng.uniform(0, SIZE), rng.uniform(0, SIZE), rng.uniform(6, 30)
+            mask = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * r * r))
+            img = img + mask[..., None] * rng.uniform(0, 200, 3)
+        frames.append(np.clip(img, 0, 255).astype(np.uint8))
+    return frames
+
+
+def pose(step: int) -> np.ndarray:
+    T = np.diag([1.0, -1.0, -1.0, 1.0])
+    T[:3, 3] = [0.45 + 0.0005 * (step % 200), 0.0, 0.35 - 0.0003 * (step % 200)]
+    return T
+
+
+def start_request(seed: int) -> pb.StartEpisodeRequest:
+    h2c = np.eye(4)
+    h2c[:3, 3] = [0.0, 0.06, 0.03]
+    return pb.StartEpisodeRequest(
+        instruction="put the red cube in the bowl",
+        intrinsics=pb.Intrinsics(fx=110.0, fy=110.0, cx=SIZE / 2, cy=SIZE / 2, width=SIZE, height=SIZE),
+        hand_to_camera=pb.Matrix4x4(values=h2c.reshape(-1).tolist()),
+        seed=seed,
+        robot_id=f"bench-robot-{seed}",
+    )
+
+
+class Payloads:
+    """Prebuilt step requests (frame + pose) cycled by step index; a robot copies one and sets its fields."""
+
+    def __init__(self, n: int = 16) -> None:
+        self.templates = []
+        for i, frame in enumerate(make_frames(n)):
+            r = pb.StepRequest()
+            encode_image(frame, "raw", out=r.wrist_rgb)
+            r.proprio.ee_pose.values.extend(pose(i).reshape(-1).tolist())
+            r.proprio.gripper = 0.0
+            self.templates.append(r)
+
+    def request(self, episode_id: str, step: int, memory_only: bool) -> pb.StepRequest:
+        req = pb.StepRequest()
+        req.CopyFrom(self.templates[step % len(self.templates)])
+        req.episode_id = episode_id
+        req.step_index = step
+        req.memory_only = memory_only
+        del req.proprio.ee_pose.values[:]
+        req.proprio.ee_pose.values.extend(pose(step).reshape(-1).tolist())
+        return req
+
+
+# --- robots ---------------------------------------------------------------------------------------
+
+
+@dataclass
+class RobotLog:
+    full_ms: list[float] = field(default_factory=list)
+    memory_ms: list[float] = field(default_factory=list)
+    batch: list[int] = field(default_factory=list)
+    steps: int = 0
+    missed_ticks: int = 0
+
+
+async def robot(
+    target: str,
+    k: int,
+    payloads: Payloads,
+    hz: float,
+    phase_s: float,
+    t_start: float,
+    t_measure: float,
+    t_end: float,
+    memory_only: bool,
+) -> RobotLog:
+    """One robot: start an episode, step at ``hz`` on one stream from ``t_start + phase_s`` until ``t_end``;
+    steps sent before ``t_measure`` are warm-up and not logged."""
+    import grpc
+
+    log = RobotLog()
+    period = 1.0 / hz
+    executor = ActionChunkExecutor(mode="open_loop", open_loop_steps=OPEN_LOOP_STEPS, chunk_length=CHUNK)
+    async with grpc.aio.insecure_channel(target) as ch:
+        stub = pbg.PolicyServiceStub(ch)
+        eid = (await stub.StartEpisode(start_request(1000 + k))).episode_id
+        call = stub.StreamSteps()
+        tick = t_start + phase_s
+        t = 0
+        while True:
+            now = time.perf_counter()
+            if now < tick:
+                await asyncio.sleep(tick - now)
+            sent = time.perf_counter()
+            if sent >= t_end:
+                break
+            full = executor.needs_inference(t) or not memory_only
+            await call.write(payloads.request(eid, t, memory_only=not full))
+            resp = await call.read()
+            rtt = (time.perf_counter() - sent) * 1e3
+            if full:
+                executor.add_chunk([a.step_index for a in resp.actions], [list(a.values) for a in resp.actions])
+            executor.action_for(t)
+            if sent >= t_measure:
+                (log.full_ms if full else log.memory_ms).append(rtt)
+                log.batch.append(int(resp.timing.batch_size))
+                log.steps += 1
+            t += 1
+            tick += period
+            late = time.perf_counter() - tick
+            if late > 0:  # the answer came after the next tick: drop the ticks it overran
+                missed = int(late // period) + 1
+                log.missed_ticks += missed if sent >= t_measure else 0
+                tick += missed * period
+        await call.done_writing()
+        while await call.read() is not grpc.aio.EOF:
+            pass
+        await stub.EndEpisode(pb.EndEpisodeRequest(episode_id=eid))
+    return log
+
+
+async def run_robots(
+    target: str, n: int, payloads: Payloads, hz: float, warmup_s: float, seconds: float, memory_only: bool, seed: int
+) -> dict:
+    rng = np.random.default_rng(seed + n)
+    phases = rng.uniform(0.0, OPEN_LOOP_STEPS / hz, size=n)  # random start within one chunk's execution
+    t_start = time.perf_counter() + 0.5
+    t_measure = t_start + OPEN_LOOP_STEPS / hz + warmup_s
+    t_end = t_measure + seconds
+    logs = await asyncio.gather(
+        *[robot(target, k, payloads, hz, float(phases[k]), t_start, t_measure, t_end, memory_only) for k in range(n)]
+    )
+    full = [v for lg in logs for v in lg.full_ms]
+    mem = [v for lg in logs for v in lg.memory_ms]
+    batch = [b for lg in logs for b in lg.batch]
+    f, m = latency_summary(full, empty=float("nan")), latency_summary(mem, empty=float("nan"))
+    a = latency_summary(full + mem, empty=float("nan"))
+    steps = sum(lg.steps for lg in logs)
+    return dict(
+        robots=n,
+        memory_only=memory_only,
+        steps=steps,
+        full_steps=len(full),
+        memory_only_steps=len(mem),
+        rate_per_robot_hz=steps / seconds / n,
+        total_steps_per_s=steps / seconds,
+        missed_ticks=sum(lg.missed_ticks for lg in logs),
+        mean_batch=float(np.mean(batch)) if batch else float("nan"),
+        full=dict(p50_ms=f["p50_ms"], p99_ms=f["p99_ms"]),
+        memory=dict(p50_ms=m["p50_ms"], p99_ms=m["p99_ms"]),
+        all=dict(p50_ms=a["p50_ms"], p99_ms=a["p99_ms"], mean_ms=a["mean_ms"], max_ms=a["max_ms"]),
+    )
+
+
+def meets(cell: dict, p99_ms: float, hz: float) -> bool:
+    return bool(cell["all"]["p99_ms"] <= p99_ms and cell["rate_per_robot_hz"] >= 0.95 * hz)
+
+
+# --- search -----------------------------------------------------------------------------------------
+
+
+class Searcher:
+    """Runs cells on one server, caching them by (N, memory_only), and finds the largest N meeting the bar."""
+
+    def __init__(self, target: str, args: argparse.Namespace, payloads: Payloads) -> None:
+        self.target, self.args, self.payloads = target, args, payloads
+        self.cells: dict[tuple[int, bool], dict] = {}
+
+    def cell(self, n: int, memory_only: bool) -> dict:
+        key = (n, memory_only)
+        if key not in self.cells:
+            a = self.args
+            label = "memory-only on" if memory_only else "every step full"
+            print(f"  {n:>3} robots, {label} ...", file=sys.stderr, flush=True)
+            c = asyncio.run(run_robots(self.target, n, self.payloads, a.hz, a.warmup_s, a.seconds, memory_only, a.seed))
+            c["meets"] = meets(c, a.p99_ms, a.hz)
+            print(
+                f"      p99 {c['all']['p99_ms']:.1f} ms, {c['rate_per_robot_hz']:.2f} Hz/robot, "
+                f"batch {c['mean_batch']:.2f}: {'ok' if c['meets'] else 'over'}",
+                file=sys.stderr,
+                flush=True,
+            )
+            self.cells[key] = c
+        return self.cells[key]
+
+    def search(self, memory_only: bool) -> int:
+        """Largest N in 1..max_robots meeting the bar (0 if even one robot does not): doubling, then bisection."""
+        top = self.args.max_robots
+        good, bad = 0, top + 1
+        n = 1
+        while n <= top:
+            if self.cell(n, memory_only)["meets"]:
+                good = n
+                n = min(2 * n, top) if n < top else top + 1
+            else:
+                bad = n
+                break
+        while bad - good > 1:
+            mid = (good + bad) // 2
+            if self.cell(mid, memory_only)["meets"]:
+                good = mid
+            else:
+                bad = mid
+        return good
+
+
+def serve_args(args: argparse.Namespace, max_batch: int, wait_ms: float) -> list[str]:
+    out = ["--max-batch", str(max_batch), "--max-batch-wait-ms", str(wait_ms), "--threads", str(args.threads)]
+    out += ["--max-episodes", str(max(64, 2 * args.max_robots)), "--log-level", "WARNING", "--drain-grace-s", "2"]
+    return out
+
+
+def sweep(args: argparse.Namespace, payloads: Payloads) -> dict:
+    """Robots per server (memory-only on) for each --max-batch x --max-batch-wait-ms setting (searched, or
+    the largest of ``--counts`` that meets the bar)."""
+    out: dict = {}
+    for mb in [int(x) for x in args.sweep_batch.split(",") if x.strip()]:
+        for w in [float(x) for x in args.sweep_wait_ms.split(",") if x.strip()]:
+            print(f"sweep: --max-batch {mb} --max-batch-wait-ms {w:g}", file=sys.stderr, flush=True)
+            proc, target = start_server(
+                args.checkpoint, 180, serve_args=serve_args(args, mb, w), stderr=subprocess.DEVNULL
+            )
+            try:
+                s = Searcher(target, args, payloads)
+                if args.counts:  # fixed counts: the largest that met the bar
+                    for n in [int(x) for x in args.counts.split(",") if x.strip()]:
+                        s.cell(n, True)
+                    best = max([n for (n, _), c in s.cells.items() if c["meets"]], default=0)
+                else:
+                    best = s.search(memory_only=True)
+                out[f"{mb}/{w:g}"] = dict(
+                    max_batch=mb,
+                    max_batch_wait_ms=w,
+                    robots_per_server=best,
+                    cells=[s.cells[k] for k in sorted(s.cells)],
+                )
+            finally:
+                stop_server(proc)
+    return out
+
+
+def print_table(title: str, cells: list[dict]) -> None:
+    print(title)
+    hdr = (
+        f"{'robots':>6} {'full p50':>9} {'full p99':>9} {'mem p50':>8} {'mem p99':>8} {'all p50':>8} {'all p99':>8}"
+        f" {'Hz/robot':>9} {'steps/s':>8} {'batch':>6}  p99<=bar"
+    )
+    print(hdr)
+    for c in cells:
+        print(
+            f"{c['robots']:>6} {c['full']['p50_ms']:>9.1f} {c['full']['p99_ms']:>9.1f} {c['memory']['p50_ms']:>8.1f}"
+            f" {c['memory']['p99_ms']:>8.1f} {c['all']['p50_ms']:>8.1f} {c['all']['p99_ms']:>8.1f}"
+            f" {c['rate_per_robot_hz']:>9.2f} {c['total_steps_per_s']:>8.1f} {c['mean_batch']:>6.2f}"
+            f"  {'yes' if c['meets'] else 'no'}"
+        )
+
+
+def main(argv: Optional[list[str]] = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the bundled one)")
+    ap.add_argument("--hz", type=float, default=10.0, help="control rate of every robot")
+    ap.add_argument("--p99-ms", type=float, default=100.0, help="the latency bar")
+    ap.add_argument("--seconds", type=float, default=8.0, help="measured seconds per cell")
+    ap.add_argument("--warmup-s", type=float, default=1.0, help="unmeasured seconds per cell after the first chunk")
+    ap.add_argument("--max-robots", type=int, default=32, help="upper bound of the search")
+    ap.add_argument("--counts", default="", help="measure these counts instead of searching, e.g. 1,4,8,16")
+    ap.add_argument("--no-memory-only", action="store_true", help="only the every-step-full case")
+    ap.add_argument("--sweep-only", action="store_true", help="skip the default-settings runs, only --sweep-*")
+    ap.add_argument("--max-batch", type=int, default=None, help="server --max-batch (default: the server's)")
+    ap.add_argument("--max-batch-wait-ms", type=float, default=None, help="server --max-batch-wait-ms")
+    ap.add_argument("--sweep-batch", default="", help="also measure each of these --max-batch values")
+    ap.add_argument("--sweep-wait-ms", default="", help="... and each of these --max-batch-wait-ms values")
+    ap.add_argument("--threads", type=int, default=1, help="server torch threads")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=None, help="also write the JSON result here")
+    args = ap.parse_args(argv)
+    if args.checkpoint is None:
+        args.checkpoint = default_checkpoint()
+    if args.max_batch is None or args.max_batch_wait_ms is None:
+        from atlasvla.server.settings import ServerSettings
+
+        defaults = ServerSettings()
+        args.max_batch = args.max_batch or defaults.max_batch
+        if args.max_batch_wait_ms is None:
+            args.max_batch_wait_ms = defaults.max_batch_wait_ms
+    payloads = Payloads()
+    result: dict = dict(
+        benchmark="bench_robots",
+        checkpoint=os.path.basename(os.path.normpath(args.checkpoint)),
+        frame=f"{SIZE}x{SIZE} raw",
+        hz=args.hz,
+        p99_bar_ms=args.p99_ms,
+        open_loop_steps=OPEN_LOOP_STEPS,
+        chunk_length=CHUNK,
+        seconds_per_cell=args.seconds,
+        max_batch=args.max_batch,
+        max_batch_wait_ms=args.max_batch_wait_ms,
+        threads=args.threads,
+        cpu_count=os.cpu_count(),
+        python=platform.python_version(),
+        load_avg_start=list(os.getloadavg()),
+    )
+    modes = [] if args.sweep_only else [False] if args.no_memory_only else [True, False]
+    proc, target = (
+        (None, "")
+        if not modes
+        else start_server(
+            args.checkpoint,
+            180,
+            serve_args=serve_args(args, args.max_batch, args.max_batch_wait_ms),
+            stderr=subprocess.DEVNULL,
+        )
+    )
+    try:
+        s = Searcher(target, args, payloads)
+        for mo in modes:
+            key = "memory_only" if mo else "every_step_full"
+            print(f"{key}:", file=sys.stderr, flush=True)
+            if args.counts:
+                for n in [int(x) for x in args.counts.split(",") if x.strip()]:
+                    s.cell(n, mo)
+                ok = [n for (n, m), c in s.cells.items() if m == mo and c["meets"]]
+                result[f"robots_per_server_{key}"] = max(ok) if ok else 0
+            else:
+                result[f"robots_per_server_{key}"] = s.search(mo)
+            result[key] = [s.cells[k] for k in sorted(s.cells) if k[1] == mo]
+    finally:
+        if proc is not None:
+            stop_server(proc)
+    if args.sweep_batch and args.sweep_wait_ms:
+        result["sweep"] = sweep(args, payloads)
+    result["load_avg_end"] = list(os.getloadavg())
+
+    print()
+    print(
+        f"AtlasVLA robots per server: {result['checkpoint']}, {result['frame']} frames at {args.hz:g} Hz, "
+        f"open loop {OPEN_LOOP_STEPS} of {CHUNK}, --max-batch {args.max_batch} --max-batch-wait-ms "
+        f"{args.max_batch_wait_ms:g}, {args.threads} torch thread(s), {os.cpu_count()} CPUs; ms are client round trips"
+    )
+    for mo in modes:
+        key = "memory_only" if mo else "every_step_full"
+        print()
+        print_table(
+            f"{key.replace('_', ' ')}: robots per server (p99 <= {args.p99_ms:g} ms at >= 95% of {args.hz:g} Hz) = "
+            f"{result[f'robots_per_server_{key}']}",
+            result[key],
+        )
+    if "sweep" in result:
+        print()
+        print(f"{'max batch':>9} {'wait ms':>8} {'robots':>7}   per measured N: p99 ms / Hz per robot / mean batch")
+        for v in result["sweep"].values():
+            cells = "  ".join(
+                f"N={c['robots']}: {c['all']['p99_ms']:.0f}/{c['rate_per_robot_hz']:.1f}/{c['mean_batch']:.1f}"
+                for c in v["cells"]
+            )
+            print(f"{v['max_batch']:>9} {v['max_batch_wait_ms']:>8g} {v['robots_per_server']:>7}   {cells}")
+    print()
+    text = json.dumps(result, indent=2)
+    print(text)
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        with open(args.json, "w") as f:
+            f.write(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
