@@ -17,7 +17,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .config import AtlasConfig
-from .layers import EncoderBlock
+from .layers import EncoderBlock, tracing
 
 BOS, EOS, PAD = 256, 257, 258
 
@@ -77,8 +77,10 @@ class TinyBackbone(nn.Module):
         parts.append(queries + self.type_emb[4])
         masks.append(torch.ones(B, queries.shape[1], dtype=torch.bool, device=visual.device))
         x, mask = torch.cat(parts, 1), torch.cat(masks, 1)
+        # nothing masked: the attention's unmasked kernel (a traced graph keeps the mask: it must serve any input)
+        attn_mask = None if not tracing() and bool(mask.all()) else mask
         for b in self.blocks:
-            x = b(x, mask)
+            x = b(x, attn_mask)
         return self.norm(x[:, -queries.shape[1] :])
 
 

@@ -13,10 +13,45 @@ This module knows nothing about noise schedules: `scheduler.py` owns those.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from typing import cast
+
 import torch
 import torch.nn as nn
 
-from .layers import Attention, FeedForward, sinusoidal, zero_init_mlp
+from .layers import (
+    Attention,
+    FeedForward,
+    FixedContext,
+    Linear,
+    gelu_tanh,
+    layer_norm,
+    multi_head_attention,
+    sinusoidal,
+    zero_init_mlp,
+)
+
+
+@dataclass
+class BlockContext:
+    """What one block's call needs besides the action tokens, fixed over the DDIM steps of a chunk: its
+    weights in the layout its matmuls take ([in, out]) and its two cross-attentions folded over their
+    contexts (`layers.FixedContext`)."""
+
+    qkv: tuple[torch.Tensor, torch.Tensor]  # self-attention Q, K, V side by side: [dim, 3 dim], [3 dim]
+    out: torch.Tensor  # self-attention output projection [dim, dim]
+    ffn_in: torch.Tensor  # [dim, hidden]
+    ffn_out: torch.Tensor  # [hidden, dim]
+    ego: FixedContext
+    world: FixedContext | None
+
+
+@dataclass
+class DenoiserContext:
+    """Everything of a denoiser call that stays fixed over the DDIM steps of one chunk (`ActionDenoiser.prepare`)."""
+
+    goal: torch.Tensor | None  # [B, 1, dim] goal term added to every action token, or None
+    blocks: list[BlockContext]
 
 
 class DiTBlock(nn.Module):
@@ -35,9 +70,42 @@ class DiTBlock(nn.Module):
             x = x + self.world_attn(self.n_world(x), c_world)
         return x + self.ffn(self.n_ffn(x))
 
+    def context(self, c_ego: torch.Tensor, c_world: torch.Tensor) -> BlockContext:
+        """The block's `BlockContext` for the (already projected) contexts [B, N, dim]."""
+        world = FixedContext.of(self.world_attn, c_world) if self.world_cond else None
+        return BlockContext(
+            self.self_attn.qkv_weight_t(),
+            self.self_attn.out.weight_t(),
+            self.ffn.input_layer.weight_t(),
+            self.ffn.output_layer.weight_t(),
+            FixedContext.of(self.ego_attn, c_ego),
+            world,
+        )
+
+    def run(self, x: torch.Tensor, ctx: BlockContext) -> torch.Tensor:
+        """`forward` with the context from `context`, written out as tensor ops on x [B, T, dim], which it
+        updates in place and returns (a DDIM step is many small ops: module calls and fresh tensors for
+        each residual would cost as much as the arithmetic)."""
+        B, T, D = x.shape
+        r = x.view(B * T, D)  # the residual stream, rows
+        h = layer_norm(self.n_self, r)
+        y = multi_head_attention(torch.addmm(ctx.qkv[1], h, ctx.qkv[0]).view(B, T, -1), self.self_attn.heads)
+        r += torch.addmm(self.self_attn.out.bias, y.view(B * T, D), ctx.out)
+        x += ctx.ego(layer_norm(self.n_ego, x))
+        if ctx.world is not None:
+            x += ctx.world(layer_norm(self.n_world, x))
+        u = gelu_tanh(torch.addmm(self.ffn.input_layer.bias, layer_norm(self.n_ffn, r), ctx.ffn_in))
+        r += torch.addmm(self.ffn.output_layer.bias, u, ctx.ffn_out)
+        return x
+
 
 class ActionDenoiser(nn.Module):
-    """eps_theta: noisy chunk a_k [B, T, A], step k [B], contexts [B, Ne, Dc], [B, Nw, Dc] -> eps [B, T, A]."""
+    """eps_theta: noisy chunk a_k [B, T, A], step k [B], contexts [B, Ne, Dc], [B, Nw, Dc] -> eps [B, T, A].
+
+    `forward` is one call. A sampler that calls it repeatedly with the same contexts can split it:
+    `prepare` (the contexts' projections, keys and values and the goal term, once per chunk),
+    `time_embedding` (all DDIM steps at once) and `denoise` (per step); the result is the same.
+    """
 
     def __init__(
         self,
@@ -53,21 +121,30 @@ class ActionDenoiser(nn.Module):
     ) -> None:
         super().__init__()
         self.dim = dim
-        self.inp = nn.Linear(action_dim, dim)
+        self.inp = Linear(action_dim, dim)
         self.pos = nn.Parameter(torch.randn(1, chunk_len, dim) * 0.02)
-        self.t_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
-        self.ctx_ego = nn.Linear(context_dim, dim)
-        self.ctx_world = nn.Linear(context_dim, dim)
+        self.t_mlp = nn.Sequential(Linear(dim, dim), nn.SiLU(), Linear(dim, dim))
+        self.ctx_ego = Linear(context_dim, dim)
+        self.ctx_world = Linear(context_dim, dim)
         # optional global condition g [B, goal_dim] (config: subgoal_cond); a no-op on a trained denoiser at first
         self.goal = zero_init_mlp(goal_dim, dim, dim, nn.SiLU()) if goal_dim > 0 else None
         blocks = [DiTBlock(dim, heads, mult, world_cond) for _ in range(depth)]
         self.blocks = nn.ModuleList(blocks)
         self.norm = nn.LayerNorm(dim)
-        self.out = nn.Linear(dim, action_dim)  # the action decoder
+        self.out = Linear(dim, action_dim)  # the action decoder
         for b in blocks:  # small residual outputs; Q/K/V keep their normal init
             for m in (b.self_attn.out, b.ego_attn.out, b.world_attn.out, b.ffn.output_layer):
                 nn.init.normal_(m.weight, std=0.02 / (2 * depth) ** 0.5)
                 nn.init.zeros_(m.bias)
+
+    def goal_term(self, goal: torch.Tensor | None, goal_keep: torch.Tensor | None) -> torch.Tensor | None:
+        """The global condition added to every action token [B, 1, dim], or None without one."""
+        if self.goal is None or goal is None:
+            return None
+        g = self.goal(goal)  # [B, dim]
+        if goal_keep is not None:
+            g = g * goal_keep.to(g.dtype)[:, None]
+        return g[:, None, :]
 
     def forward(
         self,
@@ -82,12 +159,38 @@ class ActionDenoiser(nn.Module):
         the goal for that sample (condition dropout, and the unconditional branch of guidance)."""
         t_emb = self.t_mlp(sinusoidal(k, self.dim))[:, None, :]  # [B, 1, dim]
         x = self.inp(a_k) + self.pos + t_emb  # [B, T, dim]
-        if self.goal is not None and goal is not None:
-            g = self.goal(goal)  # [B, dim]
-            if goal_keep is not None:
-                g = g * goal_keep.to(g.dtype)[:, None]
-            x = x + g[:, None, :]  # [B, T, dim]
+        g = self.goal_term(goal, goal_keep)
+        if g is not None:
+            x = x + g
         ce, cw = self.ctx_ego(c_ego), self.ctx_world(c_world)
         for blk in self.blocks:
             x = blk(x, ce, cw)
+        return self.out(self.norm(x))
+
+    # ---- the same computation split for a sampler: conditions once per chunk, then each step --------
+    def prepare(
+        self,
+        c_ego: torch.Tensor,
+        c_world: torch.Tensor,
+        goal: torch.Tensor | None = None,
+        goal_keep: torch.Tensor | None = None,
+    ) -> DenoiserContext:
+        """The parts of a call that depend only on the conditions (arguments as in `forward`)."""
+        ce, cw = self.ctx_ego(c_ego), self.ctx_world(c_world)
+        return DenoiserContext(self.goal_term(goal, goal_keep), [blk.context(ce, cw) for blk in self._blocks()])
+
+    def _blocks(self) -> list[DiTBlock]:
+        return cast(list[DiTBlock], list(self.blocks))
+
+    def time_embedding(self, k: torch.Tensor) -> torch.Tensor:
+        """Diffusion steps k [N] -> their embeddings [N, dim]."""
+        return self.t_mlp(sinusoidal(k, self.dim))
+
+    def denoise(self, a_k: torch.Tensor, t_emb: torch.Tensor, ctx: DenoiserContext) -> torch.Tensor:
+        """`forward` from `prepare`'s context: a_k [B, T, A], t_emb [B, dim] (or [1, dim]: one k for all)."""
+        x = self.inp(a_k) + self.pos + t_emb[:, None, :]  # [B, T, dim], a fresh tensor the blocks update
+        if ctx.goal is not None:
+            x += ctx.goal
+        for blk, bc in zip(self._blocks(), ctx.blocks):
+            x = blk.run(x, bc)
         return self.out(self.norm(x))

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from .config import AtlasConfig
 from .geometry import back_project, patch_centres
-from .layers import EncoderBlock
+from .layers import EncoderBlock, Linear
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -68,7 +68,7 @@ class DepthHead(nn.Module):
     def __init__(self, dim: int, grid: int, sub: int = 4) -> None:
         super().__init__()
         self.grid, self.sub = grid, sub
-        self.mlp = nn.Sequential(nn.Linear(dim, dim), nn.GELU(), nn.Linear(dim, 2 * sub * sub))
+        self.mlp = nn.Sequential(Linear(dim, dim), nn.GELU(), Linear(dim, 2 * sub * sub))
 
     def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         B, P, _ = tokens.shape

@@ -3,37 +3,187 @@
 from __future__ import annotations
 
 import math
+import sys
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TypeVar
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+
+T = TypeVar("T")
+
+
+def tracing() -> bool:
+    """Whether the code runs under a tracer, compiler or exporter (which should record the plain modules)."""
+    if torch.jit.is_tracing() or torch.compiler.is_compiling():
+        return True
+    onnx = sys.modules.get("torch.onnx")
+    return onnx is not None and onnx.is_in_onnx_export()
+
+
+def fast_inference(x: torch.Tensor) -> bool:
+    """Whether a call on x may take the inference kernels below: no autograd, on the CPU, not `tracing`."""
+    return not torch.is_grad_enabled() and x.device.type == "cpu" and not tracing()
+
+
+def derived(owner: nn.Module, name: str, sources: tuple[torch.Tensor, ...], make: Callable[[], T]) -> T:
+    """A value computed from `sources` (parameters of `owner`), kept on the module until one of them
+    changes: in place (optimizer step, load_state_dict: the version counter moves) or by replacement
+    (.to(), .data =: the storage moves). Not part of the state dict. Under `tracing`, computed and not kept."""
+    if tracing():
+        return make()
+    key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in sources)
+    entry = owner.__dict__.get(name)
+    if entry is None or entry[0] != key:
+        with torch.inference_mode(False), torch.no_grad():  # a normal tensor, usable in any later mode
+            entry = (key, make())
+        owner.__dict__[name] = entry
+    return entry[1]
+
+
+def addmm_rows(x: torch.Tensor, wt: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """x [..., K] @ wt [K, N] (+ bias [N]) -> [..., N] as one matmul over all leading dimensions."""
+    x2 = x.reshape(-1, x.shape[-1])
+    y = torch.mm(x2, wt) if bias is None else torch.addmm(bias, x2, wt)
+    return y.view(*x.shape[:-1], wt.shape[1])
+
+
+class Linear(nn.Linear):
+    """nn.Linear (same parameters, init and state dict); in `fast_inference` it multiplies by a kept
+    transposed copy of its weight, the layout the CPU GEMM runs fastest with on few rows."""
+
+    def weight_t(self) -> torch.Tensor:
+        """The weight as [in, out]: the kept contiguous copy in `fast_inference`, else a transposed view."""
+        if not fast_inference(self.weight):
+            return self.weight.t()
+        return derived(self, "_weight_t", (self.weight,), lambda: self.weight.t().contiguous())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not fast_inference(x):
+            return F.linear(x, self.weight, self.bias)
+        return addmm_rows(x, self.weight_t(), self.bias)
+
+
+GELU_C = 2.0 * math.sqrt(2.0 / math.pi)
+
+
+def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
+    """F.gelu(x, approximate="tanh") as x * sigmoid(2 c (x + 0.044715 x^3)), c = sqrt(2 / pi): the same
+    function (0.5 (1 + tanh z) = sigmoid(2 z)) in vectorised elementwise ops, about twice as fast on the CPU
+    as the fused kernel at these sizes. For inference: the ops run in place on a temporary."""
+    z = torch.mul(x, x).mul_(GELU_C * 0.044715).add_(GELU_C).mul_(x)
+    return z.sigmoid_().mul_(x)
+
+
+class GELUTanh(nn.GELU):
+    """nn.GELU(approximate="tanh"), evaluated by `gelu_tanh` in `fast_inference`."""
+
+    def __init__(self) -> None:
+        super().__init__(approximate="tanh")
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return gelu_tanh(x) if fast_inference(x) else F.gelu(x, approximate="tanh")
+
+
+def layer_norm(norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+    """norm(x) without the module call."""
+    return F.layer_norm(x, norm.normalized_shape, norm.weight, norm.bias, norm.eps)
+
+
+def multi_head_attention(qkv: torch.Tensor, heads: int, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Attention from stacked projections qkv [B, L, 3 D] (Q, K, V side by side) -> [B, L, D] (heads merged).
+    mask: bool [B, L] (True = key may be attended) or None."""
+    B, L, D3 = qkv.shape
+    q, k, v = qkv.view(B, L, 3, heads, D3 // (3 * heads)).permute(2, 0, 3, 1, 4).unbind(0)
+    attn_mask = None if mask is None else mask[:, None, None, :]
+    y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)  # [B, heads, L, Dh]
+    return y.transpose(1, 2).reshape(B, L, D3 // 3)
 
 
 class Attention(nn.Module):
     """Multi-head attention; self-attention when `context` is None.
 
     mask: bool [B, Lk] (True = key may be attended) or None.
+    Self-attention projects Q, K and V with one matmul (`qkv_weight_t`).
     """
 
     def __init__(self, dim: int, heads: int, context_dim: int | None = None) -> None:
         super().__init__()
         self.heads = heads
         cdim = context_dim or dim
-        self.q = nn.Linear(dim, dim)
-        self.k = nn.Linear(cdim, dim)
-        self.v = nn.Linear(cdim, dim)
-        self.out = nn.Linear(dim, dim)
+        self.q = Linear(dim, dim)
+        self.k = Linear(cdim, dim)
+        self.v = Linear(cdim, dim)
+        self.out = Linear(dim, dim)
+
+    def qkv_weight_t(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The Q, K and V projections side by side, for self-attention: weight [D, 3 D] (transposed as in
+        `Linear.weight_t`), bias [3 D]."""
+        q, k, v = self.q, self.k, self.v
+
+        def stack() -> tuple[torch.Tensor, torch.Tensor]:
+            return torch.cat([q.weight, k.weight, v.weight]).t(), torch.cat([q.bias, k.bias, v.bias])
+
+        def packed() -> tuple[torch.Tensor, torch.Tensor]:
+            w, b = stack()
+            return w.contiguous(), b
+
+        if not fast_inference(q.weight):
+            return stack()
+        return derived(self, "_qkv_t", (q.weight, k.weight, v.weight, q.bias, k.bias, v.bias), packed)
+
+    def context_folding(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Weight [Dc, h D + h + h D] and bias of the matmul that turns context tokens into `FixedContext`'s
+        per-head A_h, a_h and V_h W_out,h^T: with s = 1 / sqrt(dh) and the per-head slices W_h (rows of
+        W_q, W_k, W_v; columns of W_out),
+          A_h    = C (s W_k,h^T W_q,h) + s b_k,h W_q,h       a_h = C (s W_k,h^T b_q,h) + s b_k,h . b_q,h
+          V_h W_out,h^T = C (W_v,h^T W_out,h^T) + b_v,h W_out,h^T.
+        Products in float64, kept (`derived`) while the weights stay the same."""
+        q, k, v, o = self.q, self.k, self.v, self.out
+        h = self.heads
+
+        def fold() -> tuple[torch.Tensor, torch.Tensor]:
+            D, dh = q.weight.shape[0], q.weight.shape[0] // h
+            s = 1.0 / math.sqrt(dh)
+            wq, wk, wv = (t.weight.double().view(h, dh, -1) for t in (q, k, v))  # [h, dh, in]
+            bq, bk, bv = (t.bias.double().view(h, dh) for t in (q, k, v))
+            wo = o.weight.double().view(D, h, dh).permute(1, 2, 0)  # [h, dh, D]: W_out,h^T
+            w = torch.cat(
+                [
+                    s * torch.einsum("hdc,hde->che", wk, wq).flatten(1),
+                    s * torch.einsum("hdc,hd->ch", wk, bq),
+                    torch.einsum("hdc,hde->che", wv, wo).flatten(1),
+                ],
+                1,
+            )
+            b = torch.cat(
+                [
+                    s * torch.einsum("hd,hde->he", bk, wq).flatten(),
+                    s * (bk * bq).sum(1),
+                    torch.einsum("hd,hde->he", bv, wo).flatten(),
+                ]
+            )
+            return w.to(q.weight.dtype), b.to(q.weight.dtype)
+
+        return derived(self, "_context_folding", (q.weight, k.weight, v.weight, o.weight, q.bias, k.bias, v.bias), fold)
+
+    def self_attend(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Self-attention of x [B, L, D] -> [B, L, D]."""
+        return self.out(multi_head_attention(addmm_rows(x, *self.qkv_weight_t()), self.heads, mask))
 
     def forward(
         self, x: torch.Tensor, context: torch.Tensor | None = None, mask: torch.Tensor | None = None
     ) -> torch.Tensor:
-        ctx = x if context is None else context
+        if context is None:
+            return self.self_attend(x, mask)
         B, Lq, D = x.shape
-        Lk = ctx.shape[1]
+        Lk = context.shape[1]
         h = self.heads
         q = self.q(x).view(B, Lq, h, D // h).transpose(1, 2)
-        k = self.k(ctx).view(B, Lk, h, D // h).transpose(1, 2)
-        v = self.v(ctx).view(B, Lk, h, D // h).transpose(1, 2)
+        k = self.k(context).view(B, Lk, h, D // h).transpose(1, 2)
+        v = self.v(context).view(B, Lk, h, D // h).transpose(1, 2)
         attn_mask = None if mask is None else mask[:, None, None, :]
         y = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask)
         return self.out(y.transpose(1, 2).reshape(B, Lq, D))
@@ -64,10 +214,52 @@ def absorbed_cross_attention(
     return attn.out(o.reshape(B, Lq, D))
 
 
+@dataclass
+class FixedContext:
+    """An `Attention` over a context that many calls share, folded into two matmuls per call.
+
+    Per head h, with the context's keys K_h = C W_k,h^T + b_k,h and values V_h = C W_v,h^T + b_v,h:
+      softmax((x W_q,h^T + b_q,h) K_h^T / sqrt(dh)) V_h W_out,h^T  =  softmax(x A_h^T + a_h) (V_h W_out,h^T)
+    with A_h = K_h W_q,h / sqrt(dh) [N, D] and a_h = K_h b_q,h / sqrt(dh) [N]; summed over heads, plus b_out.
+    All three (A, a, V W_out^T) are one matmul of the context with `Attention.context_folding`.
+    Exact for every query x; worth it when the context has few tokens (N heads << D) and is attended often.
+    """
+
+    scores_w: torch.Tensor  # [B, heads * N, D]   A_h stacked
+    scores_b: torch.Tensor  # [B, heads * N, 1]   a_h
+    values: torch.Tensor  # [B, heads * N, D]     V_h W_out,h^T stacked
+    bias: torch.Tensor  # [D]                     b_out
+    heads: int
+
+    @staticmethod
+    def of(attn: Attention, ctx: torch.Tensor) -> "FixedContext":
+        """attn folded over the context ctx [B, N, Dc]."""
+        B, N, Dc = ctx.shape
+        h, D = attn.heads, attn.out.weight.shape[0]
+        w, b = attn.context_folding()
+        y = torch.addmm(b, ctx.reshape(B * N, Dc), w)  # [B N, h D + h + h D]
+
+        def per_head(cols: torch.Tensor, width: int) -> torch.Tensor:  # [B N, h width] -> [B, h N, width]
+            return cols.reshape(B, N, h, width).transpose(1, 2).reshape(B, h * N, width)
+
+        scores_w = per_head(y[:, : h * D], D)
+        scores_b = per_head(y[:, h * D : h * D + h], 1)
+        values = per_head(y[:, h * D + h :], D)
+        return FixedContext(scores_w, scores_b, values, attn.out.bias, h)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """Queries x [B, Lq, D] -> the attention's output [B, Lq, D]. The scores are laid out keys-first,
+        [B, heads, N, Lq], so the softmax over N runs along contiguous query rows."""
+        B, Lq, _ = x.shape
+        s = torch.baddbmm(self.scores_b, self.scores_w, x.transpose(1, 2))  # [B, heads * N, Lq]
+        p = s.view(B, self.heads, -1, Lq).softmax(2).view(B, -1, Lq)
+        return torch.baddbmm(self.bias, p.transpose(1, 2), self.values)
+
+
 def zero_init_mlp(n_in: int, hidden: int, n_out: int, act: nn.Module) -> nn.Sequential:
     """Linear -> act -> Linear whose output layer starts at zero: a path added to a trained network
     that changes nothing until it trains."""
-    first, last = nn.Linear(n_in, hidden), nn.Linear(hidden, n_out)
+    first, last = Linear(n_in, hidden), Linear(hidden, n_out)
     nn.init.zeros_(last.weight)
     nn.init.zeros_(last.bias)
     return nn.Sequential(first, act, last)
@@ -77,13 +269,20 @@ class FeedForward(nn.Module):
     def __init__(self, dim: int, mult: float = 4.0) -> None:
         super().__init__()
         hidden = int(dim * mult)
-        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(approximate="tanh"), nn.Linear(hidden, dim))
+        self.net = nn.Sequential(Linear(dim, hidden), GELUTanh(), Linear(hidden, dim))
 
     @property
-    def output_layer(self) -> nn.Linear:
+    def input_layer(self) -> Linear:
+        """The first projection (dim -> hidden)."""
+        layer = self.net[0]
+        assert isinstance(layer, Linear)
+        return layer
+
+    @property
+    def output_layer(self) -> Linear:
         """The last projection (hidden -> dim)."""
         layer = self.net[-1]
-        assert isinstance(layer, nn.Linear)
+        assert isinstance(layer, Linear)
         return layer
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:

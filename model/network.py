@@ -19,7 +19,7 @@ from .dit import ActionDenoiser
 from .ego_memory import EgoBank, consolidate, empty_ego_bank
 from .encoders import DepthHead, SpatialKeypoints3D, build_vision
 from .geometry import back_project, camera_extrinsics, patch_centres, patch_depth, sensor_confidence
-from .layers import fourier3d, sinusoidal, zero_init_mlp
+from .layers import Linear, fourier3d, sinusoidal, tracing, zero_init_mlp
 from .retrieval import MemoryRetrieval
 from .scheduler import DDIMScheduler
 from .world_memory import WorldMemory, empty_world_memory, update_world_memory
@@ -81,7 +81,7 @@ class AtlasVLA(nn.Module):
                 raise AdapterError(f"vision_dim is {cfg.vision_dim} but the weights give {self.vision.out_dim}")
         else:
             self.vision = build_vision(cfg)
-        self.vis_proj = nn.Linear(cfg.vision_dim, d)  # X_t -> m_t features
+        self.vis_proj = Linear(cfg.vision_dim, d)  # X_t -> m_t features
         self.depth_head = DepthHead(cfg.vision_dim, cfg.grid)
         self.depth_estimator = None
         if cfg.depth_weights:
@@ -89,9 +89,9 @@ class AtlasVLA(nn.Module):
 
             self.depth_estimator = PretrainedDepth(cfg.depth_weights)
         pe_in = 3 + 6 * cfg.pe_fourier_bands
-        self.e_spatial = nn.Sequential(nn.Linear(pe_in, d), nn.GELU(), nn.Linear(d, d))  # E_spatial (MLP)
-        self.e_temporal = nn.Sequential(nn.Linear(d, d), nn.GELU(), nn.Linear(d, d))  # E_temporal (MLP)
-        self.proprio = nn.Sequential(nn.Linear(10, d), nn.GELU(), nn.Linear(d, d))
+        self.e_spatial = nn.Sequential(Linear(pe_in, d), nn.GELU(), Linear(d, d))  # E_spatial (MLP)
+        self.e_temporal = nn.Sequential(Linear(d, d), nn.GELU(), Linear(d, d))  # E_temporal (MLP)
+        self.proprio = nn.Sequential(Linear(10, d), nn.GELU(), Linear(d, d))
         self.backbone = build_backbone(cfg)
         if cfg.backbone_weights:
             from .backbone import load_llama_weights
@@ -123,7 +123,7 @@ class AtlasVLA(nn.Module):
         self.subgoal_head = None  # ours (config.py): aux only
         if cfg.subgoal_loss_weight > 0:
             n_in = 2 * cfg.ego_queries * d
-            self.subgoal_head = nn.Sequential(nn.LayerNorm(n_in), nn.Linear(n_in, d), nn.GELU(), nn.Linear(d, 3))
+            self.subgoal_head = nn.Sequential(nn.LayerNorm(n_in), Linear(n_in, d), nn.GELU(), Linear(d, 3))
         self.register_buffer("uv", patch_centres(cfg.grid, cfg.patch_size), persistent=False)
 
     # ---- state -------------------------------------------------------------------------------
@@ -345,11 +345,23 @@ class AtlasVLA(nn.Module):
             keep = torch.cat([keep, torch.zeros_like(keep)])  # unconditional: no goal
         else:
             c_ego, c_world = cond.ego, cond.world
+        timesteps = sched.timesteps.tolist()
+        if isinstance(self.denoiser, ActionDenoiser) and not tracing():  # the conditions' share, once per chunk
+            ctx = self.denoiser.prepare(c_ego, c_world, goal, keep)
+            t_emb = self.denoiser.time_embedding(sched.timesteps.to(noise.device))  # [steps, dim]
+
+            def denoise(x: torch.Tensor, i: int, k: int) -> torch.Tensor:
+                return self.denoiser.denoise(x, t_emb[i : i + 1], ctx)
+
+        else:  # a stand-in with only the call signature (e.g. an ONNX Runtime session), or being traced
+
+            def denoise(x: torch.Tensor, i: int, k: int) -> torch.Tensor:
+                kk = torch.full((c_ego.shape[0],), k, dtype=torch.long, device=noise.device)
+                return self.denoiser(x, kk, c_ego, c_world, goal, keep)
+
         a = noise
-        for k in sched.timesteps.tolist():
-            kk = torch.full((c_ego.shape[0],), k, dtype=torch.long, device=noise.device)
-            x = torch.cat([a, a]) if guided else a
-            eps = self.denoiser(x, kk, c_ego, c_world, goal, keep)
+        for i, k in enumerate(timesteps):
+            eps = denoise(torch.cat([a, a]) if guided else a, i, k)
             if guided:
                 e_c, e_u = eps.chunk(2)
                 eps = e_u + s * (e_c - e_u)

@@ -2,8 +2,9 @@
 
 Per-episode state is explicit data: a fixed-capacity slot table per episode, batched over B episodes.
 Every function here is pure (returns a new `WorldMemory`) and vectorized: unique + index_add +
-sort/searchsorted, no Python loop over tokens, voxels or episodes. Tensor ops are out-of-place,
-so gradients flow through fused features during teacher-forced training.
+sort/searchsorted, no Python loop over tokens, voxels or episodes. The input memory is never written
+(the update writes into one copy of its tensors), so gradients flow through fused features during
+teacher-forced training.
 
 Choices the paper leaves open (documented here and in the README):
 - Within one frame, tokens falling into one voxel are aggregated by a confidence-weighted mean of
@@ -154,15 +155,17 @@ def update_world_memory(
     hit = order[pos[found]]  # flat slot index [H]
 
     # ---- Eq. 4-5 for observed voxels; decay for all ----------------------------------------
-    feat_f = mem.feat.reshape(B * C, D)
-    cen_f = mem.centroid.reshape(B * C, 3)
+    # one copy of the features and centroids, written in place below (the input memory stays as it was;
+    # autograd tracks the writes into the copy)
+    feat_f = mem.feat.reshape(B * C, D).clone()
+    cen_f = mem.centroid.reshape(B * C, 3).clone()
     W_prev = mem.weight.flatten()  # W_{t-1}  [B*C]
     lam = torch.where(active[slot_b], torch.full_like(W_prev, decay), torch.ones_like(W_prev))
     weight_f = W_prev * lam  # lambda W_{t-1}
     Wh, wh = W_prev[hit], w_u[found]
     denom = (Wh + wh)[:, None]
-    feat_f = feat_f.index_copy(0, hit, (Wh[:, None] * feat_f[hit] + wh[:, None] * f_u[found]) / denom)
-    cen_f = cen_f.index_copy(0, hit, (Wh[:, None] * cen_f[hit] + wh[:, None] * p_u[found]) / denom)
+    feat_f.index_copy_(0, hit, (Wh[:, None] * feat_f[hit] + wh[:, None] * f_u[found]) / denom)
+    cen_f.index_copy_(0, hit, (Wh[:, None] * cen_f[hit] + wh[:, None] * p_u[found]) / denom)
     weight_f = weight_f.index_copy(0, hit, decay * Wh + wh)  # W_t = lambda W_{t-1} + w_t
     step_slot = step[slot_b]
     last_f = mem.last_seen.flatten().index_copy(0, hit, step_slot[hit])
@@ -200,8 +203,8 @@ def update_world_memory(
         o, nb_s, rank = o[keep], nb_s[keep], rank[keep]
         slot = nb_s * C + cand[nb_s, rank]  # flat slot index [N]
         key_f = key_f.index_copy(0, slot, nk[o])
-        feat_f = feat_f.index_copy(0, slot, nf[o])
-        cen_f = cen_f.index_copy(0, slot, np_[o])
+        feat_f.index_copy_(0, slot, nf[o])
+        cen_f.index_copy_(0, slot, np_[o])
         weight_f = weight_f.index_copy(0, slot, nw[o])
         last_f = last_f.index_copy(0, slot, step[nb_s])
         anch_f = anch_f.index_copy(0, slot, step[nb_s] == 0)

@@ -198,3 +198,28 @@ def test_inactive_episode_is_left_untouched():
         active=torch.tensor([True, False]),
     )
     assert int(mem.num_tokens()[0]) == 1 and int(mem.num_tokens()[1]) == 0
+
+
+def test_the_update_leaves_its_input_as_it_was_and_passes_gradients_to_old_and_new_features():
+    g = torch.Generator().manual_seed(0)
+    pts = torch.tensor([[[0.01, 0.01, 0.01], [0.3, 0.0, 0.0], [0.6, 0.0, 0.0]]], dtype=torch.float64)
+    mem = _update(
+        empty_world_memory(1, 4, 2, dtype=torch.float64),
+        torch.randn(1, 3, 2, generator=g, dtype=torch.float64),
+        pts,
+        torch.ones(1, 3, dtype=torch.float64),
+        [0],
+    )
+    before = {k: v.clone() for k, v in vars(mem).items()}
+    pts2 = torch.tensor([[[0.01, 0.01, 0.01], [0.9, 0.0, 0.0]]], dtype=torch.float64)  # one hit, one new
+
+    def fused(old_feat, new_feat):
+        m = type(mem)(**{**vars(mem), "feat": old_feat})
+        out = _update(m, new_feat, pts2, torch.tensor([[0.5, 1.0]], dtype=torch.float64), [1])
+        return out.feat
+
+    old = mem.feat.clone().requires_grad_(True)
+    new = torch.randn(1, 2, 2, generator=g, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(fused, (old, new))
+    fused(mem.feat, new.detach())
+    assert all(torch.equal(before[k], v) for k, v in vars(mem).items())

@@ -1,0 +1,340 @@
+"""Step efficiency: how close one policy step comes to this CPU's matmul roof, and where its time goes.
+
+    OMP_NUM_THREADS=1 python benchmarks/bench_step.py [--threads 1 2] [--batch 1 8] [--repeats 30]
+        [--checkpoint DIR | --preset tiny] [--reference MODEL_DIR] [--json FILE]
+
+In one run it measures
+- the roof: fp32 1024^3 matmul GFLOP/s at 1 and 2 threads and each --threads (again after each row's steps);
+- one `AtlasPolicy.step` (preprocessing, observe, DDIM + CFG) for B episodes, B in --batch: its FLOPs
+  (torch.utils.flop_counter: matmuls, convolutions, attention) and its median time over --repeats, so its
+  achieved GFLOP/s and the ratio to the roof;
+- FLOPs and time per part: preprocess, vision, depth, keypoints, memory update (world + ego), backbone,
+  retrieval (ego + world) and the DiT loop; "other" is the rest of the step.
+
+Every repeat steps the same state (the memories after --warmup-steps steps of one episode each) with the same
+observations, so each repeat does the same work. --reference DIR loads another copy of the model package
+(e.g. `git worktree add /tmp/ref <commit>` and DIR = /tmp/ref/model) with the same weights and times it
+interleaved with the current one, repeat by repeat, and checks that both give the same actions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import functools
+import importlib
+import importlib.util
+import json
+import os
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
+
+import atlasvla.model.policy as current_policy  # noqa: E402
+
+PARTS = ("preprocess", "vision", "depth", "keypoints", "memory", "backbone", "retrieval", "dit")
+# part -> attributes of the AtlasVLA instance (modules or methods) and functions of its network module
+MODULE_PARTS = {
+    "vision": ["vision"],
+    "depth": ["depth_head", "depth_estimator"],
+    "keypoints": ["keypoints"],
+    "backbone": ["backbone"],
+    "retrieval": ["ego_retrieval", "world_retrieval"],
+    "dit": ["sample"],
+}
+# part -> (module of the model package, its functions)
+FUNCTION_PARTS = {
+    "preprocess": ("policy", ["preprocess"]),
+    "depth": ("network", ["sensor_confidence", "patch_depth"]),
+    "memory": ("network", ["update_world_memory", "consolidate"]),
+}
+
+
+def gemm_roof(threads: int, n: int = 1024, repeats: int = 10) -> dict[str, float]:
+    """Median GFLOP/s of an fp32 n^3 matmul at `threads` torch threads, by the wall clock and (1 thread)
+    by the thread's CPU time."""
+    torch.set_num_threads(threads)
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
+    out = torch.empty(n, n)
+    for _ in range(3):
+        torch.mm(a, b, out=out)
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        torch.mm(a, b, out=out)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    flop = 2 * n**3 / 1e9
+    return {"wall": flop / float(np.median(wall)), "cpu": flop / float(np.median(cpu))}
+
+
+def load_model_package(folder: str, name: str = "reference_model") -> ModuleType:
+    """Import a model/ folder (another checkout's) as package `name`; returns its policy module."""
+    init = Path(folder) / "__init__.py"
+    spec = importlib.util.spec_from_file_location(name, init, submodule_search_locations=[str(folder)])
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"{folder} is not a model package")
+    pkg = importlib.util.module_from_spec(spec)
+    sys.modules[name] = pkg
+    spec.loader.exec_module(pkg)
+    return importlib.import_module(name + ".policy")
+
+
+class PartTimer:
+    """Times (and optionally counts the FLOPs of) the parts of a step by wrapping the model's modules,
+    its `sample` method and the network module's functions for the duration of a `with` block."""
+
+    def __init__(self, policy: Any, policy_module: ModuleType) -> None:
+        self.policy = policy
+        self.package = policy_module.__name__.rsplit(".", 1)[0]
+        self.ms: dict[str, float] = defaultdict(float)
+        self.flops: dict[str, int] = defaultdict(int)
+        self.count_flops = False
+
+    def _wrap(self, part: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        @functools.wraps(fn)
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.thread_time()
+            if self.count_flops:
+                with FlopCounterMode(display=False) as fc:
+                    out = fn(*args, **kwargs)
+                self.flops[part] += fc.get_total_flops()
+            else:
+                out = fn(*args, **kwargs)
+            self.ms[part] += (time.thread_time() - t0) * 1e3
+            return out
+
+        return timed
+
+    @contextlib.contextmanager
+    def installed(self) -> Iterator[PartTimer]:
+        model = self.policy.model
+        undo: list[Callable[[], None]] = []
+        for part, names in MODULE_PARTS.items():
+            for name in names:
+                obj = getattr(model, name, None)
+                if obj is None:
+                    continue
+                if isinstance(obj, torch.nn.Module):
+                    orig = obj.forward
+                    obj.forward = self._wrap(part, orig)
+                    undo.append(lambda obj=obj: delattr(obj, "forward"))
+                else:  # a bound method: shadow it on the instance
+                    object.__setattr__(model, name, self._wrap(part, obj))
+                    undo.append(lambda name=name: object.__delattr__(model, name))
+        for part, (module_name, names) in FUNCTION_PARTS.items():
+            module = importlib.import_module(f"{self.package}.{module_name}")
+            for name in names:
+                fn = getattr(module, name, None)
+                if fn is not None:
+                    setattr(module, name, self._wrap(part, fn))
+                    undo.append(lambda module=module, name=name, fn=fn: setattr(module, name, fn))
+        try:
+            yield self
+        finally:
+            for u in reversed(undo):
+                u()
+
+    def reset(self) -> None:
+        self.ms.clear()
+        self.flops.clear()
+
+
+def make_spec(policy_module: ModuleType, i: int, size: int) -> Any:
+    f = (size / 2) / np.tan(np.radians(30))
+    h2e = np.eye(4)
+    h2e[:3, 3] = [0.06, 0.0, -0.08]
+    return policy_module.EpisodeSpec("put the red cube in the tray", f, f, size / 2, size / 2, size, size, h2e, i)
+
+
+def make_obs(policy_module: ModuleType, rng: np.random.Generator, t: int, size: int, depth: bool) -> Any:
+    pose = np.eye(4)
+    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])
+    pose[:3, 3] = [0.4 + 0.005 * t, 0.1 * np.sin(t / 10), 0.3]
+    d = rng.uniform(0.2, 0.5, (size, size)).astype(np.float32) if depth else None
+    return policy_module.Observation(rng.integers(0, 256, (size, size, 3), dtype=np.uint8), pose, 0.0, t, d)
+
+
+class Case:
+    """One implementation at one batch size: a warmed-up state and the observations it is stepped with."""
+
+    def __init__(self, label: str, policy: Any, policy_module: ModuleType, batch: int, a: argparse.Namespace) -> None:
+        self.label, self.policy, self.batch = label, policy, batch
+        self.timer = PartTimer(policy, policy_module)
+        rng = np.random.default_rng(0)
+        make = functools.partial(make_obs, policy_module, size=a.image_size, depth=not a.no_depth)
+        state = policy.new_state([make_spec(policy_module, i, a.image_size) for i in range(batch)])
+        with torch.inference_mode():
+            for t in range(a.warmup_steps):
+                state = policy.step(state, [make(rng, t) for _ in range(batch)]).state
+        self.state = state
+        self.obs = [make(rng, a.warmup_steps) for _ in range(batch)]
+        self.world_tokens = [int(n) for n in state.memory.world.num_tokens()]
+        self.step_ms: list[float] = []
+        self.step_cpu_ms: list[float] = []
+        self.part_ms: dict[str, list[float]] = defaultdict(list)
+        self.flops: dict[str, int] = {}
+        self.total_flops = 0
+        self.actions: np.ndarray | None = None
+
+    def count(self) -> None:
+        with torch.inference_mode(), self.timer.installed():
+            self.timer.count_flops = True
+            with FlopCounterMode(display=False) as fc:
+                self.actions = self.policy.step(self.state, self.obs).actions
+            self.timer.count_flops = False
+        self.total_flops = int(fc.get_total_flops())
+        self.flops = dict(self.timer.flops)
+        self.timer.reset()
+
+    def run(self, with_parts: bool) -> None:
+        with torch.inference_mode(), contextlib.ExitStack() as stack:
+            if with_parts:
+                stack.enter_context(self.timer.installed())
+            self.timer.reset()
+            t0, c0 = time.perf_counter(), time.thread_time()
+            self.policy.step(self.state, self.obs)
+            dt, dc = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
+        if with_parts:
+            parts = dict(self.timer.ms)
+            for p in PARTS:
+                self.part_ms[p].append(parts.get(p, 0.0))
+            self.part_ms["other"].append(dc - sum(parts.get(p, 0.0) for p in PARTS))
+        else:
+            self.step_ms.append(dt)
+            self.step_cpu_ms.append(dc)
+
+    def summary(self, roof: dict[str, float]) -> dict[str, Any]:
+        ms, cpu_ms = float(np.median(self.step_ms)), float(np.median(self.step_cpu_ms))
+        gflop = self.total_flops / 1e9
+        parts = {}
+        for p in (*PARTS, "other"):
+            pms = float(np.median(self.part_ms[p])) if self.part_ms[p] else 0.0
+            pg = self.flops.get(p, 0) / 1e9
+            parts[p] = {"cpu_ms": pms, "gflop": pg, "gflops": pg / (pms / 1e3) if pms > 0 else 0.0}
+        return {
+            "impl": self.label,
+            "batch": self.batch,
+            "world_tokens": self.world_tokens,
+            "step_ms": ms,
+            "step_cpu_ms": cpu_ms,
+            "step_ms_per_episode": ms / self.batch,
+            "gflop": gflop,
+            "gflops": gflop / (ms / 1e3),
+            "roof_ratio": gflop / (ms / 1e3) / roof["wall"],
+            "roof_ratio_cpu": gflop / (cpu_ms / 1e3) / roof["cpu"],
+            "parts": parts,
+        }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--threads", type=int, nargs="+", default=[1])
+    ap.add_argument("--batch", type=int, nargs="+", default=[1, 8])
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--warmup-steps", type=int, default=20, help="steps of each episode before timing")
+    ap.add_argument("--image-size", type=int, default=128, help="frame size sent to the policy")
+    ap.add_argument("--no-depth", action="store_true", help="send no sensor depth (the learned depth head runs)")
+    ap.add_argument("--checkpoint", default=str(current_policy.DEFAULT_CHECKPOINT), help="default: the bundled one")
+    ap.add_argument("--preset", default=None, help="a fresh preset (random weights) instead of --checkpoint")
+    ap.add_argument("--reference", default=None, help="another model/ folder to time against, same weights")
+    ap.add_argument("--json", default=None, help="also write the JSON here")
+    a = ap.parse_args()
+
+    def build(module: ModuleType) -> Any:
+        if a.preset:
+            return module.AtlasPolicy.from_preset(a.preset, seed=0)
+        return module.AtlasPolicy.from_checkpoint(a.checkpoint)
+
+    impls: list[tuple[str, Any, ModuleType]] = [("current", build(current_policy), current_policy)]
+    if a.reference:
+        ref_module = load_model_package(a.reference)
+        ref = build(ref_module)
+        ref.model.load_state_dict(impls[0][1].model.state_dict())  # same weights for a fresh preset too
+        impls.append(("reference", ref, ref_module))
+
+    roofs = {th: gemm_roof(th) for th in sorted({1, 2, *a.threads})}
+    rows: list[dict[str, Any]] = []
+    for th in a.threads:
+        torch.set_num_threads(th)
+        for B in a.batch:
+            cases = [Case(label, pol, mod, B, a) for label, pol, mod in impls]
+            for c in cases:
+                c.count()
+            for i in range(a.repeats + 3):  # interleaved; the first 3 warm up
+                for c in cases:
+                    c.run(with_parts=False)
+                    c.run(with_parts=True)
+                if i < 3:
+                    for c in cases:
+                        c.step_ms.clear()
+                        c.step_cpu_ms.clear()
+                        c.part_ms.clear()
+            after = gemm_roof(th)  # again after the step timings; the mean of both is this row's roof
+            roof = {k: (roofs[th][k] + after[k]) / 2 for k in after}
+            for c in cases:
+                row = c.summary(roof)
+                row.update(threads=th, roof_gflops=roof["wall"], roof_gflops_cpu=roof["cpu"])
+                rows.append(row)
+            if len(cases) > 1:  # the reference's FLOPs are the same work, done by the current code in its time
+                cur, ref = rows[-len(cases)], rows[-1]
+                assert cases[0].actions is not None and cases[1].actions is not None
+                ref["max_abs_action_diff_vs_current"] = float(np.abs(cases[1].actions - cases[0].actions).max())
+                cur["speedup_vs_reference"] = ref["step_ms"] / cur["step_ms"]
+                cur["speedup_vs_reference_cpu"] = ref["step_cpu_ms"] / cur["step_cpu_ms"]
+                cur["roof_ratio_at_reference_flops"] = cur["roof_ratio"] * ref["gflop"] / cur["gflop"]
+                cur["roof_ratio_cpu_at_reference_flops"] = cur["roof_ratio_cpu"] * ref["gflop"] / cur["gflop"]
+
+    result = {
+        "checkpoint": None if a.preset else a.checkpoint,
+        "preset": a.preset or impls[0][1].config.preset,
+        "reference": a.reference,
+        "repeats": a.repeats,
+        "warmup_steps": a.warmup_steps,
+        "image_size": a.image_size,
+        "sensor_depth": not a.no_depth,
+        "roof_gflops_at_start": roofs,
+        "rows": rows,
+        "targets": {"roof_ratio_1ep": 0.5, "roof_ratio_8ep": 0.7},
+    }
+    print(
+        f"{'impl':>9} {'thr':>3} {'B':>2} {'wall ms':>8} {'cpu ms':>7} {'GFLOP':>6} {'roof':>5} {'ratio':>6} "
+        f"{'cpu roof':>8} {'ratio':>6}  " + " ".join(f"{p[:9]:>9}" for p in (*PARTS, "other"))
+    )
+    for r in rows:
+        parts = " ".join(
+            f"{r['parts'][p]['cpu_ms']:>4.1f}/{r['parts'][p]['gflop'] * 1e3:<4.0f}" for p in (*PARTS, "other")
+        )
+        print(
+            f"{r['impl']:>9} {r['threads']:>3} {r['batch']:>2} {r['step_ms']:>8.1f} {r['step_cpu_ms']:>7.1f} "
+            f"{r['gflop']:>6.3f} {r['roof_gflops']:>5.0f} {r['roof_ratio']:>6.3f} {r['roof_gflops_cpu']:>8.0f} "
+            f"{r['roof_ratio_cpu']:>6.3f}  {parts}"
+        )
+        if "speedup_vs_reference" in r:
+            print(
+                f"{'':>13} speedup {r['speedup_vs_reference']:.2f}x wall, {r['speedup_vs_reference_cpu']:.2f}x cpu; "
+                f"ratio at the reference's FLOPs {r['roof_ratio_at_reference_flops']:.3f} wall, "
+                f"{r['roof_ratio_cpu_at_reference_flops']:.3f} cpu"
+            )
+    print(
+        "ratio = FLOPs of the step / its median time / the roof (wall clock; cpu: the thread's CPU time, which\n"
+        "a busy machine disturbs less). parts: median CPU ms / MFLOP of each part, from separate instrumented repeats"
+    )
+    print(json.dumps(result))
+    if a.json:
+        Path(a.json).write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
