@@ -69,11 +69,23 @@ def load_policy(settings: ServerSettings) -> AtlasPolicy:
         policy = AtlasPolicy.default(device=device)
     if settings.runtime == "torch":
         return policy
-    from atlasvla.model.onnx_runtime import with_runtime
+    from atlasvla.model.onnx_export import MANIFEST, OnnxExportError
+    from atlasvla.model.onnx_runtime import attach_onnx
 
+    if settings.runtime == "auto":
+        if device != "cpu" or not settings.onnx_dir or not (Path(settings.onnx_dir) / MANIFEST).exists():
+            log.info("runtime auto: torch (no ONNX export in --onnx-dir; `atlasvla export-onnx` makes one)")
+            return policy
+        try:
+            onnx = attach_onnx(policy, settings.onnx_dir, threads=settings.threads)
+        except OnnxExportError as exc:
+            log.warning("runtime auto: torch, the export in %s does not fit: %s", settings.onnx_dir, exc)
+            return policy
+        log.info("runtime auto: onnx (export in %s)", settings.onnx_dir)
+        return onnx
     folder = Path(settings.onnx_dir) if settings.onnx_dir else default_onnx_dir(policy.checkpoint_id)
     log.info("runtime onnx: export of checkpoint %s in %s", policy.checkpoint_id, folder)
-    return with_runtime(policy, "onnx", folder, threads=settings.threads)
+    return attach_onnx(policy, folder, threads=settings.threads, export_if_missing=True)
 
 
 def default_onnx_dir(checkpoint_id: str) -> Path:

@@ -45,15 +45,17 @@ class ServerSettings(BaseSettings):
     # 1 by default, for small machines shared with other work; raise it on machines with more cores.
     threads: int = Field(1, ge=1, description="torch intra-op threads of the inference worker")
     runtime: str = Field(
-        "torch",
-        pattern=r"^(torch|onnx)$",
-        description="per-step inference runtime: torch, or onnx (ONNX Runtime for vision, backbone, retrieval and "
-        "the DiT; the memory updates stay in torch)",
+        "auto",
+        pattern=r"^(auto|torch|onnx)$",
+        description="per-step inference runtime: onnx (ONNX Runtime for vision, backbone, retrieval and the DiT; "
+        "the memory updates stay in torch; exported into --onnx-dir when it holds no export), torch, or auto: onnx "
+        "when --onnx-dir holds an export of the served checkpoint (the image ships one of the bundled checkpoint), "
+        "else torch",
     )
     onnx_dir: Optional[str] = Field(
         None,
-        description="with --runtime onnx: folder of an `atlasvla export-onnx` export of the served checkpoint; "
-        "exported there on start when empty (default: a folder per checkpoint under $XDG_CACHE_HOME/atlasvla/onnx)",
+        description="folder of an `atlasvla export-onnx` export of the served checkpoint (--runtime onnx without it: "
+        "a folder per checkpoint under $XDG_CACHE_HOME/atlasvla/onnx)",
     )
     device: str = Field(
         "cpu",

@@ -120,6 +120,8 @@ def test_client_episode_and_metrics(container: Container) -> None:
     with PolicyClient(container.target) as client:
         info = client.server_info()
     assert info.checkpoint_id, "the image must serve the bundled checkpoint"
+    # the image ships an ONNX export of the bundled checkpoint, so the default runtime (auto) takes ONNX Runtime
+    assert "runtime auto: onnx" in container.logs(), container.logs()[-3000:]
     assert run_episode(container.target, steps=6, seed=3) == 6
 
     url = f"http://127.0.0.1:{container.metrics_port}/metrics"

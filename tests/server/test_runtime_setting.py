@@ -1,12 +1,14 @@
-"""`--runtime onnx`: the service steps through ONNX Runtime and answers what the torch runtime answers."""
+"""`--runtime`: onnx serves what torch serves; auto takes ONNX only from an export of the served checkpoint."""
 
 from __future__ import annotations
 
 import json
+import logging
 
 import numpy as np
 import pytest
 
+from atlasvla.model.onnx_runtime import runtime_of
 from atlasvla.server.background import BackgroundServer
 from atlasvla.server.lifecycle import default_onnx_dir, load_policy
 
@@ -14,22 +16,49 @@ from .server_helpers import actions_of, make_settings, run_stream, stub_for
 
 pytest.importorskip("onnxruntime")
 
+TINY = dict(preset="tiny", seed=0, metrics_port=-1)
 
-def test_onnx_runtime_serves_the_torch_runtimes_actions(tmp_path):
-    settings = dict(preset="tiny", seed=0, metrics_port=-1)
-    onnx = make_settings(runtime="onnx", onnx_dir=str(tmp_path / "onnx"), **settings)
-    torch_ = make_settings(runtime="torch", **settings)
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """An ONNX export of the tiny preset (seed 0), made by `--runtime onnx` on first load."""
+    folder = tmp_path_factory.mktemp("onnx") / "tiny-seed0"
+    policy = load_policy(make_settings(runtime="onnx", onnx_dir=str(folder), **TINY))
+    assert runtime_of(policy) == "onnx" and (folder / "manifest.json").exists()
+    return folder
+
+
+def test_onnx_runtime_serves_the_torch_runtimes_actions(exported):
     got = {}
-    for name, s in (("onnx", onnx), ("torch", torch_)):
+    for runtime in ("onnx", "torch"):
+        s = make_settings(runtime=runtime, onnx_dir=str(exported), **TINY)
         with BackgroundServer(s, loader=lambda s=s: load_policy(s)) as srv:
             stub, channel = stub_for(srv.target)
             with channel:
                 _, responses = run_stream(stub, seed=3, steps=3)
-            got[name] = np.stack([actions_of(r) for r in responses])
+            got[runtime] = np.stack([actions_of(r) for r in responses])
     assert got["onnx"].shape == (3, 16, 7)
     np.testing.assert_allclose(got["onnx"], got["torch"], atol=1e-4, rtol=0)
-    manifest = json.loads((tmp_path / "onnx" / "manifest.json").read_text())
-    assert manifest["checkpoint_id"]
+    assert json.loads((exported / "manifest.json").read_text())["checkpoint_id"]
+
+
+def test_auto_runtime_uses_an_export_of_the_served_checkpoint(exported):
+    assert runtime_of(load_policy(make_settings(runtime="auto", onnx_dir=str(exported), **TINY))) == "onnx"
+
+
+def test_auto_runtime_is_torch_without_an_export(tmp_path):
+    assert runtime_of(load_policy(make_settings(runtime="auto", **TINY))) == "torch"
+    assert runtime_of(load_policy(make_settings(runtime="auto", onnx_dir=str(tmp_path), **TINY))) == "torch"
+    assert not any(tmp_path.iterdir())  # auto never exports
+
+
+def test_auto_runtime_is_torch_with_one_log_line_for_another_checkpoints_export(exported, caplog):
+    other = dict(TINY, seed=1)  # other weights, so another checkpoint id
+    with caplog.at_level(logging.WARNING, logger="atlasvla.server"):
+        policy = load_policy(make_settings(runtime="auto", onnx_dir=str(exported), **other))
+    assert runtime_of(policy) == "torch"
+    warnings = [r for r in caplog.records if r.levelno == logging.WARNING]
+    assert len(warnings) == 1 and str(exported) in warnings[0].getMessage()
 
 
 def test_onnx_runtime_refuses_a_gpu_device(tmp_path):
