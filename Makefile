@@ -17,8 +17,13 @@ $(STAMP): pyproject.toml client/pyproject.toml constraints.txt
 	$(PY) -m pip install --quiet -c constraints.txt -e "./client[sim]" -e ".[dev,train]"
 	touch $(STAMP)
 
+ONNX_DIR := $(VENV)/onnx/bundled
+
+# serve with ONNX Runtime (the faster runtime): an export of the bundled checkpoint is made once, then
+# `--runtime auto` takes it; with ARGS="--checkpoint DIR" auto falls back to torch and says so in the log
 serve: setup
-	$(VENV)/bin/atlasvla serve $(ARGS)
+	@test -f $(ONNX_DIR)/manifest.json || OMP_NUM_THREADS=1 $(VENV)/bin/atlasvla export-onnx --out $(ONNX_DIR)
+	ATLASVLA_ONNX_DIR=$(ONNX_DIR) $(VENV)/bin/atlasvla serve $(ARGS)
 
 test: setup check-proto lint
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q $(ARGS)
