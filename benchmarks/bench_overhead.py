@@ -47,6 +47,7 @@ from atlasvla_client.images import decode_image, encode_image
 from atlasvla_client.latency import latency_summary
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _report import emit_json  # noqa: E402
 from bench_service import intrinsics, make_frames, pose, start_request  # noqa: E402
 
 SIZE = 224
@@ -413,12 +414,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         + f"; response build {c['response_build_ms']:.3f}; worker hop round trip {c['thread_hop_round_trip_ms']:.3f} ms"
     )
     print()
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
+    emit_json(result, args.json)
     return 0
 
 

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import platform
 import subprocess
@@ -37,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
+from _report import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from atlasvla.training.demo import start_server, stop_server
 from atlasvla_client._proto import policy_pb2 as pb
@@ -420,12 +420,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             )
             print(f"{v['max_batch']:>9} {v['max_batch_wait_ms']:>8g} {v['robots_per_server']:>7}   {cells}")
     print()
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
+    emit_json(result, args.json)
     return 0
 
 

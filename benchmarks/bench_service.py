@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import gc
-import json
 import os
 import platform
 import subprocess
@@ -28,6 +27,7 @@ import time
 from typing import Optional
 
 import numpy as np
+from _report import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from atlasvla.training.demo import start_server, stop_server
 from atlasvla_client._proto import policy_pb2 as pb
@@ -400,12 +400,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         )
     )
     print()
-    text = json.dumps(result, indent=2)
-    print(text)
-    if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        with open(args.json, "w") as f:
-            f.write(text + "\n")
+    emit_json(result, args.json)
     return 0
 
 
