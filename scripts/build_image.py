@@ -138,7 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0] if __doc__ else None)
     ap.add_argument("--tag", default="atlasvla-server")
     ap.add_argument("--base-image", default=None, help=f"default: make {DEFAULT_BASE} with local_base_image.sh")
-    ap.add_argument("--no-cache", action="store_true", help="docker build --no-cache")
+    ap.add_argument(
+        "--no-cache", action="store_true", help="rebuild every layer (the build always runs with --network host)"
+    )
     ap.add_argument("--refresh-wheels", action="store_true", help="download the wheels again")
     args = ap.parse_args(argv)
 

@@ -5,7 +5,7 @@
 # apt sources, with a venv at /opt/venv first on PATH (so `python` and `pip` behave as in the python image).
 # Needs root, debootstrap and a running dockerd. The trimmed root filesystem is cached as a tarball under
 # $ATLASVLA_CACHE_DIR (default /var/cache/atlasvla, else ~/.cache/atlasvla); an image already present is kept.
-# Pass the result to the Dockerfile: docker build --build-arg BASE_IMAGE=atlasvla-base:bookworm-py311 ...
+# Pass the result to the Dockerfile: docker build --network host --build-arg BASE_IMAGE=atlasvla-base:bookworm-py311 ...
 set -euo pipefail
 name="${1:-atlasvla-base:bookworm-py311}"
 suite="bookworm"

@@ -7,18 +7,15 @@ CI never skips them silently.
 
 from __future__ import annotations
 
-import os
 import shutil
 import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 from typing import Callable, Iterator, Optional
 
 import pytest
 
-from tests.tooling import missing
+from tests.tooling import ServeProcess, missing
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
@@ -70,59 +67,15 @@ def prometheus_tools() -> tuple[str, str]:
     return prometheus, promtool
 
 
-class ServeProcess:
-    """``atlasvla serve`` in a subprocess of this environment, on free ports of 127.0.0.1."""
-
-    def __init__(self, *args: str) -> None:
-        cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--host", "127.0.0.1", "--port", "0"]
-        cmd += ["--metrics-port", "0", *args]
-        env = dict(os.environ, OMP_NUM_THREADS="1")
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        self.lines: list[str] = []
-        self.target = ""
-        self.metrics_port = 0
-        self._ready = threading.Event()
-        self._reader = threading.Thread(target=self._read, name="serve-output", daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip("\n"))
-            if "atlasvla serve: listening on " in line:
-                self.target = line.rsplit(" ", 1)[1].strip()
-            elif "atlasvla serve: metrics on http://" in line:
-                self.metrics_port = int(line.rsplit(":", 1)[1].split("/", 1)[0])
-            elif "atlasvla serve: ready" in line:
-                self._ready.set()
-        self._ready.set()
-
-    def wait_ready(self, timeout: float = 120.0) -> None:
-        if not self._ready.wait(timeout) or self.proc.poll() is not None or not self.metrics_port:
-            output = "\n".join(self.lines[-30:])
-            pytest.fail(f"atlasvla serve did not become ready:\n{output}")
-
-    def stop(self) -> int:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(60)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        self._reader.join(10)
-        return int(self.proc.returncode)
-
-
 @pytest.fixture
 def serve_process() -> Iterator[Callable[..., ServeProcess]]:
     """Factory: ``serve_process(*flags)`` -> a ready ``atlasvla serve`` subprocess, stopped at teardown."""
     started: list[ServeProcess] = []
 
     def factory(*args: str) -> ServeProcess:
-        srv = ServeProcess(*args)
+        srv = ServeProcess("--metrics-port", "0", *args)
         started.append(srv)
-        srv.wait_ready()
+        srv.wait_ready(metrics=True)
         return srv
 
     yield factory

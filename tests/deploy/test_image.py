@@ -92,7 +92,7 @@ def container(docker: str, image: str) -> Iterator[Container]:
         wait_for(lambda: health_status(c.target) == "SERVING" or not c.running(), 180, "SERVING")
         assert c.running(), f"the container exited:\n{c.logs()}"
         c.serving_after_s = time.monotonic() - t0
-        print(f"\n[deploy] container SERVING {c.serving_after_s:.1f} s after docker run")
+        print(f"\n[deploy] container SERVING {c.serving_after_s:.1f} s after it was started (host network)")
         yield c
     finally:
         _docker(docker, "rm", "--force", c.name, check=False)

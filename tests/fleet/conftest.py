@@ -8,13 +8,10 @@ unless ``ATLASVLA_DEPLOY_TESTS=1`` (set by ``.ci/run``), in which case a missing
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import socket
 import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterator, Optional, Sequence
@@ -22,7 +19,7 @@ from typing import Any, Callable, Iterator, Optional, Sequence
 import numpy as np
 import pytest
 
-from tests.tooling import free_port, missing
+from tests.tooling import ServeProcess, free_port, missing
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
@@ -61,50 +58,12 @@ def frame(seed: int, step: int) -> np.ndarray:
     return np.kron(base, np.ones((8, 8, 1), dtype=np.uint8))
 
 
-class Replica:
+class Replica(ServeProcess):
     """One ``atlasvla serve --preset tiny`` replica in a subprocess on 127.0.0.1 (port 0, metrics off)."""
 
     def __init__(self, name: str, *extra: str) -> None:
-        self.name = name
-        cmd = [sys.executable, "-m", "atlasvla.cli", "serve", "--preset", "tiny", "--host", "127.0.0.1"]
-        cmd += ["--port", "0", "--metrics-port", "-1", "--replica-name", name, "--threads", "1", *extra]
-        env = dict(os.environ, OMP_NUM_THREADS="1")
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
-        self.lines: list[str] = []
-        self.port = 0
-        self._ready = threading.Event()
-        self._reader = threading.Thread(target=self._read, name=f"replica-{name}", daemon=True)
-        self._reader.start()
-
-    def _read(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.lines.append(line.rstrip("\n"))
-            if "atlasvla serve: listening on " in line:
-                self.port = int(line.rsplit(":", 1)[1])
-            elif "atlasvla serve: ready" in line:
-                self._ready.set()
-        self._ready.set()
-
-    def wait_ready(self, timeout: float = 120.0) -> None:
-        if not self._ready.wait(timeout) or self.proc.poll() is not None or not self.port:
-            output = "\n".join(self.lines[-30:])
-            pytest.fail(f"replica {self.name} did not become ready:\n{output}")
-
-    def kill(self) -> None:
-        """SIGKILL: the replica dies with its episodes, as in a crash or a lost node."""
-        self.proc.send_signal(signal.SIGKILL)
-        self.proc.wait(30)
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
-        self._reader.join(10)
+        flags = ("--preset", "tiny", "--metrics-port", "-1", "--replica-name", name, "--threads", "1", *extra)
+        super().__init__(*flags, name=name)
 
 
 def proxy_config(listen_port: int) -> str:
