@@ -2,12 +2,13 @@
 #   make serve            start the policy service (bundled tiny checkpoint) on 127.0.0.1:50051, metrics on :9464
 #   make test             proto-stub check, lint + type check (scripts/lint.sh), the whole test suite
 #   make demo             serve + closed-loop simulator episodes, prints the success rate, writes a GIF
+#   make libero-venv      LIBERO + the client in .venv-libero (its own venv: LIBERO pins numpy 1.26, no torch)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup serve test demo bench proto check-proto lint
+.PHONY: setup serve test demo bench proto check-proto lint libero-venv
 
 setup: $(STAMP)
 
@@ -30,6 +31,11 @@ test: setup check-proto lint
 
 demo: setup
 	$(VENV)/bin/atlasvla demo $(ARGS)
+
+LIBERO_VENV ?= .venv-libero
+
+libero-venv:
+	PYTHON=$(PYTHON) scripts/libero_venv.sh $(LIBERO_VENV)
 
 bench: setup
 	$(PY) benchmarks/bench_model.py
