@@ -53,7 +53,8 @@ API: :func:`write_episode`, :func:`read_episode` (-> :class:`Episode`), :func:`r
 :class:`DatasetError` with the file name on any mismatch. Writes go to a temporary file in the same
 directory and are renamed into place, so a reader never sees half a file.
 
-Imports numpy and h5py only (no torch); the action names are the model's (`atlasvla.model.normalize`).
+Imports numpy and h5py only (no torch); the format, schema version and action names are the client's contract
+(`atlasvla_client.contract`), which the torch-free LIBERO writer (`atlasvla_client.libero.writer`) shares.
 """
 
 from __future__ import annotations
@@ -69,7 +70,9 @@ import h5py
 import numpy as np
 from numpy.typing import ArrayLike
 
-from atlasvla.model.normalize import ACTION_NAMES
+from atlasvla_client.contract import ACTION_NAMES
+from atlasvla_client.contract import EPISODE_FORMAT as FORMAT
+from atlasvla_client.contract import EPISODE_SCHEMA_VERSION as SCHEMA_VERSION
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -90,8 +93,6 @@ __all__ = [
     "INDEX_NAME",
 ]
 
-SCHEMA_VERSION = 1
-FORMAT = "atlasvla-episode"
 INDEX_NAME = "index.json"
 _EPISODE_RE = re.compile(r"^episode_(\d{6,})\.h5$")
 _INTR_KEYS = ("fx", "fy", "cx", "cy", "width", "height")

@@ -17,6 +17,9 @@ from atlasvla_client.errors import ContractError
 from atlasvla_client.tensors import DEFAULT_RIGID_TOL, proto_to_matrix, tensor_to_numpy
 
 __all__ = [
+    "ACTION_NAMES",
+    "EPISODE_FORMAT",
+    "EPISODE_SCHEMA_VERSION",
     "MAX_IMAGE_SIDE",
     "intrinsics_to_proto",
     "check_intrinsics",
@@ -27,6 +30,14 @@ __all__ = [
 #: Largest frame width / height of the service, pixels: the default bound of :func:`check_intrinsics`, which the
 #: server validates every episode against.
 MAX_IMAGE_SIDE = 4096
+
+#: The seven DELTA_EE action dimensions, in order (``ACTION_MODE_DELTA_EE`` of policy.proto).
+ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
+
+#: ``format`` attribute and schema version of a demonstration episode file (``atlasvla.training.dataset``), shared
+#: by every writer of the schema (the training package, the torch-free ``atlasvla_client.libero.writer``).
+EPISODE_FORMAT = "atlasvla-episode"
+EPISODE_SCHEMA_VERSION = 1
 
 
 def intrinsics_to_proto(intrinsics: Any, out: Optional[policy_pb2.Intrinsics] = None) -> policy_pb2.Intrinsics:
