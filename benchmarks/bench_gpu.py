@@ -445,6 +445,9 @@ def main(argv: list[str] | None = None) -> int:
         except json.JSONDecodeError:
             overrides[key] = value
     cfg = get_preset(a.preset, **overrides)
+    if cfg.tokenizer == "llama" and not cfg.openvla_weights and "tokenizer" not in overrides:
+        # random weights have no tokenizer folder: byte ids (the same number of text tokens per step is what counts)
+        cfg = cfg.replace(tokenizer="bytes")
     a.image_size = a.image_size or cfg.image_size
     dtype = DTYPES[a.dtype]
 

@@ -26,6 +26,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "atlasvla.training.train_expert",
         "fine-tune the action expert on conditions cached from a frozen checkpoint",
     ),
+    "finetune": (
+        "atlasvla.training.finetune_paper",
+        "fine-tune the paper preset from a local OpenVLA-7B folder (FSDP, bf16; under torchrun on GPUs)",
+    ),
     "eval": ("atlasvla.training.evaluate", "closed-loop evaluation in the simulator"),
     "compare": ("atlasvla.training.compare", "compare the success of `atlasvla eval` JSON files, with exact tests"),
     "demo": ("atlasvla.training.demo", "serve the bundled checkpoint and run closed-loop episodes"),

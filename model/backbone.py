@@ -1,10 +1,13 @@
 """Backbone over [instruction tokens, visual tokens, world-state tokens, proprio token, intent queries]
 (Sec. 3.3, Eq. 6): Z_ego = Softmax(Q_ego K^T / sqrt(d)) V, read at the intent-query positions.
 
-`tiny`: a bidirectional pre-norm transformer with a built-in byte-level tokenizer.
+`tiny`: a bidirectional pre-norm transformer over byte ids (`tokenizer.ByteTokenizer`).
 `paper`: a LLaMA-2-7B-shaped decoder (OpenVLA). Its parameter names follow the Hugging Face LLaMA
 layout (`layers.N.self_attn.q_proj.weight`, ...), so a local safetensors folder of LLaMA weights maps
-onto it by name with `load_llama_weights`.
+onto it by name with `load_llama_weights`, and OpenVLA's `language_model.model.*` with `openvla.py`.
+With config token_order "openvla" it reads OpenVLA's order, the image right after BOS:
+[BOS, visual, rest of the text, world, proprio, queries], text padding columns trimmed and RoPE positions
+counted over the real tokens only, so an episode's positions do not depend on the other texts of its batch.
 """
 
 from __future__ import annotations
@@ -15,25 +18,23 @@ from pathlib import Path
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
+from torch.utils.checkpoint import checkpoint
 
 from .config import AtlasConfig
 from .layers import EncoderBlock, tracing
+from .tokenizer import BOS, EOS, PAD, ByteTokenizer
 
-BOS, EOS, PAD = 256, 257, 258
+__all__ = ["BOS", "EOS", "PAD", "text_byte_limit", "tokenize", "build_backbone", "load_llama_weights"]
 
 
 def text_byte_limit(max_len: int) -> int:
     """How many UTF-8 bytes of a text `tokenize` keeps at max_len tokens (BOS and EOS take two)."""
-    return max_len - 2
+    return ByteTokenizer.text_limit(max_len)
 
 
 def tokenize(texts: list[str], max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Byte-level tokenizer: UTF-8 bytes + BOS/EOS, padded -> (ids int64 [B, L], mask bool [B, L])."""
-    ids = torch.full((len(texts), max_len), PAD, dtype=torch.long)
-    for i, t in enumerate(texts):
-        b = [BOS] + list(t.encode("utf-8"))[: text_byte_limit(max_len)] + [EOS]
-        ids[i, : len(b)] = torch.tensor(b)
-    return ids, ids != PAD
+    return ByteTokenizer().batch(texts, max_len)
 
 
 class TinyBackbone(nn.Module):
@@ -98,10 +99,13 @@ class RMSNorm(nn.Module):
 
 
 def _rope(x: torch.Tensor, pos: torch.Tensor, theta: float = 10000.0) -> torch.Tensor:
+    """Rotary embedding of x [B, H, L, d] at positions pos [L] (shared) or [B, L] (per sequence)."""
     d = x.shape[-1]
     inv = 1.0 / theta ** (torch.arange(0, d, 2, device=x.device, dtype=torch.float32) / d)
-    ang = pos[:, None].float() * inv[None]  # [L, d/2]
-    cos, sin = torch.cat([ang.cos()] * 2, -1), torch.cat([ang.sin()] * 2, -1)
+    ang = pos[..., None].float() * inv  # [L, d/2] or [B, L, d/2]
+    if ang.dim() == 3:
+        ang = ang[:, None]  # [B, 1, L, d/2]: broadcast over heads
+    cos, sin = (torch.cat([f] * 2, -1).to(x.dtype) for f in (ang.cos(), ang.sin()))  # in x.dtype, as HF LLaMA
     x1, x2 = x[..., : d // 2], x[..., d // 2 :]
     return x * cos + torch.cat([-x2, x1], -1) * sin
 
@@ -113,9 +117,9 @@ class LlamaAttention(nn.Module):
         self.q_proj, self.k_proj = nn.Linear(d, d, bias=False), nn.Linear(d, d, bias=False)
         self.v_proj, self.o_proj = nn.Linear(d, d, bias=False), nn.Linear(d, d, bias=False)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
         B, L, D = x.shape
-        pos = torch.arange(L, device=x.device)
+        pos = torch.arange(L, device=x.device) if pos is None else pos
         q, k, v = (
             p(x).view(B, L, self.h, D // self.h).transpose(1, 2) for p in (self.q_proj, self.k_proj, self.v_proj)
         )
@@ -136,26 +140,32 @@ class LlamaMLP(nn.Module):
 
 
 class LlamaLayer(nn.Module):
-    def __init__(self, d: int, heads: int, hidden: int) -> None:
+    def __init__(self, d: int, heads: int, hidden: int, eps: float = 1e-5) -> None:
         super().__init__()
-        self.input_layernorm, self.self_attn = RMSNorm(d), LlamaAttention(d, heads)
-        self.post_attention_layernorm, self.mlp = RMSNorm(d), LlamaMLP(d, hidden)
+        self.input_layernorm, self.self_attn = RMSNorm(d, eps), LlamaAttention(d, heads)
+        self.post_attention_layernorm, self.mlp = RMSNorm(d, eps), LlamaMLP(d, hidden)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        x = x + self.self_attn(self.input_layernorm(x), mask)
+    def forward(self, x: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
+        x = x + self.self_attn(self.input_layernorm(x), mask, pos)
         return x + self.mlp(self.post_attention_layernorm(x))
 
 
 class LlamaBackbone(nn.Module):
-    """Decoder-only LLaMA-2 (causal). The intent queries come last, so they attend to every token."""
+    """Decoder-only LLaMA-2 (causal). The intent queries come last, so they attend to every token.
+
+    `activation_checkpointing` (set by fine-tuning) recomputes each layer in the backward pass instead of
+    keeping its activations."""
 
     def __init__(self, cfg: AtlasConfig) -> None:
         super().__init__()
         d = cfg.d_model
         hidden = int(round(d * cfg.backbone_ffn_mult))
+        eps = cfg.backbone_norm_eps
+        self.token_order = cfg.token_order
+        self.activation_checkpointing = False
         self.embed_tokens = nn.Embedding(cfg.vocab_size, d)
-        self.layers = nn.ModuleList([LlamaLayer(d, cfg.backbone_heads, hidden) for _ in range(cfg.backbone_depth)])
-        self.norm = RMSNorm(d)
+        self.layers = nn.ModuleList([LlamaLayer(d, cfg.backbone_heads, hidden, eps) for _ in range(cfg.backbone_depth)])
+        self.norm = RMSNorm(d, eps)
 
     def forward(
         self,
@@ -167,14 +177,30 @@ class LlamaBackbone(nn.Module):
         queries: torch.Tensor,
     ) -> torch.Tensor:
         """As TinyBackbone.forward (text ids [B, Lt] embedded by LLaMA's own table) -> Z_ego [B, N, d]."""
-        parts = [self.embed_tokens(text_ids), visual] + [p for p in (world, proprio) if p is not None] + [queries]
-        x = torch.cat(parts, 1)
-        B, L, _ = x.shape
-        pad = torch.cat([text_mask, torch.ones(B, L - text_mask.shape[1], dtype=torch.bool, device=x.device)], 1)
+        extra = [p for p in (world, proprio) if p is not None] + [queries]
+        pos: torch.Tensor | None = None
+        if self.token_order == "openvla":
+            n = int(text_mask.sum(1).max())  # drop trailing padding columns (masked anyway)
+            text_ids, text_mask = text_ids[:, :n], text_mask[:, :n]
+            e = self.embed_tokens(text_ids)
+            x = torch.cat([e[:, :1], visual, e[:, 1:]] + extra, 1)
+            B, L, _ = x.shape
+            ones = torch.ones(B, visual.shape[1], dtype=torch.bool, device=x.device)
+            rest = torch.ones(B, L - n - visual.shape[1], dtype=torch.bool, device=x.device)
+            pad = torch.cat([text_mask[:, :1], ones, text_mask[:, 1:], rest], 1)
+            pos = pad.long().cumsum(1) - 1  # [B, L]: padding columns take no position
+        else:
+            x = torch.cat([self.embed_tokens(text_ids), visual] + extra, 1)
+            B, L, _ = x.shape
+            pad = torch.cat([text_mask, torch.ones(B, L - text_mask.shape[1], dtype=torch.bool, device=x.device)], 1)
         causal = torch.ones(L, L, dtype=torch.bool, device=x.device).tril()
         mask = causal[None, None] & pad[:, None, None, :]
+        recompute = self.activation_checkpointing and self.training and torch.is_grad_enabled()
         for layer in self.layers:
-            x = layer(x, mask)
+            if recompute:
+                x = checkpoint(layer, x, mask, pos, use_reentrant=False)
+            else:
+                x = layer(x, mask, pos)
         return self.norm(x[:, -queries.shape[1] :])
 
 

@@ -48,12 +48,23 @@ def save_checkpoint(
 
 # Config fields that checkpoints written before the field existed lack, with the value those
 # checkpoints were trained with (their network had no keypoint stem, no subgoal head, no subgoal
-# condition). The dataclass defaults are the `tiny` preset's, which differ.
+# condition, an unsupervised sigmoid depth confidence, leading DDIM spacing and independent condition
+# dropout only). The dataclass defaults are the `tiny` preset's, which differ.
 LEGACY_CONFIG: dict[str, Any] = {
     "keypoints": 0,
     "subgoal_loss_weight": 0.0,
     "subgoal_cond": False,
     "subgoal_final": False,
+    "depth_scale_m": 0.0,
+    "depth_conf_loss_weight": 0.0,
+    "ddim_spacing": "leading",
+    "cfg_joint_dropout": 0.0,
+    # text and backbone input as before the OpenVLA loader (model/tokenizer.py, backbone.LlamaBackbone)
+    "openvla_weights": "",
+    "tokenizer": "bytes",
+    "prompt": "raw",
+    "token_order": "text_first",
+    "backbone_norm_eps": 1e-5,
 }
 
 

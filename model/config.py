@@ -20,6 +20,8 @@ import json
 from dataclasses import dataclass
 from typing import Any
 
+from .scheduler import SPACINGS
+
 # Ablation switches of the paper's Table "Ablation" (plus "w/o world conditioning in the DiT").
 ABLATIONS: tuple[str, ...] = (
     "world",  # w/o persistent world memory (no world tokens anywhere, C_world = null)
@@ -29,6 +31,10 @@ ABLATIONS: tuple[str, ...] = (
     "temporal_pe",  # w/o E_temporal in Eq. 3 and Eq. 7
     "world_cond",  # w/o world-context attention in the DiT (world memory still built)
 )
+
+
+# LLaMA-2's context (OpenVLA's llm_max_length): every token the llama2 backbone reads must fit in it.
+LLAMA2_CONTEXT = 2048
 
 
 class ConfigError(ValueError):
@@ -44,13 +50,20 @@ class AtlasConfig:
     # --- observation -----------------------------------------------------------------------
     image_size: int = 128  # model input, square, pixels (frames of any size are resized)
     patch_size: int = 16  # ViT patch, pixels; tokens per frame = (image_size / patch_size)^2
-    vision: str = "vit"  # "vit" (trained from scratch) | "dinov2_siglip" (paper, local weights)
+    # "vit" (trained from scratch) | "openvla" (paper: OpenVLA's DINOv2-reg4 + SigLIP towers, features of their
+    # second-to-last block, OpenVLA's 3-layer GELU projector as vis_proj; model/openvla.py) | "dinov2_siglip"
+    # (the earlier paper encoder: plain ViTs, last-layer features, a linear vis_proj)
+    vision: str = "vit"
     vision_dim: int = 128
     vision_depth: int = 4
     vision_heads: int = 4
     vision_weights: str = ""  # local folder with dinov2/ and siglip/ (HF layout): pretrained, frozen
     depth_weights: str = ""  # local Depth Anything folder (HF layout); "" = the learned depth head
     backbone_weights: str = ""  # local LLaMA folder (HF layout) for backbone="llama2"
+    # local OpenVLA checkpoint folder as published (config.json, sharded safetensors + index, tokenizer): the
+    # towers, the projector and the LLaMA-2 backbone load from it strictly (model/openvla.py). Needs
+    # vision="openvla" and backbone="llama2"; vision_weights / backbone_weights stay empty.
+    openvla_weights: str = ""
     # Ours, not in the paper: n 3D spatial-softmax keypoints of the current frame (encoders.py) added to
     # the intent queries Q_ego, relative to the end effector. For a from-scratch encoder; 0 = off
     # (`paper`, whose pretrained encoders localise already).
@@ -58,6 +71,14 @@ class AtlasConfig:
     keypoint_stride: int = 2  # pixels per keypoint cell side (at image_size)
     depth_min_m: float = 0.02  # sensor depth outside [min, max] gets confidence 0
     depth_max_m: float = 3.0
+    # For a RELATIVE Depth Anything checkpoint (config.json depth_estimation_type "relative", its output an
+    # affine-invariant inverse depth): depth = depth_scale_m / output, metres (the shift is taken as 0), so
+    # depth_scale_m is the depth at which the model outputs 1. 0 = none: only a metric checkpoint loads.
+    depth_scale_m: float = 0.0
+    # Ours: the learned depth head's second channel predicts its own |log-depth error| e (trained against the
+    # actual error, detached, with this weight) and its confidence is exp(-e / 0.1) (encoders.DepthHead).
+    # 0 = off: the channel is an unsupervised sigmoid confidence (checkpoints from before this field).
+    depth_conf_loss_weight: float = 0.1
 
     # --- language / backbone (Eq. 6) -------------------------------------------------------
     backbone: str = "transformer"  # "transformer" (tiny, byte tokenizer) | "llama2" (paper, local weights)
@@ -66,7 +87,14 @@ class AtlasConfig:
     backbone_heads: int = 4
     backbone_ffn_mult: float = 4.0
     vocab_size: int = 259  # 256 bytes + BOS, EOS, PAD
+    # text tokens the backbone reads, specials and prompt included (longer instructions are cut, and logged)
     max_text_tokens: int = 48
+    tokenizer: str = "bytes"  # "bytes" (byte ids, BOS/EOS/PAD 256-258) | "llama" (the weights folder's tokenizer)
+    prompt: str = "raw"  # "raw" (the instruction) | "openvla" ("In: What action should the robot take to ...")
+    # "text_first": [text, visual, world, proprio, queries]; "openvla" (llama2 only): [BOS, visual, text after
+    # BOS, world, proprio, queries], OpenVLA's place for the image, positions counted over real tokens only
+    token_order: str = "text_first"
+    backbone_norm_eps: float = 1e-5  # RMSNorm epsilon of the llama2 backbone (LLaMA-2: 1e-6)
     use_proprio_token: bool = True  # S_t enters the backbone as one token (pose + gripper)
 
     # --- persistent world memory (Eq. 2-5) -------------------------------------------------
@@ -93,8 +121,18 @@ class AtlasConfig:
     dit_ffn_mult: float = 4.0
     train_timesteps: int = 100  # K of the forward process (cosine schedule)
     ddim_steps: int = 10  # Appendix
+    # which ddim_steps of the K steps DDIM visits (scheduler.SPACINGS): "leading" 90, 80, ..., 0 starts short
+    # of pure noise; "trailing" 99, 89, ..., 9 and "linspace" 99, 88, ..., 0 start at the last trained step.
+    # Inference only (a checkpoint may be evaluated with another: `atlasvla eval --ddim-spacing`). Trailing: sampling
+    # starts from pure noise, the forward marginal at K-1 only (docs/model.md; no measured difference on `tiny`).
+    ddim_spacing: str = "trailing"
     cfg_scale: float = 1.5  # Appendix
     cond_dropout: float = 0.1  # Appendix, each condition independently
+    # Ours: with this probability BOTH conditions are replaced by the null ones together (then the
+    # independent cond_dropout above applies to the rest): training for CFG's unconditional branch, which
+    # independent dropout alone shows in cond_dropout^2 = 1 % of samples. 0: the paper's independent dropout only
+    # (0.1 measured no better on `tiny`, docs/research-log.md).
+    cfg_joint_dropout: float = 0.0
     depth_loss_weight: float = 0.1  # auxiliary loss of the learned depth head against sensor depth
     # Ours, not in the paper: an auxiliary regression of the NEXT SUBGOAL (where the end effector will
     # be at the demonstration's next gripper event, relative to now, base frame) from (C_ego, C_world).
@@ -174,6 +212,13 @@ class AtlasConfig:
         return cls(**kwargs)
 
 
+def backbone_tokens(c: AtlasConfig, text_tokens: int | None = None) -> int:
+    """Tokens one backbone pass reads: text (max_text_tokens unless given), image, world, proprio, queries."""
+    world = 0 if c.no_world else c.tokens_per_frame
+    text = c.max_text_tokens if text_tokens is None else text_tokens
+    return text + c.tokens_per_frame + world + int(c.use_proprio_token) + c.ego_queries
+
+
 def _validate(c: AtlasConfig) -> None:
     def need(cond: bool, msg: str) -> None:
         if not cond:
@@ -183,7 +228,34 @@ def _validate(c: AtlasConfig) -> None:
         c.image_size > 0 and c.patch_size > 0 and c.image_size % c.patch_size == 0,
         f"image_size ({c.image_size}) must be a positive multiple of patch_size ({c.patch_size})",
     )
-    need(c.vision in ("vit", "dinov2_siglip"), f"vision must be 'vit' or 'dinov2_siglip', got {c.vision!r}")
+    need(
+        c.vision in ("vit", "openvla", "dinov2_siglip"),
+        f"vision must be 'vit', 'openvla' or 'dinov2_siglip', got {c.vision!r}",
+    )
+    need(c.tokenizer in ("bytes", "llama"), f"tokenizer must be 'bytes' or 'llama', got {c.tokenizer!r}")
+    need(c.prompt in ("raw", "openvla"), f"prompt must be 'raw' or 'openvla', got {c.prompt!r}")
+    need(
+        c.token_order in ("text_first", "openvla"),
+        f"token_order must be 'text_first' or 'openvla', got {c.token_order!r}",
+    )
+    need(c.token_order == "text_first" or c.backbone == "llama2", "token_order 'openvla' needs backbone 'llama2'")
+    need(c.backbone_norm_eps > 0.0, "backbone_norm_eps must be > 0")
+    if c.openvla_weights:
+        need(
+            c.vision == "openvla" and c.backbone == "llama2",
+            "openvla_weights needs vision 'openvla' and backbone 'llama2'",
+        )
+        need(
+            not c.vision_weights and not c.backbone_weights,
+            "openvla_weights holds the towers and the LLM: leave vision_weights and backbone_weights empty",
+        )
+    if c.backbone == "llama2":
+        n = backbone_tokens(c)
+        need(
+            n <= LLAMA2_CONTEXT,
+            f"the llama2 backbone reads {n} tokens (max_text_tokens {c.max_text_tokens} + image, world, proprio "
+            f"and query tokens), more than its context of {LLAMA2_CONTEXT}",
+        )
     need(c.backbone in ("transformer", "llama2"), f"backbone must be 'transformer' or 'llama2', got {c.backbone!r}")
     for name in ("vision_dim", "d_model", "dit_dim"):
         need(getattr(c, name) > 0, f"{name} must be > 0")
@@ -209,6 +281,10 @@ def _validate(c: AtlasConfig) -> None:
     need(c.ddim_steps >= 1 and c.train_timesteps >= c.ddim_steps, "need 1 <= ddim_steps <= train_timesteps")
     need(c.cfg_scale >= 0.0, "cfg_scale must be >= 0")
     need(0.0 <= c.cond_dropout < 1.0, "cond_dropout must be in [0, 1)")
+    need(0.0 <= c.cfg_joint_dropout < 1.0, "cfg_joint_dropout must be in [0, 1)")
+    need(c.ddim_spacing in SPACINGS, f"ddim_spacing must be one of {list(SPACINGS)}, got {c.ddim_spacing!r}")
+    need(c.depth_scale_m >= 0.0, "depth_scale_m must be >= 0 metres (0 = none)")
+    need(c.depth_conf_loss_weight >= 0.0, "depth_conf_loss_weight must be >= 0")
     need(c.depth_loss_weight >= 0.0 and c.subgoal_loss_weight >= 0.0, "loss weights must be >= 0")
     need(c.keypoints >= 0, "keypoints must be >= 0")
     need(
@@ -229,14 +305,16 @@ def _tiny() -> AtlasConfig:
 
 
 def _paper() -> AtlasConfig:
-    # DINOv2 + SigLIP at 224 with patch 14 -> 16 x 16 = 256 patches; LLaMA-2 7B (OpenVLA) backbone;
-    # a DiT of ~300M parameters (d=1024, 14 blocks of self + ego + world attention + FFN). The paper's
-    # losses and conditioning only: no keypoint stem, no subgoal head or subgoal condition.
+    # OpenVLA-7B's DINOv2 + SigLIP towers at 224 with patch 14 -> 16 x 16 = 256 patches, its projector and
+    # LLaMA-2 7B backbone with its tokenizer and prompt (openvla_weights: the published folder); a DiT of ~300M
+    # parameters (d=1024, 14 blocks of self + ego + world attention + FFN). The paper's losses and conditioning
+    # only: no keypoint stem, no subgoal head or subgoal condition. The text may use what the LLM's context
+    # leaves after the image, world, proprio and query tokens (2048 - 256 - 256 - 1 - 4 = 1531).
     return AtlasConfig(
         preset="paper",
         image_size=224,
         patch_size=14,
-        vision="dinov2_siglip",
+        vision="openvla",
         vision_dim=2176,
         vision_depth=24,
         vision_heads=16,
@@ -246,7 +324,11 @@ def _paper() -> AtlasConfig:
         backbone_heads=32,
         backbone_ffn_mult=11008 / 4096,
         vocab_size=32064,
-        max_text_tokens=64,
+        max_text_tokens=LLAMA2_CONTEXT - 2 * 256 - 1 - 4,
+        tokenizer="llama",
+        prompt="openvla",
+        token_order="openvla",
+        backbone_norm_eps=1e-6,
         retrieval_heads=32,
         dit_dim=1024,
         dit_depth=14,

@@ -2,13 +2,16 @@
 
 `tiny`: a small ViT trained from scratch, and a learned depth head on its tokens that predicts a
 (4 x 4 sub-pixel) depth map and confidence per patch.
-`paper`: DINOv2 ViT-L/14 and SigLIP so400m/14 patch features concatenated (256 patches at 224),
-frozen. Their architecture is defined here in plain PyTorch so sizes can be counted on the meta
-device; with `vision_weights` set, the pretrained models are loaded from local folders instead
-(`hf_adapters.PretrainedDualVision`).
+`paper` (vision "openvla"): OpenVLA-7B's DINOv2 ViT-L/14 (4 registers) and SigLIP so400m/14 towers, features
+of their second-to-last block concatenated (256 patches at 224), frozen (`openvla.OpenVLAVision`, loaded from
+`openvla_weights`). vision "dinov2_siglip" is the earlier plain-ViT pair (`DualViT`); with `vision_weights` set,
+Hugging Face DINOv2 / SigLIP models are loaded from local folders instead (`hf_adapters.PretrainedDualVision`).
+All are defined in plain PyTorch so sizes can be counted on the meta device.
 """
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import torch
 import torch.nn as nn
@@ -58,24 +61,56 @@ class DualViT(nn.Module):
         return torch.cat([self.dino(img), self.siglip(img)], dim=-1)
 
 
+class DepthOutput(NamedTuple):
+    """The learned depth head's maps, each [B, g*s, g*s]."""
+
+    depth: torch.Tensor  # metres
+    confidence: torch.Tensor  # in (0, 1]: c_t of Eq. 5
+    log_error: torch.Tensor | None  # predicted |log-depth error| (confidence="error"), else None
+
+
 class DepthHead(nn.Module):
     """Learned monocular depth for frames sent without sensor depth.
 
-    tokens [B, P, dim] -> (depth [B, g*s, g*s] metres, confidence [B, g*s, g*s] in (0, 1)) with
-    s = 4 sub-pixels per patch side; patch-level values then come from `geometry.patch_depth`.
+    tokens [B, P, dim] -> DepthOutput with s = 4 sub-pixels per patch side; patch-level values then come
+    from `geometry.patch_depth`. The second output channel is the confidence:
+      confidence="error"    the head's prediction e >= 0 (softplus) of its own |log d_hat - log d| there,
+                            trained by `depth_confidence_loss`; c = exp(-e / ERROR_SCALE), so a predicted
+                            10 % depth error gives c = e^-1 and an exact prediction c = 1 (as sensor depth)
+      confidence="sigmoid"  an unsupervised sigmoid (checkpoints with config depth_conf_loss_weight = 0)
     """
 
-    def __init__(self, dim: int, grid: int, sub: int = 4) -> None:
+    ERROR_SCALE = 0.1  # |log-depth error| at which the confidence is e^-1
+
+    def __init__(self, dim: int, grid: int, sub: int = 4, confidence: str = "error") -> None:
         super().__init__()
-        self.grid, self.sub = grid, sub
+        if confidence not in ("error", "sigmoid"):
+            raise ValueError(f"confidence must be 'error' or 'sigmoid', got {confidence!r}")
+        self.grid, self.sub, self.confidence = grid, sub, confidence
         self.mlp = nn.Sequential(Linear(dim, dim), nn.GELU(), Linear(dim, 2 * sub * sub))
 
-    def forward(self, tokens: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, tokens: torch.Tensor) -> DepthOutput:
         B, P, _ = tokens.shape
         g, s = self.grid, self.sub
         y = self.mlp(tokens).view(B, g, g, 2, s, s).permute(0, 3, 1, 4, 2, 5).reshape(B, 2, g * s, g * s)
-        log_depth, conf_logit = y[:, 0], y[:, 1]
-        return torch.exp(log_depth.clamp(-6.0, 3.0)) * 0.5, torch.sigmoid(conf_logit)
+        log_depth, second = y[:, 0], y[:, 1]
+        depth = torch.exp(log_depth.clamp(-6.0, 3.0)) * 0.5
+        if self.confidence == "sigmoid":
+            return DepthOutput(depth, torch.sigmoid(second), None)
+        log_error = F.softplus(second - 3.0)  # starts near e = 0.05 (c = 0.6) at a zero output
+        return DepthOutput(depth, torch.exp(-log_error / self.ERROR_SCALE), log_error)
+
+
+def depth_confidence_loss(
+    log_error: torch.Tensor, depth: torch.Tensor, target: torch.Tensor, valid: torch.Tensor
+) -> torch.Tensor:
+    """L1 of the predicted |log-depth error| against the actual one, |log d_hat - log d|, detached (the
+    loss trains the confidence only, never the depth): its minimiser is the median error given the
+    tokens, so the confidence ranks pixels by how wrong their depth is. All maps [B, h, w]; valid bool."""
+    if not valid.any():
+        return log_error.sum() * 0.0
+    actual = (depth.detach().clamp_min(1e-3).log() - target.clamp_min(1e-3).log()).abs()
+    return (log_error - actual).abs()[valid].mean()
 
 
 class SpatialKeypoints3D(nn.Module):
@@ -129,4 +164,18 @@ class SpatialKeypoints3D(nn.Module):
 def build_vision(cfg: AtlasConfig) -> nn.Module:
     if cfg.vision == "vit":
         return ViT(cfg.image_size, cfg.patch_size, cfg.vision_dim, cfg.vision_depth, cfg.vision_heads)
+    if cfg.vision == "openvla":  # OpenVLA's towers: their sizes from `openvla_weights` (checked), else 7B's
+        from .openvla import OpenVLAVision, towers_for
+
+        return OpenVLAVision(towers_for(cfg))
     return DualViT(cfg.image_size, cfg.patch_size)
+
+
+def build_vis_proj(cfg: AtlasConfig) -> nn.Module:
+    """X_t [B, P, vision_dim] -> m_t features [B, P, d_model]: OpenVLA's 3-layer GELU projector for
+    vision "openvla", else one linear layer."""
+    if cfg.vision == "openvla":
+        from .openvla import OpenVLAProjector
+
+        return OpenVLAProjector(cfg.vision_dim, cfg.d_model)
+    return Linear(cfg.vision_dim, cfg.d_model)

@@ -7,6 +7,7 @@ through a clip that starts at the episode's first frame) and infers.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 
 import torch
@@ -17,9 +18,9 @@ from .backbone import build_backbone
 from .config import AtlasConfig
 from .dit import ActionDenoiser
 from .ego_memory import EgoBank, consolidate, empty_ego_bank
-from .encoders import DepthHead, SpatialKeypoints3D, build_vision
+from .encoders import DepthHead, SpatialKeypoints3D, build_vis_proj, build_vision, depth_confidence_loss
 from .geometry import back_project, camera_extrinsics, patch_centres, patch_depth, sensor_confidence
-from .layers import Linear, fourier3d, sinusoidal, tracing, zero_init_mlp
+from .layers import Linear, fourier3d, reduced_precision, sinusoidal, tracing, zero_init_mlp
 from .retrieval import MemoryRetrieval
 from .scheduler import DDIMScheduler
 from .world_memory import WorldMemory, empty_world_memory, update_world_memory
@@ -68,6 +69,9 @@ class AtlasVLA(nn.Module):
 
     uv: torch.Tensor  # buffer [P, 2]: pixel centres of the patches
     vision: nn.Module
+    # float32, or bfloat16 for the perception parts at inference (`perception_precision`; a serving setting,
+    # not part of the checkpoint)
+    inference_dtype: torch.dtype = torch.float32
 
     def __init__(self, cfg: AtlasConfig) -> None:
         super().__init__()
@@ -81,13 +85,15 @@ class AtlasVLA(nn.Module):
                 raise AdapterError(f"vision_dim is {cfg.vision_dim} but the weights give {self.vision.out_dim}")
         else:
             self.vision = build_vision(cfg)
-        self.vis_proj = Linear(cfg.vision_dim, d)  # X_t -> m_t features
-        self.depth_head = DepthHead(cfg.vision_dim, cfg.grid)
+        self.vis_proj = build_vis_proj(cfg)  # X_t -> m_t features
+        self.depth_head = DepthHead(
+            cfg.vision_dim, cfg.grid, confidence="error" if cfg.depth_conf_loss_weight > 0 else "sigmoid"
+        )
         self.depth_estimator = None
         if cfg.depth_weights:
             from .hf_adapters import PretrainedDepth
 
-            self.depth_estimator = PretrainedDepth(cfg.depth_weights)
+            self.depth_estimator = PretrainedDepth(cfg.depth_weights, scale_m=cfg.depth_scale_m)
         pe_in = 3 + 6 * cfg.pe_fourier_bands
         self.e_spatial = nn.Sequential(Linear(pe_in, d), nn.GELU(), Linear(d, d))  # E_spatial (MLP)
         self.e_temporal = nn.Sequential(Linear(d, d), nn.GELU(), Linear(d, d))  # E_temporal (MLP)
@@ -97,6 +103,10 @@ class AtlasVLA(nn.Module):
             from .backbone import load_llama_weights
 
             load_llama_weights(self.backbone, cfg.backbone_weights)
+        if cfg.openvla_weights:  # towers, projector (vis_proj) and LLM from OpenVLA's release, strictly
+            from .openvla import load_openvla_weights
+
+            load_openvla_weights(self, cfg.openvla_weights)
         self.keypoints = None  # ours (config.py)
         if cfg.keypoints > 0:
             self.keypoints = SpatialKeypoints3D(cfg.keypoints, cfg.image_size, cfg.keypoint_stride)
@@ -126,6 +136,14 @@ class AtlasVLA(nn.Module):
             self.subgoal_head = nn.Sequential(nn.LayerNorm(n_in), Linear(n_in, d), nn.GELU(), Linear(d, 3))
         self.register_buffer("uv", patch_centres(cfg.grid, cfg.patch_size), persistent=False)
 
+    # ---- precision -----------------------------------------------------------------------------
+    def perception_precision(self) -> contextlib.AbstractContextManager[None]:
+        """Where the vision encoder and the backbone run in `inference_dtype` (at inference; geometry, both
+        memories, the retrievals and the action expert stay float32)."""
+        if self.training or self.inference_dtype == torch.float32:
+            return contextlib.nullcontext()
+        return reduced_precision(self.inference_dtype, self.uv.device.type)
+
     # ---- state -------------------------------------------------------------------------------
     def empty_memory(self, batch: int, device: torch.device | str = "cpu") -> MemoryState:
         c = self.cfg
@@ -141,11 +159,20 @@ class AtlasVLA(nn.Module):
 
     # ---- one observation step: Eq. 2-9 ------------------------------------------------------------
     def observe(
-        self, mem: MemoryState, b: StepBatch, active: torch.Tensor | None = None
+        self,
+        mem: MemoryState,
+        b: StepBatch,
+        active: torch.Tensor | None = None,
+        need: torch.Tensor | None = None,
     ) -> tuple[Conditions, MemoryState, dict[str, torch.Tensor]]:
+        """Eq. 2-9 for one observation per episode: both memories updated for all B episodes, the conditions
+        (C_ego, C_world) retrieved for the episodes in `need` (bool [B]; None = all), in their order: the
+        retrievals (Eq. 8-9) only feed the action expert, so a memory-only step skips them.
+        Returns (conditions [n, N, d] each, the new memory, auxiliary training losses)."""
         c = self.cfg
         B = b.image.shape[0]
-        X = self.vision(b.image)  # X_t [B, P, Dv]
+        with self.perception_precision():
+            X = self.vision(b.image).float()  # X_t [B, P, Dv]
         m = self.vis_proj(X)  # m_t features [B, P, d]
 
         # depth D_t and confidence c_t per patch: sensor if sent, else the estimator. At inference the
@@ -153,7 +180,7 @@ class AtlasVLA(nn.Module):
         all_sensor = bool(b.has_depth.all())
         conf_px = sensor_confidence(b.depth, c.depth_min_m, c.depth_max_m)
         pd_sen, pc_sen = patch_depth(b.depth, conf_px, c.patch_size)
-        d_pred = None
+        d_pred, e_pred = None, None
         if all_sensor and not self.training:
             pdepth, pconf = pd_sen, pc_sen
         else:
@@ -161,14 +188,17 @@ class AtlasVLA(nn.Module):
                 d_est, c_est = self.depth_estimator(b.image)
                 pd_est, pc_est = patch_depth(d_est, c_est, c.patch_size)
             else:
-                d_pred, c_pred = self.depth_head(X)  # [B, g*4, g*4]
+                d_pred, c_pred, e_pred = self.depth_head(X)  # [B, g*4, g*4]
                 pd_est, pc_est = patch_depth(d_pred, c_pred, 4)  # [B, P]
             hd = b.has_depth[:, None]
             pdepth = torch.where(hd, pd_sen, pd_est)
             pconf = torch.where(hd, pc_sen, pc_est)
         aux = {}
         if self.training and d_pred is not None:
-            aux["depth_loss"] = self._depth_loss(d_pred, b.depth, conf_px, b.has_depth)
+            target, valid = self._depth_target(d_pred, b.depth, conf_px, b.has_depth)
+            aux["depth_loss"] = self._depth_loss(d_pred, target, valid)
+            if e_pred is not None:
+                aux["depth_conf_loss"] = depth_confidence_loss(e_pred, d_pred, target, valid)
 
         T_ex = camera_extrinsics(b.ee_pose, b.hand_to_camera)  # T_ex = psi(S_t) T_h2e
         pts = back_project(self.uv, pdepth, b.K, T_ex)  # P_t [B, P, 3] (Eq. 2)
@@ -204,25 +234,54 @@ class AtlasVLA(nn.Module):
             rel = ((kp - b.ee_pose[:, None, :3, 3]) / 0.1).flatten(1).float()  # decimetres from the hand
             q = q + self.kp_to_queries(rel).view(B, c.ego_queries, -1)  # into the backbone (Eq. 6)
             kp_cond = self.kp_to_cond(rel).view(B, c.ego_queries, -1)  # and straight into C_ego
-        z_ego = self.backbone(b.text_ids, b.text_mask, m, None if c.no_world else m_hat, prop, q)  # Eq. 6
+        with self.perception_precision():
+            z_ego = self.backbone(b.text_ids, b.text_mask, m, None if c.no_world else m_hat, prop, q)  # Eq. 6
+        z_ego = z_ego.float()
 
         entry = z_ego + e_t[:, None, :]
+        ego = mem.ego if c.no_ego else consolidate(mem.ego, entry, b.step, active)  # Eq. 7
+        new_mem = MemoryState(world, ego)
+        if need is None or bool(need.all()):
+            return self._retrieve(z_ego, entry, ego, world.feat, world.occupied(), kp_cond), new_mem, aux
+        if not bool(need.any()):  # a memory-only step: no conditions
+            return Conditions(z_ego[:0], z_ego[:0]), new_mem, aux
+        idx = need.nonzero()[:, 0]
+        cond = self._retrieve(
+            z_ego[idx],
+            entry[idx],
+            ego.select(idx),
+            world.feat[idx],
+            world.occupied()[idx],
+            None if kp_cond is None else kp_cond[idx],
+        )
+        return cond, new_mem, aux
+
+    def _retrieve(
+        self,
+        z_ego: torch.Tensor,
+        entry: torch.Tensor,
+        ego: EgoBank,
+        world_feat: torch.Tensor,
+        world_occupied: torch.Tensor,
+        kp_cond: torch.Tensor | None,
+    ) -> Conditions:
+        """C_ego (Eq. 8) from Z_ego [n, N, d] and the bank, C_world (Eq. 9) from C_ego and the world memory."""
+        c = self.cfg
+        n = z_ego.shape[0]
         if c.no_ego:  # w/o ego memory: no bank
-            ego = mem.ego
             c_ego = self.ego_retrieval(z_ego, entry, torch.ones(entry.shape[:2], dtype=torch.bool, device=entry.device))
         else:
-            ego = consolidate(mem.ego, entry, b.step, active)  # Eq. 7
             L, N = ego.length, c.ego_queries
             c_ego = self.ego_retrieval(
-                z_ego, ego.entries.flatten(1, 2), ego.valid()[:, :, None].expand(B, L, N).reshape(B, L * N)
+                z_ego, ego.entries.flatten(1, 2), ego.valid()[:, :, None].expand(n, L, N).reshape(n, L * N)
             )  # Eq. 8
         if kp_cond is not None:
             c_ego = c_ego + kp_cond
         if c.no_world:
-            c_world = self.null_world[None].expand(B, -1, -1)
+            c_world = self.null_world[None].expand(n, -1, -1)
         else:
-            c_world = self.world_retrieval(c_ego, world.feat, world.occupied())  # Eq. 9
-        return Conditions(c_ego, c_world), MemoryState(world, ego), aux
+            c_world = self.world_retrieval(c_ego, world_feat, world_occupied)  # Eq. 9
+        return Conditions(c_ego, c_world)
 
     def forward(
         self,
@@ -238,7 +297,8 @@ class AtlasVLA(nn.Module):
         observe, then the diffusion loss on the active episodes' target chunks [B, T, A].
         `repeats` noise draws per observation share one observe() (see `diffusion_loss`).
         subgoal [B, 4]: the next-subgoal offset (x, y, z in units of subgoal_scale_m) and a 0/1 valid flag.
-        Returns ({"diffusion", "depth", "subgoal"} losses, each unweighted, and the new memory)."""
+        Returns ({"diffusion", "depth", "subgoal"} losses, each unweighted, plus "depth_conf" (the depth
+        head's confidence, `encoders.depth_confidence_loss`) when depth_conf_loss_weight > 0; and the new memory)."""
         cond, new_mem, aux = self.observe(mem, b, active=active)
         idx = active.nonzero()[:, 0]
         sel = Conditions(cond.ego[idx], cond.world[idx])
@@ -247,7 +307,10 @@ class AtlasVLA(nn.Module):
         l_sub = zero
         if self.subgoal_head is not None and subgoal is not None:
             l_sub = self.subgoal_loss(sel, subgoal[idx])
-        return {"diffusion": l_diff, "depth": aux.get("depth_loss", zero), "subgoal": l_sub}, new_mem
+        losses = {"diffusion": l_diff, "depth": aux.get("depth_loss", zero), "subgoal": l_sub}
+        if self.cfg.depth_conf_loss_weight > 0:
+            losses["depth_conf"] = aux.get("depth_conf_loss", zero)
+        return losses, new_mem
 
     def predict_subgoal(self, cond: Conditions) -> torch.Tensor:
         """(C_ego, C_world) [B, N, d] each -> subgoal offset [B, 3] in units of subgoal_scale_m."""
@@ -271,27 +334,51 @@ class AtlasVLA(nn.Module):
         ok = (den > 0.5) & b.has_depth[:, None, None]
         return torch.where(ok, num / den.clamp_min(1e-6), coarse)
 
-    def _depth_loss(
+    def _depth_target(
         self, d_pred: torch.Tensor, depth: torch.Tensor, conf_px: torch.Tensor, has_depth: torch.Tensor
-    ) -> torch.Tensor:
-        """L1 of log-depth of the learned head against sensor depth (where sent and valid)."""
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Sensor depth at the learned head's resolution (mean of the valid pixels of each cell) and
+        where it is a target (bool: sent, and over half the cell's pixels valid)."""
         s = depth.shape[-1] // d_pred.shape[-1]
-        num = F.avg_pool2d((depth * conf_px).unsqueeze(1), s)[:, 0]
-        den = F.avg_pool2d(conf_px.unsqueeze(1), s)[:, 0]
+
+        def pool(x: torch.Tensor) -> torch.Tensor:  # cells of s x s pixels; uneven ones (224 px onto 64 cells)
+            if s * d_pred.shape[-1] == depth.shape[-1]:
+                return F.avg_pool2d(x, s)
+            return F.adaptive_avg_pool2d(x, (d_pred.shape[-2], d_pred.shape[-1]))
+
+        num = pool((depth * conf_px).unsqueeze(1))[:, 0]
+        den = pool(conf_px.unsqueeze(1))[:, 0]
         valid = (den > 0.5) & has_depth[:, None, None]
+        return num / den.clamp_min(1e-6), valid
+
+    def _depth_loss(self, d_pred: torch.Tensor, target: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """L1 of log-depth of the learned head against sensor depth (where sent and valid)."""
         if not valid.any():
             return d_pred.sum() * 0.0
-        target = num / den.clamp_min(1e-6)
         return (d_pred.clamp_min(1e-3).log() - target.clamp_min(1e-3).log()).abs()[valid].mean()
 
     # ---- action expert ---------------------------------------------------------------------------
     def null_conditions(self, B: int) -> Conditions:
         return Conditions(self.null_ego[None].expand(B, -1, -1), self.null_world[None].expand(B, -1, -1))
 
+    def condition_dropout(self, B: int, generator: torch.Generator | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which of B training samples see the null C_ego / C_world (bool [B] each, on the CPU): each
+        condition independently with p = cond_dropout (Appendix), and with p = cfg_joint_dropout both
+        together, so that CFG's unconditional branch (both null) is trained in
+        cfg_joint_dropout + (1 - cfg_joint_dropout) cond_dropout^2 of the samples."""
+        p = self.cfg.cond_dropout
+        drop_e = torch.rand(B, generator=generator) < p
+        drop_w = torch.rand(B, generator=generator) < p
+        if self.cfg.cfg_joint_dropout > 0:  # drawn after the independent ones: without it the stream is unchanged
+            both = torch.rand(B, generator=generator) < self.cfg.cfg_joint_dropout
+            drop_e, drop_w = drop_e | both, drop_w | both
+        return drop_e, drop_w
+
     def diffusion_loss(
         self, cond: Conditions, actions: torch.Tensor, generator: torch.Generator | None = None, repeats: int = 1
     ) -> torch.Tensor:
-        """L_act = E || eps - eps_theta(a_k, k, C_ego, C_world) ||^2 with condition dropout (Appendix).
+        """L_act = E || eps - eps_theta(a_k, k, C_ego, C_world) ||^2 with condition dropout (Appendix;
+        `condition_dropout`).
         actions [B, T, A] normalised to [-1, 1].
 
         repeats R > 1 draws R (k, eps) pairs per observation (CogACT's "repeated diffusion steps"):
@@ -304,9 +391,7 @@ class AtlasVLA(nn.Module):
             goal = None if goal is None else goal.repeat(repeats, 1)
         B = actions.shape[0]
         dev = actions.device
-        p = self.cfg.cond_dropout
-        drop_e = (torch.rand(B, generator=generator) < p).to(dev)[:, None, None]
-        drop_w = (torch.rand(B, generator=generator) < p).to(dev)[:, None, None]
+        drop_e, drop_w = (d.to(dev)[:, None, None] for d in self.condition_dropout(B, generator))
         null = self.null_conditions(B)
         c_ego = torch.where(drop_e, null.ego, cond.ego)
         c_world = torch.where(drop_w, null.world, cond.world)
@@ -333,7 +418,7 @@ class AtlasVLA(nn.Module):
         s = self.cfg.cfg_scale if cfg_scale is None else cfg_scale
         B = noise.shape[0]
         sched = DDIMScheduler(self.cfg.train_timesteps)
-        sched.set_timesteps(steps)
+        sched.set_timesteps(steps, self.cfg.ddim_spacing)
         guided = s != 1.0
         goal = self.goal_condition(cond)  # [B, 3] or None
         keep = torch.ones(B, dtype=torch.bool, device=noise.device)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -23,29 +24,25 @@ from typing import Any
 import numpy as np
 import torch
 
-from .backbone import text_byte_limit, tokenize
 from .checkpoint import CheckpointError, load_weights, read_config, save_checkpoint
 from .config import AtlasConfig, get_preset
+from .layers import PRECISIONS
 from .network import AtlasVLA, MemoryState, StepBatch
 from .normalize import ACTION_NAMES, ActionStats
 from .preprocess import intrinsics_matrix, preprocess_frames
+from .tokenizer import ByteTokenizer, TextTokenizer, tokenizer_for
 from .world_memory import voxel_centres
 
 log = logging.getLogger(__name__)
 
 
-@functools.lru_cache(maxsize=256)  # once per distinct instruction, not once per episode
-def _warn_if_cut(instruction: str, max_text_tokens: int) -> None:
-    """The byte tokenizer keeps only `text_byte_limit` bytes: say so instead of cutting silently."""
-    raw, limit = instruction.encode("utf-8"), text_byte_limit(max_text_tokens)
-    if len(raw) > limit:
-        log.warning(
-            "instruction of %d bytes is longer than this model reads (max_text_tokens %d: %d bytes); it sees only %r",
-            len(raw),
-            max_text_tokens,
-            limit,
-            raw[:limit].decode("utf-8", "ignore"),
-        )
+@functools.lru_cache(maxsize=256)  # once per distinct instruction (and tokenizer), not once per episode
+def _warn_if_cut(instruction: str, max_text_tokens: int, tokenizer: TextTokenizer | None = None) -> None:
+    """The tokenizer (the byte one if None) keeps only `max_text_tokens` tokens: say so, with what the
+    model sees of the instruction, instead of cutting silently."""
+    msg = (tokenizer or ByteTokenizer()).cut_message(instruction, max_text_tokens)
+    if msg is not None:
+        log.warning("%s", msg)
 
 
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "checkpoints" / "tiny-pick-place"
@@ -137,7 +134,8 @@ class PolicyState:
 
 @dataclass
 class StepOutput:
-    actions: np.ndarray  # float32 [B, chunk, 7]
+    actions: np.ndarray  # float32 [B, chunk, 7] ([B, 0, 7] when no episode sampled)
+    sampled: np.ndarray  # bool [B]: the episodes whose row of `actions` is a chunk
     state: PolicyState
     world_tokens: np.ndarray  # int64 [B]
     world_anchored: np.ndarray  # int64 [B]
@@ -204,11 +202,18 @@ class AtlasPolicy:
 
     @classmethod
     def from_checkpoint(
-        cls, folder: str | Path, device: str = "cpu", ablations: list[str] | tuple[str, ...] = ()
+        cls,
+        folder: str | Path,
+        device: str = "cpu",
+        ablations: list[str] | tuple[str, ...] = (),
+        overrides: dict[str, Any] | None = None,
     ) -> "AtlasPolicy":
+        """overrides: config fields that shape no weights (inference options such as `ddim_spacing`)."""
         cfg, stats = read_config(folder)
         if ablations:
             cfg = cfg.with_ablations(list(ablations))
+        if overrides:
+            cfg = cfg.replace(**overrides)
         model = AtlasVLA(cfg)
         ckpt_id = load_weights(folder, model)
         return cls(model, stats, ckpt_id, device)
@@ -219,6 +224,18 @@ class AtlasPolicy:
         if (DEFAULT_CHECKPOINT / "model.safetensors").is_file():
             return cls.from_checkpoint(DEFAULT_CHECKPOINT, device)
         return cls.from_preset("tiny", device=device)
+
+    @property
+    def precision(self) -> str:
+        """The compute precision: "float32", or "bfloat16" (the vision encoder and backbone run in bfloat16
+        under autocast while geometry, both memories, the retrievals and the action expert stay float32)."""
+        return next(k for k, v in PRECISIONS.items() if v == self.model.inference_dtype)
+
+    def set_precision(self, name: str) -> "AtlasPolicy":
+        if name not in PRECISIONS:
+            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {name!r}")
+        self.model.inference_dtype = PRECISIONS[name]
+        return self
 
     def save(self, folder: str | Path, meta: dict[str, Any] | None = None) -> Path:
         return save_checkpoint(folder, self.model, self.config, self.stats, meta)
@@ -238,9 +255,10 @@ class AtlasPolicy:
     # ---- state -----------------------------------------------------------------------------------
     def new_state(self, specs: list[EpisodeSpec]) -> PolicyState:
         B = len(specs)
+        tok = tokenizer_for(self.config)  # the byte one, or the weights folder's LLaMA tokenizer + prompt
         for s in specs:
-            _warn_if_cut(s.instruction, self.config.max_text_tokens)
-        ids, mask = tokenize([s.instruction for s in specs], self.config.max_text_tokens)
+            _warn_if_cut(s.instruction, self.config.max_text_tokens, tok)
+        ids, mask = tok.batch([s.instruction for s in specs], self.config.max_text_tokens)
         K = torch.zeros(B, 3, 3, dtype=torch.float64)
         for i, s in enumerate(specs):
             K[i] = torch.from_numpy(intrinsics_matrix(s.fx, s.fy, s.cx, s.cy))
@@ -265,23 +283,32 @@ class AtlasPolicy:
 
     # ---- stepping --------------------------------------------------------------------------------
     @torch.no_grad()
-    def step(self, state: PolicyState, obs: list[Observation], sample: bool = True) -> StepOutput:
-        """One observation per episode -> actions and the new state. sample=False updates the
-        memories only (no DDIM; `actions` is then [B, 0, 7]): for frames whose chunk is not needed."""
+    def step(self, state: PolicyState, obs: list[Observation], sample: bool | Sequence[bool] = True) -> StepOutput:
+        """One observation per episode -> actions and the new state. `sample` says, for all episodes or per
+        episode, whether an action chunk is wanted: both memories are updated for every episode, the
+        retrievals and the DDIM loop run only for those that want a chunk. `actions` is [B, chunk, 7] when any
+        episode sampled (rows of the others are zero; `sampled` marks which), else [B, 0, 7]."""
         if len(obs) != state.batch_size:
             raise ValueError(f"got {len(obs)} observations for {state.batch_size} episodes")
+        B = len(obs)
+        want = np.full(B, bool(sample)) if isinstance(sample, bool) else np.asarray(list(sample), dtype=bool)
+        if want.shape != (B,):
+            raise ValueError(f"sample has {want.size} flags for {B} episodes")
         t0 = time.perf_counter()
         batch = preprocess(self.config, state, obs, self.device)
         t1 = time.perf_counter()
-        cond, mem, _ = self.model.observe(state.memory, batch)
         c = self.config
-        if sample:
+        cond, mem, _ = self.model.observe(state.memory, batch, need=torch.from_numpy(want).to(self.device))
+        if want.any():
+            rows = np.flatnonzero(want)
             noise = torch.stack(
-                [noise_for(int(state.seed[i]), int(o.step), (c.chunk_len, c.action_dim)) for i, o in enumerate(obs)]
+                [noise_for(int(state.seed[i]), int(obs[i].step), (c.chunk_len, c.action_dim)) for i in rows]
             ).to(self.device)
-            actions = self.stats.unnormalize(self.model.sample(cond, noise).cpu().numpy())
+            chunks = self.stats.unnormalize(self.model.sample(cond, noise).cpu().numpy())
+            actions = np.zeros((B, c.chunk_len, c.action_dim), np.float32)
+            actions[rows] = chunks
         else:
-            actions = np.zeros((len(obs), 0, c.action_dim), np.float32)
+            actions = np.zeros((B, 0, c.action_dim), np.float32)
         t2 = time.perf_counter()
         new = PolicyState(
             memory=mem,
@@ -295,6 +322,7 @@ class AtlasPolicy:
         )
         return StepOutput(
             actions=actions.astype(np.float32),
+            sampled=want,
             state=new,
             world_tokens=mem.world.num_tokens().cpu().numpy().astype(np.int64),
             world_anchored=(mem.world.anchored & mem.world.occupied()).sum(1).cpu().numpy().astype(np.int64),

@@ -15,11 +15,11 @@ from typing import Any, TypedDict
 import numpy as np
 import torch
 
-from atlasvla.model.backbone import tokenize
 from atlasvla.model.config import AtlasConfig
 from atlasvla.model.network import AtlasVLA, MemoryState, StepBatch
 from atlasvla.model.normalize import ActionStats
 from atlasvla.model.preprocess import intrinsics_matrix, preprocess_frames
+from atlasvla.model.tokenizer import tokenizer_for
 
 
 @dataclass
@@ -177,7 +177,7 @@ def collate_clips(prepared: list[PreparedEpisode], T: int, cfg: AtlasConfig, sta
         if "subgoal" in p:
             sub[i, :n] = torch.from_numpy(p["subgoal"][sl])
         active[i, :n] = True
-    ids, mask = tokenize([p["instruction"] for p in prepared], cfg.max_text_tokens)
+    ids, mask = tokenizer_for(cfg).batch([p["instruction"] for p in prepared], cfg.max_text_tokens)
     return ClipBatch(
         img,
         depth,
@@ -227,7 +227,12 @@ def clip_loss(
     mem = model.empty_memory(B, dev) if memory is None else memory
     seg = tbptt or T
     total, parts_sum, n_steps = 0.0, {"diffusion": 0.0, "depth": 0.0, "subgoal": 0.0}, 0
-    weights = {"diffusion": 1.0, "depth": cfg.depth_loss_weight, "subgoal": cfg.subgoal_loss_weight}
+    weights = {
+        "diffusion": 1.0,
+        "depth": cfg.depth_loss_weight,
+        "subgoal": cfg.subgoal_loss_weight,
+        "depth_conf": cfg.depth_conf_loss_weight,
+    }
     n_active: float
     if loss_steps is not None:
         n_active = sum(int(clip.active[:, t].sum()) for t in loss_steps if t < T) or 1
@@ -257,7 +262,7 @@ def clip_loss(
                     step_loss.backward()
             seg_loss = seg_loss + (step_loss.detach() if per_step_backward else step_loss)
             for k, v in losses.items():
-                parts_sum[k] += v.item() * frac
+                parts_sum[k] = parts_sum.get(k, 0.0) + v.item() * frac
             n_steps += 1
         if backward and seg_loss.requires_grad:
             seg_loss.backward()

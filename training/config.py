@@ -105,6 +105,7 @@ class ExpertTrainConfig:
     max_episodes: int = 0  # at most this many episodes per dataset (0 = all)
     train_subgoal: bool = True  # the subgoal head trains on its own loss (False: frozen too)
     subgoal_final: bool = False  # set config.subgoal_final in the new checkpoint
+    cfg_joint_dropout: float | None = None  # set config.cfg_joint_dropout in the new checkpoint (None: the parent's)
     save_every: int = 500  # optimizer steps between checkpoints
     resume: bool = False  # continue from `out` if it holds a train state
     progress: bool = True  # a tqdm bar and progress lines on stderr
@@ -220,6 +221,14 @@ def add_expert_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="regress where the demonstration ends after its last gripper event (config subgoal_final; "
         "recorded in the new checkpoint's config)",
+    )
+    p.add_argument(
+        "--cfg-joint-dropout",
+        type=float,
+        default=d.cfg_joint_dropout,
+        metavar="P",
+        help="drop both conditions together with probability P, training guidance's unconditional branch "
+        "(config cfg_joint_dropout, recorded in the new checkpoint's config; default: the parent's)",
     )
     p.add_argument("--save-every", type=int, default=d.save_every)
     p.add_argument("--resume", action="store_true", help="continue from --out if it holds a train state")

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from atlasvla.model.config import ABLATIONS
+from atlasvla.model.scheduler import SPACINGS
 from atlasvla_client.latency import latency_summary
 from atlasvla_client.protocol import EpisodeClient
 
@@ -50,6 +51,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=list(ABLATIONS),
         help="inference-time ablation switch (with --checkpoint)",
     )
+    p.add_argument(
+        "--ddim-spacing",
+        default=None,
+        choices=list(SPACINGS),
+        help="DDIM timestep spacing to sample with (with --checkpoint; default: the checkpoint's config)",
+    )
     p.add_argument("--token", default=None, help="bearer token for --target")
     p.add_argument("--open-loop-steps", type=int, default=8, help="steps between policy queries")
     p.add_argument(
@@ -78,20 +85,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _run_episodes(
+def run_episodes(
     client: EpisodeClient,
     task: str,
     seeds: list[int],
     *,
-    open_loop_steps: int,
-    image_size: int,
-    max_steps: int | None,
-    video: str | None,
-    progress: bool,
-    total: int,
+    open_loop_steps: int = 8,
+    image_size: int = 128,
+    max_steps: int | None = None,
+    video: str | None = None,
+    progress: bool = True,
+    total: int | None = None,
     executor: str = "open_loop",
     blend_prefer: str = "newer",
 ) -> list[dict]:
+    """Closed-loop episodes of `task` on layout `seeds` in one simulator through `client`, one result dict
+    each (seed, success, steps, latency_ms of the chunk steps, failed_early, task_state); `video` records the
+    first. `total`: the episodes of the whole run, for the progress lines (default len(seeds))."""
+    total = len(seeds) if total is None else total
     from atlasvla_client.executor import ActionChunkExecutor
     from atlasvla_client.sim.bridge import run_episode
     from atlasvla_client.sim.env import PandaTabletopEnv
@@ -174,7 +185,7 @@ def evaluate(
 ) -> dict:
     """``episodes`` closed-loop episodes of ``task`` on layout seeds ``seed, seed + 1, ...``, summarized."""
     t0 = time.time()
-    results = _run_episodes(
+    results = run_episodes(
         client,
         task,
         list(range(seed, seed + episodes)),
@@ -215,14 +226,23 @@ def _make_client(args: argparse.Namespace) -> tuple[EpisodeClient, str]:
 
     torch.set_num_threads(max(1, args.threads))
     ck = args.checkpoint or str(DEFAULT_CHECKPOINT)
-    policy = AtlasPolicy.from_checkpoint(ck, ablations=args.ablate)
-    return LocalPolicyClient(policy), f"{Path(ck).name}" + (f" -{'-'.join(args.ablate)}" if args.ablate else "")
+    spacing = getattr(args, "ddim_spacing", None)
+    policy = AtlasPolicy.from_checkpoint(
+        ck, ablations=args.ablate, overrides={"ddim_spacing": spacing} if spacing else None
+    )
+    return LocalPolicyClient(policy), _label(args, Path(ck).name)
+
+
+def _label(args: argparse.Namespace, name: str) -> str:
+    """The policy's name in the table: `name` (its checkpoint folder), ablations, a chosen DDIM spacing."""
+    spacing = getattr(args, "ddim_spacing", None)
+    return name + (f" -{'-'.join(args.ablate)}" if args.ablate else "") + (f" ddim={spacing}" if spacing else "")
 
 
 def _worker(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
     """One evaluation process: its own simulator and (in-process) policy, a share of the seeds."""
     client, _ = _make_client(args)
-    return _run_episodes(
+    return run_episodes(
         client,
         args.task,
         seeds,
@@ -239,6 +259,8 @@ def _worker(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
 
 def run(args: argparse.Namespace) -> int:
     """`atlasvla eval`: run, print the table, write the JSON."""
+    if args.target and getattr(args, "ddim_spacing", None):
+        raise SystemExit("--ddim-spacing needs --checkpoint (the service samples with its own config)")
     workers = max(1, min(args.workers, args.episodes))
     if workers == 1:
         client, label = _make_client(args)
@@ -258,11 +280,7 @@ def run(args: argparse.Namespace) -> int:
         import multiprocessing as mp
         from concurrent.futures import ProcessPoolExecutor
 
-        label = (
-            f"service {args.target}"
-            if args.target
-            else Path(args.checkpoint or "bundled").name + (f" -{'-'.join(args.ablate)}" if args.ablate else "")
-        )
+        label = f"service {args.target}" if args.target else _label(args, Path(args.checkpoint or "bundled").name)
         seeds = list(range(args.seed, args.seed + args.episodes))
         shards = [seeds[i::workers] for i in range(workers)]  # interleaved: similar work per worker
         t0 = time.time()
@@ -276,6 +294,7 @@ def run(args: argparse.Namespace) -> int:
         )
         res["workers"] = workers
     res["policy"] = label
+    res["ddim_spacing"] = getattr(args, "ddim_spacing", None)  # None: the checkpoint's own
     print_table(res, label)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

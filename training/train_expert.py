@@ -146,6 +146,8 @@ def train_expert(tc: ExpertTrainConfig) -> dict[str, Any]:
     cfg, stats = read_config(src)
     if tc.subgoal_final and not cfg.subgoal_final:  # a training-target option: the network is unchanged
         cfg = cfg.replace(subgoal_final=True)
+    if tc.cfg_joint_dropout is not None:  # a training option too (AtlasVLA.condition_dropout)
+        cfg = cfg.replace(cfg_joint_dropout=tc.cfg_joint_dropout)
     model = AtlasVLA(cfg)
     load_weights(src, model)
 

@@ -55,7 +55,7 @@ def test_cfg_scale_one_equals_the_conditional_branch():
     m, cond = _model_and_cond()
     noise = torch.randn(2, 16, 7)
     sch = DDIMScheduler(m.cfg.train_timesteps)
-    sch.set_timesteps(m.cfg.ddim_steps)
+    sch.set_timesteps(m.cfg.ddim_steps, m.cfg.ddim_spacing)
     a = noise
     with torch.no_grad():
         for k in sch.timesteps.tolist():

@@ -299,7 +299,7 @@ def test_the_config_defaults_are_the_tiny_preset_and_paper_keeps_the_papers_path
 def test_an_older_checkpoint_without_the_newer_fields_loads_as_it_was_trained(tmp_path):
     from atlasvla.model.checkpoint import LEGACY_CONFIG, read_config
 
-    old = AtlasPolicy.from_preset("tiny", seed=4, keypoints=0, subgoal_loss_weight=0.0, subgoal_cond=False)
+    old = AtlasPolicy.from_preset("tiny", seed=4, **LEGACY_CONFIG)  # trained before the newer fields existed
     ck = old.save(tmp_path / "old")
     cfg = json.loads((ck / "config.json").read_text())
     for k in LEGACY_CONFIG:  # written before these fields existed
@@ -307,12 +307,16 @@ def test_an_older_checkpoint_without_the_newer_fields_loads_as_it_was_trained(tm
     (ck / "config.json").write_text(json.dumps(cfg))
     loaded, _ = read_config(ck)
     assert loaded == old.config
-    assert {k: getattr(loaded, k) for k in LEGACY_CONFIG} == {
+    expected = {
         "keypoints": 0,
         "subgoal_loss_weight": 0.0,
         "subgoal_cond": False,
         "subgoal_final": False,
+        "depth_conf_loss_weight": 0.0,
+        "ddim_spacing": "leading",
+        "cfg_joint_dropout": 0.0,
     }
+    assert {k: getattr(loaded, k) for k in expected} == expected
     again = AtlasPolicy.from_checkpoint(ck)  # strict: exactly the weights of that network
     for k, v in old.model.state_dict().items():
         assert torch.equal(v, again.model.state_dict()[k])

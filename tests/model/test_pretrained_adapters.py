@@ -12,7 +12,7 @@ from safetensors.torch import save_file  # noqa: E402
 
 from atlasvla.model.backbone import LlamaBackbone  # noqa: E402
 from atlasvla.model.config import get_preset  # noqa: E402
-from atlasvla.model.hf_adapters import AdapterError, PretrainedDepth, PretrainedDualVision  # noqa: E402
+from atlasvla.model.hf_adapters import AdapterError, PretrainedDepth, PretrainedDualVision, edge_confidence  # noqa: E402
 from atlasvla.model.policy import AtlasPolicy  # noqa: E402
 
 from .conftest import make_obs, make_spec  # noqa: E402
@@ -88,7 +88,8 @@ def test_dual_vision_matches_the_reference_models_and_is_frozen(weights):
 
 def test_depth_anything_gives_metric_depth_at_frame_size(weights):
     d, c = PretrainedDepth(weights / "depth")(torch.rand(1, 3, S, S))
-    assert d.shape == (1, S, S) and torch.isfinite(d).all() and (c == 1).all()
+    assert d.shape == (1, S, S) and torch.isfinite(d).all() and (d > 0).all() and (d <= 3).all()
+    torch.testing.assert_close(c, edge_confidence(d))  # no confidence from the model: the edge-aware proxy
 
 
 def test_loading_refuses_incomplete_or_foreign_folders(weights, tmp_path):

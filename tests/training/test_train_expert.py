@@ -176,3 +176,17 @@ def test_train_expert_subgoal_final_is_recorded_in_the_new_config(tmp_path):
     )
     child = AtlasPolicy.from_checkpoint(out)
     assert child.config == cfg.replace(subgoal_final=True)
+
+
+def test_train_expert_cfg_joint_dropout_is_recorded_in_the_new_config(tmp_path):
+    torch.manual_seed(0)
+    cfg = _small().replace(cfg_joint_dropout=0.0)
+    data, _, _ = _data_and_parent(tmp_path, cfg, 2, T=6)
+    out = tmp_path / "expert"
+    subprocess.run(
+        _train_expert_cmd(tmp_path / "parent", data, out, 8, "--steps", "1", "--cfg-joint-dropout", "0.2"),
+        check=True,
+        env=dict(os.environ, OMP_NUM_THREADS="1"),
+        timeout=300,
+    )
+    assert AtlasPolicy.from_checkpoint(out).config == cfg.replace(cfg_joint_dropout=0.2)

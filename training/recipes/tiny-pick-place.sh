@@ -149,9 +149,11 @@ stage "demonstrations: $EPISODES pick-place episodes, scripted expert, 128 x 128
 stage "v2, steps 0-$V2A_STOP: loss on 16 random steps of each whole-episode clip, a $V2A_STEPS-step schedule"
 # v2 predates the keypoint stem, the subgoal loss and the subgoal condition: today's `tiny` preset has all three
 # on, so they are switched off here (the values checkpoints of that time load with, model/checkpoint.py
-# LEGACY_CONFIG). The recorded run was stopped by hand after its step-300 save; this stops it there too.
+# LEGACY_CONFIG); likewise the depth-confidence loss and trailing DDIM spacing. The recorded run was stopped by hand
+# after its step-300 save; this stops it there too.
 train_until_save "$V2A_STOP" "$V2" --data "$PP" --out "$V2" --preset tiny \
     --set keypoints=0 --set subgoal_loss_weight=0 --set subgoal_cond=false ${SMOKE_SCRATCH[@]+"${SMOKE_SCRATCH[@]}"} \
+    --set depth_conf_loss_weight=0 --set ddim_spacing=leading \
     --steps "$V2A_STEPS" --batch "$BATCH" --loss-steps 16 --diffusion-repeats 4 --lr 1e-3 --warmup 30 \
     --threads "$THREADS" --save-every "$V2A_SAVE" --seed 0
 
