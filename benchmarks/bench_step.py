@@ -60,13 +60,13 @@ FUNCTION_PARTS = {
 }
 
 
-def gemm_roof(threads: int, n: int = 1024, repeats: int = 10) -> dict[str, float]:
-    """Median GFLOP/s of an fp32 n^3 matmul at `threads` torch threads, by the wall clock and (1 thread)
-    by the thread's CPU time."""
+def gemm_roof(threads: int, n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32) -> dict[str, float]:
+    """Median GFLOP/s of an n^3 matmul in `dtype` (fp32 by default) at `threads` torch threads, by the wall
+    clock and (1 thread) by the thread's CPU time."""
     torch.set_num_threads(threads)
     g = torch.Generator().manual_seed(0)
-    a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
-    out = torch.empty(n, n)
+    a, b = (torch.randn(n, n, generator=g).to(dtype) for _ in range(2))
+    out = torch.empty(n, n, dtype=dtype)
     for _ in range(3):
         torch.mm(a, b, out=out)
     wall, cpu = [], []
@@ -189,6 +189,17 @@ class Case:
         self.actions: np.ndarray | None = None
 
     def count(self) -> None:
+        # FLOPs are counted at float32 (the same ops; FlopCounterMode's einsum decomposition does not see autocast)
+        precision = getattr(self.policy, "precision", "float32")
+        if precision != "float32":
+            self.policy.set_precision("float32")
+        try:
+            self._count()
+        finally:
+            if precision != "float32":
+                self.policy.set_precision(precision)
+
+    def _count(self) -> None:
         with torch.inference_mode(), self.timer.installed():
             self.timer.count_flops = True
             with FlopCounterMode(display=False) as fc:
@@ -249,6 +260,13 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=str(current_policy.DEFAULT_CHECKPOINT), help="default: the bundled one")
     ap.add_argument("--preset", default=None, help="a fresh preset (random weights) instead of --checkpoint")
     ap.add_argument("--reference", default=None, help="another model/ folder to time against, same weights")
+    ap.add_argument(
+        "--precision",
+        nargs="+",
+        default=["float32"],
+        choices=["float32", "bfloat16"],
+        help="time the current code at each (AtlasPolicy.set_precision), interleaved; ratios against the fp32 roof",
+    )
     ap.add_argument("--json", default=None, help="also write the JSON here")
     a = ap.parse_args()
 
@@ -257,7 +275,10 @@ def main() -> None:
             return module.AtlasPolicy.from_preset(a.preset, seed=0)
         return module.AtlasPolicy.from_checkpoint(a.checkpoint)
 
-    impls: list[tuple[str, Any, ModuleType]] = [("current", build(current_policy), current_policy)]
+    impls: list[tuple[str, Any, ModuleType]] = []
+    for prec in a.precision:
+        pol = build(current_policy).set_precision(prec)
+        impls.append(("current" if prec == "float32" else f"cur-{prec[:4]}", pol, current_policy))
     if a.reference:
         ref_module = load_model_package(a.reference)
         ref = build(ref_module)
@@ -265,6 +286,7 @@ def main() -> None:
         impls.append(("reference", ref, ref_module))
 
     roofs = {th: gemm_roof(th) for th in sorted({1, 2, *a.threads})}
+    roofs_bf16 = {th: gemm_roof(th, dtype=torch.bfloat16) for th in sorted({1, *a.threads})}
     rows: list[dict[str, Any]] = []
     for th in a.threads:
         torch.set_num_threads(th)
@@ -287,8 +309,15 @@ def main() -> None:
                 row = c.summary(roof)
                 row.update(threads=th, roof_gflops=roof["wall"], roof_gflops_cpu=roof["cpu"])
                 rows.append(row)
-            if len(cases) > 1:  # the reference's FLOPs are the same work, done by the current code in its time
-                cur, ref = rows[-len(cases)], rows[-1]
+            cur = rows[-len(cases)]
+            for k in range(1, len(a.precision)):  # the other precisions against float32, same batch
+                other, oc = rows[-len(cases) + k], cases[k]
+                assert cases[0].actions is not None and oc.actions is not None
+                other["max_abs_action_diff_vs_current"] = float(np.abs(oc.actions - cases[0].actions).max())
+                other["speedup_vs_current"] = cur["step_ms"] / other["step_ms"]
+                other["speedup_vs_current_cpu"] = cur["step_cpu_ms"] / other["step_cpu_ms"]
+            if a.reference:  # the reference's FLOPs are the same work, done by the current code in its time
+                ref = rows[-1]
                 assert cases[0].actions is not None and cases[1].actions is not None
                 ref["max_abs_action_diff_vs_current"] = float(np.abs(cases[1].actions - cases[0].actions).max())
                 cur["speedup_vs_reference"] = ref["step_ms"] / cur["step_ms"]
@@ -305,6 +334,7 @@ def main() -> None:
         "image_size": a.image_size,
         "sensor_depth": not a.no_depth,
         "roof_gflops_at_start": roofs,
+        "roof_gflops_bf16_at_start": roofs_bf16,
         "rows": rows,
         "targets": {"roof_ratio_1ep": 0.5, "roof_ratio_8ep": 0.7},
     }
@@ -321,6 +351,11 @@ def main() -> None:
             f"{r['gflop']:>6.3f} {r['roof_gflops']:>5.0f} {r['roof_ratio']:>6.3f} {r['roof_gflops_cpu']:>8.0f} "
             f"{r['roof_ratio_cpu']:>6.3f}  {parts}"
         )
+        if "speedup_vs_current" in r:
+            print(
+                f"{'':>13} vs float32: {r['speedup_vs_current']:.2f}x wall, {r['speedup_vs_current_cpu']:.2f}x cpu; "
+                f"max |action diff| {r['max_abs_action_diff_vs_current']:.2e}"
+            )
         if "speedup_vs_reference" in r:
             print(
                 f"{'':>13} speedup {r['speedup_vs_reference']:.2f}x wall, {r['speedup_vs_reference_cpu']:.2f}x cpu; "

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -43,6 +44,28 @@ def derived(owner: nn.Module, name: str, sources: tuple[torch.Tensor, ...], make
     return entry[1]
 
 
+PRECISIONS: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+
+
+@contextlib.contextmanager
+def reduced_precision(dtype: torch.dtype, device_type: str = "cpu") -> Iterator[None]:
+    """Inside: matmuls, convolutions and attention on `device_type` run in `dtype` (torch.autocast) unless it
+    is float32 (then a no-op). On the CPU `Linear` and `Attention` multiply by kept copies of their weights in
+    that dtype."""
+    if dtype == torch.float32:
+        yield
+        return
+    with torch.autocast(device_type, dtype=dtype):
+        yield
+
+
+def _autocast_dtype(x: torch.Tensor) -> torch.dtype | None:
+    """The CPU autocast dtype in effect for x's device, or None (off, or another device)."""
+    if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+        return torch.get_autocast_dtype("cpu")
+    return None
+
+
 def addmm_rows(x: torch.Tensor, wt: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """x [..., K] @ wt [K, N] (+ bias [N]) -> [..., N] as one matmul over all leading dimensions."""
     x2 = x.reshape(-1, x.shape[-1])
@@ -58,6 +81,9 @@ class Linear(nn.Linear):
         """The weight as [in, out]: the kept contiguous copy in `fast_inference`, else a transposed view."""
         if not fast_inference(self.weight):
             return self.weight.t()
+        amp = _autocast_dtype(self.weight)
+        if amp is not None:  # under `reduced_precision`: a kept copy in that dtype, not a cast per call
+            return derived(self, "_weight_t_amp", (self.weight,), lambda: self.weight.t().to(amp).contiguous())
         return derived(self, "_weight_t", (self.weight,), lambda: self.weight.t().contiguous())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -132,7 +158,16 @@ class Attention(nn.Module):
 
         if not fast_inference(q.weight):
             return stack()
-        return derived(self, "_qkv_t", (q.weight, k.weight, v.weight, q.bias, k.bias, v.bias), packed)
+        sources = (q.weight, k.weight, v.weight, q.bias, k.bias, v.bias)
+        amp = _autocast_dtype(q.weight)
+        if amp is not None:  # under `reduced_precision`
+
+            def packed_amp() -> tuple[torch.Tensor, torch.Tensor]:
+                w, b = stack()
+                return w.to(amp).contiguous(), b.to(amp)
+
+            return derived(self, "_qkv_t_amp", sources, packed_amp)
+        return derived(self, "_qkv_t", sources, packed)
 
     def context_folding(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Weight [Dc, h D + h + h D] and bias of the matmul that turns context tokens into `FixedContext`'s

@@ -44,6 +44,8 @@ import torch.nn as nn
 from torch.onnx import symbolic_helper
 
 from .backbone import TinyBackbone
+from .checkpoint import config_from_json
+from .config import ConfigError
 from .dit import ActionDenoiser
 from .network import AtlasVLA, Conditions
 
@@ -348,7 +350,10 @@ def check_manifest(manifest: dict[str, Any], policy: AtlasPolicy) -> None:
             f" {policy.checkpoint_id!r}: export this policy's own (export_onnx)"
         )
     own = policy.config.to_dict()
-    theirs = manifest.get("config", {})
+    try:  # an export made before a config field existed traced it at the field's legacy value
+        theirs = config_from_json(manifest.get("config", {})).to_dict()
+    except ConfigError as exc:
+        raise OnnxExportError(f"this ONNX export's config does not read: {exc}") from None
     diff = sorted(k for k in own if theirs.get(k) != own[k])
     if diff:
         raise OnnxExportError(f"this ONNX export was traced under another config (fields {diff[:5]} differ)")

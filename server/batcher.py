@@ -2,10 +2,11 @@
 
 Coroutines on the event loop submit steps (``await batcher.step(state, obs, key=episode_id, sample=...)``);
 the worker thread takes the first waiting step, gathers more steps of other episodes (up to ``max_batch``,
-waiting at most ``max_wait_ms`` after the first one was queued), and runs them: the steps that want an action
-chunk (``sample=True``) in one ``policy.step``, the memory-only steps (``sample=False``: both memories are
-updated, the action expert is skipped) in another. Each group's states are stacked along the batch and
-unstacked again, and each caller's future is resolved with its slice and timings.
+waiting at most ``max_wait_ms`` after the first one was queued), and runs them as one ``policy.step``: the
+vision encoder, backbone and both memory updates over all of them, the retrievals and the action expert only
+over the steps that want an action chunk (``sample=True``; memory-only steps, ``sample=False``, get none). The
+states are stacked along the batch and unstacked again, and each caller's future is resolved with its slice
+and timings.
 
 How long to wait: the worker only waits while it has reason to expect more steps soon — the number of
 episodes that stepped within the last second (or are being validated right now). A lone episode therefore
@@ -282,25 +283,24 @@ class Batcher:
         item.loop.call_soon_threadsafe(_resolve, item.future, res, None)
 
     def _run_gathered(self, policy: AtlasPolicy, batch: list[_StepItem]) -> None:
-        """Run the steps that sample actions and the memory-only steps as two separate ``policy.step``s."""
-        sampling = [it for it in batch if it.sample]
-        memory_only = [it for it in batch if not it.sample]
-        for group in (sampling, memory_only):
-            if group:
-                self._run_batch(policy, group)
+        """Run the gathered steps as one ``policy.step``: perception and both memory updates for all of them,
+        the action expert for those that sample."""
+        self._run_batch(policy, batch)
 
     def _forward(self, policy: AtlasPolicy, batch: list[_StepItem]) -> list[StepResult]:
-        """One ``policy.step`` over ``batch`` (all with the same ``sample``)."""
+        """One ``policy.step`` over ``batch`` (sampling and memory-only steps together)."""
         n = len(batch)
         t0 = time.perf_counter()
         with torch.no_grad():
             state = batch[0].state if n == 1 else PolicyState.stack([it.state for it in batch])
-            out = policy.step(state, [it.obs for it in batch], sample=batch[0].sample)
+            flags = [it.sample for it in batch]
+            out = policy.step(state, [it.obs for it in batch], sample=flags[0] if n == 1 else flags)
             states = [out.state] if n == 1 else out.state.unstack()
         model_s = time.perf_counter() - t0
+        empty = np.zeros((0, out.actions.shape[-1]), np.float32)
         return [
             StepResult(
-                actions=out.actions[i],
+                actions=out.actions[i] if out.sampled[i] else empty,
                 state=states[i],
                 world_tokens=int(out.world_tokens[i]),
                 world_anchored=int(out.world_anchored[i]),

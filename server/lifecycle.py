@@ -67,7 +67,11 @@ def load_policy(settings: ServerSettings) -> AtlasPolicy:
         policy = AtlasPolicy.from_preset(settings.preset, seed=settings.seed, device=device)
     else:
         policy = AtlasPolicy.default(device=device)
+    policy.set_precision(settings.precision)
     if settings.runtime == "torch":
+        return policy
+    if settings.precision != "float32":  # runtime auto (settings refuse onnx with it)
+        log.info("runtime auto: torch (--precision %s runs in torch)", settings.precision)
         return policy
     from atlasvla.model.onnx_export import MANIFEST, OnnxExportError
     from atlasvla.model.onnx_runtime import attach_onnx

@@ -52,6 +52,13 @@ class ServerSettings(BaseSettings):
         "when --onnx-dir holds an export of the served checkpoint (the image ships one of the bundled checkpoint), "
         "else torch",
     )
+    precision: str = Field(
+        "float32",
+        pattern=r"^(float32|bfloat16)$",
+        description="compute precision of the vision encoder and backbone (torch runtime; geometry, memories, "
+        "retrievals and the action expert stay float32): bfloat16 is faster on CPUs with AMX / AVX512-BF16 and on "
+        "GPUs, actions then differ from float32 by about 1e-3",
+    )
     onnx_dir: Optional[str] = Field(
         None,
         description="folder of an `atlasvla export-onnx` export of the served checkpoint (--runtime onnx without it: "
@@ -93,6 +100,8 @@ class ServerSettings(BaseSettings):
             raise ValueError("give either --checkpoint or --preset, not both")
         if bool(self.tls_cert) != bool(self.tls_key):
             raise ValueError("--tls-cert and --tls-key go together")
+        if self.precision != "float32" and self.runtime == "onnx":
+            raise ValueError(f"--precision {self.precision} needs --runtime torch or auto (the ONNX export is float32)")
         if self.snapshot_every_steps and not self.state_dir:
             raise ValueError("--snapshot-every-steps needs --state-dir")
         if self.tls_client_ca and not self.tls_cert:

@@ -98,9 +98,10 @@ def test_max_batch_one_steps_each_alone(policy):
     assert [r.batch_size for r in run(policy, body, start=False, max_batch=1)] == [1, 1]
 
 
-def test_memory_only_steps_are_grouped_apart_and_update_memory_alike(policy):
-    """Two sampling and two memory-only steps of the same two episodes, all queued together: the sampling
-    pair runs in one policy.step, the memory-only pair in another, and both pairs leave the same memories."""
+def test_memory_only_and_sampling_steps_share_one_batch_and_update_memory_alike(policy):
+    """Two sampling and two memory-only steps of the same two episodes, all queued together: they run in one
+    policy.step of 4, only the sampling ones get a chunk (the same chunk as stepping alone), and a memory-only
+    step leaves exactly the memories its sampling twin leaves."""
     seeds = (4, 5)
     states = [policy.new_state([spec(s)]) for s in seeds]
 
@@ -113,8 +114,10 @@ def test_memory_only_steps_are_grouped_apart_and_update_memory_alike(policy):
         return await queued_then_started(batcher, steps)
 
     full_a, mem_a, full_b, mem_b = run(policy, body, start=False, max_wait_ms=50.0)
-    for full, mem in ((full_a, mem_a), (full_b, mem_b)):
-        assert full.batch_size == 2 and mem.batch_size == 2
+    for k, (full, mem) in enumerate(((full_a, mem_a), (full_b, mem_b))):
+        assert full.batch_size == 4 and mem.batch_size == 4
+        alone = policy.step(states[k], [observation(seeds[k], 0)]).actions[0]
+        np.testing.assert_allclose(full.actions, alone, atol=1e-4, rtol=1e-4)
         assert full.actions.shape == (policy.config.chunk_len, policy.config.action_dim)
         assert mem.actions.shape == (0, policy.config.action_dim)
         assert (mem.world_tokens, mem.world_anchored, mem.ego_entries) == (

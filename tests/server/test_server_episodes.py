@@ -238,16 +238,19 @@ def test_max_episodes_is_resource_exhausted_without_disturbing_others(make_serve
 
 
 def test_idle_expiry(make_server):
-    srv = make_server(episode_idle_timeout_s=0.6, metrics_port=0)
+    srv = make_server(episode_idle_timeout_s=1.2, metrics_port=0)
     stub, ch = stub_for(srv.target)
     start = stub.StartEpisode(start_request(20))
-    assert start.idle_timeout_s == pytest.approx(0.6)
+    assert start.idle_timeout_s == pytest.approx(1.2)
     eid = start.episode_id
     keep = stub.StartEpisode(start_request(21)).episode_id
     stub.Step(step_request(eid, 0, 20))
-    for i in range(6):  # `keep` stays alive by calling more often than the timeout
+    t_last = time.monotonic()
+    for i in range(6):  # `keep` stays alive by calling more often than the timeout (slack for a loaded machine)
         time.sleep(0.25)
         stub.Step(step_request(keep, i, 21))
+    while time.monotonic() - t_last < 1.6:
+        time.sleep(0.05)
     err = rpc_error(stub.Step, step_request(eid, 1, 20))
     assert err.code() == grpc.StatusCode.NOT_FOUND
     assert "expired after idle timeout" in err.details() and eid in err.details()

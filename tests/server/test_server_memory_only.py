@@ -104,8 +104,8 @@ def test_memory_only_steps_over_the_stream(server, policy):
 
 
 def test_mixed_batch_gives_the_full_step_its_own_actions(make_server, policy):
-    """A memory-only step and a full step of two episodes queued together: each runs in its own
-    policy.step, and the full one gets the same actions as the same episode stepped alone."""
+    """A memory-only step and a full step of two episodes queued together: they share one policy.step, the
+    memory-only one gets no actions and the full one the same actions as the same episode stepped alone."""
     srv = make_server(max_batch=8, max_batch_wait_ms=10.0)
     stub, ch = stub_for(srv.target)
     alone = stub.StartEpisode(start_request(93)).episode_id
@@ -152,8 +152,9 @@ def test_mixed_batch_gives_the_full_step_its_own_actions(make_server, policy):
         for t in threads:
             t.join(60)
         del policy.step  # restore the bound method
-    assert sorted(calls) == [(1, False), (1, True)]
+    assert len(calls) == 1 and calls[0][0] == 2 and sorted(calls[0][1]) == [False, True]  # one policy.step
     assert len(out["mem"].actions) == 0 and out["mem"].memory.world_tokens > 0
-    assert out["full"].timing.batch_size == 1
-    np.testing.assert_array_equal(actions_of(out["full"]), expected)
+    assert out["full"].timing.batch_size == 2
+    # batched with another episode: the same chunk up to float rounding of the larger matmuls
+    np.testing.assert_allclose(actions_of(out["full"]), expected, atol=1e-6, rtol=0)
     ch.close()

@@ -96,3 +96,13 @@ def test_demo_serves_a_checkpoint_and_runs_episodes_through_grpc(checkpoint, tmp
     assert res["episodes"] == 1 and res["per_episode"][0]["steps"] == 5
     assert res["policy"].startswith("service ") and "untrained" not in res["policy"]
     assert video.stat().st_size > 1000 and "success rate" in r.stdout
+
+
+def test_demo_runs_its_episodes_in_parallel_workers_against_one_server(checkpoint, tmp_path):
+    video, out = tmp_path / "demo.gif", tmp_path / "demo.json"
+    args = ("--checkpoint", checkpoint, "--episodes", "3", "--workers", "2", "--max-steps", "4", "--video", str(video))
+    r, res = _cli_json(out, "demo", *args)
+    assert res["workers"] == 2 and res["episodes"] == 3
+    assert sorted(e["seed"] for e in res["per_episode"]) == [200000, 200001, 200002]
+    assert all(e["steps"] == 4 for e in res["per_episode"])
+    assert video.stat().st_size > 1000 and "95% interval" in r.stdout
