@@ -318,8 +318,8 @@ def main() -> None:
                 other["speedup_vs_current_cpu"] = cur["step_cpu_ms"] / other["step_cpu_ms"]
             if a.reference:  # the reference's FLOPs are the same work, done by the current code in its time
                 ref = rows[-1]
-                assert cases[0].actions is not None and cases[1].actions is not None
-                ref["max_abs_action_diff_vs_current"] = float(np.abs(cases[1].actions - cases[0].actions).max())
+                assert cases[0].actions is not None and cases[-1].actions is not None
+                ref["max_abs_action_diff_vs_current"] = float(np.abs(cases[-1].actions - cases[0].actions).max())
                 cur["speedup_vs_reference"] = ref["step_ms"] / cur["step_ms"]
                 cur["speedup_vs_reference_cpu"] = ref["step_cpu_ms"] / cur["step_cpu_ms"]
                 cur["roof_ratio_at_reference_flops"] = cur["roof_ratio"] * ref["gflop"] / cur["gflop"]
