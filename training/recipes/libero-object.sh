@@ -1,0 +1,78 @@
+#!/usr/bin/env bash
+# LIBERO-Object, wrist camera only, end to end: scripted demonstrations (50 per task, layouts other than the 50
+# official initial states), `tiny` trained from scratch with and without the world memory at the same budget,
+# and both evaluated through the policy service by the official protocol (10 tasks x 50 initial states).
+#
+#   training/recipes/libero-object.sh [WORK_DIR]        WORK_DIR default: ./libero-object-run
+#
+# Every stage resumes: collection skips complete episodes, training resumes from its last save, evaluation
+# keeps the episodes its results JSON already holds. Run it in the background (nohup ... &); rerun after an
+# interruption. Needs the main venv (`make setup`) and the LIBERO venv (`make libero-venv`).
+#
+# Environment:
+#   STEPS      optimizer steps of each training run (default 6000)
+#   WORKERS    simulator processes for collection and evaluation (default 1)
+#   THREADS    torch threads of training and of each server (default 1)
+#   SMOKE=1    every stage with tiny counts (1 task, 2 demonstrations, 2 steps, 1 short episode): checks the
+#              pipeline in a few minutes, results mean nothing
+set -euo pipefail
+root="$(cd "$(dirname "$0")/../.." && pwd)"
+work="$(realpath -m "${1:-libero-object-run}")"
+venv="${VENV:-$root/.venv}"
+libero_py="${LIBERO_PYTHON:-$root/.venv-libero/bin/python}"
+STEPS=${STEPS:-6000}
+WORKERS=${WORKERS:-1}
+THREADS=${THREADS:-1}
+TASKS=0-9
+PER_TASK=50
+INIT_STATES=0-49
+EVAL_EXTRA=()
+TRAIN_EXTRA=()
+if [[ ${SMOKE:-0} == 1 ]]; then
+    STEPS=2
+    TASKS=0
+    PER_TASK=2
+    INIT_STATES=0
+    EVAL_EXTRA=(--max-steps 5)
+    TRAIN_EXTRA=(--max-clip 8)
+fi
+mkdir -p "$work"
+export OMP_NUM_THREADS=$THREADS
+stage() { echo "== [$(date -u +%H:%M:%S)] $*"; }
+
+stage "demonstrations: LIBERO-Object tasks $TASKS x $PER_TASK, scripted expert, 128 x 128 wrist RGB-D"
+"$libero_py" -m atlasvla_client.libero collect --suite libero_object --tasks "$TASKS" --per-task "$PER_TASK" \
+    --out "$work/data" --workers "$WORKERS" --resume
+
+for variant in full noworld; do
+    ablate=()
+    [[ $variant == noworld ]] && ablate=(--ablate world)
+    stage "train tiny ($variant) for $STEPS steps"
+    "$venv/bin/atlasvla" train --data "$work/data" --preset tiny --out "$work/runs/$variant" --steps "$STEPS" \
+        --threads "$THREADS" --save-every 500 --seed 0 --resume --no-progress ${ablate[@]+"${ablate[@]}"} \
+        ${TRAIN_EXTRA[@]+"${TRAIN_EXTRA[@]}"}
+done
+
+for variant in full noworld; do
+    stage "evaluate $variant through the service: tasks $TASKS x initial states $INIT_STATES"
+    log="$work/serve-$variant.log"
+    "$venv/bin/atlasvla" serve --host 127.0.0.1 --port 0 --metrics-port -1 --runtime torch \
+        --checkpoint "$work/runs/$variant" --threads "$THREADS" >"$log" 2>&1 &
+    server=$!
+    target=""
+    for _ in $(seq 1 240); do
+        target=$(grep -o "listening on [^ ]*" "$log" | awk '{print $3}' | head -1 || true)
+        [[ -n $target ]] && grep -q "ready" "$log" && break
+        kill -0 "$server" 2>/dev/null || { echo "the server exited:"; tail -20 "$log"; exit 1; }
+        sleep 0.5
+    done
+    [[ -n $target ]] || { echo "the server was not ready"; kill "$server"; exit 1; }
+    rc=0
+    "$libero_py" -m atlasvla_client.libero eval --target "$target" --suite libero_object --tasks "$TASKS" \
+        --init-states "$INIT_STATES" --workers "$WORKERS" --json "$work/eval-$variant.json" \
+        ${EVAL_EXTRA[@]+"${EVAL_EXTRA[@]}"} || rc=$?
+    kill -TERM "$server"
+    wait "$server" || true
+    [[ $rc == 0 ]] || exit "$rc"
+done
+stage "done: $work/eval-full.json, $work/eval-noworld.json"
