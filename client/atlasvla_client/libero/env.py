@@ -9,6 +9,8 @@ API (stable; the bridge, the scripted expert and the dataset converter use it)::
     obs = env.step_osc(osc_action)     # LIBERO's own normalised OSC_POSE action [7] in [-1, 1]
     obs = env.set_state(flat_state)    # any flat MuJoCo state (e.g. from an official demonstration)
     env.get_state(); env.success(); env.observation(); env.close()
+    env.reset_sampled_layout(seed)     # a layout from the task's own placement sampler (scripted demonstrations)
+    env.robosuite_env, env.sim         # privileged handles for a scripted expert (the sim changes on reset)
     env.intrinsics                     # CameraIntrinsics(fx, fy, cx, cy, width, height), pixels
     env.hand_to_camera                 # T_h2e: 4x4, camera pose (OpenCV axes) in the end-effector frame
     env.base_pose                      # robot base pose in the MuJoCo world frame
@@ -230,6 +232,24 @@ class LiberoEnv:
     @property
     def _sim(self) -> Any:
         return self._robo.sim
+
+    @property
+    def robosuite_env(self) -> Any:
+        """The underlying robosuite environment (privileged state for a scripted expert: objects, BDDL goal)."""
+        return self._robo
+
+    @property
+    def sim(self) -> Any:
+        """The MuJoCo sim of the current episode (rebuilt by every reset: do not keep it across resets)."""
+        return self._sim
+
+    def reset_sampled_layout(self, seed: int) -> None:
+        """Reset to a layout drawn by the task's own placement sampler from ``seed`` (not an official initial
+        state; LIBERO's samplers draw from numpy's global generator, which ``seed`` seeds). Renders nothing:
+        ``get_state()`` / ``observation()`` read it."""
+        self._env.seed(int(seed))
+        self._env.reset()
+        self._mapping = None  # the controller is rebuilt with the sim
 
     @property
     def control_dt(self) -> float:

@@ -134,7 +134,7 @@ class _Scene:
 
     def __init__(self, env: Any) -> None:
         self.env = env
-        robo = env._robo
+        robo = env.robosuite_env
         self.robo = robo
         self.m = robo.sim.model._model
         self.d = robo.sim.data._data
@@ -198,12 +198,12 @@ class TaskSpec:
 
 def task_spec(env: Any) -> TaskSpec:
     """The pick-and-place goal of a LiberoEnv's task, from its BDDL goal; ``ValueError`` for other goals."""
-    goal = env._robo.parsed_problem["goal_state"]
+    goal = env.robosuite_env.parsed_problem["goal_state"]
     if len(goal) == 1 and len(goal[0]) == 3:
         pred, obj, target = (str(x).lower() for x in goal[0])
         if pred == "in" and target.endswith("_contain_region"):
             return TaskSpec(obj=obj, place=target[: -len("_contain_region")], mode="container")
-        if pred == "on" and target in env._robo.obj_body_id:
+        if pred == "on" and target in env.robosuite_env.obj_body_id:
             return TaskSpec(obj=obj, place=target, mode="plate")
     raise ValueError(f"task {env.task_name!r}: the scripted expert handles one In/On pick-and-place goal, not {goal}")
 
@@ -398,9 +398,9 @@ class PickPlaceExpert:
 
 def _object_xy(env: Any, states: np.ndarray) -> np.ndarray:
     """xy of every movable object's free joint in flat MuJoCo states ``[N, D]`` -> ``[N, objects, 2]``."""
-    sim = env._sim
+    sim = env.sim
     adrs = []
-    for obj in env._robo.objects_dict.values():
+    for obj in env.robosuite_env.objects_dict.values():
         start, _ = sim.model.get_joint_qpos_addr(obj.joints[-1])
         adrs.append(int(start))
     qpos = np.asarray(states, dtype=np.float64).reshape(len(states), -1)[:, 1 : 1 + sim.model.nq]
@@ -423,12 +423,10 @@ def reset_to_new_layout(env: Any, seed: int, max_tries: int = 20) -> Tuple[Dict[
     Returns ``(observation, seed used, distance to the nearest official initial state)``."""
     for k in range(max_tries):
         s = int(seed) + k * SEED_STRIDE
-        env._env.seed(s)
-        env._env.reset()
+        env.reset_sampled_layout(s)
         state = env.get_state()
         dist = layout_distance(env, state)
         if dist >= MIN_LAYOUT_DISTANCE:
-            env._mapping = None  # the controller was rebuilt with the simulator
             return env.set_state(state), s, dist
     raise RuntimeError(f"{max_tries} layouts from seed {seed} all repeat official initial states")
 
