@@ -53,8 +53,9 @@ API: :func:`write_episode`, :func:`read_episode` (-> :class:`Episode`), :func:`r
 :class:`DatasetError` with the file name on any mismatch. Writes go to a temporary file in the same
 directory and are renamed into place, so a reader never sees half a file.
 
-Imports numpy and h5py only (no torch); the format, schema version and action names are the client's contract
-(`atlasvla_client.contract`), which the torch-free LIBERO writer (`atlasvla_client.libero.writer`) shares.
+Imports numpy and h5py only (no torch). Writing (`write_episode`, `write_index`, `is_complete`, `episode_path`,
+`DatasetError`) is the client's torch-free `atlasvla_client.episodes`, re-exported here, so simulator venvs without
+torch (LIBERO's) write exactly these files; the format, schema version and action names are the client's contract.
 """
 
 from __future__ import annotations
@@ -62,17 +63,16 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from dataclasses import dataclass, field
 from typing import Any, Dict, Iterable, List, Optional
 
 import h5py
 import numpy as np
-from numpy.typing import ArrayLike
 
 from atlasvla_client.contract import ACTION_NAMES
 from atlasvla_client.contract import EPISODE_FORMAT as FORMAT
 from atlasvla_client.contract import EPISODE_SCHEMA_VERSION as SCHEMA_VERSION
+from atlasvla_client.episodes import INDEX_NAME, DatasetError, episode_path, is_complete, write_episode, write_index
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -93,14 +93,9 @@ __all__ = [
     "INDEX_NAME",
 ]
 
-INDEX_NAME = "index.json"
 _EPISODE_RE = re.compile(r"^episode_(\d{6,})\.h5$")
 _INTR_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
 ALL_FIELDS = ("wrist_rgb", "depth", "ee_pose", "gripper", "joints", "actions")
-
-
-class DatasetError(ValueError):
-    """An episode file is missing, incomplete, of another schema version, or malformed."""
 
 
 @dataclass
@@ -137,141 +132,6 @@ class Episode:
         return self.num_steps
 
 
-def episode_path(directory: str, index: int) -> str:
-    return os.path.join(directory, f"episode_{int(index):06d}.h5")
-
-
-def _intrinsics_dict(intrinsics: Any) -> Dict[str, float]:
-    if hasattr(intrinsics, "as_dict"):
-        intrinsics = intrinsics.as_dict()
-    if isinstance(intrinsics, dict):
-        d = {k: float(intrinsics[k]) for k in _INTR_KEYS}
-    else:
-        arr = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
-        if arr.shape != (6,):
-            raise DatasetError(f"intrinsics must have fx, fy, cx, cy, width, height; got {arr.shape}")
-        d = dict(zip(_INTR_KEYS, map(float, arr)))
-    d["width"], d["height"] = int(d["width"]), int(d["height"])
-    return d
-
-
-def write_episode(
-    path: str,
-    *,
-    wrist_rgb: ArrayLike,
-    depth: ArrayLike,
-    ee_pose: ArrayLike,
-    gripper: ArrayLike,
-    joints: ArrayLike,
-    actions: ArrayLike,
-    intrinsics: Any,
-    hand_to_camera: ArrayLike,
-    instruction: str,
-    task: str,
-    seed: int,
-    success: bool,
-    control_dt: float = 0.1,
-    source: str = "",
-    metadata: Optional[Dict[str, Any]] = None,
-    depth_format: str = "uint16",
-    compression_level: int = 4,
-) -> str:
-    """Validate and write one episode atomically (temp file in the same directory, then rename).
-
-    ``depth`` is float metres [T,H,W]; ``depth_format`` "uint16" stores millimetres (rounded,
-    clipped to 65.535 m, non-positive/non-finite -> 0) and "float32" stores metres exactly.
-    Returns ``path``.
-    """
-    if depth_format not in ("uint16", "float32"):
-        raise ValueError("depth_format must be 'uint16' or 'float32'")
-    rgb = np.ascontiguousarray(wrist_rgb)
-    if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
-        raise DatasetError(f"wrist_rgb must be uint8 [T,H,W,3], got {rgb.dtype} {rgb.shape}")
-    T, H, W = rgb.shape[:3]
-    arrays: Dict[str, np.ndarray] = dict(
-        depth=np.asarray(depth, dtype=np.float32),
-        ee_pose=np.asarray(ee_pose, dtype=np.float64),
-        gripper=np.asarray(gripper, dtype=np.float32),
-        joints=np.asarray(joints, dtype=np.float32),
-        actions=np.asarray(actions, dtype=np.float32),
-    )
-    expect = dict(depth=(T, H, W), ee_pose=(T, 4, 4), gripper=(T,), joints=(T, 7), actions=(T, 7))
-    for name, shape in expect.items():
-        if arrays[name].shape != shape:
-            raise DatasetError(f"{name} must have shape {list(shape)}, got {list(arrays[name].shape)}")
-    intr = _intrinsics_dict(intrinsics)
-    if (intr["height"], intr["width"]) != (H, W):
-        raise DatasetError(f"intrinsics are for {intr['width']}x{intr['height']} but frames are {W}x{H}")
-    T_h2e = np.asarray(hand_to_camera, dtype=np.float64)
-    if T_h2e.shape != (4, 4):
-        raise DatasetError(f"hand_to_camera must be 4x4, got {list(T_h2e.shape)}")
-    if T == 0:
-        raise DatasetError("an episode needs at least one step")
-
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + os.path.basename(path) + ".", suffix=".tmp", dir=directory)
-    os.close(fd)
-    comp = dict(compression="gzip", compression_opts=int(compression_level), shuffle=True)
-    try:
-        with h5py.File(tmp, "w") as f:
-            f.attrs["format"] = FORMAT
-            f.attrs["schema_version"] = SCHEMA_VERSION
-            f.attrs["task"] = str(task)
-            f.attrs["instruction"] = str(instruction)
-            f.attrs["seed"] = int(seed)
-            f.attrs["success"] = bool(success)
-            f.attrs["num_steps"] = int(T)
-            f.attrs["control_dt"] = float(control_dt)
-            f.attrs["action_mode"] = "delta_ee"
-            f.attrs["action_names"] = json.dumps(list(ACTION_NAMES))
-            f.attrs["source"] = str(source)
-            f.attrs["metadata"] = json.dumps(metadata or {}, default=_json_default)
-            f.create_dataset("wrist_rgb", data=rgb, chunks=(1, H, W, 3), **comp)
-            if depth_format == "uint16":
-                d = arrays["depth"]
-                mm = np.where(np.isfinite(d) & (d > 0), np.rint(d * 1000.0), 0.0)
-                ds = f.create_dataset("depth", data=np.clip(mm, 0, 65535).astype(np.uint16), chunks=(1, H, W), **comp)
-                ds.attrs["units"] = "mm"
-            else:
-                ds = f.create_dataset("depth", data=arrays["depth"], chunks=(1, H, W), **comp)
-                ds.attrs["units"] = "m"
-            for name in ("ee_pose", "gripper", "joints", "actions"):
-                f.create_dataset(name, data=arrays[name])
-            ds = f.create_dataset("intrinsics", data=np.array([intr[k] for k in _INTR_KEYS], np.float64))
-            for k in _INTR_KEYS:
-                ds.attrs[k] = intr[k]
-            f.create_dataset("hand_to_camera", data=T_h2e)
-            f.attrs["complete"] = True
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, (np.bool_,)):
-        return bool(o)
-    return str(o)
-
-
 def _attr_str(v: Any) -> str:
     return v.decode() if isinstance(v, bytes) else str(v)
 
@@ -303,17 +163,6 @@ def read_episode_attrs(path: str) -> Dict[str, Any]:
     attrs["metadata"] = json.loads(attrs.get("metadata") or "{}")
     attrs["action_names"] = json.loads(attrs.get("action_names") or "[]")
     return attrs
-
-
-def is_complete(path: str) -> bool:
-    """True when ``path`` is a readable, completely written episode of this schema version."""
-    if not os.path.isfile(path):
-        return False
-    try:
-        read_episode_attrs(path)
-        return True
-    except DatasetError:
-        return False
 
 
 def read_episode(path: str, fields: Optional[Iterable[str]] = None) -> Episode:
@@ -426,44 +275,6 @@ def list_episodes(
                 continue
         paths.append(p)
     return paths
-
-
-def write_index(directory: str) -> dict:
-    """Scan ``directory`` and (atomically) write ``index.json`` summarising every complete episode."""
-    entries = []
-    tasks: Dict[str, int] = {}
-    for p in list_episodes(directory):
-        try:
-            a = read_episode_attrs(p)
-        except DatasetError:
-            continue
-        entries.append(
-            dict(
-                file=os.path.basename(p),
-                task=a["task"],
-                seed=int(a["seed"]),
-                success=bool(a["success"]),
-                num_steps=int(a["num_steps"]),
-                instruction=a["instruction"],
-                image_size=a["image_size"],
-            )
-        )
-        tasks[a["task"]] = tasks.get(a["task"], 0) + 1
-    index = dict(
-        schema_version=SCHEMA_VERSION,
-        num_episodes=len(entries),
-        num_steps=int(sum(e["num_steps"] for e in entries)),
-        num_successful=int(sum(e["success"] for e in entries)),
-        tasks=tasks,
-        episodes=entries,
-    )
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix="." + INDEX_NAME + ".", suffix=".tmp", dir=directory)
-    with os.fdopen(fd, "w") as fh:
-        json.dump(index, fh, indent=1)
-    os.chmod(tmp, 0o666 & ~_umask())
-    os.replace(tmp, os.path.join(directory, INDEX_NAME))
-    return index
 
 
 def load_index(directory: str) -> dict:

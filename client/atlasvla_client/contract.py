@@ -35,7 +35,7 @@ MAX_IMAGE_SIDE = 4096
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
 
 #: ``format`` attribute and schema version of a demonstration episode file (``atlasvla.training.dataset``), shared
-#: by every writer of the schema (the training package, the torch-free ``atlasvla_client.libero.writer``).
+#: by the schema's writer (``atlasvla_client.episodes``) and its reader (the training package).
 EPISODE_FORMAT = "atlasvla-episode"
 EPISODE_SCHEMA_VERSION = 1
 

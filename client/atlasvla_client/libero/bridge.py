@@ -23,7 +23,6 @@ simulator steps the same way). Success is the task's goal predicate, checked aft
 
 from __future__ import annotations
 
-import logging
 import os
 import time
 from dataclasses import dataclass, field
@@ -32,16 +31,15 @@ from typing import TYPE_CHECKING, Any, Callable, Dict, List, Optional
 import numpy as np
 import numpy.typing as npt
 
+from atlasvla_client.closed_loop import drive_episode
 from atlasvla_client.latency import latency_summary
 from atlasvla_client.protocol import EpisodeClient
-from atlasvla_client.requests import StepInput
 
 if TYPE_CHECKING:
     from atlasvla_client.executor import ActionChunkExecutor
 
     from .env import LiberoEnv
 
-log = logging.getLogger(__name__)
 
 __all__ = ["DEFAULT_NUM_STEPS_WAIT", "LiberoEpisodeResult", "run_libero_episode", "save_video"]
 
@@ -170,56 +168,21 @@ def run_libero_episode(
     )
     env.reset(int(init_state))
     obs = env.settle(num_steps_wait)
-    result.success = bool(obs["success"])
-    ep = client.start_episode(
-        env.instruction,
-        env.intrinsics.as_dict(),
-        env.hand_to_camera,
-        robot_id=robot_id,
+    loop = drive_episode(
+        client,
+        env,
+        executor,
+        obs,
         seed=int(init_state if policy_seed is None else policy_seed),
+        robot_id=robot_id,
+        max_steps=result.max_steps,
+        send_depth=send_depth,
+        frame=(lambda o: _frame(env, o["rgb"], third_person)) if record else None,
+        on_step=on_step,
     )
-    result.episode_id = str(ep.episode_id)
-    session = client.stream(ep.episode_id)
-    if record:
-        result.frames.append(_frame(env, obs["rgb"], third_person))
-    try:
-        t = 0
-        while not result.success and t < result.max_steps:
-            inp = StepInput(
-                t,
-                obs["rgb"],
-                ee_pose=obs["ee_pose"],
-                gripper=float(obs["gripper"]),
-                depth=obs["depth"] if send_depth else None,
-                joint_positions=[float(q) for q in obs["joints"]],
-            )
-            need = executor.needs_inference(t)
-            t0 = time.perf_counter()
-            res = session.step(inp) if need else session.observe(inp)
-            result.latencies.append((time.perf_counter() - t0) * 1e3)
-            if "total_ms" in res.timing:
-                result.server_latencies.append(float(res.timing["total_ms"]))
-            if need:
-                executor.add_chunk(np.asarray(res.action_steps), np.asarray(res.actions, dtype=np.float64))
-                result.inference_steps.append(t)
-            action = np.asarray(executor.action_for(t), dtype=np.float64)
-            if on_step is not None:
-                on_step(t, obs, action)
-            obs = env.step(action)
-            t += 1
-            result.steps = t
-            result.success = bool(obs["success"])
-            if record:
-                result.frames.append(_frame(env, obs["rgb"], third_person))
-    finally:
-        try:
-            session.close()
-        except Exception:  # the episode's outcome matters more than a half-closed stream
-            log.exception("closing the stream session of %s failed", ep.episode_id)
-        try:
-            client.end_episode(ep.episode_id, success=result.success)
-        except Exception:
-            log.exception("EndEpisode failed for %s", ep.episode_id)
+    result.success, result.steps, result.episode_id = loop.success, loop.steps, loop.episode_id
+    result.latencies, result.server_latencies = loop.latencies, loop.server_latencies
+    result.inference_steps, result.frames = loop.inference_steps, loop.frames
     if record and video_path:
         result.video_path = save_video(video_path, result.frames, fps=fps)
     result.wall_s = time.perf_counter() - t_start

@@ -47,7 +47,7 @@ from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .writer import episode_path, is_complete, remove_stale_temporaries, write_episode, write_index
+from ..episodes import episode_path, is_complete, remove_stale_temporaries, write_episode, write_index
 
 if TYPE_CHECKING:
     import h5py

@@ -50,12 +50,12 @@ LIBERO and robosuite are imported when the first env is built, never at module i
 
 from __future__ import annotations
 
-import math
 import os
-from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
+
+from atlasvla_client.camera import CameraIntrinsics
 
 from .actions import OscPoseMapping
 
@@ -78,38 +78,6 @@ SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero
 NOOP_OSC = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0])
 
 _MJ_TO_CV = np.diag([1.0, -1.0, -1.0])
-
-
-@dataclass(frozen=True)
-class CameraIntrinsics:
-    """Pinhole intrinsics for images of exactly ``width`` x ``height`` pixels (OpenCV frame)."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    @classmethod
-    def from_fovy(cls, fovy_deg: float, width: int, height: int) -> "CameraIntrinsics":
-        """Square pixels, principal point at the image centre, vertical field of view ``fovy_deg``."""
-        f = height / (2.0 * math.tan(math.radians(fovy_deg) / 2.0))
-        return cls(fx=f, fy=f, cx=width / 2.0, cy=height / 2.0, width=int(width), height=int(height))
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """K, 3x3."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-    def as_dict(self) -> Dict[str, float]:
-        """``fx, fy, cx, cy, width, height``: what StartEpisode takes."""
-        return dict(fx=self.fx, fy=self.fy, cx=self.cx, cy=self.cy, width=self.width, height=self.height)
-
-    def project(self, points_cam: Any) -> np.ndarray:
-        """Camera-frame points ``[N, 3]`` -> pixel coordinates ``[N, 2]`` (u, v)."""
-        pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-        return np.stack([self.fx * pts[:, 0] / pts[:, 2] + self.cx, self.fy * pts[:, 1] / pts[:, 2] + self.cy], 1)
 
 
 def rigid_inverse(T: Any) -> np.ndarray:
@@ -283,7 +251,7 @@ class LiberoEnv:
         """Pinhole intrinsics of the wrist images (from the camera's fovy and the render size)."""
         sim = self._sim
         fovy = float(sim.model.cam_fovy[sim.model.camera_name2id(self.camera)])
-        return CameraIntrinsics.from_fovy(fovy, self.width, self.height)
+        return CameraIntrinsics.from_vertical_fov(fovy, self.width, self.height)
 
     @property
     def hand_to_camera(self) -> np.ndarray:

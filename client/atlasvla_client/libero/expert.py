@@ -43,8 +43,8 @@ from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from ..episodes import episode_path, is_complete, remove_stale_temporaries, write_episode, write_index
 from .run import MAX_STEPS, parse_range
-from .writer import episode_path, is_complete, remove_stale_temporaries, write_episode, write_index
 
 __all__ = [
     "EPISODES_PER_TASK_STRIDE",

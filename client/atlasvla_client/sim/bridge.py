@@ -15,7 +15,8 @@ Protocol per episode::
         stop on task success, irrecoverable failure, or max_steps
     EndEpisode(success)
 
-The service contract numbers steps by environment step and requires every step in order
+(the loop itself is :func:`atlasvla_client.closed_loop.drive_episode`, shared with the LIBERO bridge). The
+service contract numbers steps by environment step and requires every step in order
 (``step_index`` 0, 1, 2, ...), so a frame goes to the policy at EVERY control step: the policy's
 memory sees every frame, and the executor decides which steps need a new chunk (open loop: a fresh
 chunk every ``open_loop_steps`` steps).
@@ -23,23 +24,21 @@ chunk every ``open_loop_steps`` steps).
 
 from __future__ import annotations
 
-import logging
 import time
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Callable, Dict, List, Optional, Tuple
+from typing import TYPE_CHECKING, Any, Callable, Dict, List, Optional
 
 import numpy as np
 
+from atlasvla_client.closed_loop import drive_episode
 from atlasvla_client.latency import latency_summary
-from atlasvla_client.protocol import EpisodeClient, StepOutput
-from atlasvla_client.requests import StepInput
+from atlasvla_client.protocol import EpisodeClient
 
 from .video import compose_frame, save_video
 
 if TYPE_CHECKING:
     from atlasvla_client.executor import ActionChunkExecutor
 
-log = logging.getLogger(__name__)
 
 __all__ = ["EpisodeResult", "run_episode"]
 
@@ -89,10 +88,6 @@ class EpisodeResult:
         return latency_summary(self.latencies) if self.latencies else {}
 
 
-def _chunk_of(result: StepOutput) -> Tuple[np.ndarray, np.ndarray]:
-    return np.asarray(result.action_steps), np.asarray(result.actions, dtype=np.float64)
-
-
 def _default_executor() -> ActionChunkExecutor:
     from atlasvla_client.executor import ActionChunkExecutor
 
@@ -139,67 +134,33 @@ def run_episode(
     obs = env.reset(seed, task=task)
     task_obj = env.task
     limit = int(max_steps if max_steps is not None else task_obj.max_steps)
+    loop = drive_episode(
+        client,
+        env,
+        executor,
+        obs,
+        seed=int(seed if policy_seed is None else policy_seed),
+        robot_id=robot_id,
+        max_steps=limit,
+        send_depth=send_depth,
+        frame=(lambda o: compose_frame(o["rgb"], env.third_person_rgb())) if record else None,
+        failed=(lambda o: bool(task_obj.failed(env))) if stop_on_failure else None,
+        on_step=on_step,
+    )
     result = EpisodeResult(
-        success=bool(obs["success"]),
-        steps=0,
+        success=loop.success,
+        steps=loop.steps,
+        latencies=loop.latencies,
+        frames=loop.frames,
+        server_latencies=loop.server_latencies,
+        inference_steps=loop.inference_steps,
         instruction=env.instruction,
         task=getattr(task_obj, "name", str(task)),
         seed=int(seed),
+        episode_id=loop.episode_id,
+        failed_early=loop.failed_early,
+        summary=loop.summary,
     )
-
-    ep = client.start_episode(
-        env.instruction,
-        env.intrinsics.as_dict(),
-        env.hand_to_camera,
-        robot_id=robot_id,
-        seed=int(seed if policy_seed is None else policy_seed),
-    )
-    result.episode_id = str(ep.episode_id)
-    session = client.stream(ep.episode_id)
-    if record:
-        result.frames.append(compose_frame(obs["rgb"], env.third_person_rgb()))
-    try:
-        t = 0
-        while not result.success and t < limit:
-            inp = StepInput(
-                t,
-                obs["rgb"],
-                ee_pose=obs["ee_pose"],
-                gripper=float(obs["gripper"]),
-                depth=obs["depth"] if send_depth else None,
-                joint_positions=[float(q) for q in obs["joints"]],
-            )
-            need = executor.needs_inference(t)
-            t0 = time.perf_counter()
-            res = session.step(inp) if need else session.observe(inp)
-            result.latencies.append((time.perf_counter() - t0) * 1e3)
-            if "total_ms" in res.timing:
-                result.server_latencies.append(float(res.timing["total_ms"]))
-            if need:
-                steps, actions = _chunk_of(res)
-                executor.add_chunk(steps, actions)
-                result.inference_steps.append(t)
-            action = np.asarray(executor.action_for(t), dtype=np.float64)
-            if on_step is not None:
-                on_step(t, obs, action)
-            obs = env.step(action)
-            t += 1
-            result.steps = t
-            if record:
-                result.frames.append(compose_frame(obs["rgb"], env.third_person_rgb()))
-            result.success = bool(obs["success"])
-            if stop_on_failure and not result.success and task_obj.failed(env):
-                result.failed_early = True
-                break
-    finally:
-        try:
-            session.close()
-        except Exception:  # the episode outcome matters more than a half-closed stream
-            log.exception("closing the stream session failed")
-        try:
-            result.summary = client.end_episode(ep.episode_id, success=result.success)
-        except Exception:
-            log.exception("EndEpisode failed for %s", ep.episode_id)
     result.task_state = _jsonable(task_obj.state())
     if record and video_path:
         result.video_path = save_video(video_path, result.frames, fps=fps)

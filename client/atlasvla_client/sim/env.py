@@ -35,11 +35,12 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Iterator, List, Optional, Tuple, Union
 
 import numpy as np
 import pybullet_data
+
+from atlasvla_client.camera import CameraIntrinsics
 
 from .geometry import invert_pose, matrix_to_quat, pose_matrix, quat_to_matrix, rot_x, so3_exp, so3_log
 
@@ -123,36 +124,6 @@ class RenderTimeoutError(RuntimeError):
             "or raise render_time_limit_s / use on_slow_render='warn')"
         )
         self.seconds, self.limit = seconds, limit
-
-
-@dataclass(frozen=True)
-class CameraIntrinsics:
-    """Pinhole intrinsics for images of exactly ``width`` x ``height`` pixels (OpenCV frame)."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    @classmethod
-    def from_vertical_fov(cls, fov_deg: float, width: int, height: int) -> "CameraIntrinsics":
-        # pybullet's fov is vertical; square pixels
-        fy = (height / 2.0) / math.tan(math.radians(fov_deg) / 2.0)
-        return cls(fx=fy, fy=fy, cx=width / 2.0, cy=height / 2.0, width=int(width), height=int(height))
-
-    @property
-    def matrix(self) -> np.ndarray:
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
-
-    def as_dict(self) -> dict:
-        return dict(fx=self.fx, fy=self.fy, cx=self.cx, cy=self.cy, width=self.width, height=self.height)
-
-    def project(self, points_cam: np.ndarray) -> np.ndarray:
-        """Project camera-frame points [N,3] to pixel coordinates [N,2] (u, v)."""
-        pts = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-        return np.stack([self.fx * pts[:, 0] / pts[:, 2] + self.cx, self.fy * pts[:, 1] / pts[:, 2] + self.cy], axis=1)
 
 
 def default_hand_to_camera(offset_x: float = 0.06, flange_offset: float = 0.025, pitch_deg: float = 10.0) -> np.ndarray:

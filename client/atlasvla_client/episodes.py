@@ -1,14 +1,15 @@
-"""Torch-free writer of the project's demonstration schema (one HDF5 file per episode, plus ``index.json``).
+"""The project's demonstration schema, written with numpy and h5py only (no torch): one HDF5 file per episode
+plus ``index.json``.
 
-The schema is the one :mod:`atlasvla.training.dataset` documents and reads (``read_episode``, ``load_index``); its
-format name, schema version and action names come from :mod:`atlasvla_client.contract`, which the training
-package imports too. This module exists because the LIBERO venv has neither torch nor the ``atlasvla`` package: it
-writes the same files with numpy and h5py only. The tests read what it writes with the training reader.
+The schema is documented (and read: ``read_episode``, ``load_index``) by :mod:`atlasvla.training.dataset`, which
+writes through this module; its format name, schema version and action names come from
+:mod:`atlasvla_client.contract`. It lives in the client so that simulator venvs without torch (LIBERO's) write
+the same files.
 
-API: :func:`write_episode` (same keywords as the training writer), :func:`is_complete`, :func:`episode_path`,
-:func:`remove_stale_temporaries`, :func:`write_index`.
+API: :func:`write_episode`, :func:`is_complete`, :func:`episode_path`, :func:`remove_stale_temporaries`,
+:func:`write_index`, :func:`read_header`; :class:`DatasetError` for anything the schema does not allow.
 Writes go to a temporary file in the same directory and are renamed into place, so a reader never sees half a file.
-h5py (the ``libero`` extra) is imported by the functions that open files, not at import.
+h5py is imported by the functions that open files, not at import.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from numpy.typing import ArrayLike
 from atlasvla_client.contract import ACTION_NAMES, EPISODE_FORMAT, EPISODE_SCHEMA_VERSION
 
 __all__ = [
+    "DatasetError",
     "INDEX_NAME",
     "INTRINSICS_KEYS",
     "episode_path",
@@ -41,6 +43,10 @@ _EPISODE_RE = re.compile(r"^episode_(\d{6,})\.h5$")
 _TMP_RE = re.compile(r"^\.episode_\d{6,}\.h5\..*\.tmp$")
 
 
+class DatasetError(ValueError):
+    """An episode file is missing, incomplete, of another schema version, or malformed."""
+
+
 def episode_path(directory: str, index: int) -> str:
     """``DIR/episode_NNNNNN.h5`` of episode ``index``."""
     return os.path.join(directory, f"episode_{int(index):06d}.h5")
@@ -54,7 +60,7 @@ def _intrinsics(intrinsics: Any) -> Dict[str, float]:
     else:
         arr = np.asarray(intrinsics, dtype=np.float64).reshape(-1)
         if arr.shape != (6,):
-            raise ValueError(f"intrinsics must have fx, fy, cx, cy, width, height; got {arr.shape}")
+            raise DatasetError(f"intrinsics must have fx, fy, cx, cy, width, height; got {arr.shape}")
         d = dict(zip(INTRINSICS_KEYS, map(float, arr)))
     return d
 
@@ -101,8 +107,8 @@ def write_episode(
     """Validate and write one episode atomically; returns ``path``.
 
     ``depth`` is float metres [T, H, W]; ``depth_format`` "uint16" stores millimetres (rounded, clipped to
-    65.535 m, non-positive / non-finite -> 0), "float32" stores metres. Raises ``ValueError`` on a shape or dtype
-    that the schema does not allow.
+    65.535 m, non-positive / non-finite -> 0), "float32" stores metres. Raises on a shape or dtype
+    that the schema does not allow (``DatasetError``).
     """
     import h5py
 
@@ -110,10 +116,10 @@ def write_episode(
         raise ValueError("depth_format must be 'uint16' or 'float32'")
     rgb = np.ascontiguousarray(wrist_rgb)
     if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
-        raise ValueError(f"wrist_rgb must be uint8 [T,H,W,3], got {rgb.dtype} {rgb.shape}")
+        raise DatasetError(f"wrist_rgb must be uint8 [T,H,W,3], got {rgb.dtype} {rgb.shape}")
     n, h, w = rgb.shape[:3]
     if n == 0:
-        raise ValueError("an episode needs at least one step")
+        raise DatasetError("an episode needs at least one step")
     arrays: Dict[str, np.ndarray] = dict(
         depth=np.asarray(depth, dtype=np.float32),
         ee_pose=np.asarray(ee_pose, dtype=np.float64),
@@ -124,13 +130,13 @@ def write_episode(
     expect = dict(depth=(n, h, w), ee_pose=(n, 4, 4), gripper=(n,), joints=(n, 7), actions=(n, 7))
     for name, shape in expect.items():
         if arrays[name].shape != shape:
-            raise ValueError(f"{name} must have shape {list(shape)}, got {list(arrays[name].shape)}")
+            raise DatasetError(f"{name} must have shape {list(shape)}, got {list(arrays[name].shape)}")
     intr = _intrinsics(intrinsics)
     if (int(intr["height"]), int(intr["width"])) != (h, w):
-        raise ValueError(f"intrinsics are for {int(intr['width'])}x{int(intr['height'])} but frames are {w}x{h}")
+        raise DatasetError(f"intrinsics are for {int(intr['width'])}x{int(intr['height'])} but frames are {w}x{h}")
     t_h2e = np.asarray(hand_to_camera, dtype=np.float64)
     if t_h2e.shape != (4, 4):
-        raise ValueError(f"hand_to_camera must be 4x4, got {list(t_h2e.shape)}")
+        raise DatasetError(f"hand_to_camera must be 4x4, got {list(t_h2e.shape)}")
 
     directory = os.path.dirname(os.path.abspath(path))
     os.makedirs(directory, exist_ok=True)
@@ -220,6 +226,7 @@ def remove_stale_temporaries(directory: str) -> List[str]:
 def write_index(directory: str) -> Dict[str, Any]:
     """Scan ``directory`` and atomically write ``index.json`` over its complete episodes (the structure
     ``atlasvla.training.dataset.load_index`` reads)."""
+    os.makedirs(directory, exist_ok=True)
     numbered = sorted((int(m.group(1)), n) for n in os.listdir(directory) if (m := _EPISODE_RE.match(n)) is not None)
     entries = []
     tasks: Dict[str, int] = {}
