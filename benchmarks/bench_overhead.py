@@ -21,8 +21,16 @@ Two floors run in the same run, on the same payload, interleaved round by round 
   ``pip install openpi-client openpi-server``); without it that column is skipped;
 - a bare ``grpc.aio`` bidi stream that echoes the request bytes (no protobuf parsing, no work).
 
-Target: service overhead p50 <= openpi's no-work round trip p50. Prints a table and a JSON document (also
-written to ``--json``).
+and the same two with the same work as the model (``--work-ms``, default the service's median model time,
+measured first): openpi's policy and the echo's handler (on a worker thread, as the service's) run a busy numpy
+loop that long (the echo once more with the work on the event loop's thread: the cost of the hop), and their
+overhead is the round trip minus the work they report (openpi's
+``server_timing.infer_ms``). A process that computes for tens of milliseconds answers its next message from cold
+caches and sleeping threads, which costs both floors about a millisecond more than back-to-back no-work calls do,
+so "same work" is the like-for-like floor of a model-serving round trip.
+
+Target: service overhead p50 <= openpi's no-work round trip p50 (reported too: against openpi at the same
+work). Prints a table and a JSON document (also written to ``--json``).
 """
 
 from __future__ import annotations
@@ -56,13 +64,19 @@ ECHO_METHOD = "/bench.Echo/Stream"
 # The openpi side, run by --openpi-python: a no-work policy behind openpi's own server class (only `run` is
 # overridden, to bind port 0 and print the port), and openpi's own client timing `infer` round trips.
 OPENPI_SERVER = r"""
-import asyncio, sys
+import asyncio, sys, time
 import numpy as np
 import websockets.asyncio.server as _server
 from openpi_server.websocket_policy_server import WebsocketPolicyServer, _health_check
 
-class NoWork:
+WORK_S = float(sys.argv[1]) / 1000 if len(sys.argv) > 1 else 0.0
+A = np.random.default_rng(0).standard_normal((256, 256)).astype(np.float32)
+
+class NoWork:  # no work, or (argv[1] ms) a busy numpy loop that long, like a model's compute
     def infer(self, obs):
+        t0 = time.perf_counter()
+        while time.perf_counter() - t0 < WORK_S:
+            A @ A
         return {"actions": np.zeros((16, 7), np.float32)}
     def reset(self):
         pass
@@ -92,8 +106,9 @@ for _ in range(5):
 out = []
 for _ in range(n):
     t0 = time.perf_counter()
-    client.infer(obs)
-    out.append((time.perf_counter() - t0) * 1e3)
+    r = client.infer(obs)
+    rtt = (time.perf_counter() - t0) * 1e3
+    out.append(rtt - r["server_timing"]["infer_ms"])  # the server's own policy time is not overhead
 print(json.dumps(out))
 """
 
@@ -152,13 +167,35 @@ async def service_round(target: str, img: pb.Image, n: int, seed: int) -> list[t
 # --- the bare grpc.aio echo ------------------------------------------------------------------------------
 
 
-def run_echo_server() -> None:
-    """``--echo-server``: a grpc.aio server with one bidi method that writes back each request's bytes."""
+def busy(seconds: float) -> float:
+    """A busy numpy loop of ``seconds`` (a model's compute: it takes the core and the caches); its duration."""
+    a = np.random.default_rng(0).standard_normal((256, 256)).astype(np.float32)
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a @ a
+    return time.perf_counter() - t0
+
+
+def run_echo_server(work_ms: float, inline: bool) -> None:
+    """``--echo-server W``: a grpc.aio server with one bidi method that writes back each request's bytes;
+    with W > 0 it first runs W ms of busy work on a worker thread (the service's thread hop; on the event loop's
+    thread with ``inline``) and prefixes the reply with the work's duration (float64 seconds)."""
+    import concurrent.futures
+
     import grpc
 
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+
     async def echo(request_iterator: Any, context: Any) -> Any:
+        loop = asyncio.get_running_loop()
         async for msg in request_iterator:
-            yield msg
+            if work_ms <= 0:
+                yield msg
+            elif inline:
+                yield np.float64(busy(work_ms / 1000)).tobytes() + msg
+            else:
+                took = await loop.run_in_executor(pool, busy, work_ms / 1000)
+                yield np.float64(took).tobytes() + msg
 
     async def main() -> None:
         server = grpc.aio.server(options=[("grpc.max_receive_message_length", 64 << 20)])
@@ -174,7 +211,8 @@ def run_echo_server() -> None:
     asyncio.run(main())
 
 
-async def echo_round(target: str, data: bytes, n: int) -> list[float]:
+async def echo_round(target: str, data: bytes, n: int, with_work: bool = False) -> list[float]:
+    """Round trips in ms (minus the server's reported work with ``with_work``)."""
     import grpc
 
     out = []
@@ -183,8 +221,9 @@ async def echo_round(target: str, data: bytes, n: int) -> list[float]:
         for _ in range(n):
             t0 = time.perf_counter()
             await call.write(data)
-            await call.read()
-            out.append((time.perf_counter() - t0) * 1e3)
+            reply = await call.read()
+            rtt = (time.perf_counter() - t0) * 1e3
+            out.append(rtt - float(np.frombuffer(reply[:8], np.float64)[0]) * 1e3 if with_work else rtt)
         await call.done_writing()
     return out
 
@@ -285,12 +324,22 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--openpi-python", default=os.environ.get("OPENPI_PYTHON"), help="interpreter with openpi")
     ap.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the bundled one)")
     ap.add_argument("--json", default=None, help="also write the JSON result here")
-    ap.add_argument("--echo-server", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument(
+        "--work-ms",
+        type=float,
+        default=None,
+        help="busy work of the 'same work' floors (default: the service's median model time, measured first)",
+    )
+    ap.add_argument("--echo-server", type=float, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--inline", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    if args.echo_server:
-        run_echo_server()
+    if args.echo_server is not None:
+        run_echo_server(args.echo_server, args.inline)
         return 0
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    # the floors' busy work runs on one core, as the model's (--threads 1): no BLAS threads spinning beside it
+    for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS"):
+        os.environ.setdefault(var, str(args.threads))
     if args.checkpoint is None:
         from atlasvla.model.policy import DEFAULT_CHECKPOINT
 
@@ -311,12 +360,21 @@ def main(argv: Optional[list[str]] = None) -> int:
     )
     serve = ["--threads", str(args.threads), "--log-level", "WARNING", "--drain-grace-s", "2"]
     srv, target = start_server(args.checkpoint, 180, serve_args=serve, stderr=subprocess.DEVNULL)
-    echo, echo_port = spawn_port_printer([sys.executable, os.path.abspath(__file__), "--echo-server"])
+    if args.work_ms is None:  # the floors' work: what the model takes on this machine now
+        warm = asyncio.run(service_round(target, imgs["raw"], 30, seed=99))
+        args.work_ms = float(np.median([r[1] for r in warm[5:]]))
+    result["work_ms"] = args.work_ms
+    me = [sys.executable, os.path.abspath(__file__), "--echo-server"]
+    echo, echo_port = spawn_port_printer([*me, "0"])
+    echo_w, echo_w_port = spawn_port_printer([*me, str(args.work_ms)])
+    echo_i, echo_i_port = spawn_port_printer([*me, str(args.work_ms), "--inline"])
     openpi: Optional[subprocess.Popen[str]] = None
-    openpi_port = 0
+    openpi_w: Optional[subprocess.Popen[str]] = None
+    openpi_port = openpi_w_port = 0
     files: dict[str, str] = {}
     if args.openpi_python:
         openpi, openpi_port = spawn_port_printer([args.openpi_python, "-c", OPENPI_SERVER])
+        openpi_w, openpi_w_port = spawn_port_printer([args.openpi_python, "-c", OPENPI_SERVER, str(args.work_ms)])
         import tempfile
 
         tmp = tempfile.mkdtemp(prefix="bench_overhead_")
@@ -326,23 +384,26 @@ def main(argv: Optional[list[str]] = None) -> int:
     service: dict[str, list[tuple[float, ...]]] = {k: [] for k in imgs}
     openpi_rtt: dict[str, list[float]] = {k: [] for k in imgs}
     echo_rtt: dict[str, list[float]] = {k: [] for k in imgs}
+    openpi_w_rtt: dict[str, list[float]] = {k: [] for k in imgs}
+    echo_w_rtt: dict[str, list[float]] = {k: [] for k in imgs}
+    echo_i_rtt: dict[str, list[float]] = {k: [] for k in imgs}
     try:
         for r in range(args.rounds):
             for kind, img in imgs.items():
                 print(f"round {r + 1}/{args.rounds} {kind} ...", file=sys.stderr, flush=True)
                 rows = asyncio.run(service_round(target, img, per_round + args.warmup, seed=r))
                 service[kind] += rows[args.warmup :]
-                echo_rtt[kind] += asyncio.run(
-                    echo_round(f"127.0.0.1:{echo_port}", step_request(img, "e", 0).SerializeToString(), per_round)
-                )
+                data = step_request(img, "e", 0).SerializeToString()
+                echo_rtt[kind] += asyncio.run(echo_round(f"127.0.0.1:{echo_port}", data, per_round))
+                echo_w_rtt[kind] += asyncio.run(echo_round(f"127.0.0.1:{echo_w_port}", data, per_round, True))
+                echo_i_rtt[kind] += asyncio.run(echo_round(f"127.0.0.1:{echo_i_port}", data, per_round, True))
                 if openpi is not None:
-                    cmd = [args.openpi_python, "-c", OPENPI_CLIENT, str(openpi_port), kind, files[kind], str(per_round)]
-                    openpi_rtt[kind] += json.loads(
-                        subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-                    )
+                    for port, into in ((openpi_port, openpi_rtt), (openpi_w_port, openpi_w_rtt)):
+                        cmd = [args.openpi_python, "-c", OPENPI_CLIENT, str(port), kind, files[kind], str(per_round)]
+                        into[kind] += json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
     finally:
         stop_server(srv)
-        for p in (echo, openpi):
+        for p in (echo, echo_w, echo_i, openpi, openpi_w):
             if p is not None:
                 p.terminate()
                 p.wait(10)
@@ -365,11 +426,17 @@ def main(argv: Optional[list[str]] = None) -> int:
             round_trip_minus_server_total=summary(rtt - total),
             server_after_model=summary(total - model - pre - queue),  # hop back + response build
             grpc_echo_round_trip=summary(echo_rtt[kind]),
+            grpc_echo_same_work_overhead=summary(echo_w_rtt[kind]),
+            grpc_echo_same_work_inline_overhead=summary(echo_i_rtt[kind]),
         )
         if openpi is not None:
             row["openpi_no_work_round_trip"] = summary(openpi_rtt[kind])
+            row["openpi_same_work_overhead"] = summary(openpi_w_rtt[kind])
             row["overhead_over_openpi_p50"] = row["overhead"]["p50_ms"] / row["openpi_no_work_round_trip"]["p50_ms"]
             row["target_overhead_le_openpi"] = bool(row["overhead_over_openpi_p50"] <= 1.0)
+            same = row["overhead"]["p50_ms"] / row["openpi_same_work_overhead"]["p50_ms"]
+            row["overhead_over_openpi_same_work_p50"] = same
+            row["overhead_le_openpi_same_work"] = bool(same <= 1.0)
         table[kind] = row
     result["results"] = table
     result["load_avg_end"] = list(os.getloadavg())
@@ -390,6 +457,9 @@ def main(argv: Optional[list[str]] = None) -> int:
         ("round_trip_minus_server_total", "  transport (rtt - server total)"),
         ("openpi_no_work_round_trip", "openpi websocket, no work"),
         ("grpc_echo_round_trip", "bare grpc.aio bidi echo"),
+        ("openpi_same_work_overhead", "openpi, same work: rtt - infer"),
+        ("grpc_echo_same_work_inline_overhead", "grpc.aio echo, same work inline"),
+        ("grpc_echo_same_work_overhead", "grpc.aio echo, same work on a thread"),
     ]
     print(f"{'':<34}" + "".join(f"{k:>18}" for k in imgs))
     for key, label in keys:
@@ -402,6 +472,11 @@ def main(argv: Optional[list[str]] = None) -> int:
             f"{'overhead / openpi (p50)':<34}"
             + "".join(f"{table[k]['overhead_over_openpi_p50']:>17.2f}x" for k in imgs)
             + "   target <= 1"
+        )
+        print(
+            f"{'overhead / openpi same work (p50)':<34}"
+            + "".join(f"{table[k]['overhead_over_openpi_same_work_p50']:>17.2f}x" for k in imgs)
+            + f"   (work {args.work_ms:.1f} ms)"
         )
     c = split["common"]
     print(
