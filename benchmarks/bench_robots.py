@@ -271,7 +271,7 @@ class Searcher:
 
 def serve_args(args: argparse.Namespace, max_batch: int, wait_ms: float) -> list[str]:
     out = ["--max-batch", str(max_batch), "--max-batch-wait-ms", str(wait_ms), "--threads", str(args.threads)]
-    out += ["--precision", args.precision]
+    out += ["--precision", args.precision, "--inference-workers", str(args.workers)]
     out += ["--max-episodes", str(max(64, 2 * args.max_robots)), "--log-level", "WARNING", "--drain-grace-s", "2"]
     return out
 
@@ -338,6 +338,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--sweep-wait-ms", default="", help="... and each of these --max-batch-wait-ms values")
     ap.add_argument("--threads", type=int, default=1, help="server torch threads")
     ap.add_argument("--precision", default="float32", choices=["float32", "bfloat16"], help="server --precision")
+    ap.add_argument("--workers", type=int, default=1, help="server --inference-workers")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the JSON result here")
     args = ap.parse_args(argv)
@@ -364,6 +365,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         max_batch_wait_ms=args.max_batch_wait_ms,
         threads=args.threads,
         precision=args.precision,
+        inference_workers=args.workers,
         cpu_count=os.cpu_count(),
         python=platform.python_version(),
         load_avg_start=list(os.getloadavg()),

@@ -1,4 +1,4 @@
-"""Cross-episode batching: one inference worker thread owns the model.
+"""Cross-episode batching over one or more inference worker threads that share the model.
 
 Coroutines on the event loop submit steps (``await batcher.step(state, obs, key=episode_id, sample=...)``);
 the worker thread takes the first waiting step, gathers more steps of other episodes (up to ``max_batch``,
@@ -13,8 +13,11 @@ episodes that stepped within the last second (or are being validated right now).
 never waits, and ``max_batch=1`` disables batching entirely. Diffusion noise is seeded per (episode seed,
 step), so batched and unbatched stepping give the same actions (tested).
 
-Anything else that touches the model (loading it, ``new_state``, ``world_map``) also runs on the worker
-through :meth:`Batcher.call`, so the model is never used from two threads.
+With ``workers > 1`` each episode has a home worker (the one with the fewest episodes when it first steps; kept
+until ``forget``), and each worker batches only its own episodes, so two batches run at once on two cores: the
+model's forward pass only reads the shared weights (the kept weight copies of ``layers.derived`` are computed
+idempotently), and every episode's state is its own. Loading the policy and the other calls
+(:meth:`Batcher.call`: ``new_state``, ``world_map``) run on worker 0, between its batches.
 """
 
 from __future__ import annotations
@@ -106,8 +109,21 @@ def _resolve(future: asyncio.Future[Any], result: Any, exc: Optional[BaseExcepti
         future.set_result(result)
 
 
+class _Worker:
+    """One inference thread's queue and batching hints."""
+
+    def __init__(self, index: int) -> None:
+        self.index = index
+        self.q: queue.SimpleQueue[_Item] = queue.SimpleQueue()
+        self.thread: Optional[threading.Thread] = None
+        self.recent: dict[str, float] = {}  # episode id -> when it last stepped here (perf_counter)
+        self.incoming = 0  # steps for this worker received but not yet queued (being validated)
+        self.homed = 0  # episodes whose home this is
+
+
 class Batcher:
-    """The one inference worker thread: it loads the policy with ``loader`` and serves steps and calls."""
+    """Inference worker threads (``workers``, ``threads`` torch threads each): worker 0 loads the policy with
+    ``loader``; all of them serve steps, worker 0 also the calls."""
 
     def __init__(
         self,
@@ -116,27 +132,59 @@ class Batcher:
         max_batch: int = 8,
         max_wait_ms: float = 2.0,
         threads: int = 2,
+        workers: Union[int, Callable[[AtlasPolicy], int]] = 1,
         on_batch: Optional[Callable[[int, float], None]] = None,
     ) -> None:
         self._loader = loader
         self.max_batch = max(1, int(max_batch))
         self.max_wait_s = max(0.0, float(max_wait_ms)) / 1000.0
         self.threads = int(threads)
-        self.on_batch = on_batch  # called in the worker with (batch_size, model seconds)
-        self.policy: Optional[AtlasPolicy] = None  # set on the worker once loaded
-        self._q: queue.SimpleQueue[_Item] = queue.SimpleQueue()
-        self._thread: Optional[threading.Thread] = None
-        self._recent: dict[str, float] = {}  # episode id -> when it last stepped (perf_counter)
-        self._incoming = 0  # steps received but not yet queued (being validated); a batching hint
+        self.on_batch = on_batch  # called in a worker with (batch_size, model seconds)
+        self.policy: Optional[AtlasPolicy] = None  # set on worker 0 once loaded
+        # a count, or a function of the loaded policy that gives it (the extra workers start once it is loaded)
+        self._choose_workers = workers if callable(workers) else None
+        self._workers = [_Worker(i) for i in range(1 if callable(workers) else max(1, int(workers)))]
+        self._home: dict[str, _Worker] = {}  # episode id -> its worker
         self._lock = threading.Lock()
         self._stopped = False
         self.loaded = threading.Event()
         self.load_error: Optional[BaseException] = None
 
+    @property
+    def workers(self) -> int:
+        return len(self._workers)
+
+    @property
+    def started(self) -> bool:
+        return self._workers[0].thread is not None
+
+    def queued(self) -> int:
+        """Steps and calls waiting on the workers' queues (approximate while they run)."""
+        return sum(w.q.qsize() for w in self._workers)
+
     # -- lifecycle -------------------------------------------------------------------------------
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._run, name="atlasvla-inference", daemon=True)
-        self._thread.start()
+        for w in self._workers:
+            self._start_worker(w)
+
+    def _start_worker(self, w: _Worker) -> None:
+        name = "atlasvla-inference" if w.index == 0 else f"atlasvla-inference-{w.index}"
+        w.thread = threading.Thread(target=self._run, args=(w,), name=name, daemon=True)
+        w.thread.start()
+
+    def _add_workers(self, policy: AtlasPolicy) -> None:
+        """With a worker count chosen by the loaded policy: start the extra workers (on worker 0, after loading)."""
+        if self._choose_workers is None:
+            return
+        n = max(1, int(self._choose_workers(policy)))
+        if self._stopped:
+            return
+        extra = [_Worker(i) for i in range(len(self._workers), n)]
+        with self._lock:
+            self._workers = self._workers + extra
+        for w in extra:
+            self._start_worker(w)
+        log.info("%d inference worker%s", n, "s" if n > 1 else "")
 
     async def wait_loaded(self) -> AtlasPolicy:
         """The loaded policy; raises what the loader raised."""
@@ -150,20 +198,44 @@ class Batcher:
     def stop(self, timeout: Optional[float] = 30.0) -> None:
         """Finish everything queued, then end the worker thread."""
         self._stopped = True
-        self._q.put(_STOP)
-        if self._thread is not None:
-            self._thread.join(timeout)
+        for w in self._workers:
+            w.q.put(_STOP)
+        end = None if timeout is None else time.monotonic() + timeout
+        for w in self._workers:
+            if w.thread is not None:
+                w.thread.join(None if end is None else max(0.0, end - time.monotonic()))
 
     # -- hints -------------------------------------------------------------------------------------
-    def incoming(self, delta: int) -> None:
-        """Steps being validated right now (+1 before, -1 after): the worker waits for them to batch."""
+    def incoming(self, delta: int, key: str = "") -> None:
+        """Steps of episode ``key`` being validated right now (+1 before, -1 after): its worker waits for them
+        to batch."""
         with self._lock:
-            self._incoming += delta
+            self._route(key).incoming += delta
 
     def forget(self, key: str) -> None:
-        """An episode ended: stop expecting steps from it."""
+        """An episode ended: stop expecting steps from it and free its place on its worker."""
         with self._lock:
-            self._recent.pop(key, None)
+            home = self._home.pop(key, None)
+            if home is not None:
+                home.homed -= 1
+            for w in self._workers:
+                w.recent.pop(key, None)
+
+    def home_of(self, key: str) -> int:
+        """The index of episode ``key``'s worker (assigning one if it has none)."""
+        with self._lock:
+            return self._route(key).index
+
+    def _route(self, key: str) -> _Worker:
+        """Episode ``key``'s worker; a new episode goes to the worker with the fewest. Called under _lock."""
+        if len(self._workers) == 1 or not key:
+            return self._workers[0]
+        w = self._home.get(key)
+        if w is None:
+            w = min(self._workers, key=lambda x: (x.homed, x.index))
+            self._home[key] = w
+            w.homed += 1
+        return w
 
     # -- submission ------------------------------------------------------------------------------
     async def step(self, state: PolicyState, obs: Observation, key: str, sample: bool = True) -> StepResult:
@@ -173,7 +245,9 @@ class Batcher:
             raise BatcherStopped("inference worker stopped")
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[StepResult] = loop.create_future()
-        self._q.put(_StepItem(state, obs, key, sample, loop, fut))
+        with self._lock:
+            w = self._route(key)
+        w.q.put(_StepItem(state, obs, key, sample, loop, fut))
         return await fut
 
     async def call(self, fn: Callable[[AtlasPolicy], _T]) -> _T:
@@ -182,39 +256,48 @@ class Batcher:
             raise BatcherStopped("inference worker stopped")
         loop = asyncio.get_running_loop()
         fut: asyncio.Future[_T] = loop.create_future()
-        self._q.put(_CallItem(fn, loop, fut))
+        self._workers[0].q.put(_CallItem(fn, loop, fut))
         return await fut
 
     # -- worker ----------------------------------------------------------------------------------
-    def _expected(self, now: float) -> int:
+    def _expected(self, w: _Worker, now: float) -> int:
         with self._lock:
             recent = 0
             stale = []
-            for k, t in self._recent.items():
+            for k, t in w.recent.items():
                 if now - t <= _RECENT_WINDOW_S:
                     recent += 1
                 else:
                     stale.append(k)
             for k in stale:
-                del self._recent[k]
-            return max(recent, self._incoming)
+                del w.recent[k]
+            return max(recent, w.incoming)
 
-    def _run(self) -> None:
+    def _run(self, w: _Worker) -> None:
         torch.set_num_threads(self.threads)
-        try:
-            with torch.no_grad():
-                policy = self._loader()
-        except BaseException as exc:  # reported to the server, which exits
-            log.debug("loading the policy failed", exc_info=True)
-            self.load_error = exc
+        if w.index == 0:
+            try:
+                with torch.no_grad():
+                    policy = self._loader()
+            except BaseException as exc:  # reported to the server, which exits
+                log.debug("loading the policy failed", exc_info=True)
+                self.load_error = exc
+                self.loaded.set()
+                self._drain_failed(w)
+                return
+            self.policy = policy
+            self._add_workers(policy)
             self.loaded.set()
-            self._drain_failed()
-            return
-        self.policy = policy
-        self.loaded.set()
+        else:
+            self.loaded.wait()
+            if self.policy is None:
+                self._drain_failed(w)
+                return
+            policy = self.policy
         deferred: list[_CallItem[Any]] = []
+        q = w.q
         while True:
-            item = self._q.get()
+            item = q.get()
             if item is None:  # _STOP
                 break
             if isinstance(item, _CallItem):
@@ -226,12 +309,12 @@ class Batcher:
                 deadline = item.enqueued + self.max_wait_s
                 while len(batch) < self.max_batch:
                     now = time.perf_counter()
-                    target = min(self.max_batch, self._expected(now))
+                    target = min(self.max_batch, self._expected(w, now))
                     try:
                         if len(batch) >= target or now >= deadline:
-                            nxt = self._q.get_nowait()
+                            nxt = q.get_nowait()
                         else:
-                            nxt = self._q.get(timeout=max(0.0, deadline - now))
+                            nxt = q.get(timeout=max(0.0, deadline - now))
                     except queue.Empty:
                         if len(batch) >= target or time.perf_counter() >= deadline:
                             break
@@ -243,7 +326,7 @@ class Batcher:
                         deferred.append(nxt)
                         continue
                     batch.append(nxt)
-            self._run_gathered(policy, batch)
+            self._run_gathered(policy, w, batch)
             for c in deferred:
                 self._run_call(policy, c)
             deferred.clear()
@@ -252,19 +335,19 @@ class Batcher:
         # finish anything still queued after the stop sentinel (in-flight steps complete)
         while True:
             try:
-                nxt = self._q.get_nowait()
+                nxt = q.get_nowait()
             except queue.Empty:
                 break
             if isinstance(nxt, _CallItem):
                 self._run_call(policy, nxt)
             elif isinstance(nxt, _StepItem):
-                self._run_batch(policy, [nxt])
+                self._run_batch(policy, w, [nxt])
 
-    def _drain_failed(self) -> None:
-        """After a failed load: fail every submission with BatcherStopped until stopped."""
+    def _drain_failed(self, w: _Worker) -> None:
+        """After a failed load: fail every submission to ``w`` with BatcherStopped until stopped."""
         while True:
             try:
-                it = self._q.get(timeout=0.1 if not self._stopped else 0)
+                it = w.q.get(timeout=0.1 if not self._stopped else 0)
             except queue.Empty:
                 if self._stopped:
                     return
@@ -282,10 +365,10 @@ class Batcher:
             return
         item.loop.call_soon_threadsafe(_resolve, item.future, res, None)
 
-    def _run_gathered(self, policy: AtlasPolicy, batch: list[_StepItem]) -> None:
+    def _run_gathered(self, policy: AtlasPolicy, w: _Worker, batch: list[_StepItem]) -> None:
         """Run the gathered steps as one ``policy.step``: perception and both memory updates for all of them,
         the action expert for those that sample."""
-        self._run_batch(policy, batch)
+        self._run_batch(policy, w, batch)
 
     def _forward(self, policy: AtlasPolicy, batch: list[_StepItem]) -> list[StepResult]:
         """One ``policy.step`` over ``batch`` (sampling and memory-only steps together)."""
@@ -313,7 +396,7 @@ class Batcher:
             for i, it in enumerate(batch)
         ]
 
-    def _run_batch(self, policy: AtlasPolicy, batch: list[_StepItem]) -> None:
+    def _run_batch(self, policy: AtlasPolicy, w: _Worker, batch: list[_StepItem]) -> None:
         try:
             results = self._forward(policy, batch)
         except BaseException as exc:
@@ -324,12 +407,12 @@ class Batcher:
             # isolate the failure: step each episode alone so only the culprit fails
             log.warning("batched step of %d failed (%s); retrying one by one", len(batch), exc)
             for it in batch:
-                self._run_batch(policy, [it])
+                self._run_batch(policy, w, [it])
             return
         now = time.perf_counter()
         with self._lock:
             for it in batch:
-                self._recent[it.key] = now
+                w.recent[it.key] = now
         for it, res in zip(batch, results):
             it.loop.call_soon_threadsafe(_resolve, it.future, res, None)
         if self.on_batch is not None:

@@ -55,6 +55,23 @@ def resolve_device(name: str) -> str:
     return name
 
 
+def auto_workers(threads: int, cores: Optional[int] = None) -> Callable[[AtlasPolicy], int]:
+    """``--inference-workers 0``: the worker count for the loaded policy. ONNX Runtime runs each part without the
+    GIL, so two workers batching different episodes use two cores (measured: 14 robots per server against 10 with
+    one, 2 cores); torch's eager small ops hold the GIL, and two workers were slower than one (4 robots
+    against 6). More than 2 is not measured."""
+
+    def choose(policy: AtlasPolicy) -> int:
+        from atlasvla.model.onnx_runtime import runtime_of
+
+        if runtime_of(policy) != "onnx":
+            return 1
+        n = cores if cores is not None else (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
+        return max(1, min(2, n // max(1, threads)))
+
+    return choose
+
+
 def load_policy(settings: ServerSettings) -> AtlasPolicy:
     """The policy the settings ask for: ``checkpoint``, else an untrained ``preset``, else the bundled default,
     on ``settings.device``."""
@@ -155,6 +172,7 @@ class PolicyServer:
             max_batch=settings.max_batch,
             max_wait_ms=settings.max_batch_wait_ms,
             threads=settings.threads,
+            workers=settings.inference_workers or auto_workers(settings.threads),
             on_batch=lambda n, s: self.metrics.batch_size.observe(n),
         )
         self.servicer = PolicyServicer(settings, self.batcher, self.store, self.metrics, self.tokens)

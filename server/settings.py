@@ -43,7 +43,14 @@ class ServerSettings(BaseSettings):
         2.0, ge=0, description="longest time the first step of a batch waits for more episodes"
     )
     # 1 by default, for small machines shared with other work; raise it on machines with more cores.
-    threads: int = Field(1, ge=1, description="torch intra-op threads of the inference worker")
+    threads: int = Field(1, ge=1, description="torch intra-op threads of each inference worker")
+    inference_workers: int = Field(
+        0,
+        ge=0,
+        description="inference worker threads sharing the model; each batches its own episodes, so batches of "
+        "different episodes run at once. 0 = auto: with ONNX Runtime (which releases the GIL) as many as the cores "
+        "hold at --threads each, at most 2; with torch 1 (its small ops hold the GIL, two workers were slower)",
+    )
     runtime: str = Field(
         "auto",
         pattern=r"^(auto|torch|onnx)$",

@@ -4,6 +4,7 @@ steps grouped apart from sampling steps, and failures reaching exactly the calle
 from __future__ import annotations
 
 import asyncio
+import threading
 from dataclasses import fields
 from typing import Any, Awaitable, Callable, Sequence
 
@@ -49,7 +50,7 @@ def run(policy, body: Callable[[Batcher], Awaitable[Any]], start: bool = True, *
         try:
             return await body(batcher)
         finally:
-            if batcher._thread is None:
+            if not batcher.started:
                 batcher.start()  # so that stop() finds a worker to end
             await asyncio.get_running_loop().run_in_executor(None, batcher.stop)
 
@@ -194,3 +195,60 @@ def test_stop_finishes_queued_steps_then_refuses_more(policy):
             await batcher.step(state, observation(11, 1), key="ep11")
 
     asyncio.run(main())
+
+
+def test_two_workers_split_the_episodes_and_each_gets_the_actions_it_gets_alone(policy):
+    """With two inference workers four episodes get two homes each, both workers run batches (of their own
+    episodes only), and every episode's chunk and memories are those of stepping it alone; ending an episode
+    frees its place, so the next new episode goes to that worker."""
+    seeds = (11, 12, 13, 14)
+    states = [policy.new_state([spec(s)]) for s in seeds]
+    ran_on: dict[str, set[str]] = {}
+
+    async def body(batcher: Batcher) -> tuple[list[Any], list[int], int]:
+        batcher.on_batch = lambda n, s: ran_on.setdefault(threading.current_thread().name, set()).add(str(n))
+        results: list[Any] = []
+        current = list(states)
+        for step in range(2):  # two steps each, so the homes stay put across steps
+            results = await asyncio.gather(
+                *(batcher.step(st, observation(s, step), key=f"ep{s}") for st, s in zip(current, seeds))
+            )
+            current = [r.state for r in results]
+        homes = [batcher.home_of(f"ep{s}") for s in seeds]
+        batcher.forget(f"ep{seeds[1]}")
+        return results, homes, batcher.home_of("new-episode")
+
+    got, homes, new_home = run(policy, body, workers=2)
+    assert sorted(homes) == [0, 0, 1, 1]
+    assert new_home == homes[1]  # the worker that lost an episode has the fewest
+    assert set(ran_on) == {"atlasvla-inference", "atlasvla-inference-1"}
+    for r, st, s in zip(got, states, seeds):
+        ref_state = policy.step(st, [observation(s, 0)]).state
+        alone = policy.step(ref_state, [observation(s, 1)])
+        np.testing.assert_allclose(r.actions, alone.actions[0], atol=1e-4, rtol=1e-4)
+        assert r.world_tokens == int(alone.world_tokens[0]) and r.ego_entries == int(alone.ego_entries[0])
+        assert r.batch_size <= 2  # a worker batches only its own two episodes
+
+
+def test_a_failed_load_fails_the_steps_of_every_worker(policy):
+    def loader() -> Any:
+        raise RuntimeError("no weights here")
+
+    async def body(batcher: Batcher) -> list[Any]:
+        batcher.start()
+        with pytest.raises(RuntimeError, match="no weights"):
+            await batcher.wait_loaded()
+        st = policy.new_state([spec(1)])
+        return await asyncio.gather(
+            *(batcher.step(st, observation(1, 0), key=f"ep{i}") for i in range(4)), return_exceptions=True
+        )
+
+    async def main() -> list[Any]:
+        batcher = Batcher(loader, threads=1, workers=2)
+        try:
+            return await body(batcher)
+        finally:
+            await asyncio.get_running_loop().run_in_executor(None, batcher.stop)
+
+    out = asyncio.run(main())
+    assert all(isinstance(e, BatcherStopped) for e in out), out

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import json
 import logging
+import threading
 
 import numpy as np
 import pytest
 
 from atlasvla.model.onnx_runtime import runtime_of
 from atlasvla.server.background import BackgroundServer
-from atlasvla.server.lifecycle import default_onnx_dir, load_policy
+from atlasvla.server.lifecycle import auto_workers, default_onnx_dir, load_policy
 
 from .server_helpers import actions_of, make_settings, run_stream, stub_for
 
@@ -74,3 +75,48 @@ def test_unknown_runtime_is_refused_by_the_settings():
 def test_default_onnx_folder_is_per_checkpoint_under_the_cache(monkeypatch, tmp_path):
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert default_onnx_dir("abc123") == tmp_path / "atlasvla" / "onnx" / "abc123"
+
+
+def test_auto_inference_workers_are_two_for_onnx_runtime_and_one_for_torch(exported):
+    onnx_policy = load_policy(make_settings(runtime="onnx", onnx_dir=str(exported), **TINY))
+    torch_policy = load_policy(make_settings(runtime="torch", **TINY))
+    assert auto_workers(1, cores=2)(onnx_policy) == 2
+    assert auto_workers(1, cores=8)(onnx_policy) == 2  # more is not measured
+    assert auto_workers(1, cores=1)(onnx_policy) == 1
+    assert auto_workers(2, cores=2)(onnx_policy) == 1  # two threads each fill the two cores
+    assert auto_workers(1, cores=8)(torch_policy) == 1
+
+
+def test_two_onnx_workers_serve_concurrent_robots_the_actions_each_gets_alone(exported):
+    """Four robots streaming at once through a server with two ONNX Runtime workers: the episodes are split over
+    both workers and each robot gets exactly the chunks it gets from a one-worker server alone."""
+    seeds = (21, 22, 23, 24)
+
+    def actions(workers: int, together: bool) -> dict[int, np.ndarray]:
+        s = make_settings(runtime="onnx", onnx_dir=str(exported), inference_workers=workers, **TINY)
+        out: dict[int, np.ndarray] = {}
+        with BackgroundServer(s, loader=lambda: load_policy(s)) as srv:
+            assert srv.server.batcher.workers == workers
+
+            def robot(seed: int) -> None:
+                stub, channel = stub_for(srv.target)
+                with channel:
+                    _, responses = run_stream(stub, seed=seed, steps=3)
+                out[seed] = np.stack([actions_of(r) for r in responses])
+
+            if together:
+                threads = [threading.Thread(target=robot, args=(seed,)) for seed in seeds]
+                for t in threads:
+                    t.start()
+                for t in threads:
+                    t.join(120)
+                homes = {srv.server.batcher.home_of(ep.episode_id) for ep in srv.server.store.episodes()}
+                assert homes == {0, 1}, homes
+            else:
+                for seed in seeds:
+                    robot(seed)
+        return out
+
+    alone, together = actions(1, together=False), actions(2, together=True)
+    for seed in seeds:
+        np.testing.assert_allclose(together[seed], alone[seed], atol=1e-5, rtol=0)

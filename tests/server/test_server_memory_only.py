@@ -144,9 +144,9 @@ def test_mixed_batch_gives_the_full_step_its_own_actions(make_server, policy):
         tf.start()
         tm.start()
         deadline = time.time() + 30
-        while srv.server.batcher._q.qsize() < 2 and time.time() < deadline:
+        while srv.server.batcher.queued() < 2 and time.time() < deadline:
             time.sleep(0.01)
-        assert srv.server.batcher._q.qsize() == 2
+        assert srv.server.batcher.queued() == 2
     finally:
         release.set()
         for t in threads:
