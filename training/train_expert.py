@@ -143,6 +143,9 @@ def train_expert(tc: ExpertTrainConfig) -> dict[str, Any]:
             raise SystemExit(
                 f"--init-from {tc.init_from} is not the parent {parent} that {run_dir.path} was started from"
             )
+        done = json.loads((run_dir.path / "meta.json").read_text())
+        if int(done.get("step", 0)) >= tc.steps:  # nothing left to train: skip caching the conditions
+            return {"steps": int(done["step"]), "final_loss": done.get("final_loss"), "out": str(run_dir.path)}
     cfg, stats = read_config(src)
     if tc.subgoal_final and not cfg.subgoal_final:  # a training-target option: the network is unchanged
         cfg = cfg.replace(subgoal_final=True)

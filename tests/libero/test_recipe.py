@@ -1,5 +1,6 @@
-"""training/recipes/libero-object.sh end to end at smoke size: collect, train with and without the world memory,
-serve each checkpoint and evaluate it by the LIBERO protocol through the service."""
+"""training/recipes/libero-object.sh end to end at smoke size: collect, train with and without the world memory
+(from scratch, then the action expert on cached conditions), serve each checkpoint and evaluate it by the LIBERO
+protocol through the service."""
 
 from __future__ import annotations
 
@@ -32,8 +33,10 @@ def test_the_libero_recipe_collects_trains_both_variants_and_evaluates_them_thro
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     assert len(list((work / "data").glob("episode_*.h5"))) == 2
     for variant in ("full", "noworld"):
+        scratch = json.loads((work / "runs" / f"{variant}-scratch" / "meta.json").read_text())
         meta = json.loads((work / "runs" / variant / "meta.json").read_text())
-        assert meta["step"] == 2
+        assert scratch["step"] == 2 and meta["step"] == 2
+        assert meta["stage"] == "expert" and meta["parent"] == str(work / "runs" / f"{variant}-scratch")
         cfg = json.loads((work / "runs" / variant / "config.json").read_text())
         assert cfg["no_world"] is (variant == "noworld")
         res = json.loads((work / f"eval-{variant}.json").read_text())

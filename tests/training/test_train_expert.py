@@ -154,6 +154,12 @@ def test_train_expert_cli_writes_a_checkpoint_with_the_parents_encoder_and_resum
     )
     assert wrong.returncode != 0 and "is not the parent" in wrong.stderr
     assert json.loads((out / "meta.json").read_text())["step"] == 6  # nothing was overwritten
+    # resuming a finished run trains nothing and caches nothing (a rerun recipe passes straight through)
+    before = (out / "model.safetensors").read_bytes()
+    again = subprocess.run(cmd + ["--steps", "6", "--resume"], env=env, timeout=300, capture_output=True, text=True)
+    assert again.returncode == 0 and "cached the conditions" not in again.stdout + again.stderr
+    assert json.loads(again.stdout.strip().splitlines()[-1])["steps"] == 6
+    assert (out / "model.safetensors").read_bytes() == before
     child = AtlasPolicy.from_checkpoint(out)
     assert child.stats == stats and child.config == cfg
     parent = dict(parent_model.named_parameters())

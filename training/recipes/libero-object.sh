@@ -3,6 +3,12 @@
 # official initial states), `tiny` trained from scratch with and without the world memory at the same budget,
 # and both evaluated through the policy service by the official protocol (10 tasks x 50 initial states).
 #
+# Training has the bundled pick-place checkpoint's two stages (docs/training.md): `atlasvla train` from scratch
+# (whole episodes, 8 per step: ~26 s a step on one core for LIBERO's ~120-step demonstrations), then
+# `atlasvla train-expert` on conditions cached from that frozen encoder (~0.9 s a step after caching ~9 steps/s).
+# At the defaults that is about 2.2 h + 1.8 h + 1 h of one core per variant, and each evaluation 3 to 5 h of one
+# core (up to 280 steps per episode x 500 episodes, the simulator's render included).
+#
 #   training/recipes/libero-object.sh [WORK_DIR]        WORK_DIR default: ./libero-object-run
 #
 # Every stage resumes: collection skips complete episodes, training resumes from its last save, evaluation
@@ -10,7 +16,8 @@
 # interruption. Needs the main venv (`make setup`) and the LIBERO venv (`make libero-venv`).
 #
 # Environment:
-#   STEPS      optimizer steps of each training run (default 6000)
+#   SCRATCH_STEPS  optimizer steps of `atlasvla train` from scratch, per variant (default 300)
+#   EXPERT_STEPS   optimizer steps of `atlasvla train-expert` after it, per variant (default 4000)
 #   WORKERS    simulator processes for collection and evaluation (default 1)
 #   THREADS    torch threads of training and of each server (default 1)
 #   SMOKE=1    every stage with tiny counts (1 task, 2 demonstrations, 2 steps, 1 short episode): checks the
@@ -20,7 +27,8 @@ root="$(cd "$(dirname "$0")/../.." && pwd)"
 work="$(realpath -m "${1:-libero-object-run}")"
 venv="${VENV:-$root/.venv}"
 libero_py="${LIBERO_PYTHON:-$root/.venv-libero/bin/python}"
-STEPS=${STEPS:-6000}
+SCRATCH_STEPS=${SCRATCH_STEPS:-300}
+EXPERT_STEPS=${EXPERT_STEPS:-4000}
 WORKERS=${WORKERS:-1}
 THREADS=${THREADS:-1}
 TASKS=0-9
@@ -29,7 +37,8 @@ INIT_STATES=0-49
 EVAL_EXTRA=()
 TRAIN_EXTRA=()
 if [[ ${SMOKE:-0} == 1 ]]; then
-    STEPS=2
+    SCRATCH_STEPS=2
+    EXPERT_STEPS=2
     TASKS=0
     PER_TASK=2
     INIT_STATES=0
@@ -47,10 +56,14 @@ stage "demonstrations: LIBERO-Object tasks $TASKS x $PER_TASK, scripted expert, 
 for variant in full noworld; do
     ablate=()
     [[ $variant == noworld ]] && ablate=(--ablate world)
-    stage "train tiny ($variant) for $STEPS steps"
-    "$venv/bin/atlasvla" train --data "$work/data" --preset tiny --out "$work/runs/$variant" --steps "$STEPS" \
-        --threads "$THREADS" --save-every 500 --seed 0 --resume --no-progress ${ablate[@]+"${ablate[@]}"} \
-        ${TRAIN_EXTRA[@]+"${TRAIN_EXTRA[@]}"}
+    stage "train tiny ($variant) from scratch for $SCRATCH_STEPS steps"
+    "$venv/bin/atlasvla" train --data "$work/data" --preset tiny --out "$work/runs/$variant-scratch" \
+        --steps "$SCRATCH_STEPS" --threads "$THREADS" --save-every 25 --seed 0 --resume --no-progress \
+        ${ablate[@]+"${ablate[@]}"} ${TRAIN_EXTRA[@]+"${TRAIN_EXTRA[@]}"}
+    stage "train the action expert of $variant for $EXPERT_STEPS steps (encoder frozen)"
+    "$venv/bin/atlasvla" train-expert --init-from "$work/runs/$variant-scratch" --data "$work/data" \
+        --out "$work/runs/$variant" --steps "$EXPERT_STEPS" --threads "$THREADS" --save-every 250 --seed 1 \
+        --resume --no-progress
 done
 
 for variant in full noworld; do
