@@ -20,10 +20,15 @@ $(STAMP): pyproject.toml client/pyproject.toml constraints.txt
 
 ONNX_DIR := $(VENV)/onnx/bundled
 
-# serve with ONNX Runtime (the faster runtime): an export of the bundled checkpoint is made once, then
+BUNDLED := model/checkpoints/tiny-pick-place
+
+# serve with ONNX Runtime (the faster runtime): an export of the bundled checkpoint is made, and made again
+# whenever the checkpoint's files change (a stale export would make auto fall back to torch), then
 # `--runtime auto` takes it; with ARGS="--checkpoint DIR" auto falls back to torch and says so in the log
-serve: setup
-	@test -f $(ONNX_DIR)/manifest.json || OMP_NUM_THREADS=1 $(VENV)/bin/atlasvla export-onnx --out $(ONNX_DIR)
+$(ONNX_DIR)/manifest.json: $(STAMP) $(BUNDLED)/model.safetensors $(BUNDLED)/config.json
+	OMP_NUM_THREADS=1 $(VENV)/bin/atlasvla export-onnx --out $(ONNX_DIR)
+
+serve: setup $(ONNX_DIR)/manifest.json
 	ATLASVLA_ONNX_DIR=$(ONNX_DIR) $(VENV)/bin/atlasvla serve $(ARGS)
 
 test: setup check-proto lint

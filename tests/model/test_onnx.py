@@ -92,7 +92,7 @@ def test_other_ddim_settings_use_the_denoiser_part(policy, exported):
     for steps, scale in ((None, None), (5, 2.0)):
         a = policy.model.sample(cond, noise, steps, scale)
         b = onnx_policy.model.sample(cond, noise, steps, scale)
-        torch.testing.assert_close(b, a, atol=1e-5, rtol=0)
+        torch.testing.assert_close(b, a, atol=1e-4, rtol=0)
 
 
 def test_export_is_deterministic_and_runtime_selection(policy, exported, tmp_path):

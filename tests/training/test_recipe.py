@@ -1,6 +1,6 @@
 """training/recipes/tiny-pick-place.sh, the recipe of the bundled checkpoint, run for real with SMOKE=1:
-every collect / train / train-expert command in it runs, in order, from an empty data folder, and the
-checkpoint it exports loads. One torchrun process per stage (DDP itself is covered by test_train_cli)."""
+every collect / train / train-expert command in it runs, in order, from an empty data folder, and the checkpoint
+it exports loads. One torchrun process per stage (DDP itself is covered by test_train_cli)."""
 
 import json
 import os
@@ -58,9 +58,16 @@ def test_the_recipe_runs_every_stage_and_exports_a_loadable_checkpoint(tmp_path)
     assert _meta(runs / "pp6-goal-80")["step"] == 4
     assert _meta(runs / "pp7-goal")["step"] == 1
     assert _meta(runs / "pp10-expert-full-6000")["step"] == 2
-    meta = _meta(out)
-    assert meta["stage"] == "expert" and meta["step"] == 3 and meta["episodes"] == 4
-    assert Path(meta["parent"]) == runs / "pp7-goal" and meta["command"].endswith("--resume --no-progress")
+    v7 = _meta(runs / "pp10-expert-full")
+    assert v7["stage"] == "expert" and v7["step"] == 3 and v7["episodes"] == 4
+    assert Path(v7["parent"]) == runs / "pp7-goal" and v7["command"].endswith("--resume --no-progress")
+    assert not list((runs / "tiny-pick-place-v7").glob("*.pt"))
+    assert _meta(runs / "tiny-pick-place-v7")["step"] == 3
+    meta = _meta(out)  # v7b: the second stage again, from the v7 export, on the first demonstrations only
+    assert meta["stage"] == "expert" and meta["step"] == 2 and meta["episodes"] == 2
+    assert Path(meta["parent"]) == runs / "tiny-pick-place-v7"
+    assert [Path(d).name for d in meta["data"]] == ["pick-place"]
+    assert "--max-episodes 100" in meta["command"]
     assert not list(out.glob("*.pt"))  # shipped without the optimizer state
     for name in ("pick-place", "pick-place-dart"):
         assert json.loads((data / name / "index.json").read_text())["num_successful"] == 2

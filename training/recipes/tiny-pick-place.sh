@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Reproduce the bundled checkpoint model/checkpoints/tiny-pick-place (v7) from an empty data folder.
+# Reproduce the bundled checkpoint model/checkpoints/tiny-pick-place (v7b) from an empty data folder.
 #
-#   training/recipes/tiny-pick-place.sh                      # the real recipe: ~4.5 h of two CPU cores
+#   training/recipes/tiny-pick-place.sh                      # the real recipe: ~6 h of two CPU cores
 #   SMOKE=1 DATA=/tmp/d RUNS=/tmp/r OUT=/tmp/ck training/recipes/tiny-pick-place.sh   # every command, tiny counts
 #
 # Lineage (docs/research-log.md tells why each stage exists):
@@ -12,7 +12,9 @@
 #       then 200 steps from that with the goal MLP at 10x
 #   collect 200 DART demonstrations (seeds 300000..300199)
 #   v6  atlasvla train-expert from v4 on both datasets, 6000 steps; v7 = the same run resumed to 9000 steps
-#   export v7 with float16 weight storage into $OUT
+#   export v7 with float16 weight storage (the bundled checkpoint before v7b)
+#   v7b train-expert from the v7 export on the first 100 demonstrations, 1000 steps at LR 1e-4
+#   export v7b with float16 weight storage into $OUT
 #
 # Environment:
 #   DATA     dataset root; pick-place/ and pick-place-dart/ are collected into it (default: data)
@@ -29,9 +31,10 @@
 #
 # Bit-identical weights are not to be expected: floating-point reductions depend on the CPU, the thread count
 # and the torch build (constraints.txt pins it). The recorded runs used two CPU cores, one thread per process.
-# Recorded figures (checkpoint README, meta.json): v7 mean loss 0.067 over its last 50 steps; 32/50 unseen
-# layouts in `atlasvla eval --task pick-place --episodes 50 --seed 100000 --checkpoint "$RUNS/pp10-expert-full"`
-# (the float16 export in $OUT: 12/20 on the first 20 of those layouts against 13/20 for float32).
+# Recorded figures (checkpoint README, meta.json): v7 mean loss 0.067 over its last 50 steps, v7b 0.052; on unseen
+# layouts `atlasvla eval --task pick-place --episodes 50 --seed 100000 | 200000 --checkpoint "$RUNS/pp13-ft"` gave
+# 37/50 and 32/50 for v7b (v7: 32/50, 31/50), and the float16 export in $OUT 67/100 on `--episodes 100 --seed 800000`
+# (the float16 v7 export: 63/100).
 set -euo pipefail
 
 SMOKE=${SMOKE:-0}
@@ -58,6 +61,7 @@ if [[ $SMOKE == 1 ]]; then
     V3A_STEPS=1 V3A_SAVE=1 V3B_STEPS=2 V3B_SAVE=1
     V4A_STEPS=8 V4A_SAVE=4 V4A_STOP=4 V4B_STEPS=1 V4B_SAVE=1
     V6_STEPS=2 V7_STEPS=3 EXPERT_SAVE=1
+    V7B_STEPS=2 V7B_SAVE=1
     BATCH=1
     # the first stage's model input shrinks (later stages inherit its config); clips stop after 4 steps
     SMOKE_SCRATCH=(--set image_size=64 --set world_capacity=256 --set ego_len=4)
@@ -69,6 +73,7 @@ else
     V3A_STEPS=200 V3A_SAVE=25 V3B_STEPS=320 V3B_SAVE=20
     V4A_STEPS=240 V4A_SAVE=20 V4A_STOP=80 V4B_STEPS=200 V4B_SAVE=20
     V6_STEPS=6000 V7_STEPS=9000 EXPERT_SAVE=500
+    V7B_STEPS=1000 V7B_SAVE=250
     SMOKE_SCRATCH=()
     SMOKE_TRAIN=()
     SMOKE_EXPERT=()
@@ -83,8 +88,10 @@ V4A_SNAP=$RUNS/pp6-goal-80
 V4=$RUNS/pp7-goal
 V7=$RUNS/pp10-expert-full
 V6_SNAP=$RUNS/pp10-expert-full-6000
+V7_EXPORT=$RUNS/tiny-pick-place-v7
+V7B=$RUNS/pp13-ft
 
-for d in "$V2" "$V3" "$V4A" "$V4A_SNAP" "$V4" "$V7" "$V6_SNAP"; do
+for d in "$V2" "$V3" "$V4A" "$V4A_SNAP" "$V4" "$V7" "$V6_SNAP" "$V7_EXPORT" "$V7B"; do
     if [[ -e $d ]]; then
         echo "$d exists: run the recipe with an empty RUNS (RUNS=$RUNS)" >&2
         exit 2
@@ -203,11 +210,23 @@ stage "v7: the same run resumed, the schedule re-planned to $V7_STEPS steps"
     --batch 256 --lr 3e-4 --threads "$THREADS" --save-every "$EXPERT_SAVE" --seed 4 --resume \
     ${SMOKE_EXPERT[@]+"${SMOKE_EXPERT[@]}"}
 
-stage "export: float16 weight storage, no optimizer state -> $OUT"
-"$PYTHON" - "$V7" "$OUT" <<'EOF'
+export_fp16() { # export_fp16 RUN OUT: float16 weight storage, no optimizer state
+    "$PYTHON" - "$1" "$2" <<'EOF'
 import sys
 
 from atlasvla.model.checkpoint import export_checkpoint
 
 print(export_checkpoint(sys.argv[1], sys.argv[2]))
 EOF
+}
+
+stage "export v7: float16 weight storage, no optimizer state -> $V7_EXPORT"
+export_fp16 "$V7" "$V7_EXPORT"
+
+stage "v7b: the action expert from the v7 export on the first 100 demonstrations, $V7B_STEPS steps at LR 1e-4"
+"$ATLASVLA" train-expert --init-from "$V7_EXPORT" --data "$PP" --max-episodes 100 --out "$V7B" \
+    --steps "$V7B_STEPS" --lr 1e-4 --warmup 50 --threads "$THREADS" --save-every "$V7B_SAVE" --seed 11 \
+    ${SMOKE_EXPERT[@]+"${SMOKE_EXPERT[@]}"}
+
+stage "export v7b: float16 weight storage, no optimizer state -> $OUT"
+export_fp16 "$V7B" "$OUT"
