@@ -5,9 +5,11 @@
 #
 # Training has the bundled pick-place checkpoint's two stages (docs/training.md): `atlasvla train` from scratch
 # (whole episodes, 8 per step: ~26 s a step on one core for LIBERO's ~120-step demonstrations), then
-# `atlasvla train-expert` on conditions cached from that frozen encoder (~0.9 s a step after caching ~9 steps/s).
-# At the defaults that is about 2.2 h + 1.8 h + 1 h of one core per variant, and each evaluation 3 to 5 h of one
-# core (up to 280 steps per episode x 500 episodes, the simulator's render included).
+# `atlasvla train-expert` on conditions cached from that frozen encoder. Measured with WORKERS=2 on 2 cores
+# (docs/research-log.md, "A session-sized LIBERO-Object run"): collection 11.8 demonstrations a minute (500 in
+# ~43 min); caching 86 steps/s (~10 min for 500 demonstrations); 0.40 s per train-expert step (4000 in ~27 min);
+# evaluation ~27 s per 280-step episode per worker, so up to ~2 h for the 500 episodes. With the ~2.2 h from
+# scratch that is about 3 h of training per variant and up to 2 h per evaluation.
 #
 #   training/recipes/libero-object.sh [WORK_DIR]        WORK_DIR default: ./libero-object-run
 #
