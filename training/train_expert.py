@@ -138,12 +138,12 @@ def train_expert(tc: ExpertTrainConfig) -> dict[str, Any]:
     resume = tc.resume and run_dir.can_resume()
     src = run_dir.path if resume else Path(tc.init_from)
     if resume:  # the run continues from its own folder: --init-from must still name the parent it started from
-        parent = json.loads((run_dir.path / "meta.json").read_text()).get("parent")
+        done = json.loads((run_dir.path / "meta.json").read_text())
+        parent = done.get("parent")
         if parent is not None and Path(parent) != Path(tc.init_from):
             raise SystemExit(
                 f"--init-from {tc.init_from} is not the parent {parent} that {run_dir.path} was started from"
             )
-        done = json.loads((run_dir.path / "meta.json").read_text())
         if int(done.get("step", 0)) >= tc.steps:  # nothing left to train: skip caching the conditions
             return {"steps": int(done["step"]), "final_loss": done.get("final_loss"), "out": str(run_dir.path)}
     cfg, stats = read_config(src)
