@@ -1,6 +1,7 @@
 """Torch vs ONNX Runtime for the per-step parts, in one run: each exported part (vision encoder, backbone,
-ego and world retrieval, one denoiser call), the observation step without the DiT (`observe`), the DDIM
-loop (`dit_loop`: 10 denoiser calls with CFG) and a whole policy step, for 1 and 8 episodes.
+ego and world retrieval, one denoiser call), `perception` (everything before the memories: one graph when
+every episode sent depth), the observation step without the DiT (`observe`), the DDIM loop (`dit_loop`: 10
+denoiser calls with CFG) and a whole policy step, for 1 and 8 episodes.
 
     python benchmarks/bench_onnx.py [--threads 1] [--repeats 30] [--episodes 1 8] [--json FILE]
 
@@ -25,7 +26,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from atlasvla.model.onnx_export import export_onnx  # noqa: E402
-from atlasvla.model.onnx_runtime import attach_onnx  # noqa: E402
+from atlasvla.model.onnx_runtime import ONNX_PARTS, attach_onnx  # noqa: E402
 from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation, noise_for, preprocess  # noqa: E402
 from atlasvla_client.latency import latency_summary  # noqa: E402
 
@@ -80,7 +81,15 @@ def _time_pair(f_torch: Callable[[], Any], f_onnx: Callable[[], Any], repeats: i
 
 @torch.no_grad()
 def bench(
-    tp: AtlasPolicy, op: AtlasPolicy, dp: AtlasPolicy, B: int, repeats: int, warmup_steps: int, size: int, depth: bool
+    tp: AtlasPolicy,
+    op: AtlasPolicy,
+    vp: AtlasPolicy,
+    dp: AtlasPolicy,
+    B: int,
+    repeats: int,
+    warmup_steps: int,
+    size: int,
+    depth: bool,
 ) -> dict[str, Any]:
     rng = np.random.default_rng(B)
     state = tp.new_state([_spec(i, size) for i in range(B)])
@@ -93,7 +102,8 @@ def bench(
     cond, _, _ = tp.model.observe(state.memory, batch)
     # the ORT policy calls each part through forward (the torch sampler calls the denoiser's pieces instead);
     # the denoiser's inputs come from a policy whose only ORT part is the denoiser (the per-call DDIM loop)
-    inputs = _capture(op, lambda: op.model.observe(state.memory, batch))
+    # (the parts' inputs from a policy without the perception graph, which would bypass vision and backbone)
+    inputs = _capture(vp, lambda: vp.model.observe(state.memory, batch))
     inputs |= _capture(dp, lambda: dp.model.sample(cond, noise))
     rows: dict[str, Any] = {}
     for name in PARTS:
@@ -101,6 +111,7 @@ def bench(
         rows[name] = _time_pair(
             lambda n=name, a=args: getattr(tp.model, n)(*a), lambda n=name, a=args: getattr(op.model, n)(*a), repeats
         )
+    rows["perception"] = _time_pair(lambda: tp.model.perceive(batch), lambda: op.model.perceive(batch), repeats)
     rows["observe"] = _time_pair(
         lambda: tp.model.observe(state.memory, batch), lambda: op.model.observe(state.memory, batch), repeats
     )
@@ -129,8 +140,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = a.onnx_dir or export_onnx(tp, tmp)
         op = attach_onnx(tp, folder, threads=a.threads)
+        vp = attach_onnx(tp, folder, threads=a.threads, parts=[p for p in ONNX_PARTS if p != "perception"])
         dp = attach_onnx(tp, folder, threads=a.threads, parts=("denoiser",))
-        runs = [bench(tp, op, dp, B, a.repeats, a.warmup_steps, a.image_size, not a.no_depth) for B in a.episodes]
+        runs = [bench(tp, op, vp, dp, B, a.repeats, a.warmup_steps, a.image_size, not a.no_depth) for B in a.episodes]
     import onnxruntime
 
     result = {
@@ -149,7 +161,7 @@ def main() -> None:
     print(f"threads {a.threads}, {a.repeats} repeats, medians in ms (torch / onnx / ratio)")
     heads = [f"B={r['episodes']} ({r['world_tokens']} world tokens)" for r in runs]
     print(f"{'part':<16}" + "".join(f"{h:>36}" for h in heads))
-    for name in list(PARTS) + ["observe", "dit_loop", "step"]:
+    for name in list(PARTS) + ["perception", "observe", "dit_loop", "step"]:
         cells = []
         for r in runs:
             t, o = (r["parts"][name][k]["p50_ms"] for k in ("torch", "onnx"))

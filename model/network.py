@@ -64,6 +64,19 @@ class Conditions:
     world: torch.Tensor  # C_world [B, N, d]
 
 
+@dataclass
+class Percept:
+    """What a step computes from the observation alone (`AtlasVLA.perceive`), before either memory."""
+
+    m_hat: torch.Tensor  # m_hat_t [B, P, d] tokens with 3D and time embeddings (Eq. 3)
+    pts: torch.Tensor  # P_t [B, P, 3] patch positions, base frame, metres (Eq. 2)
+    pconf: torch.Tensor  # c_t [B, P] patch depth confidence
+    e_t: torch.Tensor  # E_temporal(t) [B, d]
+    z_ego: torch.Tensor  # Z_ego [B, N, d] the intent queries after the backbone (Eq. 6)
+    kp_cond: torch.Tensor | None  # [B, N, d] keypoint term added to C_ego (config.keypoints), or None
+    aux: dict[str, torch.Tensor]  # auxiliary training losses (depth head)
+
+
 class AtlasVLA(nn.Module):
     """The whole network; `observe` is one observation step, `sample` the action chunk (DDIM + CFG)."""
 
@@ -170,6 +183,45 @@ class AtlasVLA(nn.Module):
         retrievals (Eq. 8-9) only feed the action expert, so a memory-only step skips them.
         Returns (conditions [n, N, d] each, the new memory, auxiliary training losses)."""
         c = self.cfg
+        p = self.perceive(b)
+        z_ego, e_t, kp_cond = p.z_ego, p.e_t, p.kp_cond
+        world = mem.world
+        if not c.no_world:  # Eq. 4-5
+            world = update_world_memory(
+                world,
+                p.m_hat,
+                p.pts,
+                p.pconf,
+                b.step,
+                voxel_size=c.voxel_size,
+                decay=c.world_decay,
+                window=c.world_window,
+                naive=c.no_world_update,
+                active=active,
+            )
+        aux = p.aux
+        entry = z_ego + e_t[:, None, :]
+        ego = mem.ego if c.no_ego else consolidate(mem.ego, entry, b.step, active)  # Eq. 7
+        new_mem = MemoryState(world, ego)
+        if need is None or bool(need.all()):
+            return self._retrieve(z_ego, entry, ego, world.feat, world.occupied(), kp_cond), new_mem, aux
+        if not bool(need.any()):  # a memory-only step: no conditions
+            return Conditions(z_ego[:0], z_ego[:0]), new_mem, aux
+        idx = need.nonzero()[:, 0]
+        cond = self._retrieve(
+            z_ego[idx],
+            entry[idx],
+            ego.select(idx),
+            world.feat[idx],
+            world.occupied()[idx],
+            None if kp_cond is None else kp_cond[idx],
+        )
+        return cond, new_mem, aux
+
+    def perceive(self, b: StepBatch) -> Percept:
+        """Everything of a step that reads only the observation, not the memories: the patch tokens and
+        their 3D positions (Eq. 2-3), the keypoint stem, and the backbone's Z_ego (Eq. 6)."""
+        c = self.cfg
         B = b.image.shape[0]
         with self.perception_precision():
             X = self.vision(b.image).float()  # X_t [B, P, Dv]
@@ -207,21 +259,6 @@ class AtlasVLA(nn.Module):
         if not c.no_spatial_pe:
             m_hat = m_hat + self.e_spatial(fourier3d(pts, c.pe_fourier_bands))
 
-        world = mem.world
-        if not c.no_world:  # Eq. 4-5
-            world = update_world_memory(
-                world,
-                m_hat,
-                pts,
-                pconf,
-                b.step,
-                voxel_size=c.voxel_size,
-                decay=c.world_decay,
-                window=c.world_window,
-                naive=c.no_world_update,
-                active=active,
-            )
-
         prop = None
         if c.use_proprio_token:
             R = b.ee_pose[:, :3, :3]
@@ -236,25 +273,7 @@ class AtlasVLA(nn.Module):
             kp_cond = self.kp_to_cond(rel).view(B, c.ego_queries, -1)  # and straight into C_ego
         with self.perception_precision():
             z_ego = self.backbone(b.text_ids, b.text_mask, m, None if c.no_world else m_hat, prop, q)  # Eq. 6
-        z_ego = z_ego.float()
-
-        entry = z_ego + e_t[:, None, :]
-        ego = mem.ego if c.no_ego else consolidate(mem.ego, entry, b.step, active)  # Eq. 7
-        new_mem = MemoryState(world, ego)
-        if need is None or bool(need.all()):
-            return self._retrieve(z_ego, entry, ego, world.feat, world.occupied(), kp_cond), new_mem, aux
-        if not bool(need.any()):  # a memory-only step: no conditions
-            return Conditions(z_ego[:0], z_ego[:0]), new_mem, aux
-        idx = need.nonzero()[:, 0]
-        cond = self._retrieve(
-            z_ego[idx],
-            entry[idx],
-            ego.select(idx),
-            world.feat[idx],
-            world.occupied()[idx],
-            None if kp_cond is None else kp_cond[idx],
-        )
-        return cond, new_mem, aux
+        return Percept(m_hat, pts, pconf, e_t, z_ego.float(), kp_cond, aux)
 
     def _retrieve(
         self,

@@ -7,17 +7,21 @@ The folder holds one `<part>.onnx` per part and `manifest.json`: the checkpoint 
 were traced from, the opset, and each file's sha256. The manifest is written last, so a folder whose
 export did not finish has none and is refused. Exporting the same checkpoint twice writes the same bytes.
 
-Parts: `vision`, `backbone`, `ego_retrieval`, `world_retrieval` (each as the torch module is called),
-`denoiser` (one call of the DiT) and `sampler` (the whole DDIM loop with guidance and the subgoal head at
-the config's steps and scale: C_ego, C_world, noise -> normalised actions; one graph, so ORT computes the
-conditions' keys and values and the step embeddings once instead of once per step).
+Parts: `perception` (`AtlasVLA.perceive` for a batch whose every episode sent depth: vision encoder, patch
+projection, 3D positions and their embeddings, keypoint stem, proprio token and backbone in one graph;
+observation -> m_hat, P_t, c_t, E_temporal(t), Z_ego and the keypoint condition), `vision`, `backbone`,
+`ego_retrieval`, `world_retrieval` (each as the torch module is called; vision and backbone serve the
+steps where some episode sent no depth), `denoiser` (one call of the DiT) and `sampler` (the whole DDIM
+loop with guidance and the subgoal head at the config's steps and scale: C_ego, C_world, noise ->
+normalised actions; one graph, so ORT computes the conditions' keys and values and the step embeddings
+once instead of once per step).
 
 What stays in torch, and why:
 - the memory updates (world-memory voxel fusion, ego consolidation): hashing, sorting and scatter into
   slots whose count depends on the data; no GEMMs, so little for a graph runtime to gain, and their state
   is torch tensors the server keeps and snapshots;
-- the small glue between the parts (patch projection, depth head, 3D positions, keypoint stem, proprio
-  token);
+- without sensor depth for every episode of a batch, the glue between `vision` and `backbone` (the depth
+  head, or the Depth Anything estimator of a `paper` config, and the rest of `perceive`);
 - compacting a memory to its valid entries (`retrieval.compact`, a data-dependent length): the ORT
   retrieval graphs take the compacted memory with a dynamic length.
 
@@ -33,6 +37,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -47,7 +52,7 @@ from .backbone import TinyBackbone
 from .checkpoint import config_from_json
 from .config import ConfigError
 from .dit import ActionDenoiser
-from .network import AtlasVLA, Conditions
+from .network import AtlasVLA, Conditions, StepBatch
 
 if TYPE_CHECKING:
     from .policy import AtlasPolicy
@@ -66,7 +71,8 @@ __all__ = [
 
 FORMAT, VERSION, MANIFEST = "atlasvla-onnx", 1, "manifest.json"
 OPSET = 20  # the first with a Gelu operator (the tanh GELU of the FFNs is one node, not six)
-PARTS = ("vision", "backbone", "ego_retrieval", "world_retrieval", "denoiser", "sampler")
+PARTS = ("perception", "vision", "backbone", "ego_retrieval", "world_retrieval", "denoiser", "sampler")
+PERCEPTION_INPUTS = ("image", "depth", "K", "hand_to_camera", "ee_pose", "gripper", "step", "text_ids", "text_mask")
 EXAMPLE_BATCH = 2  # traced at 2 so that no size-1 axis is mistaken for a broadcast
 
 
@@ -116,6 +122,27 @@ class _Denoiser(nn.Module):
         return self.denoiser(a_k, k, c_ego, c_world, *goal) if self.goal else self.denoiser(a_k, k, c_ego, c_world)
 
 
+class _Perception(nn.Module):
+    """`AtlasVLA.perceive` with sensor depth for every episode, as one graph; its inputs are named by
+    `inputs` (PERCEPTION_INPUTS, less the gripper state where no proprio token reads it)."""
+
+    def __init__(self, model: AtlasVLA, inputs: tuple[str, ...]) -> None:
+        super().__init__()
+        self.model, self.inputs = model, inputs
+
+    def forward(self, *xs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        x = dict(zip(self.inputs, xs, strict=True))
+        step = x["step"]
+        gripper = x["gripper"] if "gripper" in x else torch.zeros_like(step, dtype=torch.float32)
+        has_depth = torch.ones_like(step, dtype=torch.bool)
+        b = StepBatch(
+            x["image"], x["depth"], has_depth, x["K"], x["hand_to_camera"], x["ee_pose"], gripper, step,
+            x["text_ids"], x["text_mask"],
+        )  # fmt: skip
+        p = self.model.perceive(b)
+        return (p.m_hat, p.pts, p.pconf, p.e_t, p.z_ego) + (() if p.kp_cond is None else (p.kp_cond,))
+
+
 class _Sampler(nn.Module):
     """The whole DDIM loop with guidance at the config's steps and scale: (C_ego, C_world, noise) -> actions."""
 
@@ -159,6 +186,28 @@ def _graphs(
         axes = {"queries": batch, "memory": {0: "batch", 1: "memory"}, "valid": {0: "batch", 1: "memory"}}
         return PartSpec(name, ("queries", "memory", "valid"), ("context",)), module, ex, axes | {"context": batch}
 
+    S = c.image_size
+    f = S / 2 / math.tan(math.radians(30))
+    K = torch.tensor([[f, 0, S / 2], [0, f, S / 2], [0, 0, 1]]).expand(B, 3, 3).contiguous()
+    pose = torch.eye(4).expand(B, 4, 4).clone()
+    pose[:, :3, :3] = torch.diag(torch.tensor([1.0, -1.0, -1.0]))
+    pose[:, :3, 3] = torch.tensor([[0.5, 0.0, 0.35], [0.45, 0.05, 0.3]])
+    pc_all = dict(
+        image=torch.rand(B, 3, S, S, generator=g),
+        depth=0.25 + 0.2 * torch.rand(B, S, S, generator=g),
+        K=K,
+        hand_to_camera=torch.eye(4).expand(B, 4, 4).contiguous(),
+        ee_pose=pose,
+        gripper=torch.tensor([0.0, 1.0]),
+        step=torch.tensor([0, 7]),
+        text_ids=bb_ex[0],
+        text_mask=bb_ex[1],
+    )
+    pc_in = tuple(n for n in PERCEPTION_INPUTS if n != "gripper" or proprio)
+    pc_ex = tuple(pc_all[n] for n in pc_in)
+    pc_out = ("m_hat", "pts", "pconf", "e_t", "z_ego") + (("kp_cond",) if m.keypoints is not None else ())
+    pc_axes = {n: batch for n in pc_in + pc_out} | {k: bb_axes[k] for k in ("text_ids", "text_mask")}
+
     goal = m.denoiser.goal is not None
     dn_in = ("a_k", "k", "c_ego", "c_world") + (("goal", "goal_keep") if goal else ())
     dn_ex: tuple[torch.Tensor, ...] = (
@@ -169,6 +218,7 @@ def _graphs(
     )
     dn_ex += (rand(B, 3), torch.tensor([True, False])) if goal else ()
     return [
+        (PartSpec("perception", pc_in, pc_out), _Perception(m, pc_in), pc_ex, pc_axes),
         (
             PartSpec("vision", ("image",), ("tokens",)),
             m.vision,
@@ -330,7 +380,7 @@ def read_manifest(folder: str | Path, verify: bool = True) -> dict[str, Any]:
         raise OnnxExportError(f"{path}: no parts")
     missing = [p for p in PARTS if p not in parts]
     if missing:
-        raise OnnxExportError(f"{path}: parts {missing} missing")
+        raise OnnxExportError(f"{path}: parts {missing} missing (an export by an older version: export again)")
     for name in PARTS:
         if parts[name].get("file") != f"{name}.onnx":  # a name in this folder, never a path elsewhere
             raise OnnxExportError(f"{path}: part {name} must be {name}.onnx, not {parts[name].get('file')!r}")

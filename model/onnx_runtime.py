@@ -4,9 +4,10 @@
     onnx_policy = attach_onnx(policy, folder, threads=1)   # folder from onnx_export.export_onnx
     out = onnx_policy.step(state, obs)                       # same API, same state, same noise
 
-`attach_onnx` returns a new `AtlasPolicy` whose vision encoder, backbone, retrievals and DDIM loop (the
-exported `sampler`; the `denoiser` part for other step counts or guidance scales) run in ORT sessions;
-everything else (preprocessing, memory updates, the glue between the parts) is the torch policy's own code
+`attach_onnx` returns a new `AtlasPolicy` whose perception (the exported `perception` graph when every
+episode of a batch sent depth, else the `vision` and `backbone` graphs with the torch glue between them),
+retrievals and DDIM loop (the exported `sampler`; the `denoiser` part for other step counts or guidance
+scales) run in ORT sessions; everything else (preprocessing, memory updates) is the torch policy's own code
 and weights, shared with `policy`, which is left as it was. Only the CPU is supported.
 """
 
@@ -22,7 +23,7 @@ import onnxruntime as ort
 import torch
 import torch.nn as nn
 
-from .network import AtlasVLA, Conditions
+from .network import AtlasVLA, Conditions, Percept, StepBatch
 from .onnx_export import MANIFEST, PARTS, OnnxExportError, check_manifest, export_onnx, read_manifest
 from .retrieval import compact
 
@@ -151,6 +152,32 @@ class OnnxAtlasVLA(AtlasVLA):
     over the `denoiser` part."""
 
     onnx_sampler: OrtPart | None
+    onnx_perception: OrtPart | None = None
+    trim_text: bool = False
+
+    def perceive(self, b: StepBatch) -> Percept:
+        """The `perception` graph at inference when every episode sent depth; else the torch code over the
+        `vision` and `backbone` stand-ins."""
+        if self.onnx_perception is None or self.training or not bool(b.has_depth.all()):
+            return super().perceive(b)
+        text_ids, text_mask = b.text_ids, b.text_mask
+        if self.trim_text:  # as the torch backbone does: trailing padding columns (masked anyway) dropped
+            n = int(text_mask.sum(1).max())
+            text_ids, text_mask = text_ids[:, :n], text_mask[:, :n]
+        have = dict(
+            image=b.image,
+            depth=b.depth,
+            K=b.K,
+            hand_to_camera=b.hand_to_camera,
+            ee_pose=b.ee_pose,
+            gripper=b.gripper,
+            step=b.step,
+            text_ids=text_ids,
+            text_mask=text_mask,
+        )
+        out = self.onnx_perception(*(have[n] for n in self.onnx_perception.inputs))
+        kp_cond = out[5] if len(out) > 5 else None
+        return Percept(out[0], out[1], out[2], out[3], out[4], kp_cond, {})
 
     @torch.no_grad()
     def sample(
@@ -205,6 +232,8 @@ def attach_onnx(
         if name in parts:
             model.add_module(name, make())
     model.onnx_sampler = part("sampler") if "sampler" in parts else None
+    model.onnx_perception = part("perception") if "perception" in parts else None
+    model.trim_text = bool(manifest["trim_text"])
     return AtlasPolicy(model, policy.stats, policy.checkpoint_id, "cpu")
 
 
@@ -243,6 +272,8 @@ def describe(policy: AtlasPolicy) -> dict[str, Any]:
             found[name] = p
     if m.onnx_sampler is not None:
         found["sampler"] = m.onnx_sampler
+    if m.onnx_perception is not None:
+        found["perception"] = m.onnx_perception
     return {
         "runtime": "onnx",
         "parts": {

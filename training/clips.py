@@ -34,6 +34,7 @@ class EpisodeArrays:
     intrinsics: tuple[float, float, float, float, int, int]  # fx, fy, cx, cy, width, height
     hand_to_camera: np.ndarray  # [4, 4]
     instruction: str
+    action_chunks: np.ndarray | None = None  # float [T, K, 7] target chunks when recorded (dataset schema)
 
 
 class PreparedEpisode(TypedDict):
@@ -95,6 +96,20 @@ def chunk_targets(actions: np.ndarray, chunk: int) -> np.ndarray:
     return ext[idx]
 
 
+def episode_chunks(ep: EpisodeArrays, chunk: int) -> np.ndarray:
+    """[T, chunk, 7] target chunks: the recorded `action_chunks` when the episode has them (cut to
+    `chunk`, or held still past their end with their last gripper command), else
+    `chunk_targets(actions)`."""
+    if ep.action_chunks is None:
+        return chunk_targets(np.asarray(ep.actions, np.float32), chunk)
+    c = np.asarray(ep.action_chunks, np.float32)
+    if c.shape[1] >= chunk:
+        return c[:, :chunk].copy()
+    pad = np.zeros((c.shape[0], chunk - c.shape[1], 7), np.float32)
+    pad[..., 6] = c[:, -1:, 6]
+    return np.concatenate([c, pad], axis=1)
+
+
 def param_groups(model: AtlasVLA, keypoint_lr_mult: float, goal_lr_mult: float = 1.0) -> list[dict[str, Any]]:
     """AdamW parameter groups (key "lr_mult": the multiple of the base LR):
     the keypoint stem (config.keypoints) at `keypoint_lr_mult`: a few thousand conv weights behind a
@@ -144,7 +159,7 @@ def prepare_episode(ep: EpisodeArrays, cfg: AtlasConfig, stats: ActionStats) -> 
         "hand_to_camera": np.asarray(ep.hand_to_camera, np.float32),
         "ee_pose": np.asarray(ep.ee_pose, np.float32),
         "gripper": np.asarray(ep.gripper, np.float32),
-        "targets": stats.normalize(chunk_targets(np.asarray(ep.actions, np.float32), cfg.chunk_len)),
+        "targets": stats.normalize(episode_chunks(ep, cfg.chunk_len)),
         "subgoal": subgoal_targets(
             np.asarray(ep.ee_pose, np.float64), np.asarray(ep.actions), cfg.subgoal_scale_m, final=cfg.subgoal_final
         ),

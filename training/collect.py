@@ -22,7 +22,11 @@ eval`` executes them) while the scripted expert, in follow mode, labels every vi
 action it would take there (:class:`~atlasvla_client.sim.expert.ScriptedExpert`, ``follow=True``).
 The file records the policy's frames and the expert's labels as ``actions``, source ``"dagger"``,
 and ``success`` = the policy's outcome; it is written whatever the outcome (training uses on-policy
-episodes either way: :func:`atlasvla.training.dataset.trainable`), one attempt per seed.
+episodes either way: :func:`atlasvla.training.dataset.trainable`), one attempt per seed. With
+``--chunk-labels`` every visited state also gets the expert's own plan from it, its next ``chunk_len``
+actions simulated ahead from that state and undone (:func:`~atlasvla_client.sim.expert.expert_plan`),
+stored as ``action_chunks``; training uses those as the state's target chunk instead of the next
+``chunk_len`` labels along the policy's path.
 """
 
 from __future__ import annotations
@@ -98,6 +102,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=8,
         help="with --policy: actions executed per chunk before the next inference (default 8, as atlasvla eval)",
     )
+    parser.add_argument(
+        "--chunk-labels",
+        action="store_true",
+        help="with --policy: also label every visited state with the expert's own plan from it (the next "
+        "chunk_len actions, simulated ahead and undone; dataset field action_chunks), which training "
+        "then uses as the state's target chunk",
+    )
     parser.add_argument("--threads", type=int, default=1, help="with --policy: torch threads per worker (default 1)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
@@ -123,6 +134,7 @@ def _write_recorded(
     source: str,
     depth_format: str,
     metadata: dict,
+    action_chunks: Optional[np.ndarray] = None,
 ) -> None:
     frame_times = env.render_times
     write_episode(
@@ -133,6 +145,7 @@ def _write_recorded(
         gripper=np.asarray(buf["gripper"]),
         joints=np.stack(buf["joints"]),
         actions=np.stack(buf["actions"]),
+        action_chunks=action_chunks,
         intrinsics=env.intrinsics,
         hand_to_camera=env.hand_to_camera,
         instruction=env.instruction,
@@ -227,14 +240,16 @@ def collect_on_policy_episode(
     depth_format: str = "uint16",
     noise: bool = True,
     policy_label: str = "",
+    chunk_labels: int = 0,
 ) -> Dict[str, Any]:
     """One DAgger episode: ``client`` (a PolicyClient or :class:`~atlasvla.training.local_client.LocalPolicyClient`)
-    drives the arm from layout seed ``seed + index``; the follow-mode expert labels each visited state.
+    drives the arm from layout seed ``seed + index``; the follow-mode expert labels each visited state,
+    and with ``chunk_labels`` = K > 0 also gives its own next K actions from it (``expert_plan``).
     Writes it whatever the outcome and returns a summary dict."""
     from atlasvla.training.dataset import SOURCE_DAGGER
     from atlasvla_client.executor import ActionChunkExecutor
     from atlasvla_client.sim.bridge import run_episode
-    from atlasvla_client.sim.expert import ScriptedExpert
+    from atlasvla_client.sim.expert import ScriptedExpert, expert_plan
 
     path = episode_path(out, index)
     t0 = time.perf_counter()
@@ -242,11 +257,13 @@ def collect_on_policy_episode(
     expert = ScriptedExpert(
         seed=s, noise=noise, max_translation=env.max_translation_step, max_rotation=env.max_rotation_step, follow=True
     )
-    buf, executed_actions = _new_buffer(), []
+    buf, executed_actions, chunks = _new_buffer(), [], []
 
     def record(t: int, obs: Dict[str, Any], executed: np.ndarray) -> None:
         if t == 0:
             expert.reset(obs)
+        if chunk_labels > 0:  # before act(): the plan starts from the expert's state at this step
+            chunks.append(expert_plan(env, expert, obs, chunk_labels))
         _record(buf, obs, expert.act(obs))  # the label: what the expert would do here
         executed_actions.append(np.asarray(executed, np.float32))
 
@@ -272,7 +289,8 @@ def collect_on_policy_episode(
         bool(r.success),
         SOURCE_DAGGER,
         depth_format,
-        dict(
+        action_chunks=np.stack(chunks) if chunks else None,
+        metadata=dict(
             index=index,
             policy=policy_label,
             open_loop_steps=int(open_loop_steps),
@@ -282,6 +300,7 @@ def collect_on_policy_episode(
             # how far the policy's executed actions were from the labels (translation, m; gripper)
             label_gap_translation_m=float(np.median(np.linalg.norm(labels[:, :3] - executed[:, :3], axis=1))),
             label_gap_gripper=float(np.mean(np.abs(labels[:, 6] - executed[:, 6]))),
+            chunk_labels=int(chunk_labels),
         ),
     )
     return dict(
@@ -315,7 +334,9 @@ def _worker_init(task: str, image_size: int, options: Dict[str, Any], policy: Op
         torch.set_num_threads(max(1, int(policy["threads"])))
         _WORKER["client"] = LocalPolicyClient(AtlasPolicy.from_checkpoint(policy["checkpoint"]))
         _WORKER["policy_options"] = dict(
-            open_loop_steps=int(policy["open_loop_steps"]), policy_label=str(policy["checkpoint"])
+            open_loop_steps=int(policy["open_loop_steps"]),
+            policy_label=str(policy["checkpoint"]),
+            chunk_labels=int(policy["chunk_labels"]),
         )
 
 
@@ -378,6 +399,7 @@ def collect(
     policy: Optional[str] = None,
     open_loop_steps: int = 8,
     threads: int = 1,
+    chunk_labels: bool = False,
 ) -> Dict[str, Any]:
     """Collect episodes ``0..episodes-1`` into ``out`` (skipping complete ones); returns a summary.
     With ``policy`` (a checkpoint folder) the episodes are on-policy, expert-labelled (module docstring)."""
@@ -395,8 +417,15 @@ def collect(
             raise ValueError("--perturb disturbs the expert's own rollouts; with --policy the policy drives")
         if open_loop_steps < 1 or threads < 1:
             raise ValueError("--open-loop-steps and --threads must be >= 1")
-        read_config(policy)  # a missing or broken checkpoint fails here, not in every worker
-        pol = dict(checkpoint=str(policy), open_loop_steps=int(open_loop_steps), threads=int(threads))
+        cfg, _ = read_config(policy)  # a missing or broken checkpoint fails here, not in every worker
+        pol = dict(
+            checkpoint=str(policy),
+            open_loop_steps=int(open_loop_steps),
+            threads=int(threads),
+            chunk_labels=int(cfg.chunk_len) if chunk_labels else 0,
+        )
+    elif chunk_labels:
+        raise ValueError("--chunk-labels labels the states a policy visits: it needs --policy")
     os.makedirs(out, exist_ok=True)
     stale = _remove_stale_temp(out)
     todo = [i for i in range(episodes) if not is_complete(episode_path(out, i))]
@@ -504,4 +533,5 @@ def _collect_from_args(args: argparse.Namespace) -> Dict[str, Any]:
         policy=args.policy,
         open_loop_steps=args.open_loop_steps,
         threads=args.threads,
+        chunk_labels=args.chunk_labels,
     )

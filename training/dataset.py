@@ -34,6 +34,9 @@ action is the one that completed the task)::
         joints           float32 [T, 7]        arm joint angles, radians
         actions          float32 [T, 7]        DELTA_EE: dx dy dz (m, base), drx dry drz (rotation
                                                vector, base, R' = Exp(dr) R), gripper 0 open / 1 close
+        action_chunks    float32 [T, K, 7]     optional: step t's target chunk (e.g. the expert's own
+                                               plan from a state an on-policy episode visited); absent,
+                                               training takes actions[t : t + K]
         intrinsics       float64 [6]           fx, fy, cx, cy, width, height (also as attributes
                                                fx, fy, cx, cy, width, height of this dataset)
         hand_to_camera   float64 [4, 4]        T_h2e: camera pose (OpenCV axes) in the EE frame
@@ -123,6 +126,7 @@ class Episode:
     source: str = ""
     metadata: Dict[str, Any] = field(default_factory=dict)
     path: Optional[str] = None
+    action_chunks: Optional[np.ndarray] = None  # float32 [T, K, 7] when the file has them (read with actions)
 
     @property
     def image_size(self) -> tuple:
@@ -207,6 +211,13 @@ def read_episode(path: str, fields: Optional[Iterable[str]] = None) -> Episode:
                     f"{path}: {name} has dtype {f[name].dtype}, expected one of "
                     f"{[np.dtype(d).name for d in dtypes[name]]}"
                 )
+        chunks = None
+        if "action_chunks" in f:
+            cs = f["action_chunks"].shape
+            if len(cs) != 3 or cs[0] != T or cs[1] < 1 or cs[2] != 7:
+                raise DatasetError(f"{path}: action_chunks has shape {list(cs)}, expected [{T}, K, 7]")
+            if "actions" in want:
+                chunks = f["action_chunks"][()].astype(np.float32)
         intr_arr = f["intrinsics"][()]
         intr = dict(zip(_INTR_KEYS, map(float, intr_arr)))
         intr["width"], intr["height"] = int(intr["width"]), int(intr["height"])
@@ -232,6 +243,7 @@ def read_episode(path: str, fields: Optional[Iterable[str]] = None) -> Episode:
             source=_attr_str(f.attrs.get("source", "")),
             metadata=json.loads(_attr_str(f.attrs.get("metadata", "{}")) or "{}"),
             path=path,
+            action_chunks=chunks,
         )
 
 

@@ -52,6 +52,7 @@ def load_dataset(folders: Sequence[str], max_episodes: int = 0) -> list[EpisodeA
                     (i["fx"], i["fy"], i["cx"], i["cy"], int(i["width"]), int(i["height"])),
                     e.hand_to_camera,
                     e.instruction,
+                    e.action_chunks,
                 )
             )
     if not eps:

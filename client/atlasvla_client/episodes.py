@@ -103,12 +103,15 @@ def write_episode(
     metadata: Optional[Dict[str, Any]] = None,
     depth_format: str = "uint16",
     compression_level: int = 4,
+    action_chunks: Optional[ArrayLike] = None,
 ) -> str:
     """Validate and write one episode atomically; returns ``path``.
 
     ``depth`` is float metres [T, H, W]; ``depth_format`` "uint16" stores millimetres (rounded, clipped to
     65.535 m, non-positive / non-finite -> 0), "float32" stores metres. Raises on a shape or dtype
-    that the schema does not allow (``DatasetError``).
+    that the schema does not allow (``DatasetError``). ``action_chunks`` (optional, float32 [T, K, 7]): a
+    K-action target chunk per step, e.g. the expert's own plan from each state an on-policy episode
+    visited; without it a step's chunk is ``actions[t : t + K]``.
     """
     import h5py
 
@@ -134,6 +137,13 @@ def write_episode(
     intr = _intrinsics(intrinsics)
     if (int(intr["height"]), int(intr["width"])) != (h, w):
         raise DatasetError(f"intrinsics are for {int(intr['width'])}x{int(intr['height'])} but frames are {w}x{h}")
+    if action_chunks is not None:
+        chunks = np.asarray(action_chunks, dtype=np.float32)
+        if chunks.ndim != 3 or chunks.shape[0] != n or chunks.shape[1] < 1 or chunks.shape[2] != 7:
+            raise DatasetError(f"action_chunks must have shape [{n}, K, 7], got {list(chunks.shape)}")
+        if not np.all(np.isfinite(chunks)):
+            raise DatasetError("action_chunks must be finite")
+        arrays["action_chunks"] = chunks
     t_h2e = np.asarray(hand_to_camera, dtype=np.float64)
     if t_h2e.shape != (4, 4):
         raise DatasetError(f"hand_to_camera must be 4x4, got {list(t_h2e.shape)}")
@@ -168,6 +178,8 @@ def write_episode(
                 ds.attrs["units"] = "m"
             for name in ("ee_pose", "gripper", "joints", "actions"):
                 f.create_dataset(name, data=arrays[name])
+            if "action_chunks" in arrays:
+                f.create_dataset("action_chunks", data=arrays["action_chunks"], **comp)
             ds = f.create_dataset("intrinsics", data=np.array([intr[k] for k in INTRINSICS_KEYS], np.float64))
             for k in INTRINSICS_KEYS:
                 ds.attrs[k] = int(intr[k]) if k in ("width", "height") else intr[k]

@@ -64,6 +64,28 @@ def test_onnx_steps_match_torch_for_the_same_noise(policy, exported, batch):
         s_torch, s_onnx = a.state, b.state
 
 
+def test_steps_whose_episodes_all_sent_depth_run_perception_as_one_graph(policy, exported):
+    onnx_policy = attach_onnx(policy, exported)
+    part = onnx_policy.model.onnx_perception
+    calls = []
+    run = part.session.run
+    part.session.run = lambda *a, **k: (calls.append(1), run(*a, **k))[1]  # counts the graph's calls
+    try:
+        specs = [make_spec(seed=1), make_spec(seed=2, instruction="stack the blocks")]
+        s_torch, s_onnx = policy.new_state(specs), onnx_policy.new_state(specs)
+        rng = np.random.default_rng(5)
+        for t in range(3):
+            obs = [make_obs(rng, t), make_obs(rng, t, depth=t != 1)]  # step 1: one episode sent no depth
+            a, b = policy.step(s_torch, obs), onnx_policy.step(s_onnx, obs)
+            np.testing.assert_allclose(b.actions, a.actions, atol=1e-4, rtol=0)
+            _assert_same_memory(a.state, b.state)
+            s_torch, s_onnx = a.state, b.state
+    finally:
+        part.session.run = run
+    assert len(calls) == 2  # steps 0 and 2; step 1 went through the vision and backbone graphs
+    assert "perception" in describe(onnx_policy)["parts"]
+
+
 @pytest.mark.parametrize(
     "overrides",
     [{"no_world": True, "use_proprio_token": False}, {"subgoal_cond": False, "keypoints": 0, "no_ego": True}],
@@ -74,8 +96,8 @@ def test_optional_inputs_of_other_configs_export_and_match(overrides, tmp_path):
     specs = [make_spec(seed=1), make_spec(seed=2, instruction="stack")]
     s_torch, s_onnx = policy.new_state(specs), onnx_policy.new_state(specs)
     rng = np.random.default_rng(0)
-    for t in range(2):
-        obs = [make_obs(rng, t), make_obs(rng, t, depth=False)]
+    for t in range(3):  # step 1: one episode sends no depth (vision + backbone graphs); else the perception graph
+        obs = [make_obs(rng, t), make_obs(rng, t, depth=t != 1)]
         a, b = policy.step(s_torch, obs), onnx_policy.step(s_onnx, obs)
         np.testing.assert_allclose(b.actions, a.actions, atol=1e-4, rtol=0)
         _assert_same_memory(a.state, b.state)

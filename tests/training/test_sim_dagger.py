@@ -172,3 +172,74 @@ def test_follow_expert_realigns_a_low_hand_beside_the_cube_without_backing_up(ma
     assert a_plain[2] > 0.01  # the plain expert backs up to its approach height ...
     assert abs(a_follow[2]) < 0.006  # ... the follow-mode label stays low
     assert a_follow[0] < -0.01 and a_follow[6] == 0.0  # and moves over the cube, gripper open
+
+
+def _snapshot(env, obs):
+    return np.concatenate([obs["ee_pose"][:3].ravel(), obs["joints"], obs["state"]["objects"]["cube"]["position"]])
+
+
+def test_a_lookahead_leaves_the_episode_as_it_was(make_env):
+    from atlasvla_client.sim.expert import expert_plan
+
+    env, twin = make_env("pick-place", image_size=64), make_env("pick-place", image_size=64)
+    obs, obs_twin = env.reset(11, task="pick-place"), twin.reset(11, task="pick-place")
+    ex, ex_twin = _expert(env, 11, True), _expert(twin, 11, True)
+    ex.reset(obs)
+    ex_twin.reset(obs_twin)
+    for _ in range(6):  # the approach: only the cube's rest on the table differs (solver warm start), by microns
+        before = (env.step_count, len(env.render_times), env.task.state())
+        plan = expert_plan(env, ex, obs, 16)
+        assert (env.step_count, len(env.render_times), env.task.state()) == before
+        a = ex.act(obs)
+        np.testing.assert_array_equal(plan[0], a)  # the plan starts with what the expert then does
+        obs, obs_twin = env.step(a), twin.step(ex_twin.act(obs_twin))
+        np.testing.assert_allclose(_snapshot(env, obs), _snapshot(twin, obs_twin), atol=1e-4)
+    assert obs["rgb"] is not None  # rendering is back on after the lookahead
+
+
+def test_the_experts_plan_is_the_chunk_its_own_rollout_records(make_env):
+    from atlasvla_client.sim.expert import expert_plan
+
+    env = make_env("pick-place", image_size=64, render_wrist=False)
+    rec: list[np.ndarray] = []
+    run_expert_episode(env, "pick-place", 12, max_steps=16, on_step=lambda o, a: rec.append(a))
+    obs = env.reset(12, task="pick-place")
+    ex = _expert(env, 12, False)
+    ex.reset(obs)
+    np.testing.assert_allclose(expert_plan(env, ex, obs, 16), np.stack(rec), atol=1e-7)
+    # a plan that reaches the end of the task holds still with the last gripper command
+    ok, _, done = run_expert_episode(env, "pick-place", 12)
+    assert ok
+    fin = _expert(env, 12, True)
+    fin.reset(done)
+    tail = expert_plan(env, fin, done, 4)
+    assert np.abs(tail[:, :3]).max() < 0.005 and np.all(tail[:, 6] == tail[0, 6])
+
+
+@pytest.mark.slow
+def test_chunk_labels_record_the_experts_own_plan_from_every_visited_state(tiny_checkpoint, tmp_path, capsys):
+    from atlasvla.cli import main
+    from atlasvla.model.checkpoint import read_config
+    from atlasvla.training.dataset import read_episode
+
+    out = str(tmp_path / "dagger")
+    argv = ["collect", "--task", "pick-place", "--episodes", "1", "--out", out, "--seed", "50", "--image-size", "128"]
+    argv += ["--max-steps", "10", "--policy", tiny_checkpoint, "--chunk-labels", "--no-progress"]
+    assert main(argv) == 0
+    capsys.readouterr()
+    ep = read_episode(out + "/episode_000000.h5")
+    K = read_config(tiny_checkpoint)[0].chunk_len
+    assert ep.action_chunks is not None and ep.action_chunks.shape == (10, K, 7)
+    assert ep.metadata["chunk_labels"] == K
+    np.testing.assert_array_equal(ep.action_chunks[:, 0], ep.actions)  # each plan starts with the state's label
+    # the plan from step t is the expert's own path, not the labels of the states the policy went on to visit
+    assert np.abs(ep.action_chunks[0, 1:4] - ep.actions[1:4]).max() > 1e-3
+
+
+def test_chunk_labels_without_a_policy_are_refused(tmp_path, capsys):
+    from atlasvla.cli import main
+
+    argv = ["collect", "--task", "pick-place", "--episodes", "1", "--out", str(tmp_path / "d"), "--chunk-labels"]
+    rc = main(argv + ["--no-progress"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "--chunk-labels" in err and "--policy" in err

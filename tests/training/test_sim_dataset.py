@@ -138,3 +138,18 @@ def test_list_and_index(tmp_path):
     assert index["num_episodes"] == 3 and index["num_successful"] == 2 and index["num_steps"] == 15
     assert load_index(d) == json.loads((tmp_path / "index.json").read_text())
     assert index["episodes"][0]["image_size"] == [24, 32]
+
+
+def test_recorded_action_chunks_round_trip_and_are_validated(tmp_path):
+    ep = _episode()
+    chunks = np.random.default_rng(3).normal(0, 0.01, (5, 4, 7)).astype(np.float32)
+    path = write_episode(str(tmp_path / "episode_000000.h5"), **ep, action_chunks=chunks)
+    got = read_episode(path)
+    np.testing.assert_array_equal(got.action_chunks, chunks)
+    assert read_episode(path, fields=["wrist_rgb"]).action_chunks is None  # read with the actions only
+    assert read_episode(write_episode(str(tmp_path / "episode_000001.h5"), **ep)).action_chunks is None
+    with pytest.raises(DatasetError, match="action_chunks"):
+        write_episode(str(tmp_path / "episode_000002.h5"), **ep, action_chunks=chunks[:4])
+    with pytest.raises(DatasetError, match="action_chunks"):
+        write_episode(str(tmp_path / "episode_000002.h5"), **ep, action_chunks=np.full((5, 4, 7), np.nan))
+    assert not (tmp_path / "episode_000002.h5").exists()

@@ -11,6 +11,7 @@ from atlasvla.training.clips import (
     chunk_targets,
     clip_loss,
     collate_clips,
+    episode_chunks,
     prepare_episode,
     subgoal_targets,
 )
@@ -71,6 +72,23 @@ def test_chunk_targets_hold_still_past_the_end():
     c = chunk_targets(a, 4)
     assert c.shape == (2, 4, 7)
     assert np.array_equal(c[1, 0], a[1]) and np.all(c[1, 1:, :6] == 0) and np.all(c[1, 1:, 6] == a[1, 6])
+
+
+def test_recorded_chunks_are_the_training_targets_in_place_of_the_next_actions():
+    import dataclasses
+
+    ep = synthetic_episode(0, T=6)
+    cfg = get_preset("tiny")
+    stats = ActionStats.from_actions(ep.actions)
+    plan = np.random.default_rng(1).normal(0, 0.01, (6, cfg.chunk_len + 2, 7)).astype(np.float32)
+    with_plan = dataclasses.replace(ep, action_chunks=plan)
+    got = prepare_episode(with_plan, cfg, stats)["targets"]
+    np.testing.assert_allclose(got, stats.normalize(plan[:, : cfg.chunk_len]), atol=1e-6)
+    plain = prepare_episode(ep, cfg, stats)["targets"]
+    np.testing.assert_allclose(plain, stats.normalize(chunk_targets(ep.actions, cfg.chunk_len)), atol=1e-6)
+    assert not np.allclose(got, plain)
+    short = episode_chunks(dataclasses.replace(ep, action_chunks=plan[:, :3]), 5)  # a shorter plan holds still
+    assert short.shape == (6, 5, 7) and np.all(short[:, 3:, :6] == 0) and np.all(short[:, 3:, 6] == plan[:, 2:3, 6])
 
 
 def test_overfitting_a_tiny_sequence_drives_the_loss_down_and_every_path_learns():

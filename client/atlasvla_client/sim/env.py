@@ -377,6 +377,40 @@ class PandaTabletopEnv:
                 self._robot, f, p.POSITION_CONTROL, targetPosition=target, force=40.0, maxVelocity=0.3
             )
 
+    # ------------------------------------------------------------------ lookahead
+    @contextlib.contextmanager
+    def lookahead(self) -> Iterator["PandaTabletopEnv"]:
+        """Try steps and return: inside the ``with``, ``step`` advances a scratch copy of the episode
+        (no wrist rendering); on exit the physics (pybullet ``saveState``/``restoreState``: positions
+        and velocities), the task's bookkeeping, the step counter and the gripper command are put
+        back, and the episode goes on as if the lookahead had never run, up to one thing: pybullet
+        does not restore its contact solver's warm start, so where bodies touch (a cube resting on the
+        table, a grasp) the continuation differs from one without the lookahead by micrometres, which
+        a grasp can grow to millimetres. Used to label a state with the expert's own plan from it
+        (``atlasvla collect --policy --chunk-labels``)."""
+        import copy
+
+        if self.task is None:
+            raise RuntimeError("lookahead() before reset()")
+        state = self._p.saveState()
+        saved = (
+            copy.deepcopy(self.task),
+            self.step_count,
+            self._gripper_cmd,
+            self.render_wrist_enabled,
+            list(self.render_times),
+            self.slow_frames,
+        )
+        self.render_wrist_enabled = False
+        try:
+            yield self
+        finally:
+            self._p.restoreState(stateId=state)
+            self._p.removeState(state)
+            (self.task, self.step_count, self._gripper_cmd, self.render_wrist_enabled, times, self.slow_frames) = saved
+            self.render_times = times
+            self._apply_gripper(self._gripper_cmd)
+
     # ------------------------------------------------------------------ episode API
     def reset(self, seed: int = 0, task: Union[str, Any, None] = None) -> dict:
         """Start an episode: rebuild the scene, let the task lay it out (seeded), return the first obs."""

@@ -18,7 +18,12 @@ re-aligns at its height (rising only to clear the cube) and descends from any he
 approach, a place whose cube is still held after the release opens again), so a label never undoes
 progress the policy made by another path. (Without the low re-alignment, the plain expert's
 "back up to the approach height" made 95-98% of the on-policy labels near the table rise, where the
-demonstrations' never do; with it 65-72%. Neither DAgger round helped grasping: see the README.)
+demonstrations' never do; with it 65-72%.)
+
+:func:`expert_plan` gives the expert's own next K actions from a state (a copy of the expert drives a
+lookahead of the env, which is then put back): the chunk a demonstration from that state would hold,
+where K follow-mode labels along another controller's path string together actions from K different
+states.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from .env import DOWN, TABLE_Z
 from .geometry import quat_to_matrix, rot_z, so3_log
 from .tasks import TRAY_ENTRY_Z, inside_tray
 
-__all__ = ["ApproachPerturbation", "ScriptedExpert", "run_expert_episode"]
+__all__ = ["ApproachPerturbation", "ScriptedExpert", "expert_plan", "run_expert_episode"]
 
 
 def _yaw_of(R: np.ndarray) -> float:
@@ -362,3 +367,31 @@ def run_expert_episode(
         if task.failed(env):
             break
     return success, steps, obs
+
+
+def expert_plan(env, expert: ScriptedExpert, obs: dict, horizon: int) -> np.ndarray:
+    """The expert's own next ``horizon`` actions from ``env``'s current state (``obs`` its observation):
+    float32 [horizon, 7]. A copy of ``expert`` drives ``env.lookahead()``, so neither the episode nor
+    ``expert`` itself advances, and the plan's first action is the one ``expert.act(obs)`` returns next.
+    Past success or an irrecoverable failure the plan holds still with its last gripper command, as
+    training pads a demonstration's last chunks."""
+    import copy
+
+    if horizon < 1:
+        raise ValueError("horizon must be >= 1")
+    e = copy.deepcopy(expert)
+    out = np.zeros((horizon, 7), np.float32)
+    n = 0
+    with env.lookahead():
+        o = obs
+        while n < horizon:
+            a = e.act(o)
+            out[n] = a
+            n += 1
+            if n == horizon:
+                break
+            o = env.step(a)
+            if o["success"] or env.task.failed(env):
+                break
+    out[n:, 6] = out[n - 1, 6]
+    return out
