@@ -199,7 +199,7 @@ class AtlasVLA(nn.Module):
                 naive=c.no_world_update,
                 active=active,
             )
-        aux = p.aux
+        aux = p.aux  # the depth head's training losses
         entry = z_ego + e_t[:, None, :]
         ego = mem.ego if c.no_ego else consolidate(mem.ego, entry, b.step, active)  # Eq. 7
         new_mem = MemoryState(world, ego)

@@ -55,6 +55,12 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().cpu().contiguous().numpy()
 
 
+def trim_text_padding(text_ids: torch.Tensor, text_mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Drop the trailing padding columns (masked anyway), as the torch backbone does before its blocks."""
+    n = int(text_mask.sum(1).max())
+    return text_ids[:, :n], text_mask[:, :n]
+
+
 class OrtPart:
     """One exported graph in an ORT session: named torch tensors in, torch tensors out."""
 
@@ -98,9 +104,8 @@ class OrtBackbone(nn.Module):
         proprio: torch.Tensor | None,
         queries: torch.Tensor,
     ) -> torch.Tensor:
-        if self.trim_text:  # as the torch backbone does: trailing padding columns (masked anyway) dropped
-            n = int(text_mask.sum(1).max())
-            text_ids, text_mask = text_ids[:, :n], text_mask[:, :n]
+        if self.trim_text:
+            text_ids, text_mask = trim_text_padding(text_ids, text_mask)
         xs = [text_ids, text_mask, visual] + [x for x in (world, proprio) if x is not None] + [queries]
         return self.part(*xs)[0]
 
@@ -161,9 +166,8 @@ class OnnxAtlasVLA(AtlasVLA):
         if self.onnx_perception is None or self.training or not bool(b.has_depth.all()):
             return super().perceive(b)
         text_ids, text_mask = b.text_ids, b.text_mask
-        if self.trim_text:  # as the torch backbone does: trailing padding columns (masked anyway) dropped
-            n = int(text_mask.sum(1).max())
-            text_ids, text_mask = text_ids[:, :n], text_mask[:, :n]
+        if self.trim_text:
+            text_ids, text_mask = trim_text_padding(text_ids, text_mask)
         have = dict(
             image=b.image,
             depth=b.depth,

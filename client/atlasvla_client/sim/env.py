@@ -407,8 +407,8 @@ class PandaTabletopEnv:
         finally:
             self._p.restoreState(stateId=state)
             self._p.removeState(state)
-            (self.task, self.step_count, self._gripper_cmd, self.render_wrist_enabled, times, self.slow_frames) = saved
-            self.render_times = times
+            (self.task, self.step_count, self._gripper_cmd, self.render_wrist_enabled, self.render_times,
+             self.slow_frames) = saved  # fmt: skip
             self._apply_gripper(self._gripper_cmd)
 
     # ------------------------------------------------------------------ episode API
