@@ -1,7 +1,8 @@
 """Step efficiency: how close one policy step comes to this CPU's matmul roof, and where its time goes.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_step.py [--threads 1 2] [--batch 1 8] [--repeats 30]
-        [--checkpoint DIR | --preset tiny] [--reference MODEL_DIR] [--json FILE]
+        [--checkpoint DIR | --preset tiny] [--reference MODEL_DIR] [--onnx DIR]
+        [--json FILE]
 
 In one run it measures
 - the roof: fp32 1024^3 matmul GFLOP/s at 1 and 2 threads and each --threads (again after each row's steps);
@@ -10,6 +11,13 @@ In one run it measures
   achieved GFLOP/s and the ratio to the roof;
 - FLOPs and time per part: preprocess, vision, depth, keypoints, memory update (world + ego), backbone,
   retrieval (ego + world) and the DiT loop; "other" is the rest of the step.
+
+--onnx DIR also times the ONNX Runtime policy (`attach_onnx` over DIR, exported there when it holds no
+export) at the same batch, interleaved with the others. Its parts are those the graphs run: preprocess,
+perception (vision, depth, keypoints and backbone in one graph), memory update, retrieval and the DiT loop (the
+sampler graph). ORT's work is invisible to torch's FLOP counter, so its FLOPs are counted on the torch twin with
+the same weights, state and observations (the same work). The roof of ONNX Runtime's own 1024^3 MatMul is
+measured too; `roof_ratio_best` divides by the higher of the two roofs.
 
 Every repeat steps the same state (the memories after --warmup-steps steps of one episode each) with the same
 observations, so each repeat does the same work. --reference DIR loads another copy of the model package
@@ -43,6 +51,8 @@ from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 import atlasvla.model.policy as current_policy  # noqa: E402
 
 PARTS = ("preprocess", "vision", "depth", "keypoints", "memory", "backbone", "retrieval", "dit")
+# the parts of a step under ONNX Runtime: `perceive` is one graph (vision, depth, keypoints, backbone)
+ORT_PARTS = ("preprocess", "perception", "memory", "retrieval", "dit")
 # part -> attributes of the AtlasVLA instance (modules or methods) and functions of its network module
 MODULE_PARTS = {
     "vision": ["vision"],
@@ -58,6 +68,12 @@ FUNCTION_PARTS = {
     "depth": ("network", ["sensor_confidence", "patch_depth"]),
     "memory": ("network", ["update_world_memory", "consolidate"]),
 }
+ORT_MODULE_PARTS = {
+    "perception": ["perceive"],
+    "retrieval": ["ego_retrieval", "world_retrieval"],
+    "dit": ["sample"],
+}
+ORT_FUNCTION_PARTS = {k: FUNCTION_PARTS[k] for k in ("preprocess", "memory")}
 
 
 def gemm_roof(threads: int, n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32) -> dict[str, float]:
@@ -73,6 +89,38 @@ def gemm_roof(threads: int, n: int = 1024, repeats: int = 10, dtype: torch.dtype
     for _ in range(repeats):
         t0, c0 = time.perf_counter(), time.thread_time()
         torch.mm(a, b, out=out)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    flop = 2 * n**3 / 1e9
+    return {"wall": flop / float(np.median(wall)), "cpu": flop / float(np.median(cpu))}
+
+
+def ort_gemm_roof(threads: int, n: int = 1024, repeats: int = 10) -> dict[str, float]:
+    """Median GFLOP/s of ONNX Runtime's fp32 n^3 MatMul at `threads` intra-op threads (wall clock, and CPU
+    time of the calling thread: at 1 thread ORT computes on it)."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    graph = helper.make_graph(
+        [helper.make_node("MatMul", ["a", "b"], ["c"])],
+        "gemm",
+        [helper.make_tensor_value_info(x, TensorProto.FLOAT, [n, n]) for x in ("a", "b")],
+        [helper.make_tensor_value_info("c", TensorProto.FLOAT, [n, n])],
+    )
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    onnx.checker.check_model(model)
+    so = ort.SessionOptions()
+    so.intra_op_num_threads, so.inter_op_num_threads = threads, 1
+    sess = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+    rng = np.random.default_rng(0)
+    feed = {x: rng.standard_normal((n, n), dtype=np.float32) for x in ("a", "b")}
+    for _ in range(3):
+        sess.run(None, feed)
+    wall, cpu = [], []
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        sess.run(None, feed)
         wall.append(time.perf_counter() - t0)
         cpu.append(time.thread_time() - c0)
     flop = 2 * n**3 / 1e9
@@ -95,9 +143,11 @@ class PartTimer:
     """Times (and optionally counts the FLOPs of) the parts of a step by wrapping the model's modules,
     its `sample` method and the network module's functions for the duration of a `with` block."""
 
-    def __init__(self, policy: Any, policy_module: ModuleType) -> None:
+    def __init__(self, policy: Any, policy_module: ModuleType, ort: bool = False) -> None:
         self.policy = policy
         self.package = policy_module.__name__.rsplit(".", 1)[0]
+        self.module_parts = ORT_MODULE_PARTS if ort else MODULE_PARTS
+        self.function_parts = ORT_FUNCTION_PARTS if ort else FUNCTION_PARTS
         self.ms: dict[str, float] = defaultdict(float)
         self.flops: dict[str, int] = defaultdict(int)
         self.count_flops = False
@@ -121,7 +171,7 @@ class PartTimer:
     def installed(self) -> Iterator[PartTimer]:
         model = self.policy.model
         undo: list[Callable[[], None]] = []
-        for part, names in MODULE_PARTS.items():
+        for part, names in self.module_parts.items():
             for name in names:
                 obj = getattr(model, name, None)
                 if obj is None:
@@ -133,7 +183,7 @@ class PartTimer:
                 else:  # a bound method: shadow it on the instance
                     object.__setattr__(model, name, self._wrap(part, obj))
                     undo.append(lambda name=name: object.__delattr__(model, name))
-        for part, (module_name, names) in FUNCTION_PARTS.items():
+        for part, (module_name, names) in self.function_parts.items():
             module = importlib.import_module(f"{self.package}.{module_name}")
             for name in names:
                 fn = getattr(module, name, None)
@@ -169,9 +219,22 @@ def make_obs(policy_module: ModuleType, rng: np.random.Generator, t: int, size: 
 class Case:
     """One implementation at one batch size: a warmed-up state and the observations it is stepped with."""
 
-    def __init__(self, label: str, policy: Any, policy_module: ModuleType, batch: int, a: argparse.Namespace) -> None:
+    def __init__(
+        self,
+        label: str,
+        policy: Any,
+        policy_module: ModuleType,
+        batch: int,
+        a: argparse.Namespace,
+        twin: Any | None = None,
+    ) -> None:
+        """twin: for an ONNX Runtime policy, the torch policy with the same weights that counts its FLOPs."""
         self.label, self.policy, self.batch = label, policy, batch
-        self.timer = PartTimer(policy, policy_module)
+        self.ort = twin is not None
+        self.parts = ORT_PARTS if self.ort else PARTS
+        self.timer = PartTimer(policy, policy_module, ort=self.ort)
+        self.flop_policy = policy if twin is None else twin
+        self.flop_timer = self.timer if twin is None else PartTimer(twin, policy_module, ort=True)
         rng = np.random.default_rng(0)
         make = functools.partial(make_obs, policy_module, size=a.image_size, depth=not a.no_depth)
         state = policy.new_state([make_spec(policy_module, i, a.image_size) for i in range(batch)])
@@ -190,24 +253,30 @@ class Case:
 
     def count(self) -> None:
         # FLOPs are counted at float32 (the same ops; FlopCounterMode's einsum decomposition does not see autocast)
-        precision = getattr(self.policy, "precision", "float32")
+        precision = getattr(self.flop_policy, "precision", "float32")
         if precision != "float32":
-            self.policy.set_precision("float32")
+            self.flop_policy.set_precision("float32")
         try:
             self._count()
         finally:
             if precision != "float32":
-                self.policy.set_precision(precision)
+                self.flop_policy.set_precision(precision)
 
     def _count(self) -> None:
-        with torch.inference_mode(), self.timer.installed():
-            self.timer.count_flops = True
+        if self.ort:  # the twin's first step at this batch builds its per-call caches (e.g. the DiT's folded weights)
+            with torch.inference_mode():
+                self.flop_policy.step(self.state, self.obs)
+        with torch.inference_mode(), self.flop_timer.installed():
+            self.flop_timer.count_flops = True
             with FlopCounterMode(display=False) as fc:
-                self.actions = self.policy.step(self.state, self.obs).actions
-            self.timer.count_flops = False
+                self.actions = self.flop_policy.step(self.state, self.obs).actions
+            self.flop_timer.count_flops = False
         self.total_flops = int(fc.get_total_flops())
-        self.flops = dict(self.timer.flops)
-        self.timer.reset()
+        self.flops = dict(self.flop_timer.flops)
+        self.flop_timer.reset()
+        if self.ort:  # the actions of the policy timed, not of its torch twin
+            with torch.inference_mode():
+                self.actions = self.policy.step(self.state, self.obs).actions
 
     def run(self, with_parts: bool) -> None:
         with torch.inference_mode(), contextlib.ExitStack() as stack:
@@ -219,9 +288,9 @@ class Case:
             dt, dc = (time.perf_counter() - t0) * 1e3, (time.thread_time() - c0) * 1e3
         if with_parts:
             parts = dict(self.timer.ms)
-            for p in PARTS:
+            for p in self.parts:
                 self.part_ms[p].append(parts.get(p, 0.0))
-            self.part_ms["other"].append(dc - sum(parts.get(p, 0.0) for p in PARTS))
+            self.part_ms["other"].append(dc - sum(parts.get(p, 0.0) for p in self.parts))
         else:
             self.step_ms.append(dt)
             self.step_cpu_ms.append(dc)
@@ -230,12 +299,13 @@ class Case:
         ms, cpu_ms = float(np.median(self.step_ms)), float(np.median(self.step_cpu_ms))
         gflop = self.total_flops / 1e9
         parts = {}
-        for p in (*PARTS, "other"):
+        for p in (*self.parts, "other"):
             pms = float(np.median(self.part_ms[p])) if self.part_ms[p] else 0.0
             pg = self.flops.get(p, 0) / 1e9
             parts[p] = {"cpu_ms": pms, "gflop": pg, "gflops": pg / (pms / 1e3) if pms > 0 else 0.0}
         return {
             "impl": self.label,
+            "runtime": "onnx" if self.ort else "torch",
             "batch": self.batch,
             "world_tokens": self.world_tokens,
             "step_ms": ms,
@@ -247,6 +317,11 @@ class Case:
             "roof_ratio_cpu": gflop / (cpu_ms / 1e3) / roof["cpu"],
             "parts": parts,
         }
+
+
+def cur_ms(rows: list[dict[str, Any]], cases: list[Case]) -> float:
+    """The median step time of this batch's first case (torch, the first --precision)."""
+    return float(rows[-len(cases)]["step_ms"])
 
 
 def main() -> None:
@@ -267,6 +342,9 @@ def main() -> None:
         choices=["float32", "bfloat16"],
         help="time the current code at each (AtlasPolicy.set_precision), interleaved; ratios against the fp32 roof",
     )
+    ap.add_argument(
+        "--onnx", default=None, metavar="DIR", help="also time ONNX Runtime over the export in DIR (made if missing)"
+    )
     ap.add_argument("--json", default=None, help="also write the JSON here")
     a = ap.parse_args()
 
@@ -284,14 +362,29 @@ def main() -> None:
         ref = build(ref_module)
         ref.model.load_state_dict(impls[0][1].model.state_dict())  # same weights for a fresh preset too
         impls.append(("reference", ref, ref_module))
+    twin = None
+    if a.onnx:
+        from atlasvla.model.onnx_runtime import with_runtime
+
+        twin = build(current_policy)  # float32 torch, the FLOP counter of the ORT rows
+        twin.model.load_state_dict(impls[0][1].model.state_dict())
+        with_runtime(twin, "onnx", a.onnx)  # export now (when missing), before any timing
 
     roofs = {th: gemm_roof(th) for th in sorted({1, 2, *a.threads})}
+    ort_roofs = {th: ort_gemm_roof(th) for th in sorted({1, *a.threads})} if a.onnx else {}
     roofs_bf16 = {th: gemm_roof(th, dtype=torch.bfloat16) for th in sorted({1, *a.threads})}
     rows: list[dict[str, Any]] = []
     for th in a.threads:
         torch.set_num_threads(th)
+        row_ort = None
+        if twin is not None:
+            from atlasvla.model.onnx_runtime import attach_onnx
+
+            row_ort = attach_onnx(twin, a.onnx, threads=th)
         for B in a.batch:
             cases = [Case(label, pol, mod, B, a) for label, pol, mod in impls]
+            if row_ort is not None:  # after the precisions, before the reference (which stays last)
+                cases.insert(len(a.precision), Case("onnx", row_ort, current_policy, B, a, twin=twin))
             for c in cases:
                 c.count()
             for i in range(a.repeats + 3):  # interleaved; the first 3 warm up
@@ -305,10 +398,23 @@ def main() -> None:
                         c.part_ms.clear()
             after = gemm_roof(th)  # again after the step timings; the mean of both is this row's roof
             roof = {k: (roofs[th][k] + after[k]) / 2 for k in after}
+            best = roof["wall"]
+            if a.onnx:
+                ort_after = ort_gemm_roof(th)
+                ort_roof = {k: (ort_roofs[th][k] + ort_after[k]) / 2 for k in ort_after}
+                best = max(best, ort_roof["wall"])
             for c in cases:
                 row = c.summary(roof)
                 row.update(threads=th, roof_gflops=roof["wall"], roof_gflops_cpu=roof["cpu"])
+                if a.onnx:
+                    row.update(ort_roof_gflops=ort_roof["wall"], roof_ratio_best=row["gflops"] / best)
                 rows.append(row)
+            if row_ort is not None:  # ONNX Runtime against torch float32, same batch
+                o, oc = rows[-len(cases) + len(a.precision)], cases[len(a.precision)]
+                assert cases[0].actions is not None and oc.actions is not None
+                o["max_abs_action_diff_vs_current"] = float(np.abs(oc.actions - cases[0].actions).max())
+                o["speedup_vs_current"] = cur_ms(rows, cases) / o["step_ms"]
+                o["speedup_vs_current_cpu"] = rows[-len(cases)]["step_cpu_ms"] / o["step_cpu_ms"]
             cur = rows[-len(cases)]
             for k in range(1, len(a.precision)):  # the other precisions against float32, same batch
                 other, oc = rows[-len(cases) + k], cases[k]
@@ -335,22 +441,23 @@ def main() -> None:
         "sensor_depth": not a.no_depth,
         "roof_gflops_at_start": roofs,
         "roof_gflops_bf16_at_start": roofs_bf16,
+        "ort_roof_gflops_at_start": ort_roofs,
         "rows": rows,
         "targets": {"roof_ratio_1ep": 0.5, "roof_ratio_8ep": 0.7},
     }
     print(
         f"{'impl':>9} {'thr':>3} {'B':>2} {'wall ms':>8} {'cpu ms':>7} {'GFLOP':>6} {'roof':>5} {'ratio':>6} "
-        f"{'cpu roof':>8} {'ratio':>6}  " + " ".join(f"{p[:9]:>9}" for p in (*PARTS, "other"))
+        f"{'cpu roof':>8} {'ratio':>6}" + (f" {'ORT roof':>8} {'best':>5}" if a.onnx else "")
     )
     for r in rows:
-        parts = " ".join(
-            f"{r['parts'][p]['cpu_ms']:>4.1f}/{r['parts'][p]['gflop'] * 1e3:<4.0f}" for p in (*PARTS, "other")
-        )
         print(
             f"{r['impl']:>9} {r['threads']:>3} {r['batch']:>2} {r['step_ms']:>8.1f} {r['step_cpu_ms']:>7.1f} "
             f"{r['gflop']:>6.3f} {r['roof_gflops']:>5.0f} {r['roof_ratio']:>6.3f} {r['roof_gflops_cpu']:>8.0f} "
-            f"{r['roof_ratio_cpu']:>6.3f}  {parts}"
+            f"{r['roof_ratio_cpu']:>6.3f}"
+            + (f" {r['ort_roof_gflops']:>8.0f} {r['roof_ratio_best']:>5.3f}" if a.onnx else "")
         )
+        parts = ", ".join(f"{p} {v['cpu_ms']:.1f}/{v['gflop'] * 1e3:.0f}" for p, v in r["parts"].items())
+        print(f"{'':>13} parts: {parts}")
         if "speedup_vs_current" in r:
             print(
                 f"{'':>13} vs float32: {r['speedup_vs_current']:.2f}x wall, {r['speedup_vs_current_cpu']:.2f}x cpu; "
@@ -364,7 +471,8 @@ def main() -> None:
             )
     print(
         "ratio = FLOPs of the step / its median time / the roof (wall clock; cpu: the thread's CPU time, which\n"
-        "a busy machine disturbs less). parts: median CPU ms / MFLOP of each part, from separate instrumented repeats"
+        "a busy machine disturbs less); best: against the higher of torch's and ORT's roof.\n"
+        "parts: median CPU ms / MFLOP of each part, from separate instrumented repeats"
     )
     print(json.dumps(result))
     if a.json:
