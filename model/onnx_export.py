@@ -14,7 +14,9 @@ observation -> m_hat, P_t, c_t, E_temporal(t), Z_ego and the keypoint condition)
 steps where some episode sent no depth), `denoiser` (one call of the DiT) and `sampler` (the whole DDIM
 loop with guidance and the subgoal head at the config's steps and scale: C_ego, C_world, noise ->
 normalised actions; one graph, so ORT computes the conditions' keys and values and the step embeddings
-once instead of once per step).
+once instead of once per step), and `sampler_1`, the same loop traced at batch 1 with no dynamic axis (static
+shapes let ORT fold the shape arithmetic of its ~100 reshapes per DDIM step; a single episode's chunk is
+sampled through it, any other batch through `sampler`).
 
 What stays in torch, and why:
 - the memory updates (world-memory voxel fusion, ego consolidation): hashing, sorting and scatter into
@@ -62,6 +64,7 @@ __all__ = [
     "MANIFEST",
     "OPSET",
     "PARTS",
+    "STATIC_BATCH",
     "OnnxExportError",
     "PartSpec",
     "export_onnx",
@@ -71,7 +74,11 @@ __all__ = [
 
 FORMAT, VERSION, MANIFEST = "atlasvla-onnx", 1, "manifest.json"
 OPSET = 20  # the first with a Gelu operator (the tanh GELU of the FFNs is one node, not six)
-PARTS = ("perception", "vision", "backbone", "ego_retrieval", "world_retrieval", "denoiser", "sampler")
+PARTS = ("perception", "vision", "backbone", "ego_retrieval", "world_retrieval", "denoiser", "sampler", "sampler_1")
+# parts traced at one fixed batch (no dynamic axis): every shape is a constant, so ORT folds the shape arithmetic a
+# dynamic batch needs (Shape, Gather, Unsqueeze, Concat before each reshape); the sampler's unrolled DDIM loop is
+# the graph with the most of it. Used for that batch only, the dynamic graph for any other.
+STATIC_BATCH = {"sampler_1": 1}
 PERCEPTION_INPUTS = ("image", "depth", "K", "hand_to_camera", "ee_pose", "gripper", "step", "text_ids", "text_mask")
 EXAMPLE_BATCH = 2  # traced at 2 so that no size-1 axis is mistaken for a broadcast
 
@@ -247,6 +254,12 @@ def _graphs(
             (rand(B, N, d), rand(B, N, d), rand(B, c.chunk_len, c.action_dim)),
             {"c_ego": batch, "c_world": batch, "noise": batch, "actions": batch},
         ),
+        (
+            PartSpec("sampler_1", ("c_ego", "c_world", "noise"), ("actions",)),
+            _Sampler(m),
+            (rand(1, N, d), rand(1, N, d), rand(1, c.chunk_len, c.action_dim)),
+            {},
+        ),
     ]
 
 
@@ -317,7 +330,10 @@ def _export_part(
         do_constant_folding=True,
     )
     tmp.replace(path)  # a reader sees a whole file, the old one or this one
-    return {"file": spec.file, "sha256": _sha256(path), "inputs": list(spec.inputs), "outputs": list(spec.outputs)}
+    entry = {"file": spec.file, "sha256": _sha256(path), "inputs": list(spec.inputs), "outputs": list(spec.outputs)}
+    if spec.name in STATIC_BATCH:
+        entry["batch"] = STATIC_BATCH[spec.name]
+    return entry
 
 
 def export_onnx(policy: AtlasPolicy, folder: str | Path, opset: int = OPSET) -> Path:

@@ -157,6 +157,7 @@ class OnnxAtlasVLA(AtlasVLA):
     over the `denoiser` part."""
 
     onnx_sampler: OrtPart | None
+    onnx_sampler_1: OrtPart | None = None  # the same loop traced at batch 1 (static shapes)
     onnx_perception: OrtPart | None = None
     trim_text: bool = False
 
@@ -188,9 +189,10 @@ class OnnxAtlasVLA(AtlasVLA):
         self, cond: Conditions, noise: torch.Tensor, steps: int | None = None, cfg_scale: float | None = None
     ) -> torch.Tensor:
         same = steps in (None, self.cfg.ddim_steps) and cfg_scale in (None, self.cfg.cfg_scale)
-        if self.onnx_sampler is None or not same:
+        graph = self.onnx_sampler_1 if noise.shape[0] == 1 and self.onnx_sampler_1 is not None else self.onnx_sampler
+        if graph is None or not same:
             return super().sample(cond, noise, steps, cfg_scale)
-        return self.onnx_sampler(cond.ego, cond.world, noise)[0].to(noise.device)
+        return graph(cond.ego, cond.world, noise)[0].to(noise.device)
 
 
 def attach_onnx(
@@ -202,7 +204,8 @@ def attach_onnx(
 ) -> AtlasPolicy:
     """A policy that runs the per-step parts exported in `folder` in ORT (`threads` intra-op threads each).
 
-    parts: which of them (default all; `sampler` is the DDIM loop, `denoiser` its per-call fallback).
+    parts: which of them (default all; `sampler` is the DDIM loop, `sampler_1` the same at batch 1, `denoiser`
+    the per-call fallback for other DDIM settings).
     Refuses (OnnxExportError) a folder exported from another checkpoint or config, or altered since.
     export_if_missing: export `policy` into `folder` first when the folder holds no export yet."""
     from .policy import AtlasPolicy
@@ -236,6 +239,7 @@ def attach_onnx(
         if name in parts:
             model.add_module(name, make())
     model.onnx_sampler = part("sampler") if "sampler" in parts else None
+    model.onnx_sampler_1 = part("sampler_1") if "sampler_1" in parts else None
     model.onnx_perception = part("perception") if "perception" in parts else None
     model.trim_text = bool(manifest["trim_text"])
     return AtlasPolicy(model, policy.stats, policy.checkpoint_id, "cpu")
@@ -276,6 +280,8 @@ def describe(policy: AtlasPolicy) -> dict[str, Any]:
             found[name] = p
     if m.onnx_sampler is not None:
         found["sampler"] = m.onnx_sampler
+    if m.onnx_sampler_1 is not None:
+        found["sampler_1"] = m.onnx_sampler_1
     if m.onnx_perception is not None:
         found["perception"] = m.onnx_perception
     return {

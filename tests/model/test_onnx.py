@@ -151,3 +151,26 @@ def test_an_incomplete_or_altered_export_is_refused(policy, exported, tmp_path):
     (folder / MANIFEST).write_text(json.dumps(manifest))
     with pytest.raises(OnnxExportError, match="manifest"):
         attach_onnx(policy, folder)
+
+
+def test_a_single_episodes_chunk_is_sampled_by_the_batch_one_graph(policy, exported):
+    onnx_policy = attach_onnx(policy, exported)
+    assert read_manifest(exported)["parts"]["sampler_1"]["batch"] == 1
+    calls: dict[str, list[int]] = {"sampler": [], "sampler_1": []}
+    parts = {"sampler": onnx_policy.model.onnx_sampler, "sampler_1": onnx_policy.model.onnx_sampler_1}
+    runs = {name: p.session.run for name, p in parts.items()}
+    for name, p in parts.items():
+        p.session.run = lambda *a, _n=name, **k: (calls[_n].append(1), runs[_n](*a, **k))[1]
+    try:
+        g = torch.Generator().manual_seed(1)
+        c = policy.config
+        for batch in (1, 2, 1):
+            cond = Conditions(*(torch.randn(batch, c.ego_queries, c.d_model, generator=g) for _ in range(2)))
+            noise = torch.randn(batch, c.chunk_len, c.action_dim, generator=g)
+            torch.testing.assert_close(onnx_policy.model.sample(cond, noise), policy.model.sample(cond, noise),
+                                       atol=1e-4, rtol=0)  # fmt: skip
+    finally:
+        for name, p in parts.items():
+            p.session.run = runs[name]
+    assert len(calls["sampler_1"]) == 2 and len(calls["sampler"]) == 1
+    assert {"sampler", "sampler_1"} <= set(describe(onnx_policy)["parts"])
