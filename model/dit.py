@@ -28,6 +28,7 @@ from .layers import (
     layer_norm,
     multi_head_attention,
     sinusoidal,
+    tracing,
     zero_init_mlp,
 )
 
@@ -85,7 +86,10 @@ class DiTBlock(nn.Module):
     def run(self, x: torch.Tensor, ctx: BlockContext) -> torch.Tensor:
         """`forward` with the context from `context`, written out as tensor ops on x [B, T, dim], which it
         updates in place and returns (a DDIM step is many small ops: module calls and fresh tensors for
-        each residual would cost as much as the arithmetic)."""
+        each residual would cost as much as the arithmetic). Under `tracing`, the same ops out of place
+        (`run_traced`): an exporter does not follow in-place updates through views."""
+        if tracing():
+            return self.run_traced(x, ctx)
         B, T, D = x.shape
         r = x.view(B * T, D)  # the residual stream, rows
         h = layer_norm(self.n_self, r)
@@ -97,6 +101,19 @@ class DiTBlock(nn.Module):
         u = gelu_tanh(torch.addmm(self.ffn.input_layer.bias, layer_norm(self.n_ffn, r), ctx.ffn_in))
         r += torch.addmm(self.ffn.output_layer.bias, u, ctx.ffn_out)
         return x
+
+    def run_traced(self, x: torch.Tensor, ctx: BlockContext) -> torch.Tensor:
+        """`run` without in-place updates: x [B, T, dim] -> a new [B, T, dim]."""
+        B, T, D = x.shape
+        h = layer_norm(self.n_self, x).reshape(B * T, D)
+        y = multi_head_attention(torch.addmm(ctx.qkv[1], h, ctx.qkv[0]).view(B, T, -1), self.self_attn.heads)
+        x = x + torch.addmm(self.self_attn.out.bias, y.reshape(B * T, D), ctx.out).view(B, T, D)
+        x = x + ctx.ego(layer_norm(self.n_ego, x))
+        if ctx.world is not None:
+            x = x + ctx.world(layer_norm(self.n_world, x))
+        h = layer_norm(self.n_ffn, x).reshape(B * T, D)
+        u = gelu_tanh(torch.addmm(self.ffn.input_layer.bias, h, ctx.ffn_in))
+        return x + torch.addmm(self.ffn.output_layer.bias, u, ctx.ffn_out).view(B, T, D)
 
 
 class ActionDenoiser(nn.Module):
@@ -190,7 +207,7 @@ class ActionDenoiser(nn.Module):
         """`forward` from `prepare`'s context: a_k [B, T, A], t_emb [B, dim] (or [1, dim]: one k for all)."""
         x = self.inp(a_k) + self.pos + t_emb[:, None, :]  # [B, T, dim], a fresh tensor the blocks update
         if ctx.goal is not None:
-            x += ctx.goal
+            x = x + ctx.goal
         for blk, bc in zip(self._blocks(), ctx.blocks):
             x = blk.run(x, bc)
         return self.out(self.norm(x))

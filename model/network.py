@@ -20,7 +20,7 @@ from .dit import ActionDenoiser
 from .ego_memory import EgoBank, consolidate, empty_ego_bank
 from .encoders import DepthHead, SpatialKeypoints3D, build_vis_proj, build_vision, depth_confidence_loss
 from .geometry import back_project, camera_extrinsics, patch_centres, patch_depth, sensor_confidence
-from .layers import Linear, fourier3d, reduced_precision, sinusoidal, tracing, zero_init_mlp
+from .layers import Linear, fourier3d, reduced_precision, sinusoidal, zero_init_mlp
 from .retrieval import MemoryRetrieval
 from .scheduler import DDIMScheduler
 from .world_memory import WorldMemory, empty_world_memory, update_world_memory
@@ -450,14 +450,14 @@ class AtlasVLA(nn.Module):
         else:
             c_ego, c_world = cond.ego, cond.world
         timesteps = sched.timesteps.tolist()
-        if isinstance(self.denoiser, ActionDenoiser) and not tracing():  # the conditions' share, once per chunk
+        if isinstance(self.denoiser, ActionDenoiser):  # the conditions' share, once per chunk (traced too)
             ctx = self.denoiser.prepare(c_ego, c_world, goal, keep)
             t_emb = self.denoiser.time_embedding(sched.timesteps.to(noise.device))  # [steps, dim]
 
             def denoise(x: torch.Tensor, i: int, k: int) -> torch.Tensor:
                 return self.denoiser.denoise(x, t_emb[i : i + 1], ctx)
 
-        else:  # a stand-in with only the call signature (e.g. an ONNX Runtime session), or being traced
+        else:  # a stand-in with only the call signature (e.g. an ONNX Runtime session)
 
             def denoise(x: torch.Tensor, i: int, k: int) -> torch.Tensor:
                 kk = torch.full((c_ego.shape[0],), k, dtype=torch.long, device=noise.device)

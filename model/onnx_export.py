@@ -13,8 +13,9 @@ observation -> m_hat, P_t, c_t, E_temporal(t), Z_ego and the keypoint condition)
 `ego_retrieval`, `world_retrieval` (each as the torch module is called; vision and backbone serve the
 steps where some episode sent no depth), `denoiser` (one call of the DiT) and `sampler` (the whole DDIM
 loop with guidance and the subgoal head at the config's steps and scale: C_ego, C_world, noise ->
-normalised actions; one graph, so ORT computes the conditions' keys and values and the step embeddings
-once instead of once per step), and `sampler_1`, the same loop traced at batch 1 with no dynamic axis (static
+normalised actions; traced from the sampler's prepared form, `ActionDenoiser.prepare` + `denoise`: the
+conditions' share, each block's two cross-attentions folded over their contexts, once per chunk, then ten
+steps of plain tensor ops), and `sampler_1`, the same loop traced at batch 1 with no dynamic axis (static
 shapes let ORT fold the shape arithmetic of its ~100 reshapes per DDIM step; a single episode's chunk is
 sampled through it, any other batch through `sampler`).
 
@@ -330,7 +331,12 @@ def _export_part(
         do_constant_folding=True,
     )
     tmp.replace(path)  # a reader sees a whole file, the old one or this one
-    entry = {"file": spec.file, "sha256": _sha256(path), "inputs": list(spec.inputs), "outputs": list(spec.outputs)}
+    entry: dict[str, Any] = {
+        "file": spec.file,
+        "sha256": _sha256(path),
+        "inputs": list(spec.inputs),
+        "outputs": list(spec.outputs),
+    }
     if spec.name in STATIC_BATCH:
         entry["batch"] = STATIC_BATCH[spec.name]
     return entry
