@@ -276,7 +276,7 @@ def _attention(
     enable_gqa: bool = False,
 ) -> Any:
     """ONNX for `F.scaled_dot_product_attention` as these modules call it (q, k, v [B, h, L, dh], a bool or
-    float mask, no dropout, not causal, default scale): MatMul, scale, mask bias, Softmax, MatMul.
+    float mask, no dropout, not causal, default scale): scale the queries, MatMul, mask bias, Softmax, MatMul.
 
     A masked key gets the lowest finite float32 as its bias, so its weight underflows to exactly 0 as with
     -inf; the exporter's own version adds a NaN guard over every attention weight for rows whose keys are
@@ -292,7 +292,8 @@ def _attention(
         g.op("Constant", value_t=torch.tensor([2**62])),
     )
     inv_sqrt = g.op("Div", g.op("Constant", value_t=torch.tensor([1.0])), g.op("Sqrt", g.op("Cast", last, to_i=1)))
-    scores = g.op("Mul", g.op("MatMul", query, g.op("Transpose", key, perm_i=[0, 1, 3, 2])), inv_sqrt)
+    # the scale on the queries [.., L, dh], not on the scores [.., L, Lk]: fewer elements when Lk > dh
+    scores = g.op("MatMul", g.op("Mul", query, inv_sqrt), g.op("Transpose", key, perm_i=[0, 1, 3, 2]))
     if not none(attn_mask):
         if attn_mask.type().scalarType() == "Bool":
             low = torch.tensor(torch.finfo(torch.float32).min)
