@@ -32,8 +32,18 @@ def fast_inference(x: torch.Tensor) -> bool:
 def derived(owner: nn.Module, name: str, sources: tuple[torch.Tensor, ...], make: Callable[[], T]) -> T:
     """A value computed from `sources` (parameters of `owner`), kept on the module until one of them
     changes: in place (optimizer step, load_state_dict: the version counter moves) or by replacement
-    (.to(), .data =: the storage moves). Not part of the state dict. Under `tracing`, computed and not kept."""
+    (.to(), .data =: the storage moves). Not part of the state dict. Under `tracing`, computed and not kept; under
+    the TorchScript tracer (the ONNX export) computed outside the trace, so a graph holds the value as a constant
+    (e.g. `Attention.context_folding`'s float32 product) instead of the float64 ops that make it."""
     if tracing():
+        if torch.jit.is_tracing():
+            state = torch._C._get_tracing_state()
+            torch._C._set_tracing_state(None)
+            try:
+                with torch.no_grad():
+                    return make()
+            finally:
+                torch._C._set_tracing_state(state)
         return make()
     key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in sources)
     entry = owner.__dict__.get(name)

@@ -174,3 +174,14 @@ def test_a_single_episodes_chunk_is_sampled_by_the_batch_one_graph(policy, expor
             p.session.run = runs[name]
     assert len(calls["sampler_1"]) == 2 and len(calls["sampler"]) == 1
     assert {"sampler", "sampler_1"} <= set(describe(onnx_policy)["parts"])
+
+
+def test_the_sampler_graphs_hold_the_folded_cross_attentions_as_float32_constants(exported):
+    import onnx
+
+    for part in ("sampler", "sampler_1"):
+        graph = onnx.load(exported / f"{part}.onnx").graph
+        assert not [n for n in graph.node if n.op_type == "Einsum"], part  # the fold is not recomputed per load
+        types = {i.data_type for i in graph.initializer}
+        types |= {a.t.data_type for n in graph.node if n.op_type == "Constant" for a in n.attribute if a.name == "value"}
+        assert onnx.TensorProto.DOUBLE not in types, part
