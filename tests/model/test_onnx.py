@@ -183,5 +183,6 @@ def test_the_sampler_graphs_hold_the_folded_cross_attentions_as_float32_constant
         graph = onnx.load(exported / f"{part}.onnx").graph
         assert not [n for n in graph.node if n.op_type == "Einsum"], part  # the fold is not recomputed per load
         types = {i.data_type for i in graph.initializer}
-        types |= {a.t.data_type for n in graph.node if n.op_type == "Constant" for a in n.attribute if a.name == "value"}
+        constants = [a.t for n in graph.node if n.op_type == "Constant" for a in n.attribute if a.name == "value"]
+        types |= {t.data_type for t in constants}
         assert onnx.TensorProto.DOUBLE not in types, part
