@@ -38,12 +38,12 @@ def derived(owner: nn.Module, name: str, sources: tuple[torch.Tensor, ...], make
     if tracing():
         if torch.jit.is_tracing():
             state = torch._C._get_tracing_state()
-            torch._C._set_tracing_state(None)
+            torch._C._set_tracing_state(None)  # type: ignore[attr-defined]  # not in the stubs
             try:
                 with torch.no_grad():
                     return make()
             finally:
-                torch._C._set_tracing_state(state)
+                torch._C._set_tracing_state(state)  # type: ignore[attr-defined]
         return make()
     key = tuple((t.data_ptr(), t._version, t.dtype, t.device) for t in sources)
     entry = owner.__dict__.get(name)
