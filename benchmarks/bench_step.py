@@ -83,12 +83,17 @@ def gemm_roof(threads: int, n: int = 1024, repeats: int = 10, dtype: torch.dtype
     g = torch.Generator().manual_seed(0)
     a, b = (torch.randn(n, n, generator=g).to(dtype) for _ in range(2))
     out = torch.empty(n, n, dtype=dtype)
+    return _matmul_gflops(lambda: torch.mm(a, b, out=out), n, repeats)
+
+
+def _matmul_gflops(run: Callable[[], Any], n: int, repeats: int) -> dict[str, float]:
+    """Median GFLOP/s of `run`, one n^3 matmul: by the wall clock and by the calling thread's CPU time."""
     for _ in range(3):
-        torch.mm(a, b, out=out)
+        run()
     wall, cpu = [], []
     for _ in range(repeats):
         t0, c0 = time.perf_counter(), time.thread_time()
-        torch.mm(a, b, out=out)
+        run()
         wall.append(time.perf_counter() - t0)
         cpu.append(time.thread_time() - c0)
     flop = 2 * n**3 / 1e9
@@ -115,16 +120,7 @@ def ort_gemm_roof(threads: int, n: int = 1024, repeats: int = 10) -> dict[str, f
     sess = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
     feed = {x: rng.standard_normal((n, n), dtype=np.float32) for x in ("a", "b")}
-    for _ in range(3):
-        sess.run(None, feed)
-    wall, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        sess.run(None, feed)
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.thread_time() - c0)
-    flop = 2 * n**3 / 1e9
-    return {"wall": flop / float(np.median(wall)), "cpu": flop / float(np.median(cpu))}
+    return _matmul_gflops(lambda: sess.run(None, feed), n, repeats)
 
 
 def load_model_package(folder: str, name: str = "reference_model") -> ModuleType:
@@ -319,11 +315,6 @@ class Case:
         }
 
 
-def cur_ms(rows: list[dict[str, Any]], cases: list[Case]) -> float:
-    """The median step time of this batch's first case (torch, the first --precision)."""
-    return float(rows[-len(cases)]["step_ms"])
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--threads", type=int, nargs="+", default=[1])
@@ -413,7 +404,7 @@ def main() -> None:
                 o, oc = rows[-len(cases) + len(a.precision)], cases[len(a.precision)]
                 assert cases[0].actions is not None and oc.actions is not None
                 o["max_abs_action_diff_vs_current"] = float(np.abs(oc.actions - cases[0].actions).max())
-                o["speedup_vs_current"] = cur_ms(rows, cases) / o["step_ms"]
+                o["speedup_vs_current"] = rows[-len(cases)]["step_ms"] / o["step_ms"]
                 o["speedup_vs_current_cpu"] = rows[-len(cases)]["step_cpu_ms"] / o["step_cpu_ms"]
             cur = rows[-len(cases)]
             for k in range(1, len(a.precision)):  # the other precisions against float32, same batch

@@ -207,7 +207,7 @@ class ActionDenoiser(nn.Module):
         """`forward` from `prepare`'s context: a_k [B, T, A], t_emb [B, dim] (or [1, dim]: one k for all)."""
         x = self.inp(a_k) + self.pos + t_emb[:, None, :]  # [B, T, dim], a fresh tensor the blocks update
         if ctx.goal is not None:
-            x = x + ctx.goal
+            x += ctx.goal
         for blk, bc in zip(self._blocks(), ctx.blocks):
             x = blk.run(x, bc)
         return self.out(self.norm(x))
