@@ -140,7 +140,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = a.onnx_dir or export_onnx(tp, tmp)
         op = attach_onnx(tp, folder, threads=a.threads)
-        vp = attach_onnx(tp, folder, threads=a.threads, parts=[p for p in ONNX_PARTS if p != "perception"])
+        vp = attach_onnx(tp, folder, threads=a.threads, parts=[p for p in ONNX_PARTS if not p.startswith("perception")])
         dp = attach_onnx(tp, folder, threads=a.threads, parts=("denoiser",))
         runs = [bench(tp, op, vp, dp, B, a.repeats, a.warmup_steps, a.image_size, not a.no_depth) for B in a.episodes]
     import onnxruntime

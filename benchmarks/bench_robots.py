@@ -12,8 +12,9 @@ otherwise. A step that is not answered before the next tick delays that robot (t
 as a real control loop would), so the achieved rate falls below ``--hz`` when the server cannot keep up.
 
 Per robot count N it reports the p50 / p99 step latency (client round trip) of the full steps, the
-memory-only steps and all steps, the achieved step rate per robot, and the mean batch of the server's
-forward passes. "Robots per server" is the largest N whose p99 over all steps is <= ``--p99-ms`` (100)
+memory-only steps and all steps, the achieved step rate per robot, the mean batch of the server's
+forward passes, and per kind of step the p50 of the server's own timing split (queue, preprocess, model, total:
+the rest of a round trip is transport and the client). "Robots per server" is the largest N whose p99 over all steps is <= ``--p99-ms`` (100)
 and whose achieved rate is >= 95% of ``--hz``: found by doubling N from 1 up to ``--max-robots`` and then
 bisecting between the last N that met it and the first that did not. The same search is repeated with every
 step a full step (``--no-memory-only`` alone runs only that), which shows what memory-only steps buy.
@@ -124,6 +125,9 @@ class RobotLog:
     full_ms: list[float] = field(default_factory=list)
     memory_ms: list[float] = field(default_factory=list)
     batch: list[int] = field(default_factory=list)
+    server: dict[str, list[tuple[float, float, float, float]]] = field(
+        default_factory=lambda: {"full": [], "memory": []}
+    )  # per kind: (queue, preprocess, model, total) ms as the server reported them
     steps: int = 0
     missed_ticks: int = 0
 
@@ -169,6 +173,8 @@ async def robot(
             if sent >= t_measure:
                 (log.full_ms if full else log.memory_ms).append(rtt)
                 log.batch.append(int(resp.timing.batch_size))
+                tm, kind = resp.timing, "full" if full else "memory"
+                log.server[kind].append((tm.queue_ms, tm.preprocess_ms, tm.model_ms, tm.total_ms))
                 log.steps += 1
             t += 1
             tick += period
@@ -201,6 +207,13 @@ async def run_robots(
     f, m = latency_summary(full, empty=float("nan")), latency_summary(mem, empty=float("nan"))
     a = latency_summary(full + mem, empty=float("nan"))
     steps = sum(lg.steps for lg in logs)
+    server = {}
+    for kind in ("full", "memory"):
+        rows = np.array([r for lg in logs for r in lg.server[kind]], dtype=np.float64).reshape(-1, 4)
+        server[kind] = {
+            f"{name}_p50_ms": float(np.median(rows[:, i])) if len(rows) else float("nan")
+            for i, name in enumerate(("queue", "preprocess", "model", "total"))
+        }
     return dict(
         robots=n,
         memory_only=memory_only,
@@ -214,6 +227,7 @@ async def run_robots(
         full=dict(p50_ms=f["p50_ms"], p99_ms=f["p99_ms"]),
         memory=dict(p50_ms=m["p50_ms"], p99_ms=m["p99_ms"]),
         all=dict(p50_ms=a["p50_ms"], p99_ms=a["p99_ms"], mean_ms=a["mean_ms"], max_ms=a["max_ms"]),
+        server=server,
     )
 
 

@@ -218,9 +218,11 @@ class AtlasVLA(nn.Module):
         )
         return cond, new_mem, aux
 
-    def perceive(self, b: StepBatch) -> Percept:
+    def perceive(self, b: StepBatch, estimate: bool = False) -> Percept:
         """Everything of a step that reads only the observation, not the memories: the patch tokens and
-        their 3D positions (Eq. 2-3), the keypoint stem, and the backbone's Z_ego (Eq. 6)."""
+        their 3D positions (Eq. 2-3), the keypoint stem, and the backbone's Z_ego (Eq. 6).
+        estimate: run the depth estimator even when every episode sent depth (its values are then unused:
+        the ONNX export traces this form, so one graph serves batches with and without sensor depth)."""
         c = self.cfg
         B = b.image.shape[0]
         with self.perception_precision():
@@ -229,7 +231,7 @@ class AtlasVLA(nn.Module):
 
         # depth D_t and confidence c_t per patch: sensor if sent, else the estimator. At inference the
         # estimator only runs when some episode sent no depth (training always runs it for its aux loss).
-        all_sensor = bool(b.has_depth.all())
+        all_sensor = not estimate and bool(b.has_depth.all())
         conf_px = sensor_confidence(b.depth, c.depth_min_m, c.depth_max_m)
         pd_sen, pc_sen = patch_depth(b.depth, conf_px, c.patch_size)
         d_pred, e_pred = None, None

@@ -9,9 +9,11 @@ export did not finish has none and is refused. Exporting the same checkpoint twi
 
 Parts: `perception` (`AtlasVLA.perceive` for a batch whose every episode sent depth: vision encoder, patch
 projection, 3D positions and their embeddings, keypoint stem, proprio token and backbone in one graph;
-observation -> m_hat, P_t, c_t, E_temporal(t), Z_ego and the keypoint condition), `vision`, `backbone`,
-`ego_retrieval`, `world_retrieval` (each as the torch module is called; vision and backbone serve the
-steps where some episode sent no depth), `denoiser` (one call of the DiT) and `sampler` (the whole DDIM
+observation -> m_hat, P_t, c_t, E_temporal(t), Z_ego and the keypoint condition), `perception_mixed` (the
+same for any batch: its `has_depth` input says which episodes sent depth, and the depth estimator, the
+learned depth head or a `paper` config's Depth Anything, fills in the others), `vision`, `backbone`,
+`ego_retrieval`, `world_retrieval` (each as the torch module is called; vision and backbone serve a policy
+attached without the perception graphs), `denoiser` (one call of the DiT) and `sampler` (the whole DDIM
 loop with guidance and the subgoal head at the config's steps and scale: C_ego, C_world, noise ->
 normalised actions; traced from the sampler's prepared form, `ActionDenoiser.prepare` + `denoise`: the
 conditions' share, each block's two cross-attentions folded over their contexts, once per chunk, then ten
@@ -23,8 +25,6 @@ What stays in torch, and why:
 - the memory updates (world-memory voxel fusion, ego consolidation): hashing, sorting and scatter into
   slots whose count depends on the data; no GEMMs, so little for a graph runtime to gain, and their state
   is torch tensors the server keeps and snapshots;
-- without sensor depth for every episode of a batch, the glue between `vision` and `backbone` (the depth
-  head, or the Depth Anything estimator of a `paper` config, and the rest of `perceive`);
 - compacting a memory to its valid entries (`retrieval.compact`, a data-dependent length): the ORT
   retrieval graphs take the compacted memory with a dynamic length.
 
@@ -75,12 +75,17 @@ __all__ = [
 
 FORMAT, VERSION, MANIFEST = "atlasvla-onnx", 1, "manifest.json"
 OPSET = 20  # the first with a Gelu operator (the tanh GELU of the FFNs is one node, not six)
-PARTS = ("perception", "vision", "backbone", "ego_retrieval", "world_retrieval", "denoiser", "sampler", "sampler_1")
+PARTS = (
+    "perception", "perception_mixed", "vision", "backbone", "ego_retrieval", "world_retrieval", "denoiser", "sampler",
+    "sampler_1",
+)  # fmt: skip
 # parts traced at one fixed batch (no dynamic axis): every shape is a constant, so ORT folds the shape arithmetic a
 # dynamic batch needs (Shape, Gather, Unsqueeze, Concat before each reshape); the sampler's unrolled DDIM loop is
 # the graph with the most of it. Used for that batch only, the dynamic graph for any other.
 STATIC_BATCH = {"sampler_1": 1}
-PERCEPTION_INPUTS = ("image", "depth", "K", "hand_to_camera", "ee_pose", "gripper", "step", "text_ids", "text_mask")
+PERCEPTION_INPUTS = (
+    "image", "depth", "has_depth", "K", "hand_to_camera", "ee_pose", "gripper", "step", "text_ids", "text_mask",
+)  # fmt: skip
 EXAMPLE_BATCH = 2  # traced at 2 so that no size-1 axis is mistaken for a broadcast
 
 
@@ -131,8 +136,9 @@ class _Denoiser(nn.Module):
 
 
 class _Perception(nn.Module):
-    """`AtlasVLA.perceive` with sensor depth for every episode, as one graph; its inputs are named by
-    `inputs` (PERCEPTION_INPUTS, less the gripper state where no proprio token reads it)."""
+    """`AtlasVLA.perceive` as one graph; its inputs are named by `inputs` (PERCEPTION_INPUTS, less the
+    gripper state where no proprio token reads it; with `has_depth` the depth estimator runs in the graph for
+    the episodes that sent none, without it every episode is taken to have sent depth)."""
 
     def __init__(self, model: AtlasVLA, inputs: tuple[str, ...]) -> None:
         super().__init__()
@@ -142,12 +148,13 @@ class _Perception(nn.Module):
         x = dict(zip(self.inputs, xs, strict=True))
         step = x["step"]
         gripper = x["gripper"] if "gripper" in x else torch.zeros_like(step, dtype=torch.float32)
-        has_depth = torch.ones_like(step, dtype=torch.bool)
+        mixed = "has_depth" in x  # the learned depth head in the graph, sensor depth where has_depth
+        has_depth = x["has_depth"] if mixed else torch.ones_like(step, dtype=torch.bool)
         b = StepBatch(
             x["image"], x["depth"], has_depth, x["K"], x["hand_to_camera"], x["ee_pose"], gripper, step,
             x["text_ids"], x["text_mask"],
         )  # fmt: skip
-        p = self.model.perceive(b)
+        p = self.model.perceive(b, estimate=mixed)
         return (p.m_hat, p.pts, p.pconf, p.e_t, p.z_ego) + (() if p.kp_cond is None else (p.kp_cond,))
 
 
@@ -203,6 +210,7 @@ def _graphs(
     pc_all = dict(
         image=torch.rand(B, 3, S, S, generator=g),
         depth=0.25 + 0.2 * torch.rand(B, S, S, generator=g),
+        has_depth=torch.tensor([True, False]),
         K=K,
         hand_to_camera=torch.eye(4).expand(B, 4, 4).contiguous(),
         ee_pose=pose,
@@ -211,8 +219,9 @@ def _graphs(
         text_ids=bb_ex[0],
         text_mask=bb_ex[1],
     )
-    pc_in = tuple(n for n in PERCEPTION_INPUTS if n != "gripper" or proprio)
-    pc_ex = tuple(pc_all[n] for n in pc_in)
+    pm_in = tuple(n for n in PERCEPTION_INPUTS if n != "gripper" or proprio)
+    pc_in = tuple(n for n in pm_in if n != "has_depth")
+    pc_ex, pm_ex = tuple(pc_all[n] for n in pc_in), tuple(pc_all[n] for n in pm_in)
     pc_out = ("m_hat", "pts", "pconf", "e_t", "z_ego") + (("kp_cond",) if m.keypoints is not None else ())
     pc_axes = {n: batch for n in pc_in + pc_out} | {k: bb_axes[k] for k in ("text_ids", "text_mask")}
 
@@ -227,6 +236,12 @@ def _graphs(
     dn_ex += (rand(B, 3), torch.tensor([True, False])) if goal else ()
     return [
         (PartSpec("perception", pc_in, pc_out), _Perception(m, pc_in), pc_ex, pc_axes),
+        (
+            PartSpec("perception_mixed", pm_in, pc_out),
+            _Perception(m, pm_in),
+            pm_ex,
+            pc_axes | {"has_depth": batch},
+        ),
         (
             PartSpec("vision", ("image",), ("tokens",)),
             m.vision,

@@ -5,7 +5,7 @@
     out = onnx_policy.step(state, obs)                       # same API, same state, same noise
 
 `attach_onnx` returns a new `AtlasPolicy` whose perception (the exported `perception` graph when every
-episode of a batch sent depth, else the `vision` and `backbone` graphs with the torch glue between them),
+episode of a batch sent depth, else `perception_mixed`, which estimates the missing depth in the graph),
 retrievals and DDIM loop (the exported `sampler`; the `denoiser` part for other step counts or guidance
 scales) run in ORT sessions; everything else (preprocessing, memory updates) is the torch policy's own code
 and weights, shared with `policy`, which is left as it was. Only the CPU is supported.
@@ -158,20 +158,23 @@ class OnnxAtlasVLA(AtlasVLA):
 
     onnx_sampler: OrtPart | None
     onnx_sampler_1: OrtPart | None = None  # the same loop traced at batch 1 (static shapes)
-    onnx_perception: OrtPart | None = None
+    onnx_perception: OrtPart | None = None  # batches whose every episode sent depth
+    onnx_perception_mixed: OrtPart | None = None  # any batch (has_depth says which sent depth)
     trim_text: bool = False
 
-    def perceive(self, b: StepBatch) -> Percept:
-        """The `perception` graph at inference when every episode sent depth; else the torch code over the
-        `vision` and `backbone` stand-ins."""
-        if self.onnx_perception is None or self.training or not bool(b.has_depth.all()):
-            return super().perceive(b)
+    def perceive(self, b: StepBatch, estimate: bool = False) -> Percept:
+        """At inference the `perception` graph when every episode sent depth, else `perception_mixed`; without
+        those parts the torch code over the `vision` and `backbone` stand-ins."""
+        part = self.onnx_perception if bool(b.has_depth.all()) and not estimate else self.onnx_perception_mixed
+        if part is None or self.training:
+            return super().perceive(b, estimate)
         text_ids, text_mask = b.text_ids, b.text_mask
         if self.trim_text:
             text_ids, text_mask = trim_text_padding(text_ids, text_mask)
         have = dict(
             image=b.image,
             depth=b.depth,
+            has_depth=b.has_depth,
             K=b.K,
             hand_to_camera=b.hand_to_camera,
             ee_pose=b.ee_pose,
@@ -180,7 +183,7 @@ class OnnxAtlasVLA(AtlasVLA):
             text_ids=text_ids,
             text_mask=text_mask,
         )
-        out = self.onnx_perception(*(have[n] for n in self.onnx_perception.inputs))
+        out = part(*(have[n] for n in part.inputs))
         kp_cond = out[5] if len(out) > 5 else None
         return Percept(out[0], out[1], out[2], out[3], out[4], kp_cond, {})
 
@@ -241,6 +244,7 @@ def attach_onnx(
     model.onnx_sampler = part("sampler") if "sampler" in parts else None
     model.onnx_sampler_1 = part("sampler_1") if "sampler_1" in parts else None
     model.onnx_perception = part("perception") if "perception" in parts else None
+    model.onnx_perception_mixed = part("perception_mixed") if "perception_mixed" in parts else None
     model.trim_text = bool(manifest["trim_text"])
     return AtlasPolicy(model, policy.stats, policy.checkpoint_id, "cpu")
 
@@ -284,6 +288,8 @@ def describe(policy: AtlasPolicy) -> dict[str, Any]:
         found["sampler_1"] = m.onnx_sampler_1
     if m.onnx_perception is not None:
         found["perception"] = m.onnx_perception
+    if m.onnx_perception_mixed is not None:
+        found["perception_mixed"] = m.onnx_perception_mixed
     return {
         "runtime": "onnx",
         "parts": {

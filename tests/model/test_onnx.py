@@ -64,26 +64,30 @@ def test_onnx_steps_match_torch_for_the_same_noise(policy, exported, batch):
         s_torch, s_onnx = a.state, b.state
 
 
-def test_steps_whose_episodes_all_sent_depth_run_perception_as_one_graph(policy, exported):
+def test_steps_with_and_without_sensor_depth_run_perception_as_one_graph(policy, exported):
     onnx_policy = attach_onnx(policy, exported)
-    part = onnx_policy.model.onnx_perception
+    m = onnx_policy.model
+    parts = {"perception": m.onnx_perception, "perception_mixed": m.onnx_perception_mixed}
     calls = []
-    run = part.session.run
-    part.session.run = lambda *a, **k: (calls.append(1), run(*a, **k))[1]  # counts the graph's calls
+    runs = {name: p.session.run for name, p in parts.items()}
+    for name, p in parts.items():  # records which graph each step ran
+        p.session.run = lambda *a, _n=name, **k: (calls.append(_n), runs[_n](*a, **k))[1]
     try:
         specs = [make_spec(seed=1), make_spec(seed=2, instruction="stack the blocks")]
         s_torch, s_onnx = policy.new_state(specs), onnx_policy.new_state(specs)
         rng = np.random.default_rng(5)
         for t in range(3):
-            obs = [make_obs(rng, t), make_obs(rng, t, depth=t != 1)]  # step 1: one episode sent no depth
+            obs = [make_obs(rng, t, depth=t != 2), make_obs(rng, t, depth=t == 0)]  # both, one, neither sent depth
             a, b = policy.step(s_torch, obs), onnx_policy.step(s_onnx, obs)
             np.testing.assert_allclose(b.actions, a.actions, atol=1e-4, rtol=0)
             _assert_same_memory(a.state, b.state)
             s_torch, s_onnx = a.state, b.state
     finally:
-        part.session.run = run
-    assert len(calls) == 2  # steps 0 and 2; step 1 went through the vision and backbone graphs
-    assert "perception" in describe(onnx_policy)["parts"]
+        for name, p in parts.items():
+            p.session.run = runs[name]
+    assert calls == ["perception", "perception_mixed", "perception_mixed"]  # the depth head is in the mixed graph
+    assert "has_depth" in parts["perception_mixed"].inputs and "has_depth" not in parts["perception"].inputs
+    assert {"perception", "perception_mixed"} <= set(describe(onnx_policy)["parts"])
 
 
 @pytest.mark.parametrize(
@@ -96,7 +100,7 @@ def test_optional_inputs_of_other_configs_export_and_match(overrides, tmp_path):
     specs = [make_spec(seed=1), make_spec(seed=2, instruction="stack")]
     s_torch, s_onnx = policy.new_state(specs), onnx_policy.new_state(specs)
     rng = np.random.default_rng(0)
-    for t in range(3):  # step 1: one episode sends no depth (vision + backbone graphs); else the perception graph
+    for t in range(3):  # step 1: one episode sends no depth
         obs = [make_obs(rng, t), make_obs(rng, t, depth=t != 1)]
         a, b = policy.step(s_torch, obs), onnx_policy.step(s_onnx, obs)
         np.testing.assert_allclose(b.actions, a.actions, atol=1e-4, rtol=0)
