@@ -11,13 +11,13 @@ sends a full step when ``needs_inference(t)`` and a memory-only step (``memory_o
 otherwise. A step that is not answered before the next tick delays that robot (ticks it missed are dropped,
 as a real control loop would), so the achieved rate falls below ``--hz`` when the server cannot keep up.
 
-Per robot count N it reports the p50 / p99 step latency (client round trip) of the full steps, the
-memory-only steps and all steps, the achieved step rate per robot, the mean batch of the server's
-forward passes, and per kind of step the p50 of the server's own timing split (queue, preprocess, model, total:
-the rest of a round trip is transport and the client). "Robots per server" is the largest N whose p99 over all steps is <= ``--p99-ms`` (100)
-and whose achieved rate is >= 95% of ``--hz``: found by doubling N from 1 up to ``--max-robots`` and then
-bisecting between the last N that met it and the first that did not. The same search is repeated with every
-step a full step (``--no-memory-only`` alone runs only that), which shows what memory-only steps buy.
+Per robot count N it reports the p50 / p99 step latency (client round trip) of the full steps, the memory-only steps
+and all steps, the achieved step rate per robot, the mean batch of the server's forward passes, and per kind of step
+the p50 of the server's own timing split (queue, preprocess, model, total: the rest of a round trip is transport and
+the client). "Robots per server" is the largest N whose p99 over all steps is <= ``--p99-ms`` (100) and whose
+achieved rate is >= 95% of ``--hz``: found by doubling N from 1 up to ``--max-robots`` and then bisecting between
+the last N that met it and the first that did not. The same search is repeated with every step a full step
+(``--no-memory-only`` alone runs only that), which shows what memory-only steps buy.
 
 The server runs in its own process (``atlasvla serve`` on 127.0.0.1, port 0); frames are raw 128 x 128 RGB
 (the model's input size, so the server does not resize). Prints a table and a JSON document (also written

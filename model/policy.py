@@ -16,7 +16,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -283,11 +283,20 @@ class AtlasPolicy:
 
     # ---- stepping --------------------------------------------------------------------------------
     @torch.no_grad()
-    def step(self, state: PolicyState, obs: list[Observation], sample: bool | Sequence[bool] = True) -> StepOutput:
+    def step(
+        self,
+        state: PolicyState,
+        obs: list[Observation],
+        sample: bool | Sequence[bool] = True,
+        on_memory: Callable[[StepOutput], None] | None = None,
+    ) -> StepOutput:
         """One observation per episode -> actions and the new state. `sample` says, for all episodes or per
         episode, whether an action chunk is wanted: both memories are updated for every episode, the
         retrievals and the DDIM loop run only for those that want a chunk. `actions` is [B, chunk, 7] when any
-        episode sampled (rows of the others are zero; `sampled` marks which), else [B, 0, 7]."""
+        episode sampled (rows of the others are zero; `sampled` marks which), else [B, 0, 7].
+        on_memory: called once the memories are updated and before the DDIM loop, with this step's output
+        less the actions ([B, 0, 7]; `sampled` already marks the episodes that will get a chunk), so the
+        memory-only episodes of a batch can be answered before the others' chunks are sampled."""
         if len(obs) != state.batch_size:
             raise ValueError(f"got {len(obs)} observations for {state.batch_size} episodes")
         B = len(obs)
@@ -299,6 +308,23 @@ class AtlasPolicy:
         t1 = time.perf_counter()
         c = self.config
         cond, mem, _ = self.model.observe(state.memory, batch, need=torch.from_numpy(want).to(self.device))
+        new = PolicyState(
+            memory=mem,
+            text_ids=state.text_ids,
+            text_mask=state.text_mask,
+            K=state.K,
+            size=state.size,
+            hand_to_camera=state.hand_to_camera,
+            seed=state.seed,
+            step=batch.step.cpu(),
+        )
+        tokens = mem.world.num_tokens().cpu().numpy().astype(np.int64)
+        anchored = (mem.world.anchored & mem.world.occupied()).sum(1).cpu().numpy().astype(np.int64)
+        entries = mem.ego.filled().cpu().numpy().astype(np.int64)
+        if on_memory is not None:
+            no_actions = np.zeros((B, 0, c.action_dim), np.float32)
+            ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+            on_memory(StepOutput(no_actions, want, new, tokens, anchored, entries, *ms))
         if want.any():
             rows = np.flatnonzero(want)
             noise = torch.stack(
@@ -310,23 +336,13 @@ class AtlasPolicy:
         else:
             actions = np.zeros((B, 0, c.action_dim), np.float32)
         t2 = time.perf_counter()
-        new = PolicyState(
-            memory=mem,
-            text_ids=state.text_ids,
-            text_mask=state.text_mask,
-            K=state.K,
-            size=state.size,
-            hand_to_camera=state.hand_to_camera,
-            seed=state.seed,
-            step=batch.step.cpu(),
-        )
         return StepOutput(
             actions=actions.astype(np.float32),
             sampled=want,
             state=new,
-            world_tokens=mem.world.num_tokens().cpu().numpy().astype(np.int64),
-            world_anchored=(mem.world.anchored & mem.world.occupied()).sum(1).cpu().numpy().astype(np.int64),
-            ego_entries=mem.ego.filled().cpu().numpy().astype(np.int64),
+            world_tokens=tokens,
+            world_anchored=anchored,
+            ego_entries=entries,
             preprocess_ms=(t1 - t0) * 1e3,
             model_ms=(t2 - t1) * 1e3,
         )

@@ -6,7 +6,8 @@ waiting at most ``max_wait_ms`` after the first one was queued), and runs them a
 vision encoder, backbone and both memory updates over all of them, the retrievals and the action expert only
 over the steps that want an action chunk (``sample=True``; memory-only steps, ``sample=False``, get none). The
 states are stacked along the batch and unstacked again, and each caller's future is resolved with its slice
-and timings.
+and timings: a memory-only step as soon as the memories are updated, before the action expert samples the
+chunks of the other steps in its batch.
 
 How long to wait: the worker only waits while it has reason to expect more steps soon — the number of
 episodes that stepped within the last second (or are being validated right now). A lone episode therefore
@@ -33,7 +34,7 @@ from typing import Any, Callable, Generic, Optional, TypeVar, Union
 import numpy as np
 import torch
 
-from atlasvla.model.policy import AtlasPolicy, Observation, PolicyState
+from atlasvla.model.policy import AtlasPolicy, Observation, PolicyState, StepOutput
 
 __all__ = ["Batcher", "StepResult", "BatcherStopped"]
 
@@ -66,7 +67,7 @@ class StepResult:
 
 
 class _StepItem:
-    __slots__ = ("state", "obs", "key", "sample", "loop", "future", "enqueued")
+    __slots__ = ("state", "obs", "key", "sample", "loop", "future", "enqueued", "answered")
 
     def __init__(
         self,
@@ -84,6 +85,7 @@ class _StepItem:
         self.loop = loop
         self.future = future
         self.enqueued = time.perf_counter()
+        self.answered = False  # resolved before the rest of its batch (a memory-only step beside sampling ones)
 
 
 class _CallItem(Generic[_T]):
@@ -371,42 +373,57 @@ class Batcher:
         self._run_batch(policy, w, batch)
 
     def _forward(self, policy: AtlasPolicy, batch: list[_StepItem]) -> list[StepResult]:
-        """One ``policy.step`` over ``batch`` (sampling and memory-only steps together)."""
+        """One ``policy.step`` over ``batch`` (sampling and memory-only steps together). In a batch of both,
+        the memory-only steps are answered (``answered``) as soon as the memories are updated, before the
+        action expert samples the others' chunks."""
         n = len(batch)
         t0 = time.perf_counter()
-        with torch.no_grad():
-            state = batch[0].state if n == 1 else PolicyState.stack([it.state for it in batch])
-            flags = [it.sample for it in batch]
-            out = policy.step(state, [it.obs for it in batch], sample=flags[0] if n == 1 else flags)
-            states = [out.state] if n == 1 else out.state.unstack()
-        model_s = time.perf_counter() - t0
-        empty = np.zeros((0, out.actions.shape[-1]), np.float32)
-        return [
-            StepResult(
-                actions=out.actions[i] if out.sampled[i] else empty,
+        flags = [it.sample for it in batch]
+        states: list[PolicyState] = []
+        mixed = any(flags) and not all(flags)
+
+        def result(out: StepOutput, i: int, model_s: float) -> StepResult:
+            return StepResult(
+                actions=out.actions[i] if out.sampled[i] else np.zeros((0, out.actions.shape[-1]), np.float32),
                 state=states[i],
                 world_tokens=int(out.world_tokens[i]),
                 world_anchored=int(out.world_anchored[i]),
                 ego_entries=int(out.ego_entries[i]),
-                queue_s=max(0.0, t0 - it.enqueued),
+                queue_s=max(0.0, t0 - batch[i].enqueued),
                 model_s=model_s,
                 model_preprocess_ms=float(out.preprocess_ms),
                 batch_size=n,
             )
-            for i, it in enumerate(batch)
-        ]
+
+        def on_memory(out: StepOutput) -> None:
+            states.extend([out.state] if n == 1 else out.state.unstack())
+            if not mixed:
+                return
+            model_s = time.perf_counter() - t0
+            for i, it in enumerate(batch):
+                if not it.sample:
+                    it.answered = True
+                    it.loop.call_soon_threadsafe(_resolve, it.future, result(out, i, model_s), None)
+
+        with torch.no_grad():
+            state = batch[0].state if n == 1 else PolicyState.stack([it.state for it in batch])
+            obs = [it.obs for it in batch]
+            out = policy.step(state, obs, sample=flags[0] if n == 1 else flags, on_memory=on_memory)
+        model_s = time.perf_counter() - t0
+        return [result(out, i, model_s) for i in range(n)]
 
     def _run_batch(self, policy: AtlasPolicy, w: _Worker, batch: list[_StepItem]) -> None:
         try:
             results = self._forward(policy, batch)
         except BaseException as exc:
+            left = [it for it in batch if not it.answered]  # memory-only steps answered before the failure stand
             if len(batch) == 1:
-                it = batch[0]
-                it.loop.call_soon_threadsafe(_resolve, it.future, None, exc)
+                for it in left:
+                    it.loop.call_soon_threadsafe(_resolve, it.future, None, exc)
                 return
             # isolate the failure: step each episode alone so only the culprit fails
             log.warning("batched step of %d failed (%s); retrying one by one", len(batch), exc)
-            for it in batch:
+            for it in left:
                 self._run_batch(policy, w, [it])
             return
         now = time.perf_counter()
@@ -414,7 +431,8 @@ class Batcher:
             for it in batch:
                 w.recent[it.key] = now
         for it, res in zip(batch, results):
-            it.loop.call_soon_threadsafe(_resolve, it.future, res, None)
+            if not it.answered:
+                it.loop.call_soon_threadsafe(_resolve, it.future, res, None)
         if self.on_batch is not None:
             try:
                 self.on_batch(len(batch), results[0].model_s)

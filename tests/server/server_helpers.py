@@ -157,10 +157,10 @@ def gated_policy_step(policy: Any) -> Iterator[threading.Event]:
     entered, release = threading.Event(), threading.Event()
     real_step = policy.step
 
-    def gated_step(state, obs, sample=True):
+    def gated_step(state, obs, sample=True, on_memory=None):
         entered.set()
         release.wait(30)
-        return real_step(state, obs, sample=sample)
+        return real_step(state, obs, sample=sample, on_memory=on_memory)
 
     policy.step = gated_step
     try:

@@ -132,6 +132,33 @@ def test_memory_only_and_sampling_steps_share_one_batch_and_update_memory_alike(
                 assert torch.equal(getattr(a, f.name), getattr(b, f.name)), (part, f.name)
 
 
+def test_memory_only_steps_are_answered_before_the_chunks_of_their_batch_are_sampled(policy):
+    seeds = (11, 12, 13)
+    states = [policy.new_state([spec(s)]) for s in seeds]
+    order: list[str] = []
+
+    async def body(batcher: Batcher) -> list[Any]:
+        async def step(k: int, sample: bool) -> StepResult:
+            res = await batcher.step(states[k], observation(seeds[k], 0), key=f"ep{k}", sample=sample)
+            order.append("full" if sample else "memory")
+            return res
+
+        return await queued_then_started(batcher, [step(0, True), step(1, False), step(2, False)])
+
+    full, mem_a, mem_b = run(policy, body, start=False, max_wait_ms=50.0)
+    assert full.batch_size == mem_a.batch_size == mem_b.batch_size == 3
+    assert order == ["memory", "memory", "full"]
+    assert mem_a.model_s < full.model_s and mem_b.model_s < full.model_s  # their time ends at the memory update
+    alone = policy.step(states[0], [observation(seeds[0], 0)]).actions[0]
+    np.testing.assert_allclose(full.actions, alone, atol=1e-4, rtol=1e-4)
+    for k, mem in ((1, mem_a), (2, mem_b)):
+        ref = policy.step(states[k], [observation(seeds[k], 0)], sample=False).state
+        for part in ("world", "ego"):
+            a, b = getattr(mem.state.memory, part), getattr(ref.memory, part)
+            for f in fields(a):
+                torch.testing.assert_close(getattr(a, f.name), getattr(b, f.name), atol=1e-5, rtol=1e-5)
+
+
 def test_a_failing_step_fails_only_its_own_caller(policy):
     states = [policy.new_state([spec(s)]) for s in (6, 7, 8)]
     broken = Observation(rgb=frame(7, 0), ee_pose=np.eye(3), gripper=0.0, step=0)  # not a 4x4 pose

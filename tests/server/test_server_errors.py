@@ -274,7 +274,7 @@ def test_internal_error_is_short_and_episode_survives(make_server, policy, caplo
     real_step = policy.step
     calls = {"n": 0}
 
-    def exploding(state, obs, sample=True):
+    def exploding(state, obs, sample=True, on_memory=None):
         calls["n"] += 1
         raise RuntimeError("simulated model failure (secret detail)")
 

@@ -118,13 +118,13 @@ def test_mixed_batch_gives_the_full_step_its_own_actions(make_server, policy):
     calls: list[tuple[int, bool]] = []  # (episodes, sample) of each policy.step after the gate
     real_step = policy.step
 
-    def recording_step(state, obs, sample=True):
+    def recording_step(state, obs, sample=True, on_memory=None):
         if not entered.is_set():  # hold the worker in the first step while the other two queue up
             entered.set()
             release.wait(30)
         else:
             calls.append((len(obs), sample))
-        return real_step(state, obs, sample=sample)
+        return real_step(state, obs, sample=sample, on_memory=on_memory)
 
     out: dict = {}
 

@@ -230,7 +230,7 @@ def test_model_failure_is_internal_without_details(run_servicer, policy):
         ctx = StandInContext()
         real_step = policy.step
 
-        def exploding(state, obs, sample=True):
+        def exploding(state, obs, sample=True, on_memory=None):
             raise RuntimeError("simulated model failure (secret detail)")
 
         policy.step = exploding
