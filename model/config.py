@@ -114,6 +114,9 @@ class AtlasConfig:
 
     # --- action expert (Eq. 10-11) ---------------------------------------------------------
     chunk_len: int = 16  # k (Appendix)
+    # actions of each chunk a client executes before it asks for the next (open loop; ServerInfo.execute_steps).
+    # 0 = the whole chunk, as the paper runs (16 actions per 0.158 s inference: its 101.3 Hz).
+    execute_steps: int = 0
     action_dim: int = 7  # 6-DoF end-effector delta + gripper
     dit_dim: int = 128
     dit_depth: int = 4
@@ -278,6 +281,7 @@ def _validate(c: AtlasConfig) -> None:
     need(0.0 < c.world_decay <= 1.0, "world_decay (lambda) must be in (0, 1]")
     need(c.ego_queries >= 1 and c.ego_len >= 2, "need ego_queries >= 1 and ego_len >= 2")
     need(c.chunk_len >= 1 and c.action_dim == 7, "chunk_len >= 1 and action_dim == 7 (6-DoF + gripper)")
+    need(0 <= c.execute_steps <= c.chunk_len, f"execute_steps must be in 0..chunk_len ({c.chunk_len}; 0 = all)")
     need(c.ddim_steps >= 1 and c.train_timesteps >= c.ddim_steps, "need 1 <= ddim_steps <= train_timesteps")
     need(c.cfg_scale >= 0.0, "cfg_scale must be >= 0")
     need(0.0 <= c.cond_dropout < 1.0, "cond_dropout must be in [0, 1)")

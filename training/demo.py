@@ -29,7 +29,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=200000, help="first layout seed (unseen in training)")
     p.add_argument("--checkpoint", default=None, help="default: the bundled checkpoint")
     p.add_argument("--video", default="atlasvla-demo.gif", help="video of the first episode (.gif or .mp4)")
-    p.add_argument("--open-loop-steps", type=int, default=8)
+    p.add_argument(
+        "--open-loop-steps",
+        type=int,
+        default=None,
+        help="steps between policy queries (default: ServerInfo.execute_steps)",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="step limit per episode (default: the task's)")
     p.add_argument("--json", default=None, help="write the results as JSON to this file")
     p.add_argument("--startup-timeout-s", type=float, default=120.0)
@@ -119,7 +124,13 @@ def run(args: argparse.Namespace) -> int:
         )
         with PolicyClient(target) as client:
             info = client.server_info()
-        print(f"atlasvla demo: serving preset {info.preset}, checkpoint {info.checkpoint_id}", flush=True)
+        if args.open_loop_steps is None:
+            args.open_loop_steps = int(info.execute_steps) or 8
+        print(
+            f"atlasvla demo: serving preset {info.preset}, checkpoint {info.checkpoint_id}; executing"
+            f" {args.open_loop_steps} of every {info.chunk_length} actions",
+            flush=True,
+        )
         seeds = list(range(args.seed, args.seed + args.episodes))
         shards = [seeds[i::workers] for i in range(workers)]  # interleaved: similar work per worker
         t0 = time.time()

@@ -58,7 +58,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="DDIM timestep spacing to sample with (with --checkpoint; default: the checkpoint's config)",
     )
     p.add_argument("--token", default=None, help="bearer token for --target")
-    p.add_argument("--open-loop-steps", type=int, default=8, help="steps between policy queries")
+    p.add_argument(
+        "--open-loop-steps",
+        type=int,
+        default=None,
+        help="steps between policy queries (default: the checkpoint's execute_steps, ServerInfo.execute_steps)",
+    )
     p.add_argument(
         "--executor",
         default="open_loop",
@@ -257,10 +262,29 @@ def _worker(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
     )
 
 
+def execute_steps_of(checkpoint: str | None = None, target: str | None = None, token: str | None = None) -> int:
+    """The actions per chunk the policy is evaluated with: ``ServerInfo.execute_steps`` of the service at
+    ``target``, else the ``execute_steps`` of the checkpoint folder's config (default: the bundled one; 0 there
+    means the whole chunk)."""
+    if target:
+        from atlasvla_client import PolicyClient
+
+        with PolicyClient(target, token=token) as client:
+            info = client.server_info()
+        return int(info.execute_steps) or min(8, int(info.chunk_length) or 8)  # 0: a server predating the field
+    from atlasvla.model.checkpoint import read_config
+    from atlasvla.model.policy import DEFAULT_CHECKPOINT
+
+    cfg, _ = read_config(checkpoint or DEFAULT_CHECKPOINT)
+    return int(cfg.execute_steps or cfg.chunk_len)
+
+
 def run(args: argparse.Namespace) -> int:
     """`atlasvla eval`: run, print the table, write the JSON."""
     if args.target and getattr(args, "ddim_spacing", None):
         raise SystemExit("--ddim-spacing needs --checkpoint (the service samples with its own config)")
+    if args.open_loop_steps is None:
+        args.open_loop_steps = execute_steps_of(args.checkpoint, args.target, args.token)
     workers = max(1, min(args.workers, args.episodes))
     if workers == 1:
         client, label = _make_client(args)

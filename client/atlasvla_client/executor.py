@@ -97,6 +97,17 @@ class ActionChunkExecutor:
         self._chunks: Deque[_Chunk] = deque()
         self._dims: Optional[int] = None
 
+    @classmethod
+    def for_server(cls, info: Any, mode: str = "open_loop", **kwargs: Any) -> "ActionChunkExecutor":
+        """An executor for the policy behind ``info`` (a ``ServerInfo``): its ``chunk_length``, and
+        ``open_loop_steps`` = ``info.execute_steps``, the setting the checkpoint is evaluated with (8 from a
+        server that does not say). ``kwargs`` (e.g. ``open_loop_steps``, ``blend_prefer``) override."""
+        chunk = int(info.chunk_length) or None
+        steps = int(getattr(info, "execute_steps", 0)) or min(8, chunk or 8)
+        kwargs.setdefault("open_loop_steps", steps)
+        kwargs.setdefault("chunk_length", chunk)
+        return cls(mode, **kwargs)
+
     # -- state -----------------------------------------------------------------------------------
 
     def reset(self) -> None:

@@ -208,3 +208,16 @@ def test_returned_action_is_a_copy() -> None:
     a = ex.action_for(0)
     a[:] = -1
     assert ex.action_for(0)[0] == 3.0
+
+
+def test_an_executor_for_a_server_runs_the_checkpoints_execute_steps() -> None:
+    from atlasvla_client._proto import policy_pb2 as pb
+
+    ex = ActionChunkExecutor.for_server(pb.ServerInfo(chunk_length=16, execute_steps=12))
+    assert (ex.mode, ex.open_loop_steps, ex.chunk_length) == ("open_loop", 12, 16)
+    ex.add_chunk(np.arange(16), np.zeros((16, 7)))
+    assert not ex.needs_inference(11) and ex.needs_inference(12)
+    older = ActionChunkExecutor.for_server(pb.ServerInfo(chunk_length=16))  # a server that does not say
+    assert older.open_loop_steps == 8
+    blend = ActionChunkExecutor.for_server(pb.ServerInfo(chunk_length=16, execute_steps=16), "blend", open_loop_steps=2)
+    assert (blend.mode, blend.open_loop_steps) == ("blend", 2)

@@ -146,6 +146,8 @@ def test_config_validation_rejects_bad_values():
         get_preset("tiny", world_decay=0.0)
     with pytest.raises(ConfigError):
         get_preset("tiny", world_capacity=10)
+    with pytest.raises(ConfigError, match="execute_steps"):
+        get_preset("tiny", execute_steps=17)  # more than the 16 actions of a chunk
     with pytest.raises(ConfigError):
         get_preset("huge")
     with pytest.raises(ConfigError):

@@ -89,6 +89,17 @@ def test_eval_blend_executor_queries_every_open_loop_steps_and_says_so(checkpoin
     assert len(res["per_episode"][0]["latency_ms"]) == 3  # queried at steps 0, 2, 4 of 6
 
 
+def test_eval_and_demo_execute_the_checkpoints_execute_steps_unless_told(tmp_path):
+    ck = str(AtlasPolicy.from_preset("tiny", seed=0, execute_steps=4).save(tmp_path / "exec4"))
+    _, ev = _eval(ck, tmp_path / "eval.json", "--episodes", "1", "--max-steps", "9")
+    _, demo = _cli_json(tmp_path / "demo.json", "demo", "--checkpoint", ck, "--episodes", "1", "--max-steps", "9")
+    for res in (ev, demo):  # in-process from the config, through the service from ServerInfo.execute_steps
+        assert res["open_loop_steps"] == 4
+        assert len(res["per_episode"][0]["latency_ms"]) == 3  # chunks asked at steps 0, 4 and 8
+    _, told = _eval(ck, tmp_path / "told.json", "--episodes", "1", "--max-steps", "9", "--open-loop-steps", "8")
+    assert told["open_loop_steps"] == 8 and len(told["per_episode"][0]["latency_ms"]) == 2
+
+
 def test_demo_serves_a_checkpoint_and_runs_episodes_through_grpc(checkpoint, tmp_path):
     video, out = tmp_path / "demo.gif", tmp_path / "demo.json"
     args = ("--checkpoint", checkpoint, "--episodes", "1", "--max-steps", "5", "--video", str(video))

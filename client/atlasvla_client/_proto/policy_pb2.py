@@ -24,17 +24,17 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18\x61tlasvla/v1/policy.proto\x12\x0b\x61tlasvla.v1\"H\n\x06Tensor\x12!\n\x05\x64type\x18\x01 \x01(\x0e\x32\x12.atlasvla.v1.DType\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\x1b\n\tMatrix4x4\x12\x0e\n\x06values\x18\x01 \x03(\x01\"[\n\nIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\x12\r\n\x05width\x18\x05 \x01(\r\x12\x0e\n\x06height\x18\x06 \x01(\r\"R\n\x05Image\x12\x0e\n\x04jpeg\x18\x01 \x01(\x0cH\x00\x12\r\n\x03png\x18\x02 \x01(\x0cH\x00\x12\"\n\x03raw\x18\x03 \x01(\x0b\x32\x13.atlasvla.v1.TensorH\x00\x42\x06\n\x04\x64\x61ta\"\\\n\x07Proprio\x12\'\n\x07\x65\x65_pose\x18\x01 \x01(\x0b\x32\x16.atlasvla.v1.Matrix4x4\x12\x0f\n\x07gripper\x18\x02 \x01(\x01\x12\x17\n\x0fjoint_positions\x18\x03 \x03(\x01\"\xa5\x01\n\x0b\x41\x63tionSpace\x12\x17\n\x0f\x64imension_names\x18\x01 \x03(\t\x12%\n\x04mode\x18\x02 \x01(\x0e\x32\x17.atlasvla.v1.ActionMode\x12\r\n\x05\x66rame\x18\x03 \x01(\t\x12\x10\n\x08rotation\x18\x04 \x01(\t\x12\x1a\n\x12gripper_convention\x18\x05 \x01(\t\x12\x0b\n\x03low\x18\x06 \x03(\x02\x12\x0c\n\x04high\x18\x07 \x03(\x02\"\x16\n\x14GetServerInfoRequest\"\x9d\x03\n\nServerInfo\x12\x16\n\x0eserver_version\x18\x01 \x01(\t\x12\x0e\n\x06preset\x18\x02 \x01(\t\x12\x15\n\rcheckpoint_id\x18\x03 \x01(\t\x12.\n\x0c\x61\x63tion_space\x18\x04 \x01(\x0b\x32\x18.atlasvla.v1.ActionSpace\x12\x14\n\x0c\x63hunk_length\x18\x05 \x01(\r\x12\x14\n\x0cimage_height\x18\x06 \x01(\r\x12\x13\n\x0bimage_width\x18\x07 \x01(\r\x12\x14\n\x0cmax_episodes\x18\x08 \x01(\r\x12\x19\n\x11max_message_bytes\x18\t \x01(\x04\x12\x17\n\x0fimage_encodings\x18\n \x03(\t\x12\x19\n\x11uses_sensor_depth\x18\x0b \x01(\x08\x12\x16\n\x0eworld_capacity\x18\x0c \x01(\r\x12\x12\n\nvoxel_size\x18\r \x01(\x01\x12\x14\n\x0c\x65go_capacity\x18\x0e \x01(\r\x12\x12\n\nddim_steps\x18\x0f \x01(\r\x12\x11\n\tcfg_scale\x18\x10 \x01(\x01\x12\x11\n\tablations\x18\x11 \x03(\t\"\xa7\x01\n\x13StartEpisodeRequest\x12\x13\n\x0binstruction\x18\x01 \x01(\t\x12+\n\nintrinsics\x18\x02 \x01(\x0b\x32\x17.atlasvla.v1.Intrinsics\x12.\n\x0ehand_to_camera\x18\x03 \x01(\x0b\x32\x16.atlasvla.v1.Matrix4x4\x12\x10\n\x08robot_id\x18\x04 \x01(\t\x12\x0c\n\x04seed\x18\x05 \x01(\x04\"k\n\x14StartEpisodeResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\'\n\x06server\x18\x02 \x01(\x0b\x32\x17.atlasvla.v1.ServerInfo\x12\x16\n\x0eidle_timeout_s\x18\x03 \x01(\x01\"\xcf\x01\n\x0bStepRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x12\n\nstep_index\x18\x02 \x01(\x03\x12%\n\twrist_rgb\x18\x03 \x01(\x0b\x32\x12.atlasvla.v1.Image\x12\"\n\x05\x64\x65pth\x18\x04 \x01(\x0b\x32\x13.atlasvla.v1.Tensor\x12%\n\x07proprio\x18\x05 \x01(\x0b\x32\x14.atlasvla.v1.Proprio\x12\x11\n\ttimestamp\x18\x06 \x01(\x01\x12\x13\n\x0bmemory_only\x18\x07 \x01(\x08\",\n\x06\x41\x63tion\x12\x12\n\nstep_index\x18\x01 \x01(\x03\x12\x0e\n\x06values\x18\x02 \x03(\x02\"i\n\x06Timing\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x15\n\rpreprocess_ms\x18\x02 \x01(\x01\x12\x10\n\x08model_ms\x18\x03 \x01(\x01\x12\x10\n\x08total_ms\x18\x04 \x01(\x01\x12\x12\n\nbatch_size\x18\x05 \x01(\r\"~\n\x0bMemoryStats\x12\x14\n\x0cworld_tokens\x18\x01 \x01(\r\x12\x16\n\x0eworld_capacity\x18\x02 \x01(\r\x12\x16\n\x0eworld_anchored\x18\x03 \x01(\r\x12\x13\n\x0b\x65go_entries\x18\x04 \x01(\r\x12\x14\n\x0c\x65go_capacity\x18\x05 \x01(\r\"\xbd\x01\n\x0cStepResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x12\n\nstep_index\x18\x02 \x01(\x03\x12$\n\x07\x61\x63tions\x18\x03 \x03(\x0b\x32\x13.atlasvla.v1.Action\x12#\n\x06timing\x18\x04 \x01(\x0b\x32\x13.atlasvla.v1.Timing\x12(\n\x06memory\x18\x05 \x01(\x0b\x32\x18.atlasvla.v1.MemoryStats\x12\x10\n\x08replayed\x18\x06 \x01(\x08\"a\n\x0eLatencySummary\x12\x0e\n\x06p50_ms\x18\x01 \x01(\x01\x12\x0e\n\x06p90_ms\x18\x02 \x01(\x01\x12\x0e\n\x06p99_ms\x18\x03 \x01(\x01\x12\x0f\n\x07mean_ms\x18\x04 \x01(\x01\x12\x0e\n\x06max_ms\x18\x05 \x01(\x01\"I\n\x11\x45ndEpisodeRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x14\n\x07success\x18\x02 \x01(\x08H\x00\x88\x01\x01\x42\n\n\x08_success\"\x9b\x01\n\x12\x45ndEpisodeResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\r\n\x05steps\x18\x02 \x01(\x03\x12\x12\n\nduration_s\x18\x03 \x01(\x01\x12,\n\x07latency\x18\x04 \x01(\x0b\x32\x1b.atlasvla.v1.LatencySummary\x12\x14\n\x07success\x18\x05 \x01(\x08H\x00\x88\x01\x01\x42\n\n\x08_success\"*\n\x14GetWorldStateRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\"\x9d\x02\n\nWorldState\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x12\n\nvoxel_size\x18\x02 \x01(\x01\x12\x12\n\nstep_index\x18\x03 \x01(\x03\x12$\n\x07\x63\x65nters\x18\x04 \x01(\x0b\x32\x13.atlasvla.v1.Tensor\x12$\n\x07weights\x18\x05 \x01(\x0b\x32\x13.atlasvla.v1.Tensor\x12&\n\tlast_seen\x18\x06 \x01(\x0b\x32\x13.atlasvla.v1.Tensor\x12%\n\x08\x61nchored\x18\x07 \x01(\x0b\x32\x13.atlasvla.v1.Tensor\x12\x10\n\x08\x63\x61pacity\x18\x08 \x01(\r\x12&\n\tcentroids\x18\t \x01(\x0b\x32\x13.atlasvla.v1.Tensor*\x89\x01\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x0f\n\x0b\x44TYPE_UINT8\x10\x01\x12\x10\n\x0c\x44TYPE_UINT16\x10\x02\x12\x0f\n\x0b\x44TYPE_INT32\x10\x03\x12\x0f\n\x0b\x44TYPE_INT64\x10\x04\x12\x11\n\rDTYPE_FLOAT32\x10\x05\x12\x11\n\rDTYPE_FLOAT64\x10\x06*`\n\nActionMode\x12\x1b\n\x17\x41\x43TION_MODE_UNSPECIFIED\x10\x00\x12\x18\n\x14\x41\x43TION_MODE_DELTA_EE\x10\x01\x12\x1b\n\x17\x41\x43TION_MODE_ABSOLUTE_EE\x10\x02\x32\xd2\x03\n\rPolicyService\x12K\n\rGetServerInfo\x12!.atlasvla.v1.GetServerInfoRequest\x1a\x17.atlasvla.v1.ServerInfo\x12S\n\x0cStartEpisode\x12 .atlasvla.v1.StartEpisodeRequest\x1a!.atlasvla.v1.StartEpisodeResponse\x12;\n\x04Step\x12\x18.atlasvla.v1.StepRequest\x1a\x19.atlasvla.v1.StepResponse\x12\x46\n\x0bStreamSteps\x12\x18.atlasvla.v1.StepRequest\x1a\x19.atlasvla.v1.StepResponse(\x01\x30\x01\x12M\n\nEndEpisode\x12\x1e.atlasvla.v1.EndEpisodeRequest\x1a\x1f.atlasvla.v1.EndEpisodeResponse\x12K\n\rGetWorldState\x12!.atlasvla.v1.GetWorldStateRequest\x1a\x17.atlasvla.v1.WorldStateb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18\x61tlasvla/v1/policy.proto\x12\x0b\x61tlasvla.v1\"H\n\x06Tensor\x12!\n\x05\x64type\x18\x01 \x01(\x0e\x32\x12.atlasvla.v1.DType\x12\r\n\x05shape\x18\x02 \x03(\x03\x12\x0c\n\x04\x64\x61ta\x18\x03 \x01(\x0c\"\x1b\n\tMatrix4x4\x12\x0e\n\x06values\x18\x01 \x03(\x01\"[\n\nIntrinsics\x12\n\n\x02\x66x\x18\x01 \x01(\x01\x12\n\n\x02\x66y\x18\x02 \x01(\x01\x12\n\n\x02\x63x\x18\x03 \x01(\x01\x12\n\n\x02\x63y\x18\x04 \x01(\x01\x12\r\n\x05width\x18\x05 \x01(\r\x12\x0e\n\x06height\x18\x06 \x01(\r\"R\n\x05Image\x12\x0e\n\x04jpeg\x18\x01 \x01(\x0cH\x00\x12\r\n\x03png\x18\x02 \x01(\x0cH\x00\x12\"\n\x03raw\x18\x03 \x01(\x0b\x32\x13.atlasvla.v1.TensorH\x00\x42\x06\n\x04\x64\x61ta\"\\\n\x07Proprio\x12\'\n\x07\x65\x65_pose\x18\x01 \x01(\x0b\x32\x16.atlasvla.v1.Matrix4x4\x12\x0f\n\x07gripper\x18\x02 \x01(\x01\x12\x17\n\x0fjoint_positions\x18\x03 \x03(\x01\"\xa5\x01\n\x0b\x41\x63tionSpace\x12\x17\n\x0f\x64imension_names\x18\x01 \x03(\t\x12%\n\x04mode\x18\x02 \x01(\x0e\x32\x17.atlasvla.v1.ActionMode\x12\r\n\x05\x66rame\x18\x03 \x01(\t\x12\x10\n\x08rotation\x18\x04 \x01(\t\x12\x1a\n\x12gripper_convention\x18\x05 \x01(\t\x12\x0b\n\x03low\x18\x06 \x03(\x02\x12\x0c\n\x04high\x18\x07 \x03(\x02\"\x16\n\x14GetServerInfoRequest\"\xb4\x03\n\nServerInfo\x12\x16\n\x0eserver_version\x18\x01 \x01(\t\x12\x0e\n\x06preset\x18\x02 \x01(\t\x12\x15\n\rcheckpoint_id\x18\x03 \x01(\t\x12.\n\x0c\x61\x63tion_space\x18\x04 \x01(\x0b\x32\x18.atlasvla.v1.ActionSpace\x12\x14\n\x0c\x63hunk_length\x18\x05 \x01(\r\x12\x14\n\x0cimage_height\x18\x06 \x01(\r\x12\x13\n\x0bimage_width\x18\x07 \x01(\r\x12\x14\n\x0cmax_episodes\x18\x08 \x01(\r\x12\x19\n\x11max_message_bytes\x18\t \x01(\x04\x12\x17\n\x0fimage_encodings\x18\n \x03(\t\x12\x19\n\x11uses_sensor_depth\x18\x0b \x01(\x08\x12\x16\n\x0eworld_capacity\x18\x0c \x01(\r\x12\x12\n\nvoxel_size\x18\r \x01(\x01\x12\x14\n\x0c\x65go_capacity\x18\x0e \x01(\r\x12\x12\n\nddim_steps\x18\x0f \x01(\r\x12\x11\n\tcfg_scale\x18\x10 \x01(\x01\x12\x11\n\tablations\x18\x11 \x03(\t\x12\x15\n\rexecute_steps\x18\x12 \x01(\r\"\xa7\x01\n\x13StartEpisodeRequest\x12\x13\n\x0binstruction\x18\x01 \x01(\t\x12+\n\nintrinsics\x18\x02 \x01(\x0b\x32\x17.atlasvla.v1.Intrinsics\x12.\n\x0ehand_to_camera\x18\x03 \x01(\x0b\x32\x16.atlasvla.v1.Matrix4x4\x12\x10\n\x08robot_id\x18\x04 \x01(\t\x12\x0c\n\x04seed\x18\x05 \x01(\x04\"k\n\x14StartEpisodeResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\'\n\x06server\x18\x02 \x01(\x0b\x32\x17.atlasvla.v1.ServerInfo\x12\x16\n\x0eidle_timeout_s\x18\x03 \x01(\x01\"\xcf\x01\n\x0bStepRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x12\n\nstep_index\x18\x02 \x01(\x03\x12%\n\twrist_rgb\x18\x03 \x01(\x0b\x32\x12.atlasvla.v1.Image\x12\"\n\x05\x64\x65pth\x18\x04 \x01(\x0b\x32\x13.atlasvla.v1.Tensor\x12%\n\x07proprio\x18\x05 \x01(\x0b\x32\x14.atlasvla.v1.Proprio\x12\x11\n\ttimestamp\x18\x06 \x01(\x01\x12\x13\n\x0bmemory_only\x18\x07 \x01(\x08\",\n\x06\x41\x63tion\x12\x12\n\nstep_index\x18\x01 \x01(\x03\x12\x0e\n\x06values\x18\x02 \x03(\x02\"i\n\x06Timing\x12\x10\n\x08queue_ms\x18\x01 \x01(\x01\x12\x15\n\rpreprocess_ms\x18\x02 \x01(\x01\x12\x10\n\x08model_ms\x18\x03 \x01(\x01\x12\x10\n\x08total_ms\x18\x04 \x01(\x01\x12\x12\n\nbatch_size\x18\x05 \x01(\r\"~\n\x0bMemoryStats\x12\x14\n\x0cworld_tokens\x18\x01 \x01(\r\x12\x16\n\x0eworld_capacity\x18\x02 \x01(\r\x12\x16\n\x0eworld_anchored\x18\x03 \x01(\r\x12\x13\n\x0b\x65go_entries\x18\x04 \x01(\r\x12\x14\n\x0c\x65go_capacity\x18\x05 \x01(\r\"\xbd\x01\n\x0cStepResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x12\n\nstep_index\x18\x02 \x01(\x03\x12$\n\x07\x61\x63tions\x18\x03 \x03(\x0b\x32\x13.atlasvla.v1.Action\x12#\n\x06timing\x18\x04 \x01(\x0b\x32\x13.atlasvla.v1.Timing\x12(\n\x06memory\x18\x05 \x01(\x0b\x32\x18.atlasvla.v1.MemoryStats\x12\x10\n\x08replayed\x18\x06 \x01(\x08\"a\n\x0eLatencySummary\x12\x0e\n\x06p50_ms\x18\x01 \x01(\x01\x12\x0e\n\x06p90_ms\x18\x02 \x01(\x01\x12\x0e\n\x06p99_ms\x18\x03 \x01(\x01\x12\x0f\n\x07mean_ms\x18\x04 \x01(\x01\x12\x0e\n\x06max_ms\x18\x05 \x01(\x01\"I\n\x11\x45ndEpisodeRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x14\n\x07success\x18\x02 \x01(\x08H\x00\x88\x01\x01\x42\n\n\x08_success\"\x9b\x01\n\x12\x45ndEpisodeResponse\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\r\n\x05steps\x18\x02 \x01(\x03\x12\x12\n\nduration_s\x18\x03 \x01(\x01\x12,\n\x07latency\x18\x04 \x01(\x0b\x32\x1b.atlasvla.v1.LatencySummary\x12\x14\n\x07success\x18\x05 \x01(\x08H\x00\x88\x01\x01\x42\n\n\x08_success\"*\n\x14GetWorldStateRequest\x12\x12\n\nepisode_id\x18\x01 \x01(\t\"\x9d\x02\n\nWorldState\x12\x12\n\nepisode_id\x18\x01 \x01(\t\x12\x12\n\nvoxel_size\x18\x02 \x01(\x01\x12\x12\n\nstep_index\x18\x03 \x01(\x03\x12$\n\x07\x63\x65nters\x18\x04 \x01(\x0b\x32\x13.atlasvla.v1.Tensor\x12$\n\x07weights\x18\x05 \x01(\x0b\x32\x13.atlasvla.v1.Tensor\x12&\n\tlast_seen\x18\x06 \x01(\x0b\x32\x13.atlasvla.v1.Tensor\x12%\n\x08\x61nchored\x18\x07 \x01(\x0b\x32\x13.atlasvla.v1.Tensor\x12\x10\n\x08\x63\x61pacity\x18\x08 \x01(\r\x12&\n\tcentroids\x18\t \x01(\x0b\x32\x13.atlasvla.v1.Tensor*\x89\x01\n\x05\x44Type\x12\x15\n\x11\x44TYPE_UNSPECIFIED\x10\x00\x12\x0f\n\x0b\x44TYPE_UINT8\x10\x01\x12\x10\n\x0c\x44TYPE_UINT16\x10\x02\x12\x0f\n\x0b\x44TYPE_INT32\x10\x03\x12\x0f\n\x0b\x44TYPE_INT64\x10\x04\x12\x11\n\rDTYPE_FLOAT32\x10\x05\x12\x11\n\rDTYPE_FLOAT64\x10\x06*`\n\nActionMode\x12\x1b\n\x17\x41\x43TION_MODE_UNSPECIFIED\x10\x00\x12\x18\n\x14\x41\x43TION_MODE_DELTA_EE\x10\x01\x12\x1b\n\x17\x41\x43TION_MODE_ABSOLUTE_EE\x10\x02\x32\xd2\x03\n\rPolicyService\x12K\n\rGetServerInfo\x12!.atlasvla.v1.GetServerInfoRequest\x1a\x17.atlasvla.v1.ServerInfo\x12S\n\x0cStartEpisode\x12 .atlasvla.v1.StartEpisodeRequest\x1a!.atlasvla.v1.StartEpisodeResponse\x12;\n\x04Step\x12\x18.atlasvla.v1.StepRequest\x1a\x19.atlasvla.v1.StepResponse\x12\x46\n\x0bStreamSteps\x12\x18.atlasvla.v1.StepRequest\x1a\x19.atlasvla.v1.StepResponse(\x01\x30\x01\x12M\n\nEndEpisode\x12\x1e.atlasvla.v1.EndEpisodeRequest\x1a\x1f.atlasvla.v1.EndEpisodeResponse\x12K\n\rGetWorldState\x12!.atlasvla.v1.GetWorldStateRequest\x1a\x17.atlasvla.v1.WorldStateb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'atlasvla.v1.policy_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_DTYPE']._serialized_start=2650
-  _globals['_DTYPE']._serialized_end=2787
-  _globals['_ACTIONMODE']._serialized_start=2789
-  _globals['_ACTIONMODE']._serialized_end=2885
+  _globals['_DTYPE']._serialized_start=2673
+  _globals['_DTYPE']._serialized_end=2810
+  _globals['_ACTIONMODE']._serialized_start=2812
+  _globals['_ACTIONMODE']._serialized_end=2908
   _globals['_TENSOR']._serialized_start=41
   _globals['_TENSOR']._serialized_end=113
   _globals['_MATRIX4X4']._serialized_start=115
@@ -50,31 +50,31 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_GETSERVERINFOREQUEST']._serialized_start=583
   _globals['_GETSERVERINFOREQUEST']._serialized_end=605
   _globals['_SERVERINFO']._serialized_start=608
-  _globals['_SERVERINFO']._serialized_end=1021
-  _globals['_STARTEPISODEREQUEST']._serialized_start=1024
-  _globals['_STARTEPISODEREQUEST']._serialized_end=1191
-  _globals['_STARTEPISODERESPONSE']._serialized_start=1193
-  _globals['_STARTEPISODERESPONSE']._serialized_end=1300
-  _globals['_STEPREQUEST']._serialized_start=1303
-  _globals['_STEPREQUEST']._serialized_end=1510
-  _globals['_ACTION']._serialized_start=1512
-  _globals['_ACTION']._serialized_end=1556
-  _globals['_TIMING']._serialized_start=1558
-  _globals['_TIMING']._serialized_end=1663
-  _globals['_MEMORYSTATS']._serialized_start=1665
-  _globals['_MEMORYSTATS']._serialized_end=1791
-  _globals['_STEPRESPONSE']._serialized_start=1794
-  _globals['_STEPRESPONSE']._serialized_end=1983
-  _globals['_LATENCYSUMMARY']._serialized_start=1985
-  _globals['_LATENCYSUMMARY']._serialized_end=2082
-  _globals['_ENDEPISODEREQUEST']._serialized_start=2084
-  _globals['_ENDEPISODEREQUEST']._serialized_end=2157
-  _globals['_ENDEPISODERESPONSE']._serialized_start=2160
-  _globals['_ENDEPISODERESPONSE']._serialized_end=2315
-  _globals['_GETWORLDSTATEREQUEST']._serialized_start=2317
-  _globals['_GETWORLDSTATEREQUEST']._serialized_end=2359
-  _globals['_WORLDSTATE']._serialized_start=2362
-  _globals['_WORLDSTATE']._serialized_end=2647
-  _globals['_POLICYSERVICE']._serialized_start=2888
-  _globals['_POLICYSERVICE']._serialized_end=3354
+  _globals['_SERVERINFO']._serialized_end=1044
+  _globals['_STARTEPISODEREQUEST']._serialized_start=1047
+  _globals['_STARTEPISODEREQUEST']._serialized_end=1214
+  _globals['_STARTEPISODERESPONSE']._serialized_start=1216
+  _globals['_STARTEPISODERESPONSE']._serialized_end=1323
+  _globals['_STEPREQUEST']._serialized_start=1326
+  _globals['_STEPREQUEST']._serialized_end=1533
+  _globals['_ACTION']._serialized_start=1535
+  _globals['_ACTION']._serialized_end=1579
+  _globals['_TIMING']._serialized_start=1581
+  _globals['_TIMING']._serialized_end=1686
+  _globals['_MEMORYSTATS']._serialized_start=1688
+  _globals['_MEMORYSTATS']._serialized_end=1814
+  _globals['_STEPRESPONSE']._serialized_start=1817
+  _globals['_STEPRESPONSE']._serialized_end=2006
+  _globals['_LATENCYSUMMARY']._serialized_start=2008
+  _globals['_LATENCYSUMMARY']._serialized_end=2105
+  _globals['_ENDEPISODEREQUEST']._serialized_start=2107
+  _globals['_ENDEPISODEREQUEST']._serialized_end=2180
+  _globals['_ENDEPISODERESPONSE']._serialized_start=2183
+  _globals['_ENDEPISODERESPONSE']._serialized_end=2338
+  _globals['_GETWORLDSTATEREQUEST']._serialized_start=2340
+  _globals['_GETWORLDSTATEREQUEST']._serialized_end=2382
+  _globals['_WORLDSTATE']._serialized_start=2385
+  _globals['_WORLDSTATE']._serialized_end=2670
+  _globals['_POLICYSERVICE']._serialized_start=2911
+  _globals['_POLICYSERVICE']._serialized_end=3377
 # @@protoc_insertion_point(module_scope)

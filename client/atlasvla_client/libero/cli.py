@@ -50,7 +50,14 @@ def _client_kwargs(args: argparse.Namespace) -> Dict[str, Any]:
 def _cmd_eval(args: argparse.Namespace) -> int:
     from .run import EvalSettings, evaluate, format_table, parse_range
 
-    executor: Dict[str, Any] = {"mode": args.mode, "open_loop_steps": args.open_loop_steps}
+    steps = args.open_loop_steps
+    if steps is None:  # the served checkpoint's own setting
+        from atlasvla_client.client import PolicyClient
+
+        with PolicyClient(args.target, **_client_kwargs(args)) as client:
+            info = client.server_info()
+        steps = int(info.execute_steps) or 8  # 0: a server predating the field
+    executor: Dict[str, Any] = {"mode": args.mode, "open_loop_steps": steps}
     settings = EvalSettings(
         target=args.target,
         suite=args.suite,
@@ -147,7 +154,9 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--image-size", type=int, default=128, help="wrist image size, pixels (default 128)")
     ev.add_argument("--no-depth", action="store_true", help="send RGB only")
     ev.add_argument("--mode", choices=("open_loop", "blend"), default="open_loop", help="action-chunk executor")
-    ev.add_argument("--open-loop-steps", type=int, default=8, help="steps between inferences (default 8)")
+    ev.add_argument(
+        "--open-loop-steps", type=int, default=None, help="steps between inferences (default: ServerInfo.execute_steps)"
+    )
     ev.add_argument("--token", default=None, help="bearer token")
     ev.add_argument("--tls-root-cert", default=None, help="PEM file of the CA (enables TLS)")
     ev.add_argument("--tls-client-cert", default=None, help="PEM client certificate (mutual TLS)")

@@ -88,9 +88,12 @@ class EpisodeResult:
         return latency_summary(self.latencies) if self.latencies else {}
 
 
-def _default_executor() -> ActionChunkExecutor:
+def _default_executor(client: Any) -> ActionChunkExecutor:
     from atlasvla_client.executor import ActionChunkExecutor
 
+    info = getattr(client, "server_info", None)
+    if callable(info):  # a PolicyClient: the served checkpoint's own execute_steps
+        return ActionChunkExecutor.for_server(info())
     return ActionChunkExecutor(mode="open_loop", open_loop_steps=8)
 
 
@@ -118,7 +121,8 @@ def run_episode(
         env: a :class:`~atlasvla_client.sim.env.PandaTabletopEnv` (with wrist rendering on).
         task: task name or :class:`~atlasvla_client.sim.tasks.Task` instance.
         seed: layout seed (the env reset); ``policy_seed`` (default: ``seed``) seeds the server's noise.
-        executor: ActionChunkExecutor (or equivalent); default open loop, 8 steps per chunk.
+        executor: ActionChunkExecutor (or equivalent); default open loop, ``ServerInfo.execute_steps`` of
+            the chunk's actions when ``client`` has ``server_info()`` (a PolicyClient), else 8.
         max_steps: step limit; default the task's ``max_steps``.
         record: keep composed wrist | third-person frames in ``result.frames``.
         video_path: with ``record``, also write them as MP4/GIF (``save_video``).
@@ -129,7 +133,7 @@ def run_episode(
     if not getattr(env, "render_wrist_enabled", True):
         raise ValueError("run_episode needs an env that renders the wrist camera (render_wrist=True)")
     t_start = time.perf_counter()
-    executor = _default_executor() if executor is None else executor
+    executor = _default_executor(client) if executor is None else executor
     executor.reset()
     obs = env.reset(seed, task=task)
     task_obj = env.task
