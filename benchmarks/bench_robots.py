@@ -142,6 +142,7 @@ async def robot(
     t_measure: float,
     t_end: float,
     memory_only: bool,
+    execute: int = OPEN_LOOP_STEPS,
 ) -> RobotLog:
     """One robot: start an episode, step at ``hz`` on one stream from ``t_start + phase_s`` until ``t_end``;
     steps sent before ``t_measure`` are warm-up and not logged."""
@@ -149,7 +150,7 @@ async def robot(
 
     log = RobotLog()
     period = 1.0 / hz
-    executor = ActionChunkExecutor(mode="open_loop", open_loop_steps=OPEN_LOOP_STEPS, chunk_length=CHUNK)
+    executor = ActionChunkExecutor(mode="open_loop", open_loop_steps=execute, chunk_length=CHUNK)
     async with grpc.aio.insecure_channel(target) as ch:
         stub = pbg.PolicyServiceStub(ch)
         eid = (await stub.StartEpisode(start_request(1000 + k))).episode_id
@@ -191,15 +192,26 @@ async def robot(
 
 
 async def run_robots(
-    target: str, n: int, payloads: Payloads, hz: float, warmup_s: float, seconds: float, memory_only: bool, seed: int
+    target: str,
+    n: int,
+    payloads: Payloads,
+    hz: float,
+    warmup_s: float,
+    seconds: float,
+    memory_only: bool,
+    seed: int,
+    execute: int = OPEN_LOOP_STEPS,
 ) -> dict:
     rng = np.random.default_rng(seed + n)
-    phases = rng.uniform(0.0, OPEN_LOOP_STEPS / hz, size=n)  # random start within one chunk's execution
+    phases = rng.uniform(0.0, execute / hz, size=n)  # random start within one chunk's execution
     t_start = time.perf_counter() + 0.5
-    t_measure = t_start + OPEN_LOOP_STEPS / hz + warmup_s
+    t_measure = t_start + execute / hz + warmup_s
     t_end = t_measure + seconds
     logs = await asyncio.gather(
-        *[robot(target, k, payloads, hz, float(phases[k]), t_start, t_measure, t_end, memory_only) for k in range(n)]
+        *[
+            robot(target, k, payloads, hz, float(phases[k]), t_start, t_measure, t_end, memory_only, execute)
+            for k in range(n)
+        ]
     )
     full = [v for lg in logs for v in lg.full_ms]
     mem = [v for lg in logs for v in lg.memory_ms]
@@ -251,7 +263,11 @@ class Searcher:
             a = self.args
             label = "memory-only on" if memory_only else "every step full"
             print(f"  {n:>3} robots, {label} ...", file=sys.stderr, flush=True)
-            c = asyncio.run(run_robots(self.target, n, self.payloads, a.hz, a.warmup_s, a.seconds, memory_only, a.seed))
+            c = asyncio.run(
+                run_robots(
+                    self.target, n, self.payloads, a.hz, a.warmup_s, a.seconds, memory_only, a.seed, a.execute_steps
+                )
+            )
             c["meets"] = meets(c, a.p99_ms, a.hz)
             print(
                 f"      p99 {c['all']['p99_ms']:.1f} ms, {c['rate_per_robot_hz']:.2f} Hz/robot, "
@@ -340,6 +356,12 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the bundled one)")
     ap.add_argument("--hz", type=float, default=10.0, help="control rate of every robot")
     ap.add_argument("--p99-ms", type=float, default=100.0, help="the latency bar")
+    ap.add_argument(
+        "--execute-steps",
+        type=int,
+        default=OPEN_LOOP_STEPS,
+        help="actions each robot executes per chunk (the issue's 8; the bundled checkpoint's execute_steps is 16)",
+    )
     ap.add_argument("--seconds", type=float, default=8.0, help="measured seconds per cell")
     ap.add_argument("--warmup-s", type=float, default=1.0, help="unmeasured seconds per cell after the first chunk")
     ap.add_argument("--max-robots", type=int, default=32, help="upper bound of the search")
@@ -372,7 +394,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         frame=f"{SIZE}x{SIZE} raw",
         hz=args.hz,
         p99_bar_ms=args.p99_ms,
-        open_loop_steps=OPEN_LOOP_STEPS,
+        open_loop_steps=args.execute_steps,
         chunk_length=CHUNK,
         seconds_per_cell=args.seconds,
         max_batch=args.max_batch,
@@ -418,7 +440,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     print()
     print(
         f"AtlasVLA robots per server: {result['checkpoint']}, {result['frame']} frames at {args.hz:g} Hz, "
-        f"open loop {OPEN_LOOP_STEPS} of {CHUNK}, --max-batch {args.max_batch} --max-batch-wait-ms "
+        f"open loop {args.execute_steps} of {CHUNK}, --max-batch {args.max_batch} --max-batch-wait-ms "
         f"{args.max_batch_wait_ms:g}, {args.threads} torch thread(s), {os.cpu_count()} CPUs; ms are client round trips"
     )
     for mo in modes:
