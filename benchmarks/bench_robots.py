@@ -58,6 +58,19 @@ def default_checkpoint() -> str:
     return str(DEFAULT_CHECKPOINT)
 
 
+def gemm_roof_1thread() -> float:
+    """GFLOP/s of a one-thread float32 1024^3 matmul in this process (median of 10): how fast the machine
+    is right now, so that runs on a shared machine can be told apart."""
+    import torch
+    from bench_step import gemm_roof
+
+    threads = torch.get_num_threads()
+    try:
+        return gemm_roof(1)["wall"]
+    finally:
+        torch.set_num_threads(threads)
+
+
 # --- inputs ---------------------------------------------------------------------------------------
 
 
@@ -405,6 +418,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         cpu_count=os.cpu_count(),
         python=platform.python_version(),
         load_avg_start=list(os.getloadavg()),
+        gemm_roof_gflops_start=gemm_roof_1thread(),
     )
     modes = [] if args.sweep_only else [False] if args.no_memory_only else [True, False]
     proc, target = (
@@ -436,12 +450,17 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.sweep_batch and args.sweep_wait_ms:
         result["sweep"] = sweep(args, payloads)
     result["load_avg_end"] = list(os.getloadavg())
+    result["gemm_roof_gflops_end"] = gemm_roof_1thread()
 
     print()
     print(
         f"AtlasVLA robots per server: {result['checkpoint']}, {result['frame']} frames at {args.hz:g} Hz, "
         f"open loop {args.execute_steps} of {CHUNK}, --max-batch {args.max_batch} --max-batch-wait-ms "
         f"{args.max_batch_wait_ms:g}, {args.threads} torch thread(s), {os.cpu_count()} CPUs; ms are client round trips"
+    )
+    print(
+        f"one-thread fp32 1024^3 matmul: {result['gemm_roof_gflops_start']:.0f} GFLOP/s before, "
+        f"{result['gemm_roof_gflops_end']:.0f} after (a drop means other work shared the machine)"
     )
     for mo in modes:
         key = "memory_only" if mo else "every_step_full"
