@@ -38,7 +38,9 @@ def test_a_short_libero_object_episode_runs_through_the_service_and_resumes(run_
     assert (ep["task_id"], ep["init_state"]) == (0, 0)
     assert isinstance(ep["success"], bool)
     assert ep["steps"] == 12 or (ep["success"] and 0 <= ep["steps"] < 12)
-    assert ep["inferences"] == math.ceil(ep["steps"] / 8)  # open loop, a chunk every 8 steps
+    # open loop over the served checkpoint's ServerInfo.execute_steps (the bundled one: the whole chunk of 16)
+    assert doc["protocol"]["executor"] == {"mode": "open_loop", "open_loop_steps": 16}
+    assert ep["inferences"] == math.ceil(ep["steps"] / 16)
     assert len(ep["latencies_ms"]) == ep["steps"]  # every step went to the service (step or observe)
     assert ep["latency_ms"]["p50_ms"] > 0 and ep["server_latency_ms"]["p50_ms"] > 0
     assert ep["episode_id"]
