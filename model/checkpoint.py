@@ -65,6 +65,9 @@ LEGACY_CONFIG: dict[str, Any] = {
     "prompt": "raw",
     "token_order": "text_first",
     "backbone_norm_eps": 1e-5,
+    # checkpoints before the field execute the whole chunk too (the bundled one was measured at 8 and 16:
+    # docs/research-log.md, "Chunks executed whole")
+    "execute_steps": 0,
 }
 
 
