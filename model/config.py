@@ -171,6 +171,11 @@ class AtlasConfig:
 
     # ---------------------------------------------------------------------------------------
     @property
+    def executed_per_chunk(self) -> int:
+        """Actions of each chunk executed before the next query: `execute_steps`, 0 meaning the whole chunk."""
+        return self.execute_steps or self.chunk_len
+
+    @property
     def tokens_per_frame(self) -> int:
         return (self.image_size // self.patch_size) ** 2
 

@@ -90,7 +90,7 @@ class ServedModel:
                 high=[float(v) for v in asp.get("high", [])],
             ),
             chunk_length=int(cfg.chunk_len),
-            execute_steps=int(cfg.execute_steps or cfg.chunk_len),
+            execute_steps=cfg.executed_per_chunk,
             image_height=int(cfg.image_size),
             image_width=int(cfg.image_size),
             max_episodes=settings.max_episodes,

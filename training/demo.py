@@ -112,6 +112,7 @@ def _demo_worker(
 def run(args: argparse.Namespace) -> int:
     """`atlasvla demo`: serve, evaluate through gRPC, print the table, write the video and JSON."""
     from atlasvla_client import PolicyClient
+    from atlasvla_client.executor import server_execute_steps
 
     from .evaluate import print_table, summarize
 
@@ -125,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
         with PolicyClient(target) as client:
             info = client.server_info()
         if args.open_loop_steps is None:
-            args.open_loop_steps = int(info.execute_steps) or 8
+            args.open_loop_steps = server_execute_steps(info)
         print(
             f"atlasvla demo: serving preset {info.preset}, checkpoint {info.checkpoint_id}; executing"
             f" {args.open_loop_steps} of every {info.chunk_length} actions",

@@ -268,15 +268,15 @@ def execute_steps_of(checkpoint: str | None = None, target: str | None = None, t
     means the whole chunk)."""
     if target:
         from atlasvla_client import PolicyClient
+        from atlasvla_client.executor import server_execute_steps
 
         with PolicyClient(target, token=token) as client:
-            info = client.server_info()
-        return int(info.execute_steps) or min(8, int(info.chunk_length) or 8)  # 0: a server predating the field
+            return server_execute_steps(client.server_info())
     from atlasvla.model.checkpoint import read_config
     from atlasvla.model.policy import DEFAULT_CHECKPOINT
 
     cfg, _ = read_config(checkpoint or DEFAULT_CHECKPOINT)
-    return int(cfg.execute_steps or cfg.chunk_len)
+    return cfg.executed_per_chunk
 
 
 def run(args: argparse.Namespace) -> int:

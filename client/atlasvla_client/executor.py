@@ -36,9 +36,16 @@ import numpy as np
 
 from atlasvla_client.errors import ExecutorError
 
-__all__ = ["ActionChunkExecutor", "MODES"]
+__all__ = ["ActionChunkExecutor", "MODES", "server_execute_steps"]
 
 MODES = ("open_loop", "blend")
+
+
+def server_execute_steps(info: Any) -> int:
+    """Actions of each chunk to execute for the policy behind ``info`` (a ``ServerInfo``):
+    ``info.execute_steps``, the setting the checkpoint is evaluated with; 8 (at most the chunk length) from a
+    server that predates the field."""
+    return int(getattr(info, "execute_steps", 0)) or min(8, int(info.chunk_length) or 8)
 
 
 @dataclass(frozen=True)
@@ -100,12 +107,10 @@ class ActionChunkExecutor:
     @classmethod
     def for_server(cls, info: Any, mode: str = "open_loop", **kwargs: Any) -> "ActionChunkExecutor":
         """An executor for the policy behind ``info`` (a ``ServerInfo``): its ``chunk_length``, and
-        ``open_loop_steps`` = ``info.execute_steps``, the setting the checkpoint is evaluated with (8 from a
-        server that does not say). ``kwargs`` (e.g. ``open_loop_steps``, ``blend_prefer``) override."""
-        chunk = int(info.chunk_length) or None
-        steps = int(getattr(info, "execute_steps", 0)) or min(8, chunk or 8)
-        kwargs.setdefault("open_loop_steps", steps)
-        kwargs.setdefault("chunk_length", chunk)
+        ``open_loop_steps`` = :func:`server_execute_steps`. ``kwargs`` (e.g. ``open_loop_steps``,
+        ``blend_prefer``) override."""
+        kwargs.setdefault("open_loop_steps", server_execute_steps(info))
+        kwargs.setdefault("chunk_length", int(info.chunk_length) or None)
         return cls(mode, **kwargs)
 
     # -- state -----------------------------------------------------------------------------------

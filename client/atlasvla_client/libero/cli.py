@@ -53,10 +53,10 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     steps = args.open_loop_steps
     if steps is None:  # the served checkpoint's own setting
         from atlasvla_client.client import PolicyClient
+        from atlasvla_client.executor import server_execute_steps
 
         with PolicyClient(args.target, **_client_kwargs(args)) as client:
-            info = client.server_info()
-        steps = int(info.execute_steps) or 8  # 0: a server predating the field
+            steps = server_execute_steps(client.server_info())
     executor: Dict[str, Any] = {"mode": args.mode, "open_loop_steps": steps}
     settings = EvalSettings(
         target=args.target,
