@@ -68,6 +68,7 @@ LEGACY_CONFIG: dict[str, Any] = {
     # checkpoints before the field execute the whole chunk too (the bundled one was measured at 8 and 16:
     # docs/research-log.md, "Chunks executed whole")
     "execute_steps": 0,
+    "noise_scale": 1.0,  # the paper's N(0, I) initial noise
 }
 
 

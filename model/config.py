@@ -130,6 +130,10 @@ class AtlasConfig:
     # starts from pure noise, the forward marginal at K-1 only (docs/model.md; no measured difference on `tiny`).
     ddim_spacing: str = "trailing"
     cfg_scale: float = 1.5  # Appendix
+    # Ours, inference only: the standard deviation of the initial DDIM noise x_K ~ N(0, noise_scale^2 I), a
+    # sampling temperature. 1 = the paper's sampler (x_K ~ N(0, I)); below 1 the chunks stay nearer the model's
+    # mean (`atlasvla eval --noise-scale`).
+    noise_scale: float = 1.0
     cond_dropout: float = 0.1  # Appendix, each condition independently
     # Ours: with this probability BOTH conditions are replaced by the null ones together (then the
     # independent cond_dropout above applies to the rest): training for CFG's unconditional branch, which
@@ -289,6 +293,7 @@ def _validate(c: AtlasConfig) -> None:
     need(0 <= c.execute_steps <= c.chunk_len, f"execute_steps must be in 0..chunk_len ({c.chunk_len}; 0 = all)")
     need(c.ddim_steps >= 1 and c.train_timesteps >= c.ddim_steps, "need 1 <= ddim_steps <= train_timesteps")
     need(c.cfg_scale >= 0.0, "cfg_scale must be >= 0")
+    need(0.0 <= c.noise_scale <= 4.0, "noise_scale (std of the initial DDIM noise) must be in [0, 4]")
     need(0.0 <= c.cond_dropout < 1.0, "cond_dropout must be in [0, 1)")
     need(0.0 <= c.cfg_joint_dropout < 1.0, "cfg_joint_dropout must be in [0, 1)")
     need(c.ddim_spacing in SPACINGS, f"ddim_spacing must be one of {list(SPACINGS)}, got {c.ddim_spacing!r}")

@@ -327,7 +327,7 @@ class AtlasPolicy:
             on_memory(StepOutput(no_actions, want, new, tokens, anchored, entries, *ms))
         if want.any():
             rows = np.flatnonzero(want)
-            noise = torch.stack(
+            noise = c.noise_scale * torch.stack(
                 [noise_for(int(state.seed[i]), int(obs[i].step), (c.chunk_len, c.action_dim)) for i in rows]
             ).to(self.device)
             chunks = self.stats.unnormalize(self.model.sample(cond, noise).cpu().numpy())

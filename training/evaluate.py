@@ -57,6 +57,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         choices=list(SPACINGS),
         help="DDIM timestep spacing to sample with (with --checkpoint; default: the checkpoint's config)",
     )
+    p.add_argument(
+        "--cfg-scale",
+        type=float,
+        default=None,
+        help="classifier-free guidance scale s to sample with, eps_u + s (eps_c - eps_u); 1 = the conditional "
+        "branch alone, half the denoiser's work (with --checkpoint; default: the checkpoint's config)",
+    )
+    p.add_argument(
+        "--noise-scale",
+        type=float,
+        default=None,
+        help="standard deviation of the initial DDIM noise, a sampling temperature; 1 = N(0, I) "
+        "(with --checkpoint; default: the checkpoint's config)",
+    )
     p.add_argument("--token", default=None, help="bearer token for --target")
     p.add_argument(
         "--open-loop-steps",
@@ -231,17 +245,32 @@ def _make_client(args: argparse.Namespace) -> tuple[EpisodeClient, str]:
 
     torch.set_num_threads(max(1, args.threads))
     ck = args.checkpoint or str(DEFAULT_CHECKPOINT)
-    spacing = getattr(args, "ddim_spacing", None)
-    policy = AtlasPolicy.from_checkpoint(
-        ck, ablations=args.ablate, overrides={"ddim_spacing": spacing} if spacing else None
-    )
+    policy = AtlasPolicy.from_checkpoint(ck, ablations=args.ablate, overrides=_sampling_overrides(args) or None)
     return LocalPolicyClient(policy), _label(args, Path(ck).name)
 
 
+def _sampling_overrides(args: argparse.Namespace) -> dict:
+    """The inference options chosen on the command line (`--ddim-spacing`, `--cfg-scale`) as config fields."""
+    out = {}
+    if getattr(args, "ddim_spacing", None):
+        out["ddim_spacing"] = args.ddim_spacing
+    if getattr(args, "cfg_scale", None) is not None:
+        out["cfg_scale"] = float(args.cfg_scale)
+    if getattr(args, "noise_scale", None) is not None:
+        out["noise_scale"] = float(args.noise_scale)
+    return out
+
+
 def _label(args: argparse.Namespace, name: str) -> str:
-    """The policy's name in the table: `name` (its checkpoint folder), ablations, a chosen DDIM spacing."""
-    spacing = getattr(args, "ddim_spacing", None)
-    return name + (f" -{'-'.join(args.ablate)}" if args.ablate else "") + (f" ddim={spacing}" if spacing else "")
+    """The policy's name in the table: `name` (its checkpoint folder), ablations, chosen sampling options."""
+    o = _sampling_overrides(args)
+    return (
+        name
+        + (f" -{'-'.join(args.ablate)}" if args.ablate else "")
+        + (f" ddim={o['ddim_spacing']}" if "ddim_spacing" in o else "")
+        + (f" cfg={o['cfg_scale']:g}" if "cfg_scale" in o else "")
+        + (f" noise={o['noise_scale']:g}" if "noise_scale" in o else "")
+    )
 
 
 def _worker(args: argparse.Namespace, seeds: list[int]) -> list[dict]:
@@ -281,8 +310,10 @@ def execute_steps_of(checkpoint: str | None = None, target: str | None = None, t
 
 def run(args: argparse.Namespace) -> int:
     """`atlasvla eval`: run, print the table, write the JSON."""
-    if args.target and getattr(args, "ddim_spacing", None):
-        raise SystemExit("--ddim-spacing needs --checkpoint (the service samples with its own config)")
+    if args.target and _sampling_overrides(args):
+        raise SystemExit(
+            "--ddim-spacing, --cfg-scale and --noise-scale need --checkpoint (the service samples with its own config)"
+        )
     if args.open_loop_steps is None:
         args.open_loop_steps = execute_steps_of(args.checkpoint, args.target, args.token)
     workers = max(1, min(args.workers, args.episodes))
@@ -319,6 +350,8 @@ def run(args: argparse.Namespace) -> int:
         res["workers"] = workers
     res["policy"] = label
     res["ddim_spacing"] = getattr(args, "ddim_spacing", None)  # None: the checkpoint's own
+    res["cfg_scale"] = getattr(args, "cfg_scale", None)  # None: the checkpoint's own
+    res["noise_scale"] = getattr(args, "noise_scale", None)  # None: the checkpoint's own
     print_table(res, label)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

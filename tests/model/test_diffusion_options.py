@@ -193,3 +193,35 @@ def test_the_denoiser_is_trained_on_both_null_conditions_together_under_joint_dr
     assert 0.35 < null_e.float().mean().item() < 0.65
     kept = ~null_e
     assert torch.equal(c_ego[kept], cond.ego[kept]) and torch.equal(c_world[kept], cond.world[kept])
+
+
+def test_noise_scale_zero_samples_the_same_chunk_for_every_episode_seed_and_one_is_the_paper(tmp_path):
+    ck = AtlasPolicy.from_preset("tiny", seed=0).save(tmp_path / "ck")
+
+    def act(p, episode_seed):
+        spec = make_spec(seed=episode_seed)
+        return p.step(p.new_state([spec]), [make_obs(np.random.default_rng(0), 0)]).actions
+
+    paper = AtlasPolicy.from_checkpoint(ck)
+    assert paper.config.noise_scale == 1.0
+    assert not np.array_equal(act(paper, 1), act(paper, 2))  # N(0, I) noise drawn from the episode's seed
+    cold = AtlasPolicy.from_checkpoint(ck, overrides={"noise_scale": 0.0})
+    assert np.array_equal(act(cold, 1), act(cold, 2))  # x_K = 0: no noise left to differ by
+    half = AtlasPolicy.from_checkpoint(ck, overrides={"noise_scale": 0.5})
+    assert not np.array_equal(act(half, 1), act(paper, 1))
+    with pytest.raises(ConfigError, match="noise_scale"):
+        get_preset("tiny", noise_scale=-0.1)
+    assert config_from_json({"preset": "tiny"}).noise_scale == 1.0
+
+
+def test_the_eval_flags_choose_cfg_and_noise_of_the_evaluated_policy(tmp_path):
+    pytest.importorskip("atlasvla_client")
+    from atlasvla.training import evaluate
+
+    ck = AtlasPolicy.from_preset("tiny", seed=0).save(tmp_path / "ck")
+    p = argparse.ArgumentParser()
+    evaluate.add_arguments(p)
+    args = p.parse_args(["--task", "pick-place", "--checkpoint", str(ck), "--noise-scale", "0.5", "--cfg-scale", "1"])
+    client, label = evaluate._make_client(args)
+    assert client.policy.config.noise_scale == 0.5 and client.policy.config.cfg_scale == 1.0
+    assert "noise=0.5" in label and "cfg=1" in label
