@@ -30,6 +30,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
         "atlasvla.training.finetune_paper",
         "fine-tune the paper preset from a local OpenVLA-7B folder (FSDP, bf16; under torchrun on GPUs)",
     ),
+    "export": (
+        "atlasvla.training.export",
+        "copy a checkpoint for shipping (float16, no optimizer state) with its sampling options set",
+    ),
     "eval": ("atlasvla.training.evaluate", "closed-loop evaluation in the simulator"),
     "compare": ("atlasvla.training.compare", "compare the success of `atlasvla eval` JSON files, with exact tests"),
     "demo": ("atlasvla.training.demo", "serve the bundled checkpoint and run closed-loop episodes"),

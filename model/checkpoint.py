@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from .config import AtlasConfig, ConfigError
+from .config import INFERENCE_FIELDS, AtlasConfig, ConfigError
 from .normalize import ActionStats
 
 WEIGHTS, CONFIG, NORM, META = "model.safetensors", "config.json", "normalization.json", "meta.json"
@@ -157,15 +157,28 @@ def load_weights_for_finetuning(folder: str | Path, model: torch.nn.Module) -> l
     return sorted(set(own) - set(state))
 
 
-def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> Path:
+def export_checkpoint(
+    src: str | Path, dst: str | Path, half: bool = True, sampling: dict[str, Any] | None = None
+) -> Path:
     """Copy a trained checkpoint for shipping: weights (float16 storage if `half`), config, stats,
-    meta, the loss curve and the conditioning probe log; never the optimizer state."""
+    meta, the loss curve and the conditioning probe log; never the optimizer state. `sampling`: new
+    values of inference-only config fields (INFERENCE_FIELDS: cfg_scale, noise_scale, ddim_steps,
+    ddim_spacing, execute_steps) written into the copy's config; CheckpointError on any other field
+    or an invalid value."""
     import shutil
 
     from safetensors.torch import load_file, save_file
 
     src, dst = Path(src), Path(dst)
-    read_config(src)
+    cfg, _ = read_config(src)
+    sampling = dict(sampling or {})
+    other = sorted(set(sampling) - INFERENCE_FIELDS)
+    if other:
+        raise CheckpointError(f"{other} shape the weights; only {sorted(INFERENCE_FIELDS)} can change on export")
+    try:
+        new_cfg = cfg.replace(**sampling)
+    except (ConfigError, TypeError, ValueError) as e:
+        raise CheckpointError(f"sampling options: {e}") from e
     dst.mkdir(parents=True, exist_ok=True)
     state = load_file(str(src / WEIGHTS))
     if half:
@@ -174,4 +187,9 @@ def export_checkpoint(src: str | Path, dst: str | Path, half: bool = True) -> Pa
     for name in (CONFIG, NORM, META, "loss_curve.png", "losses.json", "probe.jsonl"):
         if (src / name).is_file():
             shutil.copyfile(src / name, dst / name)
+    if sampling:
+        data = json.loads((src / CONFIG).read_text())  # the source's fields as written, these replaced
+        data.update({k: getattr(new_cfg, k) for k in sampling})
+        (dst / CONFIG).write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
     return dst
+

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from .checkpoint import CheckpointError, load_weights, read_config, save_checkpoint
-from .config import AtlasConfig, get_preset
+from .config import INFERENCE_FIELDS, AtlasConfig, get_preset
 from .layers import PRECISIONS
 from .network import AtlasVLA, MemoryState, StepBatch
 from .normalize import ACTION_NAMES, ActionStats
@@ -208,7 +208,11 @@ class AtlasPolicy:
         ablations: list[str] | tuple[str, ...] = (),
         overrides: dict[str, Any] | None = None,
     ) -> "AtlasPolicy":
-        """overrides: config fields that shape no weights (inference options such as `ddim_spacing`)."""
+        """overrides: new values of config fields that shape no weights (INFERENCE_FIELDS: `cfg_scale`,
+        `noise_scale`, `ddim_steps`, `ddim_spacing`, `execute_steps`); ValueError for any other field."""
+        other = sorted(set(overrides or {}) - INFERENCE_FIELDS)
+        if other:
+            raise ValueError(f"{other} shape the weights; overrides may set only {sorted(INFERENCE_FIELDS)}")
         cfg, stats = read_config(folder)
         if ablations:
             cfg = cfg.with_ablations(list(ablations))

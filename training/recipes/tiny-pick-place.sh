@@ -14,7 +14,7 @@
 #   v6  atlasvla train-expert from v4 on both datasets, 6000 steps; v7 = the same run resumed to 9000 steps
 #   export v7 with float16 weight storage (the bundled checkpoint before v7b)
 #   v7b train-expert from the v7 export on the first 100 demonstrations, 1000 steps at LR 1e-4
-#   export v7b with float16 weight storage into $OUT
+#   export v7b with float16 weight storage and its sampling options (SHIP_SAMPLING) into $OUT
 #
 # Environment:
 #   DATA     dataset root; pick-place/ and pick-place-dart/ are collected into it (default: data)
@@ -90,6 +90,8 @@ V7=$RUNS/pp10-expert-full
 V6_SNAP=$RUNS/pp10-expert-full-6000
 V7_EXPORT=$RUNS/tiny-pick-place-v7
 V7B=$RUNS/pp13-ft
+# the inference options the bundled checkpoint ships with (config fields that shape no weights)
+SHIP_SAMPLING=(--cfg-scale 1.5)
 
 for d in "$V2" "$V3" "$V4A" "$V4A_SNAP" "$V4" "$V7" "$V6_SNAP" "$V7_EXPORT" "$V7B"; do
     if [[ -e $d ]]; then
@@ -210,23 +212,14 @@ stage "v7: the same run resumed, the schedule re-planned to $V7_STEPS steps"
     --batch 256 --lr 3e-4 --threads "$THREADS" --save-every "$EXPERT_SAVE" --seed 4 --resume \
     ${SMOKE_EXPERT[@]+"${SMOKE_EXPERT[@]}"}
 
-export_fp16() { # export_fp16 RUN OUT: float16 weight storage, no optimizer state
-    "$PYTHON" - "$1" "$2" <<'EOF'
-import sys
-
-from atlasvla.model.checkpoint import export_checkpoint
-
-print(export_checkpoint(sys.argv[1], sys.argv[2]))
-EOF
-}
 
 stage "export v7: float16 weight storage, no optimizer state -> $V7_EXPORT"
-export_fp16 "$V7" "$V7_EXPORT"
+"$ATLASVLA" export "$V7" "$V7_EXPORT"
 
 stage "v7b: the action expert from the v7 export on the first 100 demonstrations, $V7B_STEPS steps at LR 1e-4"
 "$ATLASVLA" train-expert --init-from "$V7_EXPORT" --data "$PP" --max-episodes 100 --out "$V7B" \
     --steps "$V7B_STEPS" --lr 1e-4 --warmup 50 --threads "$THREADS" --save-every "$V7B_SAVE" --seed 11 \
     ${SMOKE_EXPERT[@]+"${SMOKE_EXPERT[@]}"}
 
-stage "export v7b: float16 weight storage, no optimizer state -> $OUT"
-export_fp16 "$V7B" "$OUT"
+stage "export v7b: float16 weight storage, no optimizer state, the sampling options it ships with -> $OUT"
+"$ATLASVLA" export "$V7B" "$OUT" "${SHIP_SAMPLING[@]}"
