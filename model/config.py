@@ -38,7 +38,9 @@ LLAMA2_CONTEXT = 2048
 
 # Fields that shape no weights: how a trained network is sampled and its chunks executed. A checkpoint may be
 # loaded or exported with other values of these (AtlasPolicy.from_checkpoint(overrides=...), `atlasvla export`).
-INFERENCE_FIELDS: frozenset[str] = frozenset({"ddim_steps", "ddim_spacing", "cfg_scale", "noise_scale", "execute_steps"})
+INFERENCE_FIELDS: frozenset[str] = frozenset(
+    {"ddim_steps", "ddim_spacing", "cfg_scale", "noise_scale", "execute_steps"}
+)
 
 
 class ConfigError(ValueError):
