@@ -192,4 +192,3 @@ def export_checkpoint(
         data.update({k: getattr(new_cfg, k) for k in sampling})
         (dst / CONFIG).write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
     return dst
-
