@@ -102,6 +102,7 @@ class ServedModel:
             ego_capacity=int(cfg.ego_len),
             ddim_steps=int(cfg.ddim_steps),
             cfg_scale=float(cfg.cfg_scale),
+            noise_scale=float(cfg.noise_scale),
             ablations=list(cfg.ablations()),
         )
         return cls(policy=policy, info=info)

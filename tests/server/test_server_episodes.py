@@ -51,6 +51,7 @@ def test_server_info(server, policy):
     assert info.checkpoint_id == policy.checkpoint_id
     assert info.chunk_length == cfg.chunk_len == 16
     assert cfg.execute_steps == 0 and info.execute_steps == 16  # 0 in the config: the whole chunk
+    assert (info.cfg_scale, info.noise_scale, info.ddim_steps) == (cfg.cfg_scale, cfg.noise_scale, cfg.ddim_steps)
     assert info.image_height == info.image_width == cfg.image_size
     assert list(info.action_space.dimension_names) == ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
     assert info.action_space.mode == pb.ACTION_MODE_DELTA_EE

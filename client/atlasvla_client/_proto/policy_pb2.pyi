@@ -108,7 +108,7 @@ class GetServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("server_version", "preset", "checkpoint_id", "action_space", "chunk_length", "image_height", "image_width", "max_episodes", "max_message_bytes", "image_encodings", "uses_sensor_depth", "world_capacity", "voxel_size", "ego_capacity", "ddim_steps", "cfg_scale", "ablations", "execute_steps")
+    __slots__ = ("server_version", "preset", "checkpoint_id", "action_space", "chunk_length", "image_height", "image_width", "max_episodes", "max_message_bytes", "image_encodings", "uses_sensor_depth", "world_capacity", "voxel_size", "ego_capacity", "ddim_steps", "cfg_scale", "ablations", "execute_steps", "noise_scale")
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     PRESET_FIELD_NUMBER: _ClassVar[int]
     CHECKPOINT_ID_FIELD_NUMBER: _ClassVar[int]
@@ -127,6 +127,7 @@ class ServerInfo(_message.Message):
     CFG_SCALE_FIELD_NUMBER: _ClassVar[int]
     ABLATIONS_FIELD_NUMBER: _ClassVar[int]
     EXECUTE_STEPS_FIELD_NUMBER: _ClassVar[int]
+    NOISE_SCALE_FIELD_NUMBER: _ClassVar[int]
     server_version: str
     preset: str
     checkpoint_id: str
@@ -145,7 +146,8 @@ class ServerInfo(_message.Message):
     cfg_scale: float
     ablations: _containers.RepeatedScalarFieldContainer[str]
     execute_steps: int
-    def __init__(self, server_version: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_id: _Optional[str] = ..., action_space: _Optional[_Union[ActionSpace, _Mapping]] = ..., chunk_length: _Optional[int] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., max_episodes: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., image_encodings: _Optional[_Iterable[str]] = ..., uses_sensor_depth: _Optional[bool] = ..., world_capacity: _Optional[int] = ..., voxel_size: _Optional[float] = ..., ego_capacity: _Optional[int] = ..., ddim_steps: _Optional[int] = ..., cfg_scale: _Optional[float] = ..., ablations: _Optional[_Iterable[str]] = ..., execute_steps: _Optional[int] = ...) -> None: ...
+    noise_scale: float
+    def __init__(self, server_version: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_id: _Optional[str] = ..., action_space: _Optional[_Union[ActionSpace, _Mapping]] = ..., chunk_length: _Optional[int] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., max_episodes: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., image_encodings: _Optional[_Iterable[str]] = ..., uses_sensor_depth: _Optional[bool] = ..., world_capacity: _Optional[int] = ..., voxel_size: _Optional[float] = ..., ego_capacity: _Optional[int] = ..., ddim_steps: _Optional[int] = ..., cfg_scale: _Optional[float] = ..., ablations: _Optional[_Iterable[str]] = ..., execute_steps: _Optional[int] = ..., noise_scale: _Optional[float] = ...) -> None: ...
 
 class StartEpisodeRequest(_message.Message):
     __slots__ = ("instruction", "intrinsics", "hand_to_camera", "robot_id", "seed")
