@@ -90,8 +90,9 @@ V7=$RUNS/pp10-expert-full
 V6_SNAP=$RUNS/pp10-expert-full-6000
 V7_EXPORT=$RUNS/tiny-pick-place-v7
 V7B=$RUNS/pp13-ft
-# the inference options the bundled checkpoint ships with (config fields that shape no weights)
-SHIP_SAMPLING=(--cfg-scale 1.5)
+# the inference options the bundled checkpoint ships with (config fields that shape no weights): guidance 1 and
+# initial noise 0.5, chosen on layouts 100000+ and 200000+ (docs/research-log.md, "Guidance 1 and initial noise 0.5")
+SHIP_SAMPLING=(--cfg-scale 1.0 --noise-scale 0.5)
 
 for d in "$V2" "$V3" "$V4A" "$V4A_SNAP" "$V4" "$V7" "$V6_SNAP" "$V7_EXPORT" "$V7B"; do
     if [[ -e $d ]]; then
