@@ -39,6 +39,8 @@ def test_the_libero_recipe_collects_trains_both_variants_and_evaluates_them_thro
         assert meta["stage"] == "expert" and meta["parent"] == str(work / "runs" / f"{variant}-scratch")
         cfg = json.loads((work / "runs" / variant / "config.json").read_text())
         assert cfg["no_world"] is (variant == "noworld")
+        shipped = json.loads((work / "ship" / variant / "config.json").read_text())  # what the service sampled with
+        assert (shipped["cfg_scale"], shipped["noise_scale"]) == (1.0, 0.5) and cfg["cfg_scale"] == 1.5
         res = json.loads((work / f"eval-{variant}.json").read_text())
         assert res["suite"] == "libero_object" and res["protocol"]["max_steps"] == 5
         assert [(e["task_id"], e["init_state"], e["steps"]) for e in res["episodes"]] == [(0, 0, 5)]

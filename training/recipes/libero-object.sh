@@ -22,6 +22,9 @@
 #   EXPERT_STEPS   optimizer steps of `atlasvla train-expert` after it, per variant (default 4000)
 #   WORKERS    simulator processes for collection and evaluation (default 1)
 #   THREADS    torch threads of training and of each server (default 1)
+#   SAMPLING   the inference options both models are exported and evaluated with (default "--cfg-scale 1
+#              --noise-scale 0.5": what the bundled pick-place checkpoint ships with, chosen there before any
+#              LIBERO evaluation; "--cfg-scale 1.5 --noise-scale 1" is the paper's)
 #   SMOKE=1    every stage with tiny counts (1 task, 2 demonstrations, 2 steps, 1 short episode): checks the
 #              pipeline in a few minutes, results mean nothing
 set -euo pipefail
@@ -33,6 +36,7 @@ SCRATCH_STEPS=${SCRATCH_STEPS:-300}
 EXPERT_STEPS=${EXPERT_STEPS:-4000}
 WORKERS=${WORKERS:-1}
 THREADS=${THREADS:-1}
+read -r -a SAMPLING <<<"${SAMPLING:---cfg-scale 1 --noise-scale 0.5}"
 TASKS=0-9
 PER_TASK=50
 INIT_STATES=0-49
@@ -66,13 +70,15 @@ for variant in full noworld; do
     "$venv/bin/atlasvla" train-expert --init-from "$work/runs/$variant-scratch" --data "$work/data" \
         --out "$work/runs/$variant" --steps "$EXPERT_STEPS" --threads "$THREADS" --save-every 250 --seed 1 \
         --resume --no-progress
+    stage "ship $variant: float16, sampled with ${SAMPLING[*]}"
+    "$venv/bin/atlasvla" export "$work/runs/$variant" "$work/ship/$variant" "${SAMPLING[@]}"
 done
 
 for variant in full noworld; do
     stage "evaluate $variant through the service: tasks $TASKS x initial states $INIT_STATES"
     log="$work/serve-$variant.log"
     "$venv/bin/atlasvla" serve --host 127.0.0.1 --port 0 --metrics-port -1 --runtime torch \
-        --checkpoint "$work/runs/$variant" --threads "$THREADS" >"$log" 2>&1 &
+        --checkpoint "$work/ship/$variant" --threads "$THREADS" >"$log" 2>&1 &
     server=$!
     target=""
     for _ in $(seq 1 240); do
