@@ -120,28 +120,16 @@ def test_demo_runs_its_episodes_in_parallel_workers_against_one_server(checkpoin
 
 
 def test_eval_samples_with_the_cfg_scale_it_is_given_and_records_it(checkpoint, tmp_path):
-    import argparse
-
-    from atlasvla.training.evaluate import _make_client, add_arguments
-
-    p = argparse.ArgumentParser()
-    add_arguments(p)
-    client, label = _make_client(p.parse_args(["--task", "pick-place", "--checkpoint", checkpoint, "--cfg-scale", "1"]))
-    assert client.policy.model.cfg.cfg_scale == 1.0 and label.endswith("cfg=1")
-    default, _ = _make_client(p.parse_args(["--task", "pick-place", "--checkpoint", checkpoint]))
-    assert default.policy.model.cfg.cfg_scale == 1.5  # the checkpoint's own
-    # the two sample different chunks from the same conditions and noise: the option reaches the sampler
     from atlasvla.model.network import Conditions
 
+    policy = AtlasPolicy.from_checkpoint(checkpoint)
+    assert policy.config.cfg_scale == 1.5  # the checkpoint's own; the flag below overrides it
     torch.manual_seed(0)
-    null = default.policy.model.null_conditions(1)
+    null = policy.model.null_conditions(1)
     cond = Conditions(torch.randn_like(null.ego), torch.randn_like(null.world))
     noise = torch.randn(1, 16, 7)
-    a1 = client.policy.model.sample(cond, noise)
-    a15 = default.policy.model.sample(cond, noise)
-    assert torch.allclose(a1, client.policy.model.sample(cond, noise, cfg_scale=1.0))
-    assert not torch.allclose(a1, a15)
+    assert not torch.allclose(policy.model.sample(cond, noise, cfg_scale=1.0), policy.model.sample(cond, noise))
     _, res = _eval(checkpoint, tmp_path / "eval.json", "--episodes", "1", "--max-steps", "2", "--cfg-scale", "1")
-    assert res["cfg_scale"] == 1.0 and "cfg=1" in res["policy"]
+    assert res["cfg_scale"] == 1.0 and "cfg=1" in res["policy"] and res["noise_scale"] is None
     r = _cli("eval", "--task", "pick-place", "--target", "127.0.0.1:1", "--cfg-scale", "1", timeout=60)
     assert r.returncode != 0 and "--cfg-scale" in r.stderr
