@@ -171,6 +171,8 @@ def export_checkpoint(
 
     src, dst = Path(src), Path(dst)
     cfg, _ = read_config(src)
+    if dst.resolve() == src.resolve():
+        raise CheckpointError(f"{dst} is the checkpoint itself: export into another folder")
     sampling = dict(sampling or {})
     other = sorted(set(sampling) - INFERENCE_FIELDS)
     if other:

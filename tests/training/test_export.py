@@ -59,5 +59,8 @@ def test_export_refuses_fields_that_shape_the_weights_and_invalid_values(tmp_pat
     r = _export(src, tmp_path / "b", "--cfg-scale", "-1")
     assert r.returncode != 0 and "cfg_scale" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "b").exists()  # nothing written for a refused export
+    with pytest.raises(CheckpointError, match="itself"):
+        export_checkpoint(src, src, sampling={"cfg_scale": 1.0})
+    assert read_config(src)[0].cfg_scale == 1.5  # left as it was
     r = _export(tmp_path / "missing", tmp_path / "c")
     assert r.returncode != 0 and "not a checkpoint" in r.stderr
