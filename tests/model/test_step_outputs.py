@@ -12,12 +12,15 @@ from atlasvla.model.config import get_preset
 from atlasvla.model.dit import ActionDenoiser
 from atlasvla.model.layers import Attention, FixedContext, GELUTanh, Linear, gelu_tanh
 from atlasvla.model.network import AtlasVLA, Conditions
-from atlasvla.model.policy import AtlasPolicy
+from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy
 
 from .conftest import make_obs, make_spec
 
 RECORDED = Path(__file__).parent / "data" / "bundled_rollout_actions.npy"
 STEPS, EPISODES = 6, 3
+# the sampling options the recording was made with (the bundled config's until it shipped with guidance 1 and
+# initial noise 0.5; those shape no weights, so the recording still pins every computation of the step)
+RECORDED_SAMPLING = {"cfg_scale": 1.5, "noise_scale": 1.0}
 
 
 def rollout(policy) -> np.ndarray:
@@ -36,10 +39,12 @@ def rollout(policy) -> np.ndarray:
 
 def test_the_bundled_checkpoint_acts_as_recorded():
     want = np.load(RECORDED, allow_pickle=False)
-    got = rollout(AtlasPolicy.default())
+    got = rollout(AtlasPolicy.from_checkpoint(DEFAULT_CHECKPOINT, overrides=RECORDED_SAMPLING))
     assert got.shape == want.shape
     np.testing.assert_allclose(got[..., :6], want[..., :6], rtol=0, atol=1e-5)
     assert np.array_equal(got[..., 6], want[..., 6])
+    shipped = rollout(AtlasPolicy.default())  # the shipped options sample other chunks from the same memories
+    assert shipped.shape == want.shape and not np.allclose(shipped[..., :6], want[..., :6], atol=1e-3)
 
 
 def _conditions(B: int, seed: int = 0) -> Conditions:
