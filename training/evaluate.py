@@ -250,7 +250,8 @@ def _make_client(args: argparse.Namespace) -> tuple[EpisodeClient, str]:
 
 
 def _sampling_overrides(args: argparse.Namespace) -> dict:
-    """The inference options chosen on the command line (`--ddim-spacing`, `--cfg-scale`) as config fields."""
+    """The inference options chosen on the command line (`--ddim-spacing`, `--cfg-scale`, `--noise-scale`) as
+    config fields."""
     out = {}
     if getattr(args, "ddim_spacing", None):
         out["ddim_spacing"] = args.ddim_spacing
@@ -349,9 +350,8 @@ def run(args: argparse.Namespace) -> int:
         )
         res["workers"] = workers
     res["policy"] = label
-    res["ddim_spacing"] = getattr(args, "ddim_spacing", None)  # None: the checkpoint's own
-    res["cfg_scale"] = getattr(args, "cfg_scale", None)  # None: the checkpoint's own
-    res["noise_scale"] = getattr(args, "noise_scale", None)  # None: the checkpoint's own
+    for k in ("ddim_spacing", "cfg_scale", "noise_scale"):  # None: the checkpoint's own
+        res[k] = _sampling_overrides(args).get(k)
     print_table(res, label)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

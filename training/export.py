@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 
 from atlasvla.model.checkpoint import CheckpointError, export_checkpoint, read_config
+from atlasvla.model.config import INFERENCE_FIELDS
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -21,7 +22,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """`atlasvla export SRC DST`: the shipped copy of a checkpoint, with the sampling options given."""
-    names = ("cfg_scale", "noise_scale", "ddim_steps", "ddim_spacing", "execute_steps")
+    names = sorted(INFERENCE_FIELDS)  # each has its flag above
     sampling = {k: getattr(args, k) for k in names if getattr(args, k) is not None}
     try:
         dst = export_checkpoint(args.src, args.dst, half=not args.float32, sampling=sampling)
