@@ -32,7 +32,8 @@ def _venv() -> Path:
     return Path(os.environ.get("ATLASVLA_LIBERO_VENV", ROOT / ".venv-libero"))
 
 
-def _env() -> Dict[str, str]:
+def libero_env() -> Dict[str, str]:
+    """The environment of a process in the libero venv."""
     env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"))
     env.pop("PYTHONPATH", None)  # the libero venv has its own site-packages, the client installed editable
     return env
@@ -48,7 +49,7 @@ def libero_python() -> str:
         [str(python), "-c", "import libero.libero, robosuite, atlasvla_client.libero as m; print(m.__file__)"],
         capture_output=True,
         text=True,
-        env=_env(),
+        env=libero_env(),
         stdin=subprocess.DEVNULL,
         timeout=300,
     )
@@ -68,7 +69,7 @@ def run_libero(libero_python: str) -> Callable[..., subprocess.CompletedProcess]
     def run(*args: str, timeout: float = 600.0) -> subprocess.CompletedProcess:
         cmd = [libero_python, "-m", "atlasvla_client.libero", *args]
         proc = subprocess.run(
-            cmd, capture_output=True, text=True, env=_env(), stdin=subprocess.DEVNULL, timeout=timeout, cwd=ROOT
+            cmd, capture_output=True, text=True, env=libero_env(), stdin=subprocess.DEVNULL, timeout=timeout, cwd=ROOT
         )
         if proc.returncode != 0:
             pytest.fail(f"{' '.join(cmd)} exited {proc.returncode}:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")

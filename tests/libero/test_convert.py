@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from atlasvla.training import dataset
-from tests.libero.conftest import ROOT, _env
+from tests.libero.conftest import ROOT, libero_env
 
 pytestmark = pytest.mark.slow
 
@@ -106,7 +106,7 @@ def converted(libero_python, run_libero, tmp_path_factory):
         [libero_python, "-c", _MAKE_OFFICIAL_FILE, str(src)],
         capture_output=True,
         text=True,
-        env=_env(),
+        env=libero_env(),
         cwd=ROOT,
         stdin=subprocess.DEVNULL,
         timeout=600,
@@ -187,7 +187,7 @@ def test_convert_refuses_to_overwrite_and_resumes(converted, run_libero, libero_
         [*cmd, "--first-index", "10"],
         capture_output=True,
         text=True,
-        env=_env(),
+        env=libero_env(),
         cwd=ROOT,
         stdin=subprocess.DEVNULL,
         timeout=300,

@@ -4,12 +4,14 @@ lifts back onto the object (LIBERO-Object task 0 in the libero venv, through ``a
 
 from __future__ import annotations
 
+import json
+import subprocess
 from typing import Dict, List
 
 import numpy as np
 import pytest
 
-from tests.libero.conftest import MOTION
+from tests.libero.conftest import MOTION, ROOT, libero_env
 
 pytestmark = pytest.mark.slow
 
@@ -91,3 +93,54 @@ def test_depth_is_metres_along_the_optical_axis(replay):
     assert np.isfinite(depth).all()
     # the hand starts ~0.24 m above the floor: every pixel sees something between the fingers and the floor
     assert 0.02 < float(depth.min()) and float(depth.max()) < 1.0
+
+
+#: Run in the libero venv: one env used for an episode that ends with the gripper closing, then reset to initial
+#: state 3, against a freshly built env reset to it; both then take the same 60 steps (the gripper toggling).
+_REUSE_SCRIPT = r"""
+import json
+import numpy as np
+from atlasvla_client.libero.env import LiberoEnv
+
+used = LiberoEnv("libero_object", 0, image_size=64)
+used.reset(0)
+rng = np.random.default_rng(0)
+for t in range(40):
+    a = rng.uniform(-1, 1, 7)
+    a[6] = 1.0
+    used.step_osc(a)
+sim_before = used.sim
+a_obs = used.reset(3)
+fresh = LiberoEnv("libero_object", 0, image_size=64)
+b_obs = fresh.reset(3)
+first = {k: float(np.abs(np.asarray(a_obs[k], float) - np.asarray(b_obs[k], float)).max())
+         for k in ("rgb", "depth", "ee_pose", "joints", "gripper")}
+steps = []
+for t in range(60):
+    a = rng.uniform(-1, 1, 7)
+    a[6] = 1.0 if (t // 15) % 2 else -1.0
+    used.step_osc(a)
+    fresh.step_osc(a)
+    steps.append(float(np.abs(used.get_state() - fresh.get_state()).max()))
+print(json.dumps(dict(first=first, steps=steps, same_sim=used.sim is sim_before)))
+"""
+
+
+def test_a_reused_env_resets_to_an_initial_state_as_a_freshly_built_one(libero_python):
+    """`reset(init_state)` restores the sim in place (no model reload): the observation is a fresh env's exactly,
+    and the same actions keep both within 1e-5 (two freshly built envs differ by up to ~1e-6 here; a gripper
+    integrator left from the last episode puts them ~5e-5 apart within 30 steps)."""
+    proc = subprocess.run(
+        [libero_python, "-c", _REUSE_SCRIPT],
+        capture_output=True,
+        text=True,
+        env=libero_env(),
+        stdin=subprocess.DEVNULL,
+        timeout=600,
+        cwd=ROOT,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    res = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert res["same_sim"], "reset(init_state) rebuilt the sim"
+    assert all(v == 0.0 for v in res["first"].values()), res["first"]
+    assert max(res["steps"]) < 1e-5, res["steps"]

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from atlasvla.training import dataset
-from tests.libero.conftest import ROOT, _env
+from tests.libero.conftest import ROOT, libero_env
 
 pytestmark = pytest.mark.slow
 
@@ -68,7 +68,7 @@ def test_collect_resumes_and_refuses_to_overwrite(collected, run_libero, libero_
         [libero_python, "-m", "atlasvla_client.libero", "collect", "--tasks", "0", "--per-task", "1", "--out", out],
         capture_output=True,
         text=True,
-        env=_env(),
+        env=libero_env(),
         cwd=ROOT,
         stdin=subprocess.DEVNULL,
         timeout=300,

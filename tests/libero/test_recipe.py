@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import ROOT, _env
+from .conftest import ROOT, libero_env
 
 pytestmark = pytest.mark.slow
 
@@ -20,7 +20,7 @@ def test_the_libero_recipe_collects_trains_both_variants_and_evaluates_them_thro
     libero_python: str, tmp_path: Path
 ) -> None:
     work = tmp_path / "run"
-    env = dict(_env(), SMOKE="1", LIBERO_PYTHON=libero_python, VENV=str(Path(sys.executable).parent.parent))
+    env = dict(libero_env(), SMOKE="1", LIBERO_PYTHON=libero_python, VENV=str(Path(sys.executable).parent.parent))
     proc = subprocess.run(
         ["bash", str(ROOT / "training/recipes/libero-object.sh"), str(work)],
         capture_output=True,

@@ -15,7 +15,7 @@ from atlasvla.model.normalize import ACTION_NAMES as MODEL_ACTION_NAMES
 from atlasvla.training import dataset
 from atlasvla_client import contract
 from atlasvla_client import episodes as writer
-from tests.libero.conftest import ROOT, _env
+from tests.libero.conftest import ROOT, libero_env
 
 
 def _episode(T: int = 5, H: int = 8, W: int = 10, seed: int = 0) -> dict:
@@ -129,7 +129,7 @@ def test_file_written_in_the_libero_venv_reads_back_in_the_main_venv(libero_pyth
         [libero_python, "-c", _WRITE_IN_LIBERO_VENV, str(tmp_path)],
         capture_output=True,
         text=True,
-        env=_env(),
+        env=libero_env(),
         cwd=ROOT,
         stdin=subprocess.DEVNULL,
         timeout=300,

@@ -10,7 +10,7 @@ API (stable; the bridge, the scripted expert and the dataset converter use it)::
     obs = env.set_state(flat_state)    # any flat MuJoCo state (e.g. from an official demonstration)
     env.get_state(); env.success(); env.observation(); env.close()
     env.reset_sampled_layout(seed)     # a layout from the task's own placement sampler (scripted demonstrations)
-    env.robosuite_env, env.sim         # privileged handles for a scripted expert (the sim changes on reset)
+    env.robosuite_env, env.sim         # privileged handles (reset_sampled_layout rebuilds the sim)
     env.intrinsics                     # CameraIntrinsics(fx, fy, cx, cy, width, height), pixels
     env.hand_to_camera                 # T_h2e: 4x4, camera pose (OpenCV axes) in the end-effector frame
     env.base_pose                      # robot base pose in the MuJoCo world frame
@@ -157,6 +157,8 @@ class LiberoEnv:
             camera_heights=self.height,
             camera_widths=self.width,
             camera_depths=True,
+            # reset() to an initial state restores the sim in place (see reset); reset_sampled_layout rebuilds it
+            hard_reset=False,
         )
         if self.segmentation_enabled:
             kwargs["camera_segmentations"] = "element"
@@ -191,7 +193,7 @@ class LiberoEnv:
         """How many official initial states the task has (50 in every suite)."""
         return int(self.init_states().shape[0])
 
-    # -- simulator handles (the sim is rebuilt on every reset) -----------------------------------
+    # -- simulator handles (reset_sampled_layout rebuilds the sim; reset restores it in place) ---
 
     @property
     def _robo(self) -> Any:
@@ -208,15 +210,24 @@ class LiberoEnv:
 
     @property
     def sim(self) -> Any:
-        """The MuJoCo sim of the current episode (rebuilt by every reset: do not keep it across resets)."""
+        """The MuJoCo sim of the current episode (rebuilt by `reset_sampled_layout`: do not keep it across
+        resets)."""
         return self._sim
 
     def reset_sampled_layout(self, seed: int) -> None:
         """Reset to a layout drawn by the task's own placement sampler from ``seed`` (not an official initial
         state; LIBERO's samplers draw from numpy's global generator, which ``seed`` seeds). Renders nothing:
-        ``get_state()`` / ``observation()`` read it."""
+        ``get_state()`` / ``observation()`` read it.
+
+        A hard reset (the model reloaded, as LIBERO's default): the sampler's draws from ``seed`` are those
+        LIBERO makes, so a seed names the same layout it always has."""
         self._env.seed(int(seed))
-        self._env.reset()
+        robo = self._robo
+        robo.hard_reset = True
+        try:
+            self._env.reset()
+        finally:
+            robo.hard_reset = False
         self._mapping = None  # the controller is rebuilt with the sim
 
     @property
@@ -277,7 +288,12 @@ class LiberoEnv:
     # -- episode ---------------------------------------------------------------------------------
 
     def reset(self, init_state: Union[int, np.ndarray] = 0) -> Dict[str, Any]:
-        """Reset to official initial state ``init_state`` (an index) or to a flat MuJoCo state."""
+        """Reset to official initial state ``init_state`` (an index) or to a flat MuJoCo state.
+
+        The sim is reset in place (robosuite's ``hard_reset=False``: ~0.2 s instead of ~5 s of reloading the
+        model), the grippers' action integrators are zeroed as a rebuilt gripper's are, and the state is set:
+        the observation equals a hard reset's exactly, and later steps agree with a freshly built env's as
+        closely as two freshly built envs agree with each other (tests/libero/test_env.py)."""
         if isinstance(init_state, (int, np.integer)):
             states = self.init_states()
             if not 0 <= int(init_state) < states.shape[0]:
@@ -286,8 +302,19 @@ class LiberoEnv:
         else:
             state = np.asarray(init_state, dtype=np.float64)
         self._env.reset()
-        self._mapping = None  # the controller is rebuilt with the sim
+        self._zero_gripper_actions()
+        self._mapping = None  # the controller is rebuilt by every reset
         return self.set_state(state)
+
+    def _zero_gripper_actions(self) -> None:
+        """robosuite's grippers integrate their commands (``current_action``, which moves by ``speed`` a step
+        toward the sign of the command); a model reload starts it at zero, an in-place reset keeps the last
+        episode's value. Zero it, as a reload does."""
+        for robot in self._robo.robots:
+            grippers = robot.gripper.values() if isinstance(robot.gripper, dict) else [robot.gripper]
+            for g in grippers:
+                if hasattr(g, "current_action"):
+                    g.current_action = np.zeros(g.dof)
 
     def set_state(self, flat_state: Sequence[float] | np.ndarray) -> Dict[str, Any]:
         """Set the flat MuJoCo state (``[time, qpos, qvel]``, as LIBERO's init states and demonstrations
