@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # LIBERO-Object, wrist camera only, end to end: scripted demonstrations (50 per task, layouts other than the 50
 # official initial states), `tiny` trained from scratch with and without the world memory at the same budget,
-# and both evaluated through the policy service by the official protocol (10 tasks x 50 initial states).
+# and both evaluated through the policy service by the official protocol (10 tasks x 50 initial states). Each
+# variant is trained, shipped and evaluated before the next starts, so the full model's result comes first.
 #
 # Training has the bundled pick-place checkpoint's two stages (docs/training.md): `atlasvla train` from scratch
 # (whole episodes, 8 per step: ~26 s a step on one core for LIBERO's ~120-step demonstrations), then
@@ -72,9 +73,7 @@ for variant in full noworld; do
         --resume --no-progress
     stage "ship $variant: float16, sampled with ${SAMPLING[*]}"
     "$venv/bin/atlasvla" export "$work/runs/$variant" "$work/ship/$variant" "${SAMPLING[@]}"
-done
 
-for variant in full noworld; do
     stage "evaluate $variant through the service: tasks $TASKS x initial states $INIT_STATES"
     log="$work/serve-$variant.log"
     "$venv/bin/atlasvla" serve --host 127.0.0.1 --port 0 --metrics-port -1 --runtime torch \
