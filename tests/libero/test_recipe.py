@@ -1,6 +1,6 @@
 """training/recipes/libero-object.sh end to end at smoke size: collect, train with and without the world memory
-(from scratch, then the action expert on cached conditions), serve each checkpoint and evaluate it by the LIBERO
-protocol through the service."""
+(from scratch, then the action expert on cached conditions), serve each checkpoint (ONNX Runtime) and evaluate it by
+the LIBERO protocol through the service."""
 
 from __future__ import annotations
 
@@ -41,6 +41,10 @@ def test_the_libero_recipe_collects_trains_both_variants_and_evaluates_them_thro
         assert cfg["no_world"] is (variant == "noworld")
         shipped = json.loads((work / "ship" / variant / "config.json").read_text())  # what the service sampled with
         assert (shipped["cfg_scale"], shipped["noise_scale"]) == (1.0, 0.5) and cfg["cfg_scale"] == 1.5
+        # served as the service ships: ONNX Runtime over an export of the shipped checkpoint
+        onnx = json.loads((work / "onnx" / variant / "manifest.json").read_text())
+        assert onnx["checkpoint_id"] in (work / f"serve-{variant}.log").read_text()
+        assert "runtime onnx" in (work / f"serve-{variant}.log").read_text()
         res = json.loads((work / f"eval-{variant}.json").read_text())
         assert res["suite"] == "libero_object" and res["protocol"]["max_steps"] == 5
         assert [(e["task_id"], e["init_state"], e["steps"]) for e in res["episodes"]] == [(0, 0, 5)]

@@ -22,7 +22,7 @@
 #   SCRATCH_STEPS  optimizer steps of `atlasvla train` from scratch, per variant (default 300)
 #   EXPERT_STEPS   optimizer steps of `atlasvla train-expert` after it, per variant (default 4000)
 #   WORKERS    simulator processes for collection and evaluation (default 1)
-#   THREADS    torch threads of training and of each server (default 1)
+#   THREADS    torch threads of training (default 1; the evaluation servers run one thread per worker)
 #   SAMPLING   the inference options both models are exported and evaluated with (default "--cfg-scale 1
 #              --noise-scale 0.5": what the bundled pick-place checkpoint ships with, chosen there before any
 #              LIBERO evaluation; "--cfg-scale 1.5 --noise-scale 1" is the paper's)
@@ -76,11 +76,13 @@ for variant in full noworld; do
 
     stage "evaluate $variant through the service: tasks $TASKS x initial states $INIT_STATES"
     log="$work/serve-$variant.log"
-    "$venv/bin/atlasvla" serve --host 127.0.0.1 --port 0 --metrics-port -1 --runtime torch \
-        --checkpoint "$work/ship/$variant" --threads "$THREADS" >"$log" 2>&1 &
+    # as the service ships: ONNX Runtime (exported into $work/onnx/$variant on first start), one thread per
+    # inference worker, as many workers as the cores hold
+    "$venv/bin/atlasvla" serve --host 127.0.0.1 --port 0 --metrics-port -1 --runtime onnx \
+        --onnx-dir "$work/onnx/$variant" --checkpoint "$work/ship/$variant" --threads 1 >"$log" 2>&1 &
     server=$!
     target=""
-    for _ in $(seq 1 240); do
+    for _ in $(seq 1 1200); do  # up to 10 min: the first start exports the ONNX graphs
         target=$(grep -o "listening on [^ ]*" "$log" | awk '{print $3}' | head -1 || true)
         [[ -n $target ]] && grep -q "ready" "$log" && break
         kill -0 "$server" 2>/dev/null || { echo "the server exited:"; tail -20 "$log"; exit 1; }
