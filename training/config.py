@@ -160,7 +160,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=d.seed)
     p.add_argument("--ablate", action="append", default=[], choices=list(ABLATIONS))
     p.add_argument("--threads", type=int, default=d.threads, help="torch threads per process")
-    p.add_argument("--save-every", type=int, default=d.save_every)
+    p.add_argument(
+        "--save-every", type=int, default=d.save_every, help="optimizer steps between checkpoints (0: only at the end)"
+    )
     p.add_argument("--resume", action="store_true", help="continue from --out if it holds a train state")
     p.add_argument(
         "--init-from",
@@ -230,6 +232,8 @@ def add_expert_arguments(p: argparse.ArgumentParser) -> None:
         help="drop both conditions together with probability P, training guidance's unconditional branch "
         "(config cfg_joint_dropout, recorded in the new checkpoint's config; default: the parent's)",
     )
-    p.add_argument("--save-every", type=int, default=d.save_every)
+    p.add_argument(
+        "--save-every", type=int, default=d.save_every, help="optimizer steps between checkpoints (0: only at the end)"
+    )
     p.add_argument("--resume", action="store_true", help="continue from --out if it holds a train state")
     p.add_argument("--no-progress", action="store_true")

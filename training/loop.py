@@ -144,5 +144,6 @@ class RunFolder:
 
 
 def is_save_step(step: int, every: int, total: int) -> bool:
-    """Whether the run saves after optimizer step `step` (1-based): every `every` steps and at the end."""
-    return step % every == 0 or step == total
+    """Whether the run saves after optimizer step `step` (1-based): every `every` steps (never between, for
+    `every` <= 0) and at the end."""
+    return (every > 0 and step % every == 0) or step == total

@@ -118,3 +118,17 @@ def test_the_learning_rate_warms_up_linearly_then_decays_to_a_tenth_by_cosine():
     assert lr_at(10, 100, 1.0, 10) == pytest.approx(1.0)
     assert lr_at(55, 100, 1.0, 10) == pytest.approx(0.55)  # half way through the cosine: 0.1 + 0.45
     assert lr_at(100, 100, 1.0, 10) == pytest.approx(0.1) and lr_at(500, 100, 1.0, 10) == pytest.approx(0.1)
+
+
+def test_save_every_zero_saves_only_at_the_end():
+    from atlasvla.training.loop import is_save_step
+
+    assert [s for s in range(1, 11) if is_save_step(s, 0, 10)] == [10]
+    assert [s for s in range(1, 11) if is_save_step(s, 4, 10)] == [4, 8, 10]
+
+
+def test_train_with_save_every_zero_writes_its_checkpoint_at_the_end(dataset, tmp_path):
+    out = tmp_path / "ck"
+    cmd = [sys.executable, "-m", "atlasvla.cli", "train", *_train_args(dataset, out, 2, "--save-every", "0")]
+    subprocess.run(cmd + ["--steps", "2"], check=True, env=_env(), timeout=300)
+    assert json.loads((out / "meta.json").read_text())["step"] == 2
