@@ -2,6 +2,7 @@
 
 - `load_dataset`: the trainable episodes of dataset folders, as `EpisodeArrays`.
 - `lr_at` / `set_lr`: linear warmup, then a cosine decay to 10% of the base LR.
+- `progress_line`: the JSON line a run without a progress bar prints at its start and after each save.
 - `RunFolder`: the output folder of a run. `save` writes the checkpoint (model.safetensors, config,
   normalisation, meta), the train state (optimizer + step + losses, for `--resume`), losses.json and
   loss_curve.png; `resume` restores the optimizer and returns the progress to continue from.
@@ -141,6 +142,15 @@ class RunFolder:
         tmp.replace(self.state_path)
         (self.path / "losses.json").write_text(json.dumps([round(x, 6) for x in progress.losses]))
         save_loss_curve(progress.losses, self.path / "loss_curve.png")
+
+
+def progress_line(event: str, step: int, total: int, **fields: Any) -> str:
+    """One JSON line for logs of background runs (`--no-progress`): the event ("start", "saved"), the optimizer
+    step reached of `total`, and `fields` (floats rounded to 6 significant digits)."""
+    rec: dict[str, Any] = {"event": event, "step": step, "steps": total}
+    for k, v in fields.items():
+        rec[k] = float(f"{v:.6g}") if isinstance(v, float) else v
+    return json.dumps(rec)
 
 
 def is_save_step(step: int, every: int, total: int) -> bool:

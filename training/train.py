@@ -29,7 +29,7 @@ from atlasvla.model.normalize import ActionStats
 
 from .clips import PreparedEpisode, clip_loss, collate_clips, conditioning_probe, param_groups, prepare_episode
 from .config import TrainConfig, add_train_arguments, parse_overrides
-from .loop import Progress, RunFolder, is_save_step, load_dataset, lr_at, set_lr
+from .loop import Progress, RunFolder, is_save_step, load_dataset, lr_at, progress_line, set_lr
 
 TRAIN_STATE = "train_state.pt"  # optimizer + progress (training/loop.py)
 
@@ -75,6 +75,7 @@ def train(tc: TrainConfig) -> dict[str, Any]:
     run_dir = RunFolder(Path(tc.out), TRAIN_STATE)
     resume = tc.resume and run_dir.can_resume()
 
+    t_load = time.time()
     episodes = load_dataset(tc.data, tc.max_episodes)
     cfg, stats = _model_config(tc, resume, lambda: np.concatenate([e.actions for e in episodes]))
     prepared = [prepare_episode(e, cfg, stats) for e in episodes]
@@ -119,6 +120,8 @@ def train(tc: TrainConfig) -> dict[str, Any]:
 
         bar = tqdm(total=tc.steps, initial=start, desc="train", dynamic_ncols=True)
     t_start = time.time()
+    if rank == 0 and bar is None:
+        print(progress_line("start", start, tc.steps, episodes=len(episodes), load_s=t_start - t_load), flush=True)
     for step in range(start, tc.steps):
         lr = lr_at(step, tc.steps, tc.lr, tc.warmup)
         set_lr(opt, lr)
@@ -147,6 +150,20 @@ def train(tc: TrainConfig) -> dict[str, Any]:
         if rank == 0 and is_save_step(step + 1, tc.save_every, tc.steps):
             meta = _meta(tc, cfg.ablations(), progress, time.time() - t_start, len(episodes))
             run_dir.save(model, cfg, stats, meta, opt, progress)
+            if bar is None:
+                elapsed = time.time() - t_start
+                print(
+                    progress_line(
+                        "saved",
+                        step + 1,
+                        tc.steps,
+                        loss=float(np.mean(losses[-20:])),
+                        lr=lr,
+                        s_per_step=elapsed / (step + 1 - start),
+                        out=str(run_dir.path),
+                    ),
+                    flush=True,
+                )
             if tc.probe_episodes > 0:
                 _probe(
                     run_dir.path,

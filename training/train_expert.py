@@ -34,7 +34,7 @@ from atlasvla.model.network import AtlasVLA
 
 from .clips import PreparedEpisode, collate_clips, prepare_episode
 from .config import ExpertTrainConfig, add_expert_arguments
-from .loop import Progress, RunFolder, is_save_step, load_dataset, lr_at, set_lr
+from .loop import Progress, RunFolder, is_save_step, load_dataset, lr_at, progress_line, set_lr
 
 TRAIN_STATE = "expert_train_state.pt"  # optimizer + progress (training/loop.py)
 
@@ -183,6 +183,8 @@ def train_expert(tc: ExpertTrainConfig) -> dict[str, Any]:
         bar = tqdm(total=tc.steps, initial=start, desc="train-expert", dynamic_ncols=True)
     model.train()
     t_start = time.time()
+    if bar is None:
+        print(progress_line("start", start, tc.steps, cached_steps=len(cache), cache_s=cache_s), flush=True)
     parts: dict[str, float] = {}
     trained = "denoiser" + ("+subgoal_head" if tc.train_subgoal and model.subgoal_head is not None else "")
     for step in range(start, tc.steps):
@@ -220,6 +222,16 @@ def train_expert(tc: ExpertTrainConfig) -> dict[str, Any]:
                 "train_seconds_this_run": round(time.time() - t_start, 1),
             }
             run_dir.save(model, cfg, stats, meta, opt, progress)
+            if bar is None:
+                elapsed = time.time() - t_start
+                loss_now = float(np.mean(losses[-50:]))
+                rate = elapsed / (step + 1 - start)
+                print(
+                    progress_line(
+                        "saved", step + 1, tc.steps, loss=loss_now, lr=lr, s_per_step=rate, out=str(run_dir.path)
+                    ),
+                    flush=True,
+                )
     if bar is not None:
         bar.close()
     return {

@@ -132,3 +132,18 @@ def test_train_with_save_every_zero_writes_its_checkpoint_at_the_end(dataset, tm
     cmd = [sys.executable, "-m", "atlasvla.cli", "train", *_train_args(dataset, out, 2, "--save-every", "0")]
     subprocess.run(cmd + ["--steps", "2"], check=True, env=_env(), timeout=300)
     assert json.loads((out / "meta.json").read_text())["step"] == 2
+
+
+def test_a_run_without_progress_bar_logs_a_json_line_at_start_and_after_each_save(dataset, tmp_path):
+    out = tmp_path / "ck"
+    cmd = [sys.executable, "-m", "atlasvla.cli", "train", *_train_args(dataset, out, 2, "--save-every", "2")]
+    proc = subprocess.run(cmd + ["--steps", "3"], env=_env(), timeout=300, capture_output=True, text=True, check=True)
+    lines = [json.loads(x) for x in proc.stdout.splitlines() if x.startswith('{"event"')]
+    assert [(x["event"], x["step"], x["steps"]) for x in lines] == [("start", 0, 3), ("saved", 2, 3), ("saved", 3, 3)]
+    assert lines[0]["episodes"] == 3 and lines[0]["load_s"] >= 0
+    assert all(np.isfinite(x["loss"]) and x["s_per_step"] > 0 and x["out"] == str(out) for x in lines[1:])
+    resumed = subprocess.run(
+        cmd + ["--steps", "4", "--resume"], env=_env(), timeout=300, capture_output=True, text=True, check=True
+    )
+    first = json.loads(next(x for x in resumed.stdout.splitlines() if x.startswith('{"event"')))
+    assert (first["event"], first["step"]) == ("start", 3)

@@ -142,7 +142,12 @@ def test_train_expert_cli_writes_a_checkpoint_with_the_parents_encoder_and_resum
     assert meta["command"].startswith("atlasvla train-expert --init-from ")
     assert meta["trained"] == "denoiser+subgoal_head"
     assert (out / "loss_curve.png").stat().st_size > 1000
-    subprocess.run(cmd + ["--steps", "6", "--resume"], check=True, env=env, timeout=300)
+    resumed = subprocess.run(
+        cmd + ["--steps", "6", "--resume"], check=True, env=env, timeout=300, capture_output=True, text=True
+    )
+    events = [json.loads(x) for x in resumed.stdout.splitlines() if x.startswith('{"event"')]
+    assert [(x["event"], x["step"]) for x in events] == [("start", 3), ("saved", 6)]
+    assert events[0]["cached_steps"] == 24 and np.isfinite(events[1]["loss"])
     assert json.loads((out / "meta.json").read_text())["step"] == 6
     assert len(json.loads((out / "losses.json").read_text())) == 6
     wrong = subprocess.run(
