@@ -5,12 +5,13 @@
 # variant is trained, shipped and evaluated before the next starts, so the full model's result comes first.
 #
 # Training has the bundled pick-place checkpoint's two stages (docs/training.md): `atlasvla train` from scratch
-# (whole episodes, 8 per step: ~26 s a step on one core for LIBERO's ~120-step demonstrations), then
-# `atlasvla train-expert` on conditions cached from that frozen encoder. Measured with WORKERS=2 on 2 cores
-# (docs/research-log.md, "A session-sized LIBERO-Object run"): collection 11.8 demonstrations a minute (500 in
-# ~43 min); caching 86 steps/s (~10 min for 500 demonstrations); 0.40 s per train-expert step (4000 in ~27 min);
-# evaluation ~27 s per 280-step episode per worker, so up to ~2 h for the 500 episodes. With the ~2.2 h from
-# scratch that is about 3 h of training per variant and up to 2 h per evaluation.
+# (whole episodes, 8 per step: ~40 s a step with THREADS=2 on 2 cores of this project's AMD EPYC for LIBERO's
+# ~105-step demonstrations, so ~3.4 h for 300 steps), then `atlasvla train-expert` on conditions cached from that
+# frozen encoder. Measured with WORKERS=2 on 2 cores (docs/research-log.md, "A session-sized LIBERO-Object run"):
+# collection 3.7-11.8 demonstrations a minute; caching 86 steps/s (~10 min for 500 demonstrations); 0.40 s per
+# train-expert step (4000 in ~27 min); evaluation ~27 s per 280-step episode per worker there, with torch and a
+# 5 s model reload per reset, both gone since (ONNX Runtime; LiberoEnv resets in place). So about 4 h of training
+# per variant, and at most ~2 h per 500-episode evaluation (less when episodes succeed early).
 #
 #   training/recipes/libero-object.sh [WORK_DIR]        WORK_DIR default: ./libero-object-run
 #
