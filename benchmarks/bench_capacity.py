@@ -35,6 +35,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from _report import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from bench_step import gemm_roof  # noqa: E402
 
 from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy, EpisodeSpec, Observation, PolicyState  # noqa: E402
 
@@ -80,20 +81,6 @@ class Episodes:
         ms = (time.perf_counter() - t0) * 1e3
         self.t += 1
         return ms
-
-
-def gemm_roof(n: int = 1024, repeats: int = 10) -> float:
-    """Median GFLOP/s of a one-thread fp32 n^3 matmul (how fast this machine is right now)."""
-    g = torch.Generator().manual_seed(0)
-    a, b = torch.randn(n, n, generator=g), torch.randn(n, n, generator=g)
-    out = torch.empty(n, n)
-    times = []
-    for i in range(repeats + 3):
-        t0 = time.perf_counter()
-        torch.mm(a, b, out=out)
-        if i >= 3:
-            times.append(time.perf_counter() - t0)
-    return 2 * n**3 / 1e9 / float(np.median(times))
 
 
 def load(args: argparse.Namespace) -> AtlasPolicy:
@@ -147,9 +134,9 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     policy = load(args)
-    roof_start = gemm_roof()
+    roof_start = gemm_roof(1)["wall"]
     rows = [measure(policy, b, args) for b in args.batch]
-    roof_end = gemm_roof()
+    roof_end = gemm_roof(1)["wall"]
     best = max(rows, key=lambda r: r["robots_at_full_load"])
     result = {
         "benchmark": "capacity",
