@@ -23,9 +23,10 @@ ONNX_DIR := $(VENV)/onnx/bundled
 BUNDLED := model/checkpoints/tiny-pick-place
 
 # serve with ONNX Runtime (the faster runtime): an export of the bundled checkpoint is made, and made again
-# whenever the checkpoint's files or the exporter change (a stale export would make auto fall back to torch), then
-# `--runtime auto` takes it; with ARGS="--checkpoint DIR" auto falls back to torch and says so in the log
-$(ONNX_DIR)/manifest.json: $(STAMP) $(BUNDLED)/model.safetensors $(BUNDLED)/config.json model/onnx_export.py
+# whenever the checkpoint's files or the model code (model/*.py, the exporter among them) change (a stale export
+# would make auto fall back to torch), then `--runtime auto` takes it; with ARGS="--checkpoint DIR" auto falls
+# back to torch and says so in the log
+$(ONNX_DIR)/manifest.json: $(STAMP) $(BUNDLED)/model.safetensors $(BUNDLED)/config.json $(wildcard model/*.py)
 	OMP_NUM_THREADS=1 $(VENV)/bin/atlasvla export-onnx --out $(ONNX_DIR)
 
 serve: setup $(ONNX_DIR)/manifest.json

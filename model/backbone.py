@@ -80,9 +80,12 @@ class TinyBackbone(nn.Module):
         x, mask = torch.cat(parts, 1), torch.cat(masks, 1)
         # nothing masked: the attention's unmasked kernel (a traced graph keeps the mask: it must serve any input)
         attn_mask = None if not tracing() and bool(mask.all()) else mask
-        for b in self.blocks:
+        *first, last = self.blocks
+        for b in first:
             x = b(x, attn_mask)
-        return self.norm(x[:, -queries.shape[1] :])
+        # Z_ego is read at the query positions only, so the last block computes just those rows
+        assert isinstance(last, EncoderBlock)
+        return self.norm(last.forward_last(x, queries.shape[1], attn_mask))
 
 
 # ---- paper backbone: LLaMA-2 decoder -------------------------------------------------------------
@@ -117,15 +120,21 @@ class LlamaAttention(nn.Module):
         self.q_proj, self.k_proj = nn.Linear(d, d, bias=False), nn.Linear(d, d, bias=False)
         self.v_proj, self.o_proj = nn.Linear(d, d, bias=False), nn.Linear(d, d, bias=False)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(
+        self, x: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor | None = None, last: int | None = None
+    ) -> torch.Tensor:
+        """x [B, L, D] -> [B, L, D]; with `last` = n only the last n rows of that ([B, n, D]): every token
+        is a key and a value, only the last n are queries."""
         B, L, D = x.shape
         pos = torch.arange(L, device=x.device) if pos is None else pos
-        q, k, v = (
-            p(x).view(B, L, self.h, D // self.h).transpose(1, 2) for p in (self.q_proj, self.k_proj, self.v_proj)
-        )
-        q, k = _rope(q, pos), _rope(k, pos)
-        y = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
-        return self.o_proj(y.transpose(1, 2).reshape(B, L, D))
+        k, v = (p(x).view(B, L, self.h, D // self.h).transpose(1, 2) for p in (self.k_proj, self.v_proj))
+        xq, pos_q, m = x, pos, mask
+        if last is not None:
+            xq, pos_q, m = x[:, -last:], pos[..., -last:], mask[..., -last:, :]
+        q = self.q_proj(xq).view(B, xq.shape[1], self.h, D // self.h).transpose(1, 2)
+        q, k = _rope(q, pos_q), _rope(k, pos)
+        y = F.scaled_dot_product_attention(q, k, v, attn_mask=m)
+        return self.o_proj(y.transpose(1, 2).reshape(B, xq.shape[1], D))
 
 
 class LlamaMLP(nn.Module):
@@ -145,8 +154,12 @@ class LlamaLayer(nn.Module):
         self.input_layernorm, self.self_attn = RMSNorm(d, eps), LlamaAttention(d, heads)
         self.post_attention_layernorm, self.mlp = RMSNorm(d, eps), LlamaMLP(d, hidden)
 
-    def forward(self, x: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor | None = None) -> torch.Tensor:
-        x = x + self.self_attn(self.input_layernorm(x), mask, pos)
+    def forward(
+        self, x: torch.Tensor, mask: torch.Tensor, pos: torch.Tensor | None = None, last: int | None = None
+    ) -> torch.Tensor:
+        """x [B, L, D] -> [B, L, D], or with `last` = n its last n rows [B, n, D] alone (see LlamaAttention)."""
+        h = self.self_attn(self.input_layernorm(x), mask, pos, last)
+        x = (x if last is None else x[:, -last:]) + h
         return x + self.mlp(self.post_attention_layernorm(x))
 
 
@@ -196,12 +209,15 @@ class LlamaBackbone(nn.Module):
         causal = torch.ones(L, L, dtype=torch.bool, device=x.device).tril()
         mask = causal[None, None] & pad[:, None, None, :]
         recompute = self.activation_checkpointing and self.training and torch.is_grad_enabled()
-        for layer in self.layers:
+        n_q = queries.shape[1]
+        for i, layer in enumerate(self.layers):
+            # Z_ego is read at the query positions only, so the last layer computes just those rows
+            last = n_q if i == len(self.layers) - 1 else None
             if recompute:
-                x = checkpoint(layer, x, mask, pos, use_reentrant=False)
+                x = checkpoint(layer, x, mask, pos, last, use_reentrant=False)
             else:
-                x = layer(x, mask, pos)
-        return self.norm(x[:, -queries.shape[1] :])
+                x = layer(x, mask, pos, last)
+        return self.norm(x)
 
 
 def load_llama_weights(module: nn.Module, folder: str | Path) -> None:

@@ -275,7 +275,7 @@ def _validate(c: AtlasConfig) -> None:
             f"and query tokens), more than its context of {LLAMA2_CONTEXT}",
         )
     need(c.backbone in ("transformer", "llama2"), f"backbone must be 'transformer' or 'llama2', got {c.backbone!r}")
-    for name in ("vision_dim", "d_model", "dit_dim"):
+    for name in ("vision_dim", "d_model", "dit_dim", "vision_depth", "backbone_depth", "dit_depth"):
         need(getattr(c, name) > 0, f"{name} must be > 0")
     for dim, heads in (
         ("vision_dim", "vision_heads"),

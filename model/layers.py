@@ -346,6 +346,14 @@ class EncoderBlock(nn.Module):
         x = x + self.attn(self.n1(x), mask=mask)
         return x + self.ffn(self.n2(x))
 
+    def forward_last(self, x: torch.Tensor, n: int, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """`forward(x, mask)[:, -n:]` without the other rows: x [B, L, D] -> [B, n, D]. Every token is still
+        a key and a value; only the last n are queries, so the other rows' attention output and FFN (which
+        nothing downstream of a final block reads) are never computed."""
+        h = self.n1(x)
+        y = x[:, -n:] + self.attn(h[:, -n:], h, mask=mask)  # the self-attention's last n rows
+        return y + self.ffn(self.n2(y))
+
 
 class CrossBlock(nn.Module):
     """Query tokens read a context: x + CrossAttn(LN x, ctx), then x + FFN(LN x); a final AddNorm
