@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import gc
 import logging
 import os
 import signal
@@ -74,11 +75,22 @@ async def serve(settings: ServerSettings) -> int:
             log.error("%s", ready.exception())
             await server.drain(grace=0)
             return 1
+        frozen = settle_heap()
+        log.info("moved %d startup objects out of the garbage collector's scans", frozen)
         print("atlasvla serve: ready", flush=True)
     await stopping
     await server.drain()
     print("atlasvla serve: stopped", flush=True)
     return 0
+
+
+def settle_heap() -> int:
+    """Collect the garbage of startup, then freeze every object alive (the model, the libraries, the server):
+    the collector's full passes stop scanning them. With ~180,000 such objects a full pass otherwise takes
+    ~75 ms on one core while holding the GIL, stalling every step in flight. Returns the frozen count."""
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def _quiet_openmp() -> None:

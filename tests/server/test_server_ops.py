@@ -216,6 +216,25 @@ def test_sigterm_drains_and_exits(tmp_path):
     assert "draining" in log and "Traceback" not in log
 
 
+def test_a_served_process_freezes_its_startup_objects_and_keeps_serving(tmp_path):
+    """Once ready, `atlasvla serve` moves the objects of startup (model, libraries) out of the garbage
+    collector's full passes, which would otherwise scan them all while every step in flight waits."""
+    import re
+
+    stderr_path = tmp_path / "stderr.log"
+    with serve_subprocess(stderr_path=stderr_path) as (proc, target):
+        stub, ch = stub_for(target)
+        eid = stub.StartEpisode(start_request(90)).episode_id
+        for t in range(3):
+            assert stub.Step(step_request(eid, t, 90)).step_index == t
+        ch.close()
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+    found = re.search(r"moved (\d+) startup objects out of the garbage collector", stderr_path.read_text())
+    assert found, stderr_path.read_text()[-2000:]
+    assert int(found.group(1)) > 10_000  # the model's modules and tensors, torch, grpc
+
+
 def test_settings_flags_over_env(monkeypatch):
     import argparse
 

@@ -5,13 +5,16 @@
 # variant is trained, shipped and evaluated before the next starts, so the full model's result comes first.
 #
 # Training has the bundled pick-place checkpoint's two stages (docs/training.md): `atlasvla train` from scratch
-# (whole episodes, 8 per step: ~40 s a step with THREADS=2 on 2 cores of this project's AMD EPYC for LIBERO's
-# ~105-step demonstrations, so ~3.4 h for 300 steps), then `atlasvla train-expert` on conditions cached from that
-# frozen encoder. Measured with WORKERS=2 on 2 cores (docs/research-log.md, "A session-sized LIBERO-Object run"):
-# collection 3.7-11.8 demonstrations a minute; caching 86 steps/s (~10 min for 500 demonstrations); 0.40 s per
-# train-expert step (4000 in ~27 min); evaluation ~27 s per 280-step episode per worker there, with torch and a
-# 5 s model reload per reset, both gone since (ONNX Runtime; LiberoEnv resets in place). So about 4 h of training
-# per variant, and at most ~2 h per 500-episode evaluation (less when episodes succeed early).
+# (whole episodes, 8 per step, under torchrun: NPROC processes of THREADS threads each drawing 8 / NPROC), then
+# `atlasvla train-expert` on conditions cached from that frozen encoder. On 2 cores two one-thread processes
+# train 1.4x faster than one two-thread process (docs/research-log.md, "Robots per server at 16"); the last
+# measurement of the one-process form was ~40 s a step for LIBERO's ~105-step demonstrations. Measured with
+# WORKERS=2 on 2 cores (docs/research-log.md, "A session-sized LIBERO-Object run"): collection 3.7-11.8
+# demonstrations a minute; caching 86 steps/s (~10 min for 500 demonstrations); 0.40 s per train-expert step
+# (4000 in ~27 min); evaluation ~27 s per 280-step episode per worker there, with torch and a 5 s model reload
+# per reset, both gone since (ONNX Runtime; LiberoEnv resets in place). So roughly 3 h of training per variant,
+# and at most ~2 h per 500-episode evaluation (less when episodes succeed early): more than one working day of
+# this machine for both variants.
 #
 #   training/recipes/libero-object.sh [WORK_DIR]        WORK_DIR default: ./libero-object-run
 #
@@ -23,7 +26,8 @@
 #   SCRATCH_STEPS  optimizer steps of `atlasvla train` from scratch, per variant (default 300)
 #   EXPERT_STEPS   optimizer steps of `atlasvla train-expert` after it, per variant (default 4000)
 #   WORKERS    simulator processes for collection and evaluation (default 1)
-#   THREADS    torch threads of training (default 1; the evaluation servers run one thread per worker)
+#   NPROC      torchrun processes of `atlasvla train` (default 2; must divide 8, each draws 8 / NPROC episodes)
+#   THREADS    torch threads per training process (default 1; the evaluation servers run one thread per worker)
 #   SAMPLING   the inference options both models are exported and evaluated with (default "--cfg-scale 1
 #              --noise-scale 0.5": what the bundled pick-place checkpoint ships with, chosen there before any
 #              LIBERO evaluation; "--cfg-scale 1.5 --noise-scale 1" is the paper's)
@@ -37,7 +41,12 @@ libero_py="${LIBERO_PYTHON:-$root/.venv-libero/bin/python}"
 SCRATCH_STEPS=${SCRATCH_STEPS:-300}
 EXPERT_STEPS=${EXPERT_STEPS:-4000}
 WORKERS=${WORKERS:-1}
+NPROC=${NPROC:-2}
 THREADS=${THREADS:-1}
+if ((8 % NPROC != 0)); then
+    echo "NPROC=$NPROC must divide the 8 episodes of a training step" >&2
+    exit 2
+fi
 read -r -a SAMPLING <<<"${SAMPLING:---cfg-scale 1 --noise-scale 0.5}"
 TASKS=0-9
 PER_TASK=50
@@ -65,8 +74,9 @@ for variant in full noworld; do
     ablate=()
     [[ $variant == noworld ]] && ablate=(--ablate world)
     stage "train tiny ($variant) from scratch for $SCRATCH_STEPS steps"
-    "$venv/bin/atlasvla" train --data "$work/data" --preset tiny --out "$work/runs/$variant-scratch" \
-        --steps "$SCRATCH_STEPS" --threads "$THREADS" --save-every 25 --seed 0 --resume --no-progress \
+    "$venv/bin/torchrun" --standalone --nproc-per-node "$NPROC" -m atlasvla.training.train --data "$work/data" \
+        --preset tiny --out "$work/runs/$variant-scratch" --steps "$SCRATCH_STEPS" --batch $((8 / NPROC)) \
+        --threads "$THREADS" --save-every 25 --seed 0 --resume --no-progress \
         ${ablate[@]+"${ablate[@]}"} ${TRAIN_EXTRA[@]+"${TRAIN_EXTRA[@]}"}
     stage "train the action expert of $variant for $EXPERT_STEPS steps (encoder frozen)"
     "$venv/bin/atlasvla" train-expert --init-from "$work/runs/$variant-scratch" --data "$work/data" \
