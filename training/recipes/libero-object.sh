@@ -7,12 +7,12 @@
 # Training has the bundled pick-place checkpoint's two stages (docs/training.md): `atlasvla train` from scratch
 # (whole episodes, 8 per step, under torchrun: NPROC processes of THREADS threads each drawing 8 / NPROC), then
 # `atlasvla train-expert` on conditions cached from that frozen encoder. On 2 cores two one-thread processes
-# train 1.4x faster than one two-thread process (docs/research-log.md, "Robots per server at 16"); the last
+# train ~1.2x faster than one two-thread process (docs/research-log.md, "16 robots in half the runs"); the last
 # measurement of the one-process form was ~40 s a step for LIBERO's ~105-step demonstrations. Measured with
 # WORKERS=2 on 2 cores (docs/research-log.md, "A session-sized LIBERO-Object run"): collection 3.7-11.8
 # demonstrations a minute; caching 86 steps/s (~10 min for 500 demonstrations); 0.40 s per train-expert step
 # (4000 in ~27 min); evaluation ~27 s per 280-step episode per worker there, with torch and a 5 s model reload
-# per reset, both gone since (ONNX Runtime; LiberoEnv resets in place). So roughly 3 h of training per variant,
+# per reset, both gone since (ONNX Runtime; LiberoEnv resets in place). So about 3 h of training per variant,
 # and at most ~2 h per 500-episode evaluation (less when episodes succeed early): more than one working day of
 # this machine for both variants.
 #
