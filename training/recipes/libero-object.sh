@@ -31,6 +31,8 @@
 #   SAMPLING   the inference options both models are exported and evaluated with (default "--cfg-scale 1
 #              --noise-scale 0.5": what the bundled pick-place checkpoint ships with, chosen there before any
 #              LIBERO evaluation; "--cfg-scale 1.5 --noise-scale 1" is the paper's)
+#   TASKS, PER_TASK, INIT_STATES, VARIANTS   a part of the run (defaults 0-9, 50, 0-49, "full noworld": the
+#              issue's experiment; anything less is not the official protocol: the results JSON lists what ran)
 #   SMOKE=1    every stage with tiny counts (1 task, 2 demonstrations, 2 steps, 1 short episode): checks the
 #              pipeline in a few minutes, results mean nothing
 set -euo pipefail
@@ -48,9 +50,10 @@ if ((8 % NPROC != 0)); then
     exit 2
 fi
 read -r -a SAMPLING <<<"${SAMPLING:---cfg-scale 1 --noise-scale 0.5}"
-TASKS=0-9
-PER_TASK=50
-INIT_STATES=0-49
+TASKS=${TASKS:-0-9}
+PER_TASK=${PER_TASK:-50}
+INIT_STATES=${INIT_STATES:-0-49}
+read -r -a VARIANTS <<<"${VARIANTS:-full noworld}"
 EVAL_EXTRA=()
 TRAIN_EXTRA=()
 if [[ ${SMOKE:-0} == 1 ]]; then
@@ -70,7 +73,8 @@ stage "demonstrations: LIBERO-Object tasks $TASKS x $PER_TASK, scripted expert, 
 "$libero_py" -m atlasvla_client.libero collect --suite libero_object --tasks "$TASKS" --per-task "$PER_TASK" \
     --out "$work/data" --workers "$WORKERS" --resume
 
-for variant in full noworld; do
+for variant in "${VARIANTS[@]}"; do
+    [[ $variant == full || $variant == noworld ]] || { echo "VARIANTS: full and/or noworld, got $variant" >&2; exit 2; }
     ablate=()
     [[ $variant == noworld ]] && ablate=(--ablate world)
     stage "train tiny ($variant) from scratch for $SCRATCH_STEPS steps"
@@ -108,4 +112,4 @@ for variant in full noworld; do
     wait "$server" || true
     [[ $rc == 0 ]] || exit "$rc"
 done
-stage "done: $work/eval-full.json, $work/eval-noworld.json"
+stage "done: $(printf "$work/eval-%s.json " "${VARIANTS[@]}")"
