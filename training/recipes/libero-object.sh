@@ -12,9 +12,10 @@
 # WORKERS=2 on 2 cores (docs/research-log.md, "A session-sized LIBERO-Object run"): collection 3.7-11.8
 # demonstrations a minute; caching 86 steps/s (~10 min for 500 demonstrations); 0.40 s per train-expert step
 # (4000 in ~27 min); evaluation ~27 s per 280-step episode per worker there, with torch and a 5 s model reload
-# per reset, both gone since (ONNX Runtime; LiberoEnv resets in place). So about 3 h of training per variant,
-# and at most ~2 h per 500-episode evaluation (less when episodes succeed early): more than one working day of
-# this machine for both variants.
+# per reset, both gone since (ONNX Runtime; LiberoEnv resets in place). Measured since (NPROC=2, THREADS=1,
+# WORKERS=2): collection 9.75 a minute, from scratch 18.3 s a step, the expert 0.55 s a step, evaluation ~25 s
+# per failing episode per worker. So ~51 min of collection, then per variant ~2.3 h of training and at most
+# ~1.7 h per 500-episode evaluation (less when episodes succeed early): ~9 h for both variants.
 #
 #   training/recipes/libero-object.sh [WORK_DIR]        WORK_DIR default: ./libero-object-run
 #
