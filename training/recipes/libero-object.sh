@@ -7,15 +7,12 @@
 # Training has the bundled pick-place checkpoint's two stages (docs/training.md): `atlasvla train` from scratch
 # (whole episodes, 8 per step, under torchrun: NPROC processes of THREADS threads each drawing 8 / NPROC), then
 # `atlasvla train-expert` on conditions cached from that frozen encoder. On 2 cores two one-thread processes
-# train ~1.2x faster than one two-thread process (docs/research-log.md, "16 robots in half the runs"); the last
-# measurement of the one-process form was ~40 s a step for LIBERO's ~105-step demonstrations. Measured with
-# WORKERS=2 on 2 cores (docs/research-log.md, "A session-sized LIBERO-Object run"): collection 3.7-11.8
-# demonstrations a minute; caching 86 steps/s (~10 min for 500 demonstrations); 0.40 s per train-expert step
-# (4000 in ~27 min); evaluation ~27 s per 280-step episode per worker there, with torch and a 5 s model reload
-# per reset, both gone since (ONNX Runtime; LiberoEnv resets in place). Measured since (NPROC=2, THREADS=1,
-# WORKERS=2): collection 9.75 a minute, from scratch 18.3 s a step, the expert 0.55 s a step, evaluation ~25 s
-# per failing episode per worker. So ~51 min of collection, then per variant ~2.3 h of training and at most
-# ~1.7 h per 500-episode evaluation (less when episodes succeed early): ~9 h for both variants.
+# train ~1.2x faster than one two-thread process (docs/research-log.md, "16 robots in half the runs"). Measured
+# with NPROC=2, THREADS=1, WORKERS=2 on 2 cores of this project's AMD EPYC (same section): collection 9.75
+# demonstrations a minute, from scratch 18.3 s a step over LIBERO's ~105-step demonstrations, caching ~80 steps/s,
+# the expert 0.55 s a step, evaluation ~25 s per failing 280-step episode per worker. So ~51 min of collection,
+# then per variant ~2.3 h of training and at most ~1.7 h per 500-episode evaluation (less when episodes succeed
+# early): ~9 h for both variants.
 #
 #   training/recipes/libero-object.sh [WORK_DIR]        WORK_DIR default: ./libero-object-run
 #
@@ -55,6 +52,9 @@ TASKS=${TASKS:-0-9}
 PER_TASK=${PER_TASK:-50}
 INIT_STATES=${INIT_STATES:-0-49}
 read -r -a VARIANTS <<<"${VARIANTS:-full noworld}"
+for variant in "${VARIANTS[@]}"; do  # checked before the first stage, not after the collection
+    [[ $variant == full || $variant == noworld ]] || { echo "VARIANTS: full and/or noworld, got $variant" >&2; exit 2; }
+done
 EVAL_EXTRA=()
 TRAIN_EXTRA=()
 if [[ ${SMOKE:-0} == 1 ]]; then
@@ -75,7 +75,6 @@ stage "demonstrations: LIBERO-Object tasks $TASKS x $PER_TASK, scripted expert, 
     --out "$work/data" --workers "$WORKERS" --resume
 
 for variant in "${VARIANTS[@]}"; do
-    [[ $variant == full || $variant == noworld ]] || { echo "VARIANTS: full and/or noworld, got $variant" >&2; exit 2; }
     ablate=()
     [[ $variant == noworld ]] && ablate=(--ablate world)
     stage "train tiny ($variant) from scratch for $SCRATCH_STEPS steps"
@@ -113,4 +112,4 @@ for variant in "${VARIANTS[@]}"; do
     wait "$server" || true
     [[ $rc == 0 ]] || exit "$rc"
 done
-stage "done: $(printf "$work/eval-%s.json " "${VARIANTS[@]}")"
+stage "done: $(printf "%s.json " "${VARIANTS[@]/#/$work/eval-}")"
