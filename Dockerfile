@@ -44,6 +44,7 @@ COPY cli/ ./cli/
 RUN pip install --index-url "$PIP_INDEX_URL" -c constraints.txt ./client . \
     && python -c "import atlasvla.cli, atlasvla.server.serve, atlasvla.model.policy, atlasvla_client" \
     && if python -c "import h5py" 2>/dev/null; then echo "training extra leaked into the image" >&2; exit 1; fi \
+    && OMP_NUM_THREADS=1 atlasvla export-onnx --out /opt/atlasvla/onnx/bundled-int8 --precision int8 \
     && OMP_NUM_THREADS=1 atlasvla export-onnx --out /opt/atlasvla/onnx/bundled \
     && pip uninstall --yes --quiet pip
 
@@ -63,7 +64,8 @@ ENV PATH=/opt/atlasvla/bin:$PATH \
     ATLASVLA_PORT=50051 \
     ATLASVLA_METRICS_PORT=9464 \
     ATLASVLA_THREADS=1 \
-    ATLASVLA_ONNX_DIR=/opt/atlasvla/onnx/bundled \
+    ATLASVLA_ONNX_DIR=/opt/atlasvla/onnx/bundled-int8 \
+    ATLASVLA_PRECISION=int8 \
     ATLASVLA_DRAIN_DELAY_S=2 \
     ATLASVLA_DRAIN_GRACE_S=5 \
     ATLASVLA_LOG_LEVEL=INFO

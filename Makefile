@@ -1,5 +1,6 @@
 # One command to serve, one to test; both install what they need into .venv first.
 #   make serve            start the policy service (bundled tiny checkpoint) on 127.0.0.1:50051, metrics on :9464
+#                         (PRECISION=float32 for float32 perception instead of int8)
 #   make test             proto-stub check, lint + type check (scripts/lint.sh), the whole test suite
 #   make demo             serve + closed-loop simulator episodes, prints the success rate, writes a GIF
 #   make libero-venv      LIBERO + the client in .venv-libero (its own venv: LIBERO pins numpy 1.26, no torch)
@@ -18,7 +19,10 @@ $(STAMP): pyproject.toml client/pyproject.toml constraints.txt
 	$(PY) -m pip install --quiet -c constraints.txt -e "./client[sim]" -e ".[dev,train]"
 	touch $(STAMP)
 
-ONNX_DIR := $(VENV)/onnx/bundled
+# perception precision of `make serve`: int8 (the vision encoder's and backbone's weights; validated in closed loop
+# for the bundled checkpoint, docs/research-log.md) or float32
+PRECISION ?= int8
+ONNX_DIR := $(VENV)/onnx/bundled-$(PRECISION)
 
 BUNDLED := model/checkpoints/tiny-pick-place
 
@@ -27,10 +31,10 @@ BUNDLED := model/checkpoints/tiny-pick-place
 # would make auto fall back to torch), then `--runtime auto` takes it; with ARGS="--checkpoint DIR" auto falls
 # back to torch and says so in the log
 $(ONNX_DIR)/manifest.json: $(STAMP) $(BUNDLED)/model.safetensors $(BUNDLED)/config.json $(wildcard model/*.py)
-	OMP_NUM_THREADS=1 $(VENV)/bin/atlasvla export-onnx --out $(ONNX_DIR)
+	OMP_NUM_THREADS=1 $(VENV)/bin/atlasvla export-onnx --out $(ONNX_DIR) --precision $(PRECISION)
 
 serve: setup $(ONNX_DIR)/manifest.json
-	ATLASVLA_ONNX_DIR=$(ONNX_DIR) $(VENV)/bin/atlasvla serve $(ARGS)
+	ATLASVLA_ONNX_DIR=$(ONNX_DIR) ATLASVLA_PRECISION=$(PRECISION) $(VENV)/bin/atlasvla serve $(ARGS)
 
 test: setup check-proto lint
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q $(ARGS)

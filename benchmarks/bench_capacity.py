@@ -37,6 +37,7 @@ import torch  # noqa: E402
 from _report import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 from bench_step import gemm_roof  # noqa: E402
 
+from atlasvla.model.onnx_runtime import describe  # noqa: E402
 from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy, EpisodeSpec, Observation, PolicyState  # noqa: E402
 
 SIZE = 128
@@ -142,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "capacity",
         "checkpoint": args.checkpoint,
         "runtime": args.runtime,
+        "precision": describe(policy).get("precision", policy.precision),
         "depth": bool(args.depth),
         "frame": f"raw {SIZE}x{SIZE} RGB" + (" + depth" if args.depth else ""),
         "hz": args.hz,
@@ -159,7 +161,10 @@ def main(argv: list[str] | None = None) -> int:
         "python": platform.python_version(),
         "torch": torch.__version__,
     }
-    print(f"{args.runtime}, {result['frame']}, a chunk every {args.execute_steps} steps at {args.hz:g} Hz:")
+    print(
+        f"{args.runtime} ({result['precision']}), {result['frame']}, "
+        f"a chunk every {args.execute_steps} steps at {args.hz:g} Hz:"
+    )
     print("| batch | memory-only ms (per episode) | full ms (per episode) | robots per core | robots on", end="")
     print(f" {args.cores} cores |")
     print("| --- | --- | --- | --- | --- |")

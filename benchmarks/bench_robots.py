@@ -315,6 +315,8 @@ class Searcher:
 def serve_args(args: argparse.Namespace, max_batch: int, wait_ms: float) -> list[str]:
     out = ["--max-batch", str(max_batch), "--max-batch-wait-ms", str(wait_ms), "--threads", str(args.threads)]
     out += ["--precision", args.precision, "--inference-workers", str(args.workers)]
+    if args.precision == "int8":  # ONNX Runtime only: the export in ATLASVLA_ONNX_DIR (or the cache) must be int8
+        out += ["--runtime", "onnx"]
     out += ["--max-episodes", str(max(64, 2 * args.max_robots)), "--log-level", "WARNING", "--drain-grace-s", "2"]
     return out
 
@@ -386,7 +388,12 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--sweep-batch", default="", help="also measure each of these --max-batch values")
     ap.add_argument("--sweep-wait-ms", default="", help="... and each of these --max-batch-wait-ms values")
     ap.add_argument("--threads", type=int, default=1, help="server torch threads")
-    ap.add_argument("--precision", default="float32", choices=["float32", "bfloat16"], help="server --precision")
+    ap.add_argument(
+        "--precision",
+        default="float32",
+        choices=["float32", "bfloat16", "int8"],
+        help="server --precision (int8: --runtime onnx over an int8 export in ATLASVLA_ONNX_DIR)",
+    )
     ap.add_argument("--workers", type=int, default=1, help="server --inference-workers")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None, help="also write the JSON result here")

@@ -28,6 +28,14 @@ What stays in torch, and why:
 - compacting a memory to its valid entries (`retrieval.compact`, a data-dependent length): the ORT
   retrieval graphs take the compacted memory with a dynamic length.
 
+Precision: "float32" keeps every graph float32; "int8" quantizes the vision encoder's and the backbone's
+transformer blocks in the perception graphs (`perception`, `perception_mixed`, `vision`, `backbone`) dynamically with
+ONNX Runtime's quantizer: MatMul and Gemm weights as int8 (per tensor, 7-bit range, so AVX2's u8 x s8 multiply-add
+cannot saturate), activations quantized per call. The patch projection, the embeddings, the keypoint stem, the depth
+head, the geometry, the retrievals, the denoiser and the samplers stay float32: the actions are computed in
+float32 from int8-perceived conditions. The manifest records the choice; a policy asks for one
+(`attach_onnx(..., precision=)`) and is refused an export of the other.
+
 Graphs come from the TorchScript exporter (`dynamo=False`). The torch.export-based one needs the
 `onnxscript` package and stops at the data-dependent lengths (memory compaction, the DDIM loop's guards:
 GuardOnDataDependentSymNode), where this export relies on the tracer recording them as constants of a
@@ -66,6 +74,8 @@ __all__ = [
     "OPSET",
     "PARTS",
     "STATIC_BATCH",
+    "INT8_PARTS",
+    "PRECISIONS",
     "OnnxExportError",
     "PartSpec",
     "export_onnx",
@@ -86,6 +96,8 @@ STATIC_BATCH = {"sampler_1": 1}
 PERCEPTION_INPUTS = (
     "image", "depth", "has_depth", "K", "hand_to_camera", "ee_pose", "gripper", "step", "text_ids", "text_mask",
 )  # fmt: skip
+PRECISIONS = ("float32", "int8")  # of an export: every graph float32, or the perception graphs' GEMM weights int8
+INT8_PARTS = ("perception", "perception_mixed", "vision", "backbone")
 EXAMPLE_BATCH = 2  # traced at 2 so that no size-1 axis is mistaken for a broadcast
 
 
@@ -330,10 +342,55 @@ def _sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+# the nodes int8 covers in each quantized part: the vision encoder's and the backbone's (their transformer blocks);
+# the patch projection, the position, time, proprio and keypoint embeddings and the depth head stay float32
+_INT8_SCOPES = {
+    "perception": ("/vision/", "/backbone/"),
+    "perception_mixed": ("/vision/", "/backbone/"),
+    "vision": ("/blocks.",),
+    "backbone": ("/backbone/",),
+}
+
+
+def _quantize_int8(src: Path, dst: Path, part: str) -> None:
+    """Dynamic int8 quantization of the weights of src's MatMul and Gemm nodes in the vision encoder and the
+    backbone, into dst (module docstring: Precision)."""
+    import logging
+
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    graph = onnx.load(str(src), load_external_data=False).graph
+    nodes = [n.name for n in graph.node if n.op_type in ("MatMul", "Gemm") and n.name.startswith(_INT8_SCOPES[part])]
+    nodes += [f"{n}_MatMul" for n in nodes]  # the quantizer rewrites a Gemm as MatMul + Add under this name first
+
+    quant_log = logging.getLogger()  # the quantizer advises "pre-processing" on the root logger at WARNING
+    level = quant_log.level
+    quant_log.setLevel(logging.ERROR)
+    try:
+        quantize_dynamic(
+            str(src),
+            str(dst),
+            op_types_to_quantize=["MatMul", "Gemm"],
+            nodes_to_quantize=nodes,
+            weight_type=QuantType.QInt8,
+            reduce_range=True,
+        )
+    finally:
+        quant_log.setLevel(level)
+
+
 def _export_part(
-    folder: Path, spec: PartSpec, module: nn.Module, example: tuple[torch.Tensor, ...], axes: Any, opset: int
+    folder: Path,
+    spec: PartSpec,
+    module: nn.Module,
+    example: tuple[torch.Tensor, ...],
+    axes: Any,
+    opset: int,
+    precision: str = "float32",
 ) -> dict[str, Any]:
-    """Trace one part into folder/<part>.onnx; its manifest entry."""
+    """Trace one part into folder/<part>.onnx (int8: then quantized, if it is one of INT8_PARTS); its manifest
+    entry."""
     path, tmp = folder / spec.file, folder / (spec.file + ".tmp")
     torch.onnx.export(
         module,
@@ -346,9 +403,17 @@ def _export_part(
         dynamic_axes=axes,
         do_constant_folding=True,
     )
+    quantized = precision == "int8" and spec.name in INT8_PARTS
+    if quantized:
+        traced, tmp = tmp, folder / (spec.file + ".int8.tmp")
+        try:
+            _quantize_int8(traced, tmp, spec.name)
+        finally:
+            traced.unlink(missing_ok=True)
     tmp.replace(path)  # a reader sees a whole file, the old one or this one
     entry: dict[str, Any] = {
         "file": spec.file,
+        "precision": "int8" if quantized else "float32",
         "sha256": _sha256(path),
         "inputs": list(spec.inputs),
         "outputs": list(spec.outputs),
@@ -358,8 +423,11 @@ def _export_part(
     return entry
 
 
-def export_onnx(policy: AtlasPolicy, folder: str | Path, opset: int = OPSET) -> Path:
-    """Trace the per-step parts of `policy` (on the CPU, in eval mode) into `folder`; returns the folder."""
+def export_onnx(policy: AtlasPolicy, folder: str | Path, opset: int = OPSET, precision: str = "float32") -> Path:
+    """Trace the per-step parts of `policy` (on the CPU, in eval mode) into `folder`; returns the folder.
+    precision: "float32", or "int8" for int8 GEMM weights in the perception graphs (module docstring)."""
+    if precision not in PRECISIONS:
+        raise OnnxExportError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
     if policy.device.type != "cpu":
         raise OnnxExportError(f"export runs on the CPU; this policy is on {policy.device}")
     if not isinstance(policy.model.denoiser, ActionDenoiser):
@@ -379,7 +447,7 @@ def export_onnx(policy: AtlasPolicy, folder: str | Path, opset: int = OPSET) -> 
         torch.onnx.register_custom_op_symbolic("aten::scaled_dot_product_attention", _attention_symbolic, opset)
         try:
             parts = {
-                spec.name: _export_part(folder, spec, module, example, axes, opset)
+                spec.name: _export_part(folder, spec, module, example, axes, opset, precision)
                 for spec, module, example, axes in _graphs(policy)
             }
         finally:
@@ -393,6 +461,7 @@ def export_onnx(policy: AtlasPolicy, folder: str | Path, opset: int = OPSET) -> 
         "exporter": f"torch.onnx (TorchScript), torch {torch.__version__.split('+')[0]}",
         # the torch backbone drops trailing text padding before its blocks; the caller does it for the graph
         "trim_text": isinstance(policy.model.backbone, TinyBackbone),
+        "precision": precision,
         "parts": parts,
     }
     tmp = folder / (MANIFEST + ".tmp")
@@ -416,6 +485,8 @@ def read_manifest(folder: str | Path, verify: bool = True) -> dict[str, Any]:
     parts = manifest.get("parts")
     if not isinstance(parts, dict):
         raise OnnxExportError(f"{path}: no parts")
+    if manifest.setdefault("precision", "float32") not in PRECISIONS:  # exports before the field: float32
+        raise OnnxExportError(f"{path}: precision {manifest['precision']!r} is none of {list(PRECISIONS)}")
     missing = [p for p in PARTS if p not in parts]
     if missing:
         raise OnnxExportError(f"{path}: parts {missing} missing (an export by an older version: export again)")
@@ -451,14 +522,21 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the bundled one)")
     ap.add_argument("--out", required=True, help="folder to write the .onnx files and manifest.json to")
     ap.add_argument("--opset", type=int, default=OPSET)
+    ap.add_argument(
+        "--precision",
+        default="float32",
+        choices=PRECISIONS,
+        help="int8: the perception graphs' MatMul/Gemm weights quantized to int8 (dynamic; faster on the CPU, "
+        "perception outputs within ~2%% of float32); the retrievals and the action expert stay float32",
+    )
 
 
 def run(a: argparse.Namespace) -> int:
     from .policy import AtlasPolicy
 
     policy = AtlasPolicy.from_checkpoint(a.checkpoint) if a.checkpoint else AtlasPolicy.default()
-    folder = export_onnx(policy, a.out, a.opset)
-    print(f"exported checkpoint {policy.checkpoint_id} to {folder}")
+    folder = export_onnx(policy, a.out, a.opset, a.precision)
+    print(f"exported checkpoint {policy.checkpoint_id} to {folder} ({a.precision})")
     return 0
 
 

@@ -24,7 +24,7 @@ import torch
 import torch.nn as nn
 
 from .network import AtlasVLA, Conditions, Percept, StepBatch
-from .onnx_export import MANIFEST, PARTS, OnnxExportError, check_manifest, export_onnx, read_manifest
+from .onnx_export import MANIFEST, PARTS, PRECISIONS, OnnxExportError, check_manifest, export_onnx, read_manifest
 from .retrieval import compact
 
 if TYPE_CHECKING:
@@ -161,6 +161,7 @@ class OnnxAtlasVLA(AtlasVLA):
     onnx_perception: OrtPart | None = None  # batches whose every episode sent depth
     onnx_perception_mixed: OrtPart | None = None  # any batch (has_depth says which sent depth)
     trim_text: bool = False
+    onnx_precision: str = "float32"  # of the export: "int8" = the perception graphs' GEMM weights in int8
 
     def perceive(self, b: StepBatch, estimate: bool = False) -> Percept:
         """At inference the `perception` graph when every episode sent depth, else `perception_mixed`; without
@@ -204,13 +205,16 @@ def attach_onnx(
     threads: int = 1,
     export_if_missing: bool = False,
     parts: Sequence[str] = ONNX_PARTS,
+    precision: str | None = None,
 ) -> AtlasPolicy:
     """A policy that runs the per-step parts exported in `folder` in ORT (`threads` intra-op threads each).
 
     parts: which of them (default all; `sampler` is the DDIM loop, `sampler_1` the same at batch 1, `denoiser`
     the per-call fallback for other DDIM settings).
     Refuses (OnnxExportError) a folder exported from another checkpoint or config, or altered since.
-    export_if_missing: export `policy` into `folder` first when the folder holds no export yet."""
+    export_if_missing: export `policy` into `folder` first when the folder holds no export yet (at `precision`,
+    float32 when None).
+    precision: "float32" or "int8" (onnx_export's PRECISIONS): refuse an export of the other; None takes either."""
     from .policy import AtlasPolicy
 
     unknown = sorted(set(parts) - set(ONNX_PARTS))
@@ -219,10 +223,17 @@ def attach_onnx(
     if policy.device.type != "cpu":
         raise OnnxExportError(f"the ONNX runtime runs on the CPU; this policy is on {policy.device}")
     folder = Path(folder)
+    if precision is not None and precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
     if export_if_missing and not (folder / MANIFEST).exists():
-        export_onnx(policy, folder)
+        export_onnx(policy, folder, precision=precision or "float32")
     manifest = read_manifest(folder)
     check_manifest(manifest, policy)
+    if precision is not None and manifest["precision"] != precision:
+        raise OnnxExportError(
+            f"the export in {folder} is {manifest['precision']}, {precision} was asked for: serve it with precision"
+            f" {manifest['precision']}, or export {precision} (atlasvla export-onnx --precision {precision})"
+        )
 
     def part(name: str) -> OrtPart:
         p = manifest["parts"][name]
@@ -246,6 +257,7 @@ def attach_onnx(
     model.onnx_perception = part("perception") if "perception" in parts else None
     model.onnx_perception_mixed = part("perception_mixed") if "perception_mixed" in parts else None
     model.trim_text = bool(manifest["trim_text"])
+    model.onnx_precision = str(manifest["precision"])
     return AtlasPolicy(model, policy.stats, policy.checkpoint_id, "cpu")
 
 
@@ -292,6 +304,7 @@ def describe(policy: AtlasPolicy) -> dict[str, Any]:
         found["perception_mixed"] = m.onnx_perception_mixed
     return {
         "runtime": "onnx",
+        "precision": m.onnx_precision,
         "parts": {
             k: {"file": str(p.path), "threads": p.session.get_session_options().intra_op_num_threads}
             for k, p in found.items()

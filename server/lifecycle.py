@@ -84,10 +84,10 @@ def load_policy(settings: ServerSettings) -> AtlasPolicy:
         policy = AtlasPolicy.from_preset(settings.preset, seed=settings.seed, device=device)
     else:
         policy = AtlasPolicy.default(device=device)
-    policy.set_precision(settings.precision)
+    policy.set_precision("float32" if settings.precision == "int8" else settings.precision)
     if settings.runtime == "torch":
         return policy
-    if settings.precision != "float32":  # runtime auto (settings refuse onnx with it)
+    if settings.precision == "bfloat16":  # runtime auto (settings refuse onnx with it)
         log.info("runtime auto: torch (--precision %s runs in torch)", settings.precision)
         return policy
     from atlasvla.model.onnx_export import MANIFEST, OnnxExportError
@@ -95,24 +95,32 @@ def load_policy(settings: ServerSettings) -> AtlasPolicy:
 
     if settings.runtime == "auto":
         if device != "cpu" or not settings.onnx_dir or not (Path(settings.onnx_dir) / MANIFEST).exists():
-            log.info("runtime auto: torch (no ONNX export in --onnx-dir; `atlasvla export-onnx` makes one)")
+            say = log.warning if settings.precision == "int8" else log.info
+            say(
+                "runtime auto: torch, float32 (no ONNX export in --onnx-dir; `atlasvla export-onnx%s` makes one)",
+                " --precision int8" if settings.precision == "int8" else "",
+            )
             return policy
         try:
-            onnx = attach_onnx(policy, settings.onnx_dir, threads=settings.threads)
+            onnx = attach_onnx(policy, settings.onnx_dir, threads=settings.threads, precision=settings.precision)
         except OnnxExportError as exc:
-            log.warning("runtime auto: torch, the export in %s does not fit: %s", settings.onnx_dir, exc)
+            log.warning("runtime auto: torch, float32: the export in %s does not fit: %s", settings.onnx_dir, exc)
             return policy
-        log.info("runtime auto: onnx (export in %s)", settings.onnx_dir)
+        log.info("runtime auto: onnx, %s (export in %s)", settings.precision, settings.onnx_dir)
         return onnx
-    folder = Path(settings.onnx_dir) if settings.onnx_dir else default_onnx_dir(policy.checkpoint_id)
-    log.info("runtime onnx: export of checkpoint %s in %s", policy.checkpoint_id, folder)
-    return attach_onnx(policy, folder, threads=settings.threads, export_if_missing=True)
+    folder = (
+        Path(settings.onnx_dir) if settings.onnx_dir else default_onnx_dir(policy.checkpoint_id, settings.precision)
+    )
+    log.info("runtime onnx: %s export of checkpoint %s in %s", settings.precision, policy.checkpoint_id, folder)
+    return attach_onnx(policy, folder, threads=settings.threads, export_if_missing=True, precision=settings.precision)
 
 
-def default_onnx_dir(checkpoint_id: str) -> Path:
-    """``$XDG_CACHE_HOME/atlasvla/onnx/<checkpoint id>`` (``~/.cache`` when unset)."""
+def default_onnx_dir(checkpoint_id: str, precision: str = "float32") -> Path:
+    """``$XDG_CACHE_HOME/atlasvla/onnx/<checkpoint id>`` (``~/.cache`` when unset), ``<checkpoint id>-int8`` for
+    an int8 export."""
     cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    return Path(cache) / "atlasvla" / "onnx" / checkpoint_id
+    name = checkpoint_id if precision == "float32" else f"{checkpoint_id}-{precision}"
+    return Path(cache) / "atlasvla" / "onnx" / name
 
 
 def _server_credentials(settings: ServerSettings) -> grpc.ServerCredentials:
@@ -267,13 +275,18 @@ class PolicyServer:
             await self._set_health(health_pb2.HealthCheckResponse.SERVING)
             self.metrics.serving.set(1)
         info = model.info
+        self.metrics.model_info.labels(
+            checkpoint_id=info.checkpoint_id, preset=info.preset, runtime=info.runtime, precision=info.precision
+        ).set(1)
         log.info(
-            "model ready in %.1f s: preset=%s checkpoint=%s image=%d chunk=%d",
+            "model ready in %.1f s: preset=%s checkpoint=%s image=%d chunk=%d runtime=%s precision=%s",
             time.perf_counter() - t0,
             info.preset,
             info.checkpoint_id,
             info.image_height,
             info.chunk_length,
+            info.runtime,
+            info.precision,
         )
         self._ready.set()
 

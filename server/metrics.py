@@ -117,6 +117,13 @@ class ServiceMetrics:
         self.max_episodes = Gauge(
             "atlasvla_max_episodes", "Configured episode capacity (--max-episodes) of this server", registry=r
         )
+        self.model_info = Gauge(
+            "atlasvla_model_info",
+            "1 for the served model: its checkpoint, preset, runtime (torch, onnx) and perception precision "
+            "(float32, bfloat16, int8)",
+            ["checkpoint_id", "preset", "runtime", "precision"],
+            registry=r,
+        )
         self._http: Optional[WSGIServer] = None
 
     def error(self, code: grpc.StatusCode) -> None:

@@ -73,8 +73,11 @@ class ServedModel:
     @classmethod
     def describe(cls, policy: AtlasPolicy, settings: ServerSettings) -> ServedModel:
         """``policy`` with its ``ServerInfo`` (action space, image size, memory capacities, service limits)."""
+        from atlasvla.model.onnx_runtime import describe as describe_runtime
+
         cfg = policy.config
         asp = policy.action_space()
+        runtime = describe_runtime(policy)
         mode = str(asp.get("mode", "delta_ee")).lower()
         info = policy_pb2.ServerInfo(
             server_version=server_version(),
@@ -104,6 +107,8 @@ class ServedModel:
             cfg_scale=float(cfg.cfg_scale),
             noise_scale=float(cfg.noise_scale),
             ablations=list(cfg.ablations()),
+            runtime=runtime["runtime"],
+            precision=str(runtime.get("precision", policy.precision)),
         )
         return cls(policy=policy, info=info)
 

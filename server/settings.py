@@ -61,10 +61,13 @@ class ServerSettings(BaseSettings):
     )
     precision: str = Field(
         "float32",
-        pattern=r"^(float32|bfloat16)$",
-        description="compute precision of the vision encoder and backbone (torch runtime; geometry, memories, "
-        "retrievals and the action expert stay float32): bfloat16 is faster on CPUs with AMX / AVX512-BF16 and on "
-        "GPUs, actions then differ from float32 by about 1e-3",
+        pattern=r"^(float32|bfloat16|int8)$",
+        description="compute precision of the perception (vision encoder and backbone; geometry, memories, "
+        "retrievals and the action expert stay float32): bfloat16 (torch runtime) is faster on CPUs with AMX / "
+        "AVX512-BF16 and on GPUs, actions then differ from float32 by about 1e-3; int8 (ONNX Runtime: the "
+        "vision encoder's and backbone's GEMM weights in int8, from `atlasvla export-onnx --precision int8`, or "
+        "exported so into --onnx-dir by --runtime onnx) is faster on CPUs. --runtime onnx refuses an export of the "
+        "other precision; auto then serves torch in float32 and logs a warning",
     )
     onnx_dir: Optional[str] = Field(
         None,
@@ -107,8 +110,10 @@ class ServerSettings(BaseSettings):
             raise ValueError("give either --checkpoint or --preset, not both")
         if bool(self.tls_cert) != bool(self.tls_key):
             raise ValueError("--tls-cert and --tls-key go together")
-        if self.precision != "float32" and self.runtime == "onnx":
-            raise ValueError(f"--precision {self.precision} needs --runtime torch or auto (the ONNX export is float32)")
+        if self.precision == "bfloat16" and self.runtime == "onnx":
+            raise ValueError("--precision bfloat16 needs --runtime torch or auto (ONNX exports are float32 or int8)")
+        if self.precision == "int8" and self.runtime == "torch":
+            raise ValueError("--precision int8 needs --runtime onnx or auto (int8 runs in ONNX Runtime only)")
         if self.snapshot_every_steps and not self.state_dir:
             raise ValueError("--snapshot-every-steps needs --state-dir")
         if self.tls_client_ca and not self.tls_cert:

@@ -120,8 +120,13 @@ def test_client_episode_and_metrics(container: Container) -> None:
     with PolicyClient(container.target) as client:
         info = client.server_info()
     assert info.checkpoint_id, "the image must serve the bundled checkpoint"
-    # the image ships an ONNX export of the bundled checkpoint, so the default runtime (auto) takes ONNX Runtime
-    assert "runtime auto: onnx" in container.logs(), container.logs()[-3000:]
+    # the image ships int8 and float32 ONNX exports of the bundled checkpoint and serves the int8 one by default
+    assert "runtime auto: onnx, int8" in container.logs(), container.logs()[-3000:]
+    assert (info.runtime, info.precision) == ("onnx", "int8")
+    f32 = "from atlasvla.model.onnx_export import read_manifest as r; print(r('/opt/atlasvla/onnx/bundled')"
+    f32 += "['precision'])"
+    probe = container.exec("python", "-c", f32)
+    assert probe.returncode == 0 and probe.stdout.strip() == "float32", probe  # ATLASVLA_PRECISION=float32 + its dir
     assert run_episode(container.target, steps=6, seed=3) == 6
 
     url = f"http://127.0.0.1:{container.metrics_port}/metrics"

@@ -25,5 +25,6 @@ def test_the_robot_bound_follows_from_the_measured_step_costs(tmp_path):
         core_s = 10 * (r["full_ms_per_episode"] + 3 * r["memory_only_ms_per_episode"]) / 4 / 1e3
         assert abs(r["core_seconds_per_robot_second"] - core_s) < 1e-9
         assert abs(r["robots_at_full_load"] - 3 / core_s) < 1e-9
+    assert result["precision"] == "float32"
     assert result["robots_at_full_load_best"] == max(r["robots_at_full_load"] for r in result["rows"])
     assert result["gemm_roof_gflops_start"] > 0 and "| batch |" in proc.stdout

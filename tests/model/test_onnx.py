@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from atlasvla.model.network import Conditions
-from atlasvla.model.onnx_export import MANIFEST, PARTS, OnnxExportError, export_onnx, read_manifest
+from atlasvla.model.onnx_export import INT8_PARTS, MANIFEST, PARTS, OnnxExportError, export_onnx, read_manifest
 from atlasvla.model.onnx_runtime import attach_onnx, describe, runtime_of, with_runtime
 from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy
 
@@ -190,3 +190,71 @@ def test_the_sampler_graphs_hold_the_folded_cross_attentions_as_float32_constant
         constants = [a.t for n in graph.node if n.op_type == "Constant" for a in n.attribute if a.name == "value"]
         types |= {t.data_type for t in constants}
         assert onnx.TensorProto.DOUBLE not in types, part
+
+
+@pytest.fixture(scope="module")
+def exported_int8(policy, tmp_path_factory):
+    return export_onnx(policy, tmp_path_factory.mktemp("onnx-int8"), precision="int8")
+
+
+def test_an_int8_export_quantizes_the_vision_and_backbone_blocks_only(exported, exported_int8):
+    import onnx
+
+    manifest = read_manifest(exported_int8)
+    assert manifest["precision"] == "int8" and read_manifest(exported)["precision"] == "float32"
+    assert {p for p, e in manifest["parts"].items() if e["precision"] == "int8"} == set(INT8_PARTS)
+    for part in INT8_PARTS:
+        nodes = onnx.load(exported_int8 / f"{part}.onnx").graph.node
+        quantized = [n.name for n in nodes if n.op_type == "MatMulInteger"]
+        assert quantized and all(q.startswith(("/vision/", "/backbone/", "/blocks.")) for q in quantized), part
+        float_gemms = [n.name for n in nodes if n.op_type in ("MatMul", "Gemm")]
+        assert not [n for n in float_gemms if "/blocks." in n and "/attn/MatMul" not in n], part  # weights all int8
+    for part in set(PARTS) - set(INT8_PARTS):  # the retrievals and the action expert: the float32 graphs, unchanged
+        assert (exported_int8 / f"{part}.onnx").read_bytes() == (exported / f"{part}.onnx").read_bytes(), part
+
+
+def test_int8_perception_stays_within_a_percent_of_float32(policy, exported, exported_int8):
+    f32, i8 = attach_onnx(policy, exported, precision="float32"), attach_onnx(policy, exported_int8, precision="int8")
+    assert describe(i8)["precision"] == "int8" and describe(f32)["precision"] == "float32"
+    specs = [make_spec(seed=1), make_spec(seed=2, instruction="stack the blocks")]
+    sa, sb = f32.new_state(specs), i8.new_state(specs)
+    rng = np.random.default_rng(0)
+    for t in range(4):
+        obs = [make_obs(rng, t), make_obs(rng, t, depth=False)]  # sensor depth, and the learned head's
+        a, b = f32.step(sa, obs), i8.step(sb, obs)
+        ea, eb = a.state.memory.ego.entries, b.state.memory.ego.entries
+        rel = float((ea - eb).norm() / ea.norm())
+        assert 1e-5 < rel < 0.02, (t, rel)  # quantized, and close
+        wa, wb = a.state.memory.world, b.state.memory.world
+        assert torch.equal(wa.key[0], wb.key[0])  # sensor depth: the same voxels (geometry is float32)
+        np.testing.assert_allclose(b.actions[..., :6], a.actions[..., :6], atol=0.02, rtol=0)
+        sa, sb = a.state, b.state
+
+
+def test_an_export_of_the_other_precision_is_refused(policy, exported, exported_int8, tmp_path):
+    with pytest.raises(OnnxExportError, match="float32, int8 was asked"):
+        attach_onnx(policy, exported, precision="int8")
+    with pytest.raises(OnnxExportError, match="int8, float32 was asked"):
+        attach_onnx(policy, exported_int8, precision="float32")
+    assert runtime_of(attach_onnx(policy, exported_int8)) == "onnx"  # None takes what the folder holds
+    with pytest.raises(ValueError, match="precision"):
+        attach_onnx(policy, exported, precision="float16")
+    with pytest.raises(OnnxExportError, match="precision"):
+        export_onnx(policy, tmp_path / "x", precision="float16")
+    assert not (tmp_path / "x").exists()
+    old = shutil.copytree(exported, tmp_path / "old")  # an export made before the field: float32
+    manifest = json.loads((old / MANIFEST).read_text())
+    del manifest["precision"]
+    (old / MANIFEST).write_text(json.dumps(manifest))
+    assert read_manifest(old)["precision"] == "float32"
+    assert runtime_of(attach_onnx(policy, old, precision="float32")) == "onnx"
+
+
+def test_an_int8_export_is_deterministic_and_made_by_the_command_line(policy, exported_int8, tmp_path, capsys):
+    from atlasvla.model import onnx_export
+
+    with pytest.raises(SystemExit) as done:
+        onnx_export.main(["--out", str(tmp_path / "cli"), "--precision", "int8"])
+    assert done.value.code == 0 and "(int8)" in capsys.readouterr().out
+    for f in sorted(p.name for p in exported_int8.iterdir()):
+        assert (tmp_path / "cli" / f).read_bytes() == (exported_int8 / f).read_bytes(), f

@@ -9,9 +9,11 @@ import threading
 import numpy as np
 import pytest
 
+from atlasvla.model.onnx_export import OnnxExportError
 from atlasvla.model.onnx_runtime import runtime_of
 from atlasvla.server.background import BackgroundServer
 from atlasvla.server.lifecycle import auto_workers, default_onnx_dir, load_policy
+from atlasvla_client._proto import policy_pb2 as pb
 
 from .server_helpers import actions_of, make_settings, run_stream, stub_for
 
@@ -120,3 +122,54 @@ def test_two_onnx_workers_serve_concurrent_robots_the_actions_each_gets_alone(ex
     alone, together = actions(1, together=False), actions(2, together=True)
     for seed in seeds:
         np.testing.assert_allclose(together[seed], alone[seed], atol=1e-5, rtol=0)
+
+
+def test_int8_precision_is_onnx_only_and_auto_without_an_int8_export_serves_float32_torch(exported, tmp_path, caplog):
+    with pytest.raises(ValueError, match="--precision int8 needs --runtime onnx or auto"):
+        make_settings(runtime="torch", precision="int8")
+    with pytest.raises(ValueError, match="bfloat16"):
+        make_settings(runtime="onnx", precision="bfloat16")
+    for folder in (tmp_path, exported):  # no export; a float32 one
+        caplog.clear()
+        with caplog.at_level(logging.WARNING, logger="atlasvla.server"):
+            policy = load_policy(make_settings(runtime="auto", precision="int8", onnx_dir=str(folder), **TINY))
+        assert runtime_of(policy) == "torch" and policy.precision == "float32"
+        warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+        assert len(warnings) == 1 and "torch, float32" in warnings[0], warnings
+
+
+def test_int8_precision_exports_serves_and_reports_int8_and_float32_refuses_it(exported, tmp_path, caplog):
+    folder = tmp_path / "int8"
+    s = make_settings(runtime="onnx", precision="int8", onnx_dir=str(folder), **TINY)
+    got = {}
+    with BackgroundServer(s, loader=lambda: load_policy(s)) as srv:  # exports int8 into the empty folder
+        stub, channel = stub_for(srv.target)
+        with channel:
+            info = stub.GetServerInfo(pb.GetServerInfoRequest())
+            _, responses = run_stream(stub, seed=3, steps=3)
+        got["int8"] = np.stack([actions_of(r) for r in responses])
+    assert (info.runtime, info.precision) == ("onnx", "int8")
+    assert json.loads((folder / "manifest.json").read_text())["precision"] == "int8"
+    s32 = make_settings(runtime="onnx", onnx_dir=str(exported), **TINY)
+    with BackgroundServer(s32, loader=lambda: load_policy(s32)) as srv:
+        stub, channel = stub_for(srv.target)
+        with channel:
+            info32 = stub.GetServerInfo(pb.GetServerInfoRequest())
+            _, responses = run_stream(stub, seed=3, steps=3)
+        got["float32"] = np.stack([actions_of(r) for r in responses])
+    assert (info32.runtime, info32.precision) == ("onnx", "float32")
+    arm = got["float32"][..., :6]
+    diff = np.abs(got["int8"][..., :6] - arm).max()
+    assert 0 < diff < 0.05 * max(1.0, float(np.abs(arm).max())), diff  # int8 ran, and stayed close
+    with pytest.raises(OnnxExportError, match="is int8, float32 was asked"):
+        load_policy(make_settings(runtime="onnx", onnx_dir=str(folder), **TINY))
+    with caplog.at_level(logging.WARNING, logger="atlasvla.server"):
+        assert runtime_of(load_policy(make_settings(runtime="auto", onnx_dir=str(folder), **TINY))) == "torch"
+    assert any("int8" in r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
+    s_auto = make_settings(runtime="auto", precision="int8", onnx_dir=str(folder), **TINY)
+    assert runtime_of(load_policy(s_auto)) == "onnx"  # auto takes an int8 export when int8 is asked for
+
+
+def test_the_default_int8_folder_is_beside_the_float32_one(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert default_onnx_dir("abc123", "int8") == tmp_path / "atlasvla" / "onnx" / "abc123-int8"

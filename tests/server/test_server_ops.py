@@ -40,6 +40,17 @@ def scrape(port: int) -> str:
         return r.read().decode()
 
 
+def test_metrics_and_server_info_name_the_served_runtime_and_precision(server):
+    stub, ch = stub_for(server.target)
+    with ch:
+        info = stub.GetServerInfo(pb.GetServerInfoRequest())
+    assert (info.runtime, info.precision) == ("torch", "float32")
+    labels = dict(checkpoint_id=info.checkpoint_id, preset="tiny", runtime="torch", precision="float32")
+    samples = metric_samples(scrape(server.metrics_port))
+    assert samples[("atlasvla_model_info", frozenset(labels.items()))] == 1.0
+    assert [k for k in samples if k[0] == "atlasvla_model_info"] == [("atlasvla_model_info", frozenset(labels.items()))]
+
+
 def test_metrics_histograms_move(server):
     assert server.metrics_port
     before = metric_samples(scrape(server.metrics_port))

@@ -108,7 +108,7 @@ class GetServerInfoRequest(_message.Message):
     def __init__(self) -> None: ...
 
 class ServerInfo(_message.Message):
-    __slots__ = ("server_version", "preset", "checkpoint_id", "action_space", "chunk_length", "image_height", "image_width", "max_episodes", "max_message_bytes", "image_encodings", "uses_sensor_depth", "world_capacity", "voxel_size", "ego_capacity", "ddim_steps", "cfg_scale", "ablations", "execute_steps", "noise_scale")
+    __slots__ = ("server_version", "preset", "checkpoint_id", "action_space", "chunk_length", "image_height", "image_width", "max_episodes", "max_message_bytes", "image_encodings", "uses_sensor_depth", "world_capacity", "voxel_size", "ego_capacity", "ddim_steps", "cfg_scale", "ablations", "execute_steps", "noise_scale", "runtime", "precision")
     SERVER_VERSION_FIELD_NUMBER: _ClassVar[int]
     PRESET_FIELD_NUMBER: _ClassVar[int]
     CHECKPOINT_ID_FIELD_NUMBER: _ClassVar[int]
@@ -128,6 +128,8 @@ class ServerInfo(_message.Message):
     ABLATIONS_FIELD_NUMBER: _ClassVar[int]
     EXECUTE_STEPS_FIELD_NUMBER: _ClassVar[int]
     NOISE_SCALE_FIELD_NUMBER: _ClassVar[int]
+    RUNTIME_FIELD_NUMBER: _ClassVar[int]
+    PRECISION_FIELD_NUMBER: _ClassVar[int]
     server_version: str
     preset: str
     checkpoint_id: str
@@ -147,7 +149,9 @@ class ServerInfo(_message.Message):
     ablations: _containers.RepeatedScalarFieldContainer[str]
     execute_steps: int
     noise_scale: float
-    def __init__(self, server_version: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_id: _Optional[str] = ..., action_space: _Optional[_Union[ActionSpace, _Mapping]] = ..., chunk_length: _Optional[int] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., max_episodes: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., image_encodings: _Optional[_Iterable[str]] = ..., uses_sensor_depth: _Optional[bool] = ..., world_capacity: _Optional[int] = ..., voxel_size: _Optional[float] = ..., ego_capacity: _Optional[int] = ..., ddim_steps: _Optional[int] = ..., cfg_scale: _Optional[float] = ..., ablations: _Optional[_Iterable[str]] = ..., execute_steps: _Optional[int] = ..., noise_scale: _Optional[float] = ...) -> None: ...
+    runtime: str
+    precision: str
+    def __init__(self, server_version: _Optional[str] = ..., preset: _Optional[str] = ..., checkpoint_id: _Optional[str] = ..., action_space: _Optional[_Union[ActionSpace, _Mapping]] = ..., chunk_length: _Optional[int] = ..., image_height: _Optional[int] = ..., image_width: _Optional[int] = ..., max_episodes: _Optional[int] = ..., max_message_bytes: _Optional[int] = ..., image_encodings: _Optional[_Iterable[str]] = ..., uses_sensor_depth: _Optional[bool] = ..., world_capacity: _Optional[int] = ..., voxel_size: _Optional[float] = ..., ego_capacity: _Optional[int] = ..., ddim_steps: _Optional[int] = ..., cfg_scale: _Optional[float] = ..., ablations: _Optional[_Iterable[str]] = ..., execute_steps: _Optional[int] = ..., noise_scale: _Optional[float] = ..., runtime: _Optional[str] = ..., precision: _Optional[str] = ...) -> None: ...
 
 class StartEpisodeRequest(_message.Message):
     __slots__ = ("instruction", "intrinsics", "hand_to_camera", "robot_id", "seed")
