@@ -38,6 +38,7 @@ from .replica import ReplicaInterceptor
 from .servicer import SERVICE_NAME, PolicyServicer, ServedModel
 from .settings import ServerSettings, load_auth_tokens
 from .snapshots import LoadedSnapshot, SnapshotRejected, SnapshotStore, read_snapshot, rebuild_state
+from .warmup import warm_up
 
 __all__ = ["PolicyServer", "load_policy"]
 
@@ -168,6 +169,15 @@ class PolicyServer:
             self._loader = loader
         else:
             self._loader = lambda: load_policy(settings)
+        if settings.warm_up:
+            load = self._loader
+
+            def load_and_warm_up() -> AtlasPolicy:
+                policy = load()
+                warm_up(policy, settings.max_batch)
+                return policy
+
+            self._loader = load_and_warm_up
         self.tokens = load_auth_tokens(settings.auth_tokens_file) if settings.auth_tokens_file else None
         self.store = EpisodeStore(
             settings.max_episodes,

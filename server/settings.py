@@ -69,6 +69,11 @@ class ServerSettings(BaseSettings):
         "exported so into --onnx-dir by --runtime onnx) is faster on CPUs. --runtime onnx refuses an export of the "
         "other precision; auto then serves torch in float32 and logs a warning",
     )
+    warm_up: bool = Field(
+        True,
+        description="after loading and before reporting SERVING, run a few throwaway steps (with and without "
+        "depth, one and two episodes) so the first robots do not pay the runtimes' first-call costs",
+    )
     onnx_dir: Optional[str] = Field(
         None,
         description="folder of an `atlasvla export-onnx` export of the served checkpoint (--runtime onnx without it: "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import signal
 import subprocess
 import threading
@@ -9,6 +10,7 @@ import time
 import urllib.request
 
 import grpc
+import numpy as np
 import pytest
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 
@@ -299,3 +301,22 @@ def test_bad_checkpoint_exits_with_a_clear_error(tmp_path):
     assert proc.returncode == 1
     assert "could not load the policy" in proc.stderr
     assert "listening on" in proc.stdout  # ports were bound; health said NOT_SERVING meanwhile
+
+
+def test_a_server_warms_up_before_serving_and_the_warm_up_changes_no_actions(policy, caplog):
+    from atlasvla.server.background import BackgroundServer
+
+    from .server_helpers import actions_of, run_stream
+
+    got = {}
+    for warm in (True, False):
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="atlasvla.server.warmup"):
+            with BackgroundServer(make_settings(warm_up=warm), policy=policy) as srv:
+                stub, ch = stub_for(srv.target)
+                with ch:
+                    _, responses = run_stream(stub, seed=3, steps=3)
+        got[warm] = np.stack([actions_of(r) for r in responses])
+        said = [r.getMessage() for r in caplog.records if r.name == "atlasvla.server.warmup"]
+        assert len(said) == (1 if warm else 0) and (not warm or "3 throwaway steps" in said[0]), said
+    np.testing.assert_array_equal(got[True], got[False])
