@@ -19,7 +19,8 @@ achieved rate is >= 95% of ``--hz``: found by doubling N from 1 up to ``--max-ro
 the last N that met it and the first that did not. The same search is repeated with every step a full step
 (``--no-memory-only`` alone runs only that), which shows what memory-only steps buy.
 
-The server runs in its own process (``atlasvla serve`` on 127.0.0.1, port 0); frames are raw 128 x 128 RGB
+The server runs in its own process (``atlasvla serve`` on 127.0.0.1, port 0; the JSON records the runtime and
+precision its GetServerInfo reports, so a fallback shows); frames are raw 128 x 128 RGB
 (the model's input size, so the server does not resize). Prints a table and a JSON document (also written
 to ``--json``).
 """
@@ -321,6 +322,15 @@ def serve_args(args: argparse.Namespace, max_batch: int, wait_ms: float) -> list
     return out
 
 
+def served_model(target: str) -> dict:
+    """What the server under test runs, from its GetServerInfo (a fallback to another runtime or precision shows)."""
+    import grpc
+
+    with grpc.insecure_channel(target) as ch:
+        info = pbg.PolicyServiceStub(ch).GetServerInfo(pb.GetServerInfoRequest(), timeout=30)
+    return dict(checkpoint_id=info.checkpoint_id, runtime=info.runtime, precision=info.precision)
+
+
 def sweep(args: argparse.Namespace, payloads: Payloads) -> dict:
     """Robots per server (memory-only on) for each --max-batch x --max-batch-wait-ms setting (searched, or
     the largest of ``--counts`` that meets the bar)."""
@@ -332,6 +342,7 @@ def sweep(args: argparse.Namespace, payloads: Payloads) -> dict:
                 args.checkpoint, 180, serve_args=serve_args(args, mb, w), stderr=subprocess.DEVNULL
             )
             try:
+                model = served_model(target)
                 s = Searcher(target, args, payloads)
                 if args.counts:  # fixed counts: the largest that met the bar
                     for n in [int(x) for x in args.counts.split(",") if x.strip()]:
@@ -343,6 +354,7 @@ def sweep(args: argparse.Namespace, payloads: Payloads) -> dict:
                     max_batch=mb,
                     max_batch_wait_ms=w,
                     robots_per_server=best,
+                    served=model,
                     cells=[s.cells[k] for k in sorted(s.cells)],
                 )
             finally:
@@ -439,6 +451,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         )
     )
     try:
+        if proc is not None:
+            result["served"] = served_model(target)
         s = Searcher(target, args, payloads)
         for mo in modes:
             key = "memory_only" if mo else "every_step_full"
