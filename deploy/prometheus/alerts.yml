@@ -117,3 +117,15 @@ groups:
           description: >-
             More than 5 % of calls have been refused with {{ $labels.code }} for 15 minutes: a robot sends bad
             requests, uses a wrong token, or keeps stepping episodes that expired or lived on another replica.
+
+      - alert: AtlasVLAReplicasDiffer
+        expr: count by (job) (count by (job, checkpoint_id, runtime, precision) (atlasvla_model_info == 1)) > 1
+        for: 30m
+        labels:
+          severity: ticket
+        annotations:
+          summary: "AtlasVLA job {{ $labels.job }} serves {{ $value }} different models"
+          description: >-
+            Replicas of {{ $labels.job }} have reported different checkpoints, runtimes or precisions
+            (atlasvla_model_info) for 30 minutes, so a robot's actions depend on the replica its episode landed on.
+            Expected while a rolling update runs, not longer.

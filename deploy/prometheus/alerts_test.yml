@@ -187,3 +187,30 @@ tests:
                 a:9464 has answered RESOURCE_EXHAUSTED for 5 minutes: it holds --max-episodes episodes and refuses
                 new ones (or requests exceed the transport's message limit). Add replicas or raise --max-episodes
                 if the latency allows.
+
+  - name: replicas of one job serve different models
+    interval: 1m
+    input_series:
+      - series: 'atlasvla_model_info{job="atlasvla", instance="a:9464", checkpoint_id="c1", preset="tiny", runtime="onnx", precision="int8"}'
+        values: "1x50"
+      - series: 'atlasvla_model_info{job="atlasvla", instance="b:9464", checkpoint_id="c1", preset="tiny", runtime="onnx", precision="int8"}'
+        values: "1x50"
+      - series: 'atlasvla_model_info{job="atlasvla", instance="c:9464", checkpoint_id="c1", preset="tiny", runtime="onnx", precision="float32"}'
+        values: "_x10 1x40"   # a third replica joins at 10 m in float32
+      - series: 'atlasvla_model_info{job="other", instance="d:9464", checkpoint_id="c2", preset="tiny", runtime="torch", precision="float32"}'
+        values: "1x50"      # another job's model: not compared with these
+    alert_rule_test:
+      - alertname: AtlasVLAReplicasDiffer
+        eval_time: 9m     # one model so far
+      - alertname: AtlasVLAReplicasDiffer
+        eval_time: 30m    # differing for 20 m: pending
+      - alertname: AtlasVLAReplicasDiffer
+        eval_time: 45m
+        exp_alerts:
+          - exp_labels: {severity: ticket, job: atlasvla}
+            exp_annotations:
+              summary: "AtlasVLA job atlasvla serves 2 different models"
+              description: >-
+                Replicas of atlasvla have reported different checkpoints, runtimes or precisions
+                (atlasvla_model_info) for 30 minutes, so a robot's actions depend on the replica its episode landed
+                on. Expected while a rolling update runs, not longer.
