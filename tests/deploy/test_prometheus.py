@@ -235,6 +235,7 @@ def test_alert_rules_evaluate_and_their_metrics_exist(prometheus: tuple[Promethe
         "AtlasVLAStepLatencyP99High",
         "AtlasVLAServerErrors",
         "AtlasVLAEpisodesNearLimit",
+        "AtlasVLAReplicasDiffer",
     }
     broken = [(r["name"], r.get("lastError")) for r in rules if r["health"] != "ok"]
     assert not broken, broken
