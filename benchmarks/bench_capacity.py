@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         "benchmark": "capacity",
         "checkpoint": args.checkpoint,
         "runtime": args.runtime,
-        "precision": describe(policy).get("precision", policy.precision),
+        "precision": describe(policy)["precision"],
         "depth": bool(args.depth),
         "frame": f"raw {SIZE}x{SIZE} RGB" + (" + depth" if args.depth else ""),
         "hz": args.hz,

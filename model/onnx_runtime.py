@@ -285,10 +285,10 @@ def with_runtime(
 
 
 def describe(policy: AtlasPolicy) -> dict[str, Any]:
-    """The runtime and, for ONNX, each part's graph file and intra-op threads."""
+    """The runtime, the perception's precision and, for ONNX, each part's graph file and intra-op threads."""
     m = policy.model
     if not isinstance(m, OnnxAtlasVLA):
-        return {"runtime": "torch"}
+        return {"runtime": "torch", "precision": policy.precision}
     found: dict[str, OrtPart] = {}
     for name, module in m.named_children():
         p = getattr(module, "part", None)

@@ -95,13 +95,11 @@ def load_policy(settings: ServerSettings) -> AtlasPolicy:
     from atlasvla.model.onnx_runtime import attach_onnx
 
     if settings.runtime == "auto":
+        say = log.warning if settings.precision == "int8" else log.info  # int8 was asked for and is not served
         if device != "cpu":
-            (log.warning if settings.precision == "int8" else log.info)(
-                "runtime auto: torch on %s, float32 (ONNX Runtime serves the CPU only)", device
-            )
+            say("runtime auto: torch on %s, float32 (ONNX Runtime serves the CPU only)", device)
             return policy
         if not settings.onnx_dir or not (Path(settings.onnx_dir) / MANIFEST).exists():
-            say = log.warning if settings.precision == "int8" else log.info
             say(
                 "runtime auto: torch, float32 (no ONNX export in --onnx-dir; `atlasvla export-onnx%s` makes one)",
                 " --precision int8" if settings.precision == "int8" else "",

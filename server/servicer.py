@@ -108,7 +108,7 @@ class ServedModel:
             noise_scale=float(cfg.noise_scale),
             ablations=list(cfg.ablations()),
             runtime=runtime["runtime"],
-            precision=str(runtime.get("precision", policy.precision)),
+            precision=runtime["precision"],
         )
         return cls(policy=policy, info=info)
 

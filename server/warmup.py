@@ -27,27 +27,25 @@ def _spec(policy: AtlasPolicy, seed: int) -> EpisodeSpec:
     return EpisodeSpec("warm up", f, f, s / 2, s / 2, s, s, np.eye(4, dtype=np.float32), seed=seed)
 
 
-def _obs(policy: AtlasPolicy, t: int, depth: bool, rng: np.random.Generator) -> Observation:
+def _obs(policy: AtlasPolicy, depth: bool, rng: np.random.Generator) -> Observation:
     s = int(policy.config.image_size)
     pose = np.eye(4)
     pose[:3, 3] = [0.45, 0.0, 0.3]
     pose[:3, :3] = np.diag([1.0, -1.0, -1.0])  # looking down at a table 0.3 m away
     d = np.full((s, s), 0.3, np.float32) if depth else None
-    return Observation(rgb=rng.integers(0, 256, (s, s, 3), dtype=np.uint8), ee_pose=pose, gripper=0.0, step=t, depth=d)
+    return Observation(rgb=rng.integers(0, 256, (s, s, 3), dtype=np.uint8), ee_pose=pose, gripper=0.0, step=0, depth=d)
 
 
 def warm_up(policy: AtlasPolicy, max_batch: int) -> float:
     """Run the warm-up steps on `policy`; returns their wall time in ms (also logged)."""
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
-    steps = 0
     # each graph once: perception with sensor depth, perception estimating it, the one-episode and the batched
     # sampler, both retrievals and both memory updates (a chunk's step does everything a memory-only one does)
     kinds = [(1, True), (1, False)] + ([(2, False)] if max_batch > 1 else [])
     for batch, depth in kinds:
         state = PolicyState.stack([policy.new_state([_spec(policy, i)]) for i in range(batch)])
-        policy.step(state, [_obs(policy, 0, depth, rng) for _ in range(batch)], sample=True)
-        steps += 1
+        policy.step(state, [_obs(policy, depth, rng) for _ in range(batch)], sample=True)
     ms = (time.perf_counter() - t0) * 1e3
-    log.info("warmed up in %.0f ms (%d throwaway steps)", ms, steps)
+    log.info("warmed up in %.0f ms (%d throwaway steps)", ms, len(kinds))
     return ms

@@ -138,28 +138,26 @@ def test_int8_precision_is_onnx_only_and_auto_without_an_int8_export_serves_floa
         assert len(warnings) == 1 and "torch, float32" in warnings[0], warnings
 
 
-def test_int8_precision_exports_serves_and_reports_int8_and_float32_refuses_it(exported, tmp_path, caplog):
-    folder = tmp_path / "int8"
-    s = make_settings(runtime="onnx", precision="int8", onnx_dir=str(folder), **TINY)
-    got = {}
-    with BackgroundServer(s, loader=lambda: load_policy(s)) as srv:  # exports int8 into the empty folder
+def _served_info_and_actions(**settings) -> tuple[pb.ServerInfo, np.ndarray]:
+    """A server with these settings: its ServerInfo and the actions of a 3-step streamed episode (seed 3)."""
+    s = make_settings(**settings, **TINY)
+    with BackgroundServer(s, loader=lambda: load_policy(s)) as srv:
         stub, channel = stub_for(srv.target)
         with channel:
             info = stub.GetServerInfo(pb.GetServerInfoRequest())
             _, responses = run_stream(stub, seed=3, steps=3)
-        got["int8"] = np.stack([actions_of(r) for r in responses])
+    return info, np.stack([actions_of(r) for r in responses])
+
+
+def test_int8_precision_exports_serves_and_reports_int8_and_float32_refuses_it(exported, tmp_path, caplog):
+    folder = tmp_path / "int8"
+    info, int8 = _served_info_and_actions(runtime="onnx", precision="int8", onnx_dir=str(folder))  # exports there
     assert (info.runtime, info.precision) == ("onnx", "int8")
     assert json.loads((folder / "manifest.json").read_text())["precision"] == "int8"
-    s32 = make_settings(runtime="onnx", onnx_dir=str(exported), **TINY)
-    with BackgroundServer(s32, loader=lambda: load_policy(s32)) as srv:
-        stub, channel = stub_for(srv.target)
-        with channel:
-            info32 = stub.GetServerInfo(pb.GetServerInfoRequest())
-            _, responses = run_stream(stub, seed=3, steps=3)
-        got["float32"] = np.stack([actions_of(r) for r in responses])
+    info32, float32 = _served_info_and_actions(runtime="onnx", onnx_dir=str(exported))
     assert (info32.runtime, info32.precision) == ("onnx", "float32")
-    arm = got["float32"][..., :6]
-    diff = np.abs(got["int8"][..., :6] - arm).max()
+    arm = float32[..., :6]
+    diff = np.abs(int8[..., :6] - arm).max()
     assert 0 < diff < 0.05 * max(1.0, float(np.abs(arm).max())), diff  # int8 ran, and stayed close
     with pytest.raises(OnnxExportError, match="is int8, float32 was asked"):
         load_policy(make_settings(runtime="onnx", onnx_dir=str(folder), **TINY))

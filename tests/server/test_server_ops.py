@@ -17,11 +17,13 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from atlasvla_client._proto import policy_pb2 as pb
 
 from .server_helpers import (
+    actions_of,
     families,
     gated_policy_step,
     make_settings,
     metric_samples,
     rpc_error,
+    run_stream,
     serve_command,
     serve_subprocess,
     start_request,
@@ -305,8 +307,6 @@ def test_bad_checkpoint_exits_with_a_clear_error(tmp_path):
 
 def test_a_server_warms_up_before_serving_and_the_warm_up_changes_no_actions(policy, caplog):
     from atlasvla.server.background import BackgroundServer
-
-    from .server_helpers import actions_of, run_stream
 
     got = {}
     for warm in (True, False):
