@@ -18,6 +18,7 @@ from typing import cast
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 from .layers import (
     Attention,
@@ -112,7 +113,7 @@ class DiTBlock(nn.Module):
         if ctx.world is not None:
             x = x + ctx.world(layer_norm(self.n_world, x))
         h = layer_norm(self.n_ffn, x).reshape(B * T, D)
-        u = gelu_tanh(torch.addmm(self.ffn.input_layer.bias, h, ctx.ffn_in))
+        u = F.gelu(torch.addmm(self.ffn.input_layer.bias, h, ctx.ffn_in), approximate="tanh")  # one Gelu node
         return x + torch.addmm(self.ffn.output_layer.bias, u, ctx.ffn_out).view(B, T, D)
 
 

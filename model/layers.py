@@ -248,15 +248,17 @@ def absorbed_cross_attention(
     B, Lq, D = x.shape
     h, dh = attn.heads, D // attn.heads
     Dc = ctx.shape[-1]
-    q = attn.q(x).view(B, Lq, h, dh)
-    qk = torch.einsum("blhd,hdc->blhc", q, attn.k.weight.view(h, dh, Dc))  # [B, Lq, h, Dc]
-    scores = torch.einsum("blhc,bmc->bhlm", qk, ctx) / math.sqrt(dh)  # [B, h, Lq, M]
+    # rows (query l, head h) throughout, every product one batched matmul (per head for the projections,
+    # per episode for the context): no einsum, and no copy of the context into another layout
+    q = attn.q(x).view(B * Lq, h, dh).transpose(0, 1)  # [h, B Lq, dh]
+    qk = torch.bmm(q, attn.k.weight.view(h, dh, Dc)).transpose(0, 1).reshape(B, Lq * h, Dc) / math.sqrt(dh)
+    scores = torch.bmm(qk, ctx.transpose(1, 2))  # [B, Lq h, M]
     if mask is not None:
-        scores = scores.masked_fill(~mask[:, None, None, :], float("-inf"))
-    w = scores.softmax(-1)
-    pc = torch.einsum("bhlm,bmc->blhc", w, ctx)  # [B, Lq, h, Dc]
-    o = torch.einsum("blhc,hdc->blhd", pc, attn.v.weight.view(h, dh, Dc)) + attn.v.bias.view(h, dh)
-    return attn.out(o.reshape(B, Lq, D))
+        scores = scores.masked_fill(~mask[:, None, :], float("-inf"))
+    pc = torch.bmm(scores.softmax(-1), ctx).view(B * Lq, h, Dc).transpose(0, 1)  # [h, B Lq, Dc]
+    o = torch.bmm(pc, attn.v.weight.view(h, dh, Dc).transpose(1, 2))  # [h, B Lq, dh]
+    o = o.transpose(0, 1).reshape(B, Lq, D)
+    return attn.out(o + attn.v.bias)
 
 
 @dataclass

@@ -192,6 +192,20 @@ def test_the_sampler_graphs_hold_the_folded_cross_attentions_as_float32_constant
         assert onnx.TensorProto.DOUBLE not in types, part
 
 
+def test_the_dit_gelu_is_one_node_and_the_world_retrieval_uses_plain_matmuls(policy, exported):
+    import onnx
+
+    c = policy.config
+    for part in ("sampler", "sampler_1"):
+        ops = [n.op_type for n in onnx.load(exported / f"{part}.onnx").graph.node]
+        # one Gelu per FFN of every block at every DDIM step; a decomposed tanh GELU would show Sigmoids
+        assert ops.count("Gelu") >= c.dit_depth * c.ddim_steps, part
+        assert ops.count("Sigmoid") < c.dit_depth * c.ddim_steps, part
+    ops = [n.op_type for n in onnx.load(exported / "world_retrieval.onnx").graph.node]
+    assert "Einsum" not in ops
+    assert ops.count("MatMul") >= 4 * c.world_retrieval_layers  # the absorbed form's four products per layer
+
+
 @pytest.fixture(scope="module")
 def exported_int8(policy, tmp_path_factory):
     return export_onnx(policy, tmp_path_factory.mktemp("onnx-int8"), precision="int8")
