@@ -1,7 +1,7 @@
 """Step efficiency: how close one policy step comes to this CPU's matmul roof, and where its time goes.
 
     OMP_NUM_THREADS=1 python benchmarks/bench_step.py [--threads 1 2] [--batch 1 8] [--repeats 30]
-        [--checkpoint DIR | --preset tiny] [--reference MODEL_DIR] [--onnx DIR]
+        [--checkpoint DIR | --preset tiny] [--reference MODEL_DIR] [--onnx DIR [--onnx-reference DIR]]
         [--json FILE]
 
 In one run it measures
@@ -17,7 +17,9 @@ export) at the same batch, interleaved with the others. Its parts are those the 
 perception (vision, depth, keypoints and backbone in one graph), memory update, retrieval and the DiT loop (the
 sampler graph). ORT's work is invisible to torch's FLOP counter, so its FLOPs are counted on the torch twin with
 the same weights, state and observations (the same work). The roof of ONNX Runtime's own 1024^3 MatMul is
-measured too; `roof_ratio_best` divides by the higher of the two roofs.
+measured too; `roof_ratio_best` divides by the higher of the two roofs. --onnx-reference DIR adds a row for
+another export of the same checkpoint (e.g. one made by another commit's exporter), timed interleaved with
+--onnx's, and reports the speedup of --onnx's export over it, whole step and per part, and their action difference.
 
 Every repeat steps the same state (the memories after --warmup-steps steps of one episode each) with the same
 observations, so each repeat does the same work. --reference DIR loads another copy of the model package
@@ -336,8 +338,16 @@ def main() -> None:
     ap.add_argument(
         "--onnx", default=None, metavar="DIR", help="also time ONNX Runtime over the export in DIR (made if missing)"
     )
+    ap.add_argument(
+        "--onnx-reference",
+        default=None,
+        metavar="DIR",
+        help="another export of the same checkpoint (e.g. by another commit's exporter), timed with --onnx's",
+    )
     ap.add_argument("--json", default=None, help="also write the JSON here")
     a = ap.parse_args()
+    if a.onnx_reference and not a.onnx:
+        ap.error("--onnx-reference needs --onnx")
 
     def build(module: ModuleType) -> Any:
         if a.preset:
@@ -367,15 +377,19 @@ def main() -> None:
     rows: list[dict[str, Any]] = []
     for th in a.threads:
         torch.set_num_threads(th)
-        row_ort = None
+        row_ort = row_ort_ref = None
         if twin is not None:
             from atlasvla.model.onnx_runtime import attach_onnx
 
             row_ort = attach_onnx(twin, a.onnx, threads=th)
+            if a.onnx_reference:
+                row_ort_ref = attach_onnx(twin, a.onnx_reference, threads=th)
         for B in a.batch:
             cases = [Case(label, pol, mod, B, a) for label, pol, mod in impls]
             if row_ort is not None:  # after the precisions, before the reference (which stays last)
                 cases.insert(len(a.precision), Case("onnx", row_ort, current_policy, B, a, twin=twin))
+            if row_ort_ref is not None:  # right after the ONNX row
+                cases.insert(len(a.precision) + 1, Case("onnx-ref", row_ort_ref, current_policy, B, a, twin=twin))
             for c in cases:
                 c.count()
             for i in range(a.repeats + 3):  # interleaved; the first 3 warm up
@@ -406,6 +420,16 @@ def main() -> None:
                 o["max_abs_action_diff_vs_current"] = float(np.abs(oc.actions - cases[0].actions).max())
                 o["speedup_vs_current"] = rows[-len(cases)]["step_ms"] / o["step_ms"]
                 o["speedup_vs_current_cpu"] = rows[-len(cases)]["step_cpu_ms"] / o["step_cpu_ms"]
+            if row_ort_ref is not None:  # the export under test against the reference export, same batch
+                o, oref = rows[-len(cases) + len(a.precision)], rows[-len(cases) + len(a.precision) + 1]
+                oc, orc = cases[len(a.precision)], cases[len(a.precision) + 1]
+                assert oc.actions is not None and orc.actions is not None
+                o["max_abs_action_diff_vs_onnx_reference"] = float(np.abs(oc.actions - orc.actions).max())
+                o["speedup_vs_onnx_reference"] = oref["step_ms"] / o["step_ms"]
+                o["speedup_vs_onnx_reference_cpu"] = oref["step_cpu_ms"] / o["step_cpu_ms"]
+                o["part_speedup_vs_onnx_reference"] = {
+                    p: oref["parts"][p]["cpu_ms"] / v["cpu_ms"] for p, v in o["parts"].items() if v["cpu_ms"] > 0
+                }
             cur = rows[-len(cases)]
             for k in range(1, len(a.precision)):  # the other precisions against float32, same batch
                 other, oc = rows[-len(cases) + k], cases[k]
@@ -426,6 +450,8 @@ def main() -> None:
         "checkpoint": None if a.preset else a.checkpoint,
         "preset": a.preset or impls[0][1].config.preset,
         "reference": a.reference,
+        "onnx": a.onnx,
+        "onnx_reference": a.onnx_reference,
         "repeats": a.repeats,
         "warmup_steps": a.warmup_steps,
         "image_size": a.image_size,
@@ -453,6 +479,13 @@ def main() -> None:
             print(
                 f"{'':>13} vs float32: {r['speedup_vs_current']:.2f}x wall, {r['speedup_vs_current_cpu']:.2f}x cpu; "
                 f"max |action diff| {r['max_abs_action_diff_vs_current']:.2e}"
+            )
+        if "speedup_vs_onnx_reference" in r:
+            per_part = ", ".join(f"{p} {x:.2f}x" for p, x in r["part_speedup_vs_onnx_reference"].items())
+            print(
+                f"{'':>13} vs the reference export: {r['speedup_vs_onnx_reference']:.2f}x wall, "
+                f"{r['speedup_vs_onnx_reference_cpu']:.2f}x cpu (parts: {per_part}); "
+                f"max |action diff| {r['max_abs_action_diff_vs_onnx_reference']:.2e}"
             )
         if "speedup_vs_reference" in r:
             print(
