@@ -18,7 +18,6 @@ from typing import cast
 
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 from .layers import (
     Attention,
@@ -113,10 +112,7 @@ class DiTBlock(nn.Module):
         if ctx.world is not None:
             x = x + ctx.world(layer_norm(self.n_world, x))
         h = layer_norm(self.n_ffn, x).reshape(B * T, D)
-        u = torch.addmm(self.ffn.input_layer.bias, h, ctx.ffn_in)
-        # the ONNX export (TorchScript tracer): one Gelu node; torch.compile: `run`'s arithmetic, so a compiled
-        # loop gives eager's numbers in bfloat16 too
-        u = F.gelu(u, approximate="tanh") if torch.jit.is_tracing() else gelu_tanh(u)
+        u = gelu_tanh(torch.addmm(self.ffn.input_layer.bias, h, ctx.ffn_in))
         return x + torch.addmm(self.ffn.output_layer.bias, u, ctx.ffn_out).view(B, T, D)
 
 

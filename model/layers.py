@@ -108,7 +108,10 @@ GELU_C = 2.0 * math.sqrt(2.0 / math.pi)
 def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
     """F.gelu(x, approximate="tanh") as x * sigmoid(2 c (x + 0.044715 x^3)), c = sqrt(2 / pi): the same
     function (0.5 (1 + tanh z) = sigmoid(2 z)) in vectorised elementwise ops, about twice as fast on the CPU
-    as the fused kernel at these sizes. For inference: the ops run in place on a temporary."""
+    as the fused kernel at these sizes. For inference: the ops run in place on a temporary. Under the
+    TorchScript tracer (the ONNX export) it is F.gelu, which exports as one Gelu node instead of six."""
+    if torch.jit.is_tracing():
+        return F.gelu(x, approximate="tanh")
     z = torch.mul(x, x).mul_(GELU_C * 0.044715).add_(GELU_C).mul_(x)
     return z.sigmoid_().mul_(x)
 
