@@ -17,7 +17,10 @@ export) at the same batch, interleaved with the others. Its parts are those the 
 perception (vision, depth, keypoints and backbone in one graph), memory update, retrieval and the DiT loop (the
 sampler graph). ORT's work is invisible to torch's FLOP counter, so its FLOPs are counted on the torch twin with
 the same weights, state and observations (the same work). The roof of ONNX Runtime's own 1024^3 MatMul is
-measured too; `roof_ratio_best` divides by the higher of the two roofs. --onnx-reference DIR adds a row for
+measured too; `roof_ratio_best` divides by the higher of the two roofs. `graphs_cpu_ms` is the CPU time inside
+the graphs' run calls alone and `roof_ratio_graphs_only` the ratio the step would reach if the torch and Python
+work between them (memory update, preprocessing, conversions) took none: a ceiling for the graphs as exported.
+--onnx-reference DIR adds a row for
 another export of the same checkpoint (e.g. one made by another commit's exporter), timed interleaved with
 --onnx's, and reports the speedup of --onnx's export over it, whole step and per part, and their action difference.
 
@@ -76,6 +79,7 @@ ORT_MODULE_PARTS = {
     "dit": ["sample"],
 }
 ORT_FUNCTION_PARTS = {k: FUNCTION_PARTS[k] for k in ("preprocess", "memory")}
+GRAPHS = "graphs"  # ONNX Runtime rows: the CPU time inside the graphs' run calls (overlaps the parts)
 
 
 def gemm_roof(threads: int, n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32) -> dict[str, float]:
@@ -139,7 +143,9 @@ def load_model_package(folder: str, name: str = "reference_model") -> ModuleType
 
 class PartTimer:
     """Times (and optionally counts the FLOPs of) the parts of a step by wrapping the model's modules,
-    its `sample` method and the network module's functions for the duration of a `with` block."""
+    its `sample` method and the network module's functions for the duration of a `with` block. For an
+    ONNX Runtime policy it also sums the CPU time spent inside its graphs' `run` calls (`GRAPHS`), which
+    the parts include: the step's time if all the torch and Python work between the graphs took none."""
 
     def __init__(self, policy: Any, policy_module: ModuleType, ort: bool = False) -> None:
         self.policy = policy
@@ -149,6 +155,7 @@ class PartTimer:
         self.ms: dict[str, float] = defaultdict(float)
         self.flops: dict[str, int] = defaultdict(int)
         self.count_flops = False
+        self.ort = ort
 
     def _wrap(self, part: str, fn: Callable[..., Any]) -> Callable[..., Any]:
         @functools.wraps(fn)
@@ -188,6 +195,13 @@ class PartTimer:
                 if fn is not None:
                     setattr(module, name, self._wrap(part, fn))
                     undo.append(lambda module=module, name=name, fn=fn: setattr(module, name, fn))
+        if self.ort:
+            from atlasvla.model.onnx_runtime import ort_parts
+
+            for part in ort_parts(self.policy).values():
+                session = part.session
+                session.run = self._wrap(GRAPHS, session.run)  # shadows the class's method on this instance
+                undo.append(lambda session=session: delattr(session, "run"))
         try:
             yield self
         finally:
@@ -288,6 +302,8 @@ class Case:
             parts = dict(self.timer.ms)
             for p in self.parts:
                 self.part_ms[p].append(parts.get(p, 0.0))
+            if self.ort:
+                self.part_ms[GRAPHS].append(parts.get(GRAPHS, 0.0))
             self.part_ms["other"].append(dc - sum(parts.get(p, 0.0) for p in self.parts))
         else:
             self.step_ms.append(dt)
@@ -301,6 +317,10 @@ class Case:
             pms = float(np.median(self.part_ms[p])) if self.part_ms[p] else 0.0
             pg = self.flops.get(p, 0) / 1e9
             parts[p] = {"cpu_ms": pms, "gflop": pg, "gflops": pg / (pms / 1e3) if pms > 0 else 0.0}
+        extra: dict[str, Any] = {}
+        if self.ort and self.part_ms[GRAPHS]:
+            g_ms = float(np.median(self.part_ms[GRAPHS]))
+            extra = {"graphs_cpu_ms": g_ms, "roof_ratio_graphs_only": gflop / (g_ms / 1e3) / roof["cpu"]}
         return {
             "impl": self.label,
             "runtime": "onnx" if self.ort else "torch",
@@ -314,6 +334,7 @@ class Case:
             "roof_ratio": gflop / (ms / 1e3) / roof["wall"],
             "roof_ratio_cpu": gflop / (cpu_ms / 1e3) / roof["cpu"],
             "parts": parts,
+            **extra,
         }
 
 
@@ -475,6 +496,11 @@ def main() -> None:
         )
         parts = ", ".join(f"{p} {v['cpu_ms']:.1f}/{v['gflop'] * 1e3:.0f}" for p, v in r["parts"].items())
         print(f"{'':>13} parts: {parts}")
+        if "graphs_cpu_ms" in r:
+            print(
+                f"{'':>13} inside the graphs: {r['graphs_cpu_ms']:.1f} ms, "
+                f"ratio {r['roof_ratio_graphs_only']:.3f} (the cpu ratio if the work between them took no time)"
+            )
         if "speedup_vs_current" in r:
             print(
                 f"{'':>13} vs float32: {r['speedup_vs_current']:.2f}x wall, {r['speedup_vs_current_cpu']:.2f}x cpu; "

@@ -284,11 +284,11 @@ def with_runtime(
     return attach_onnx(policy, folder, threads, export_if_missing=True, parts=parts)
 
 
-def describe(policy: AtlasPolicy) -> dict[str, Any]:
-    """The runtime, the perception's precision and, for ONNX, each part's graph file and intra-op threads."""
+def ort_parts(policy: AtlasPolicy) -> dict[str, OrtPart]:
+    """The ORT sessions a policy runs, by part name (empty for a torch policy)."""
     m = policy.model
     if not isinstance(m, OnnxAtlasVLA):
-        return {"runtime": "torch", "precision": policy.precision}
+        return {}
     found: dict[str, OrtPart] = {}
     for name, module in m.named_children():
         p = getattr(module, "part", None)
@@ -302,11 +302,19 @@ def describe(policy: AtlasPolicy) -> dict[str, Any]:
         found["perception"] = m.onnx_perception
     if m.onnx_perception_mixed is not None:
         found["perception_mixed"] = m.onnx_perception_mixed
+    return found
+
+
+def describe(policy: AtlasPolicy) -> dict[str, Any]:
+    """The runtime, the perception's precision and, for ONNX, each part's graph file and intra-op threads."""
+    m = policy.model
+    if not isinstance(m, OnnxAtlasVLA):
+        return {"runtime": "torch", "precision": policy.precision}
     return {
         "runtime": "onnx",
         "precision": m.onnx_precision,
         "parts": {
             k: {"file": str(p.path), "threads": p.session.get_session_options().intra_op_num_threads}
-            for k, p in found.items()
+            for k, p in ort_parts(policy).items()
         },
     }

@@ -130,7 +130,7 @@ def update_world_memory(
         vkey, in_range = voxel_keys(points, voxel_size)
     w = torch.where(in_range & torch.isfinite(conf), conf, torch.zeros_like(conf)).clamp_min(0)
     w = w * active[:, None].to(w.dtype)
-    sel = (w > 0).flatten()  # [B*P]
+    sel = (w > 0).flatten().nonzero()[:, 0]  # [S] tokens that observe
     comb = ((bidx[:, None] << BATCH_SHIFT) | vkey).flatten()[sel]  # [S]
     w_s = w.flatten()[sel]  # [S]
     f_s = feats.reshape(B * P, D)[sel]  # [S, D]
@@ -147,8 +147,10 @@ def update_world_memory(
     # ---- match against existing slots (sort + searchsorted) --------------------------------
     key_f = mem.key.flatten()  # [B*C]
     occ_f = key_f >= 0
-    slot_b = bidx.repeat_interleave(C)
-    comb_mem = torch.where(occ_f, (slot_b << BATCH_SHIFT) | key_f.clamp_min(0), torch.full_like(key_f, -1))
+    # per-slot views of the per-episode tensors [B] -> [B*C] (expanded, not gathered)
+    act_slot = active[:, None].expand(B, C).reshape(B * C)
+    step_slot = step[:, None].expand(B, C).reshape(B * C)
+    comb_mem = torch.where(mem.key >= 0, (bidx[:, None] << BATCH_SHIFT) | mem.key.clamp_min(0), -1).flatten()
     sorted_mem, order = torch.sort(comb_mem)
     pos = torch.searchsorted(sorted_mem, uniq).clamp_max(B * C - 1)
     found = sorted_mem[pos] == uniq  # [U]
@@ -160,22 +162,21 @@ def update_world_memory(
     feat_f = mem.feat.reshape(B * C, D).clone()
     cen_f = mem.centroid.reshape(B * C, 3).clone()
     W_prev = mem.weight.flatten()  # W_{t-1}  [B*C]
-    lam = torch.where(active[slot_b], torch.full_like(W_prev, decay), torch.ones_like(W_prev))
-    weight_f = W_prev * lam  # lambda W_{t-1}
+    lam = torch.where(active, decay, 1.0).to(W_prev.dtype)  # [B]: inactive episodes keep their weights
+    weight_f = (mem.weight * lam[:, None]).flatten()  # lambda W_{t-1}
     Wh, wh = W_prev[hit], w_u[found]
     denom = (Wh + wh)[:, None]
     feat_f.index_copy_(0, hit, (Wh[:, None] * feat_f[hit] + wh[:, None] * f_u[found]) / denom)
     cen_f.index_copy_(0, hit, (Wh[:, None] * cen_f[hit] + wh[:, None] * p_u[found]) / denom)
     weight_f = weight_f.index_copy(0, hit, decay * Wh + wh)  # W_t = lambda W_{t-1} + w_t
-    step_slot = step[slot_b]
     last_f = mem.last_seen.flatten().index_copy(0, hit, step_slot[hit])
     anch_f = mem.anchored.flatten()
 
     # ---- sliding window: forget slots not seen for `window` steps (never anchored) ----------
     if not naive:
-        expired = occ_f & ~anch_f & active[slot_b] & ((step_slot - last_f) >= window)
-        key_f = torch.where(expired, torch.full_like(key_f, -1), key_f)
-        weight_f = torch.where(expired, torch.zeros_like(weight_f), weight_f)
+        expired = occ_f & ~anch_f & act_slot & ((step_slot - last_f) >= window)
+        key_f = key_f.masked_fill(expired, -1)
+        weight_f = weight_f.masked_fill(expired, 0.0)
     free_f = key_f < 0
 
     # ---- insert new voxels into free / evictable slots --------------------------------------
@@ -183,11 +184,10 @@ def update_world_memory(
     nb, nk = b_u[new], uniq[new] & KEY_MASK
     nw, nf, np_ = w_u[new], f_u[new], p_u[new]
     if nb.numel() > 0:
-        protected = (~free_f & (anch_f | (last_f == step_slot))) | ~active[slot_b]
+        protected = (~free_f & (anch_f | (last_f == step_slot))) | ~act_slot
         # candidate order per episode: free first, then oldest last_seen, then lowest weight
         big = torch.iinfo(torch.long).max
-        rank_key = torch.where(free_f, torch.full_like(last_f, -2), last_f)
-        rank_key = torch.where(protected, torch.full_like(last_f, big), rank_key).view(B, C)
+        rank_key = last_f.masked_fill(free_f, -2).masked_fill_(protected, big).view(B, C)
         idx_w = torch.argsort(weight_f.detach().view(B, C), dim=1, stable=True)
         idx_l = torch.argsort(rank_key.gather(1, idx_w), dim=1, stable=True)
         cand = idx_w.gather(1, idx_l)  # [B, C] slot order

@@ -40,8 +40,15 @@ def test_onnx_rows_count_the_same_work_as_torch_report_both_roofs_and_compare_ex
         assert abs(sum(v["gflop"] for v in o["parts"].values()) - o["gflop"]) <= 0.02 * o["gflop"]
         assert o["parts"]["dit"]["gflop"] == t["parts"]["dit"]["gflop"]
         assert o["max_abs_action_diff_vs_current"] < 1e-4
+        # the time inside the graphs is part of the parts that call them, and the ceiling ratio follows from it
+        assert "graphs_cpu_ms" not in t
+        inside = sum(o["parts"][p]["cpu_ms"] for p in ("perception", "retrieval", "dit"))
+        assert 0 < o["graphs_cpu_ms"] <= inside
+        ceiling = o["gflop"] / (o["graphs_cpu_ms"] / 1e3) / o["roof_gflops_cpu"]
+        assert abs(o["roof_ratio_graphs_only"] - ceiling) < 1e-9 and o["roof_ratio_graphs_only"] > o["roof_ratio_cpu"]
         for r in (t, o, ref):
             assert r["ort_roof_gflops"] > 0 and r["roof_gflops"] > 0
             best = r["gflops"] / max(r["roof_gflops"], r["ort_roof_gflops"])
             assert abs(r["roof_ratio_best"] - best) < 1e-9
     assert "parts: preprocess" in proc.stdout and "ORT roof" in proc.stdout and "vs the reference export" in proc.stdout
+    assert "inside the graphs" in proc.stdout
