@@ -470,6 +470,27 @@ def export_onnx(policy: AtlasPolicy, folder: str | Path, opset: int = OPSET, pre
     return folder
 
 
+LOCK = ".export.lock"
+
+
+def export_once(policy: AtlasPolicy, folder: str | Path, precision: str = "float32") -> Path:
+    """`export_onnx` into `folder` unless it already holds a finished export (a manifest), under an exclusive lock
+    on `folder/.export.lock`: processes that start together on one host (replicas sharing a cache) export once,
+    the others wait for it and then read the same files. Returns the folder."""
+    import fcntl
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    with open(folder / LOCK, "a") as lock:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)  # released when the file closes, or the process dies
+        try:
+            if not (folder / MANIFEST).exists():
+                export_onnx(policy, folder, precision=precision)
+        finally:
+            fcntl.flock(lock.fileno(), fcntl.LOCK_UN)
+    return folder
+
+
 def read_manifest(folder: str | Path, verify: bool = True) -> dict[str, Any]:
     """The folder's manifest, checked: format, every part present, and (verify) each file's sha256."""
     folder = Path(folder)

@@ -24,7 +24,7 @@ import torch
 import torch.nn as nn
 
 from .network import AtlasVLA, Conditions, Percept, StepBatch
-from .onnx_export import MANIFEST, PARTS, PRECISIONS, OnnxExportError, check_manifest, export_onnx, read_manifest
+from .onnx_export import MANIFEST, PARTS, PRECISIONS, OnnxExportError, check_manifest, export_once, read_manifest
 from .retrieval import compact
 
 if TYPE_CHECKING:
@@ -226,7 +226,7 @@ def attach_onnx(
     if precision is not None and precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {list(PRECISIONS)}, got {precision!r}")
     if export_if_missing and not (folder / MANIFEST).exists():
-        export_onnx(policy, folder, precision=precision or "float32")
+        export_once(policy, folder, precision=precision or "float32")  # one export however many processes ask
     manifest = read_manifest(folder)
     check_manifest(manifest, policy)
     if precision is not None and manifest["precision"] != precision:

@@ -8,7 +8,15 @@ import pytest
 import torch
 
 from atlasvla.model.network import Conditions
-from atlasvla.model.onnx_export import INT8_PARTS, MANIFEST, PARTS, OnnxExportError, export_onnx, read_manifest
+from atlasvla.model.onnx_export import (
+    INT8_PARTS,
+    LOCK,
+    MANIFEST,
+    PARTS,
+    OnnxExportError,
+    export_onnx,
+    read_manifest,
+)
 from atlasvla.model.onnx_runtime import attach_onnx, describe, runtime_of, with_runtime
 from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy
 
@@ -130,6 +138,40 @@ def test_export_is_deterministic_and_runtime_selection(policy, exported, tmp_pat
     assert {p["threads"] for p in describe(fresh)["parts"].values()} == {2}
     for f in sorted(p.name for p in exported.iterdir()):
         assert (tmp_path / "fresh" / f).read_bytes() == (exported / f).read_bytes(), f
+
+
+def test_processes_starting_together_export_once_and_the_others_wait_for_it(policy, exported, tmp_path):
+    """attach_onnx(export_if_missing=True) on a folder another process is exporting into (it holds the export
+    lock) waits, writes nothing, and then serves that process's files as they are."""
+    import fcntl
+    import threading
+    import time
+
+    folder = tmp_path / "shared"
+    folder.mkdir()
+    result: dict = {}
+
+    def attach() -> None:
+        try:
+            result["policy"] = attach_onnx(policy, folder, export_if_missing=True)
+        except BaseException as e:  # reported by the assertions below
+            result["error"] = e
+
+    with open(folder / LOCK, "a") as held:  # the other process, mid-export
+        fcntl.flock(held.fileno(), fcntl.LOCK_EX)
+        waiter = threading.Thread(target=attach)
+        waiter.start()
+        time.sleep(1.0)
+        assert waiter.is_alive(), result
+        assert sorted(p.name for p in folder.iterdir()) == [LOCK]  # it waited instead of exporting beside us
+        for f in exported.iterdir():  # our export finishes: the parts, then the manifest
+            shutil.copy2(f, folder / f.name)
+        written = {f.name: (f.stat().st_ino, f.stat().st_mtime_ns) for f in folder.iterdir() if f.name != LOCK}
+    waiter.join(timeout=120)
+    assert not waiter.is_alive() and "error" not in result, result
+    assert runtime_of(result["policy"]) == "onnx"
+    now = {f.name: (f.stat().st_ino, f.stat().st_mtime_ns) for f in folder.iterdir() if f.name != LOCK}
+    assert now == written  # nothing exported again, nothing replaced
 
 
 def test_an_export_of_another_checkpoint_or_config_is_refused(exported):
