@@ -2,6 +2,7 @@
 #   make serve            start the policy service (bundled tiny checkpoint) on 127.0.0.1:50051, metrics on :9464
 #                         (PRECISION=float32 for float32 perception instead of int8)
 #   make test             proto-stub check, lint + type check (scripts/lint.sh), the whole test suite
+#                         (TEST_WORKERS=2 pytest-xdist processes, a test file's tests in one; 0 = one process)
 #   make demo             serve + closed-loop simulator episodes, prints the success rate, writes a GIF
 #   make libero-venv      LIBERO + the client in .venv-libero (its own venv: LIBERO pins numpy 1.26, no torch)
 PYTHON ?= python3
@@ -36,8 +37,12 @@ $(ONNX_DIR)/manifest.json: $(STAMP) $(BUNDLED)/model.safetensors $(BUNDLED)/conf
 serve: setup $(ONNX_DIR)/manifest.json
 	ATLASVLA_ONNX_DIR=$(ONNX_DIR) ATLASVLA_PRECISION=$(PRECISION) $(VENV)/bin/atlasvla serve $(ARGS)
 
+# the suite in TEST_WORKERS processes (pytest-xdist; --dist loadfile: a file's tests share one process, so its
+# module fixtures, e.g. one image build, run once); 2 halves the time on 2 cores, 0 runs it in this process
+TEST_WORKERS ?= 2
+
 test: setup check-proto lint
-	OMP_NUM_THREADS=1 $(PY) -m pytest -q $(ARGS)
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile $(ARGS)
 
 demo: setup
 	$(VENV)/bin/atlasvla demo $(ARGS)
