@@ -18,6 +18,13 @@ def pytest_configure(config):
 import pytest  # noqa: E402
 
 
+def pytest_collection_modifyitems(session, config, items):
+    """Files holding a `slow` test run first, each file's tests in their own order: `make test` spreads the suite
+    over processes a file at a time, so the long files start at once instead of finishing the run alone."""
+    slow_files = {item.path for item in items if item.get_closest_marker("slow") is not None}
+    items.sort(key=lambda item: item.path not in slow_files)  # stable: the files stay whole and in order
+
+
 @pytest.fixture
 def make_env():
     """Factory: ``make_env(task, **kwargs)`` -> PandaTabletopEnv (real pybullet), closed at teardown."""

@@ -7,9 +7,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_onnx_rows_count_the_same_work_as_torch_report_both_roofs_and_compare_exports(tmp_path):
     out = tmp_path / "bench_step.json"
     env = dict(os.environ, OMP_NUM_THREADS="1")

@@ -150,6 +150,7 @@ def check_result(r: dict, variants: list[str], batches: list[int], dtype: str) -
     assert t["step_ms_1ep"] == 40.0 and t["best_step_ms_1ep"] > 0 and isinstance(t["met"], bool)
 
 
+@pytest.mark.slow
 def test_dry_run_through_the_script(tmp_path):
     out = tmp_path / "gpu_check.json"
     env = {**os.environ, "PYTHON": sys.executable, "OMP_NUM_THREADS": "1"}

@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from .test_training import write_synthetic_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -21,6 +23,7 @@ def _env():
     return env
 
 
+@pytest.mark.slow
 def test_every_layout_trains_and_is_timed_against_the_first(tmp_path):
     data = tmp_path / "data"
     write_synthetic_dataset(data, 4, T=6)

@@ -57,6 +57,7 @@ def write_dataset(folder: Path, episodes: int = 2, T: int = 3, size: int = 64) -
     return folder
 
 
+@pytest.mark.slow
 def test_finetune_recipe_trains_the_llm_and_the_memories_with_the_towers_frozen(tmp_path):
     release = ov.write_openvla(tmp_path / "openvla-7b")
     data = write_dataset(tmp_path / "data")
