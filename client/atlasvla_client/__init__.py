@@ -17,9 +17,18 @@ validators), ``requests`` (StepInput, RequestBuilder), ``results`` (StepResult, 
 from __future__ import annotations
 
 import importlib
+import os
 from typing import Any, Dict, List
 
 __version__ = "0.1.0"
+
+# gRPC's fork support (on by default on Linux) runs handlers in every forked child; a child forked while a
+# channel is busy in another thread (e.g. imageio-ffmpeg's video writer, which forks with a preexec_fn, during an
+# episode) then sometimes dies before it can exec (grpc/grpc#43055: EBADF on its epoll fd; 2-8 of 400 such forks
+# here). This client never uses gRPC in a forked child (its LIBERO and simulator workers are spawned), so fork
+# support is off unless the caller chose otherwise. gRPC reads the variable when it is first imported: this module
+# runs before any atlasvla_client module imports grpc (a program that imported grpc itself first sets it itself).
+os.environ.setdefault("GRPC_ENABLE_FORK_SUPPORT", "false")
 
 _EXPORTS: Dict[str, str] = {
     # errors
