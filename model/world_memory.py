@@ -150,7 +150,7 @@ def update_world_memory(
     # per-slot views of the per-episode tensors [B] -> [B*C] (expanded, not gathered)
     act_slot = active[:, None].expand(B, C).reshape(B * C)
     step_slot = step[:, None].expand(B, C).reshape(B * C)
-    comb_mem = torch.where(mem.key >= 0, (bidx[:, None] << BATCH_SHIFT) | mem.key.clamp_min(0), -1).flatten()
+    comb_mem = torch.where(occ_f.view(B, C), (bidx[:, None] << BATCH_SHIFT) | mem.key.clamp_min(0), -1).flatten()
     sorted_mem, order = torch.sort(comb_mem)
     pos = torch.searchsorted(sorted_mem, uniq).clamp_max(B * C - 1)
     found = sorted_mem[pos] == uniq  # [U]
