@@ -19,6 +19,10 @@ achieved rate is >= 95% of ``--hz``: found by doubling N from 1 up to ``--max-ro
 the last N that met it and the first that did not. The same search is repeated with every step a full step
 (``--no-memory-only`` alone runs only that), which shows what memory-only steps buy.
 
+Each cell also reports the CPU the server process and this load-generating process used over its measured window,
+in cores (CPU seconds per second; the server's from /proc, Linux only): the clients share the server's machine, so
+this says whether the server was saturated and how much of the machine the load generator took.
+
 The server runs in its own process (``atlasvla serve`` on 127.0.0.1, port 0; the JSON records the runtime and
 precision its GetServerInfo reports, so a fallback shows); frames are raw 128 x 128 RGB
 (the model's input size, so the server does not resize). Prints a table and a JSON document (also written
@@ -88,6 +92,31 @@ def make_frames(n: int, seed: int = 0) -> list[np.ndarray]:
             img = img + mask[..., None] * rng.uniform(0, 200, 3)
         frames.append(np.clip(img, 0, 255).astype(np.uint8))
     return frames
+
+
+def process_cpu_s(pid: Optional[int]) -> Optional[float]:
+    """CPU seconds (user + system, every thread) used so far by process ``pid``, or by this process when ``pid``
+    is None; None where another process's cannot be read (no /proc)."""
+    if pid is None:
+        return time.process_time()
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
+
+
+async def cpu_window(t_measure: float, t_end: float, server_pid: Optional[int]) -> dict:
+    """The server's and this process's CPU use between ``t_measure`` and ``t_end`` (perf_counter times), in cores."""
+    await asyncio.sleep(max(0.0, t_measure - time.perf_counter()))
+    w0, c0, s0 = time.perf_counter(), process_cpu_s(None), process_cpu_s(server_pid)
+    await asyncio.sleep(max(0.0, t_end - time.perf_counter()))
+    w1, c1, s1 = time.perf_counter(), process_cpu_s(None), process_cpu_s(server_pid)
+    dt = w1 - w0
+    assert c0 is not None and c1 is not None  # this process's own CPU time is always readable
+    server = None if s0 is None or s1 is None or server_pid is None else (s1 - s0) / dt
+    return dict(server_cores=server, client_cores=(c1 - c0) / dt)
 
 
 def pose(step: int) -> np.ndarray:
@@ -215,18 +244,23 @@ async def run_robots(
     memory_only: bool,
     seed: int,
     execute: int = OPEN_LOOP_STEPS,
+    server_pid: Optional[int] = None,
 ) -> dict:
+    """One cell: ``n`` robots for ``seconds`` after the warm-up; ``server_pid`` (the server's process, if known)
+    adds the server's CPU use to the cell's ``cpu``."""
     rng = np.random.default_rng(seed + n)
     phases = rng.uniform(0.0, execute / hz, size=n)  # random start within one chunk's execution
     t_start = time.perf_counter() + 0.5
     t_measure = t_start + execute / hz + warmup_s
     t_end = t_measure + seconds
+    cpu_task = asyncio.create_task(cpu_window(t_measure, t_end, server_pid))
     logs = await asyncio.gather(
         *[
             robot(target, k, payloads, hz, float(phases[k]), t_start, t_measure, t_end, memory_only, execute)
             for k in range(n)
         ]
     )
+    cpu = await cpu_task
     full = [v for lg in logs for v in lg.full_ms]
     mem = [v for lg in logs for v in lg.memory_ms]
     batch = [b for lg in logs for b in lg.batch]
@@ -254,6 +288,7 @@ async def run_robots(
         memory=dict(p50_ms=m["p50_ms"], p99_ms=m["p99_ms"]),
         all=dict(p50_ms=a["p50_ms"], p99_ms=a["p99_ms"], mean_ms=a["mean_ms"], max_ms=a["max_ms"]),
         server=server,
+        cpu=cpu,
     )
 
 
@@ -267,8 +302,10 @@ def meets(cell: dict, p99_ms: float, hz: float) -> bool:
 class Searcher:
     """Runs cells on one server, caching them by (N, memory_only), and finds the largest N meeting the bar."""
 
-    def __init__(self, target: str, args: argparse.Namespace, payloads: Payloads) -> None:
-        self.target, self.args, self.payloads = target, args, payloads
+    def __init__(
+        self, target: str, args: argparse.Namespace, payloads: Payloads, server_pid: Optional[int] = None
+    ) -> None:
+        self.target, self.args, self.payloads, self.server_pid = target, args, payloads, server_pid
         self.cells: dict[tuple[int, bool], dict] = {}
 
     def cell(self, n: int, memory_only: bool) -> dict:
@@ -279,7 +316,16 @@ class Searcher:
             print(f"  {n:>3} robots, {label} ...", file=sys.stderr, flush=True)
             c = asyncio.run(
                 run_robots(
-                    self.target, n, self.payloads, a.hz, a.warmup_s, a.seconds, memory_only, a.seed, a.execute_steps
+                    self.target,
+                    n,
+                    self.payloads,
+                    a.hz,
+                    a.warmup_s,
+                    a.seconds,
+                    memory_only,
+                    a.seed,
+                    a.execute_steps,
+                    self.server_pid,
                 )
             )
             c["meets"] = meets(c, a.p99_ms, a.hz)
@@ -343,7 +389,7 @@ def sweep(args: argparse.Namespace, payloads: Payloads) -> dict:
             )
             try:
                 model = served_model(target)
-                s = Searcher(target, args, payloads)
+                s = Searcher(target, args, payloads, proc.pid)
                 if args.counts:  # fixed counts: the largest that met the bar
                     for n in [int(x) for x in args.counts.split(",") if x.strip()]:
                         s.cell(n, True)
@@ -366,14 +412,16 @@ def print_table(title: str, cells: list[dict]) -> None:
     print(title)
     hdr = (
         f"{'robots':>6} {'full p50':>9} {'full p99':>9} {'mem p50':>8} {'mem p99':>8} {'all p50':>8} {'all p99':>8}"
-        f" {'Hz/robot':>9} {'steps/s':>8} {'batch':>6}  p99<=bar"
+        f" {'Hz/robot':>9} {'steps/s':>8} {'batch':>6} {'server cores':>12} {'client cores':>12}  p99<=bar"
     )
     print(hdr)
     for c in cells:
+        srv = c["cpu"]["server_cores"]
         print(
             f"{c['robots']:>6} {c['full']['p50_ms']:>9.1f} {c['full']['p99_ms']:>9.1f} {c['memory']['p50_ms']:>8.1f}"
             f" {c['memory']['p99_ms']:>8.1f} {c['all']['p50_ms']:>8.1f} {c['all']['p99_ms']:>8.1f}"
             f" {c['rate_per_robot_hz']:>9.2f} {c['total_steps_per_s']:>8.1f} {c['mean_batch']:>6.2f}"
+            f" {'n/a' if srv is None else f'{srv:.2f}':>12} {c['cpu']['client_cores']:>12.2f}"
             f"  {'yes' if c['meets'] else 'no'}"
         )
 
@@ -453,7 +501,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     try:
         if proc is not None:
             result["served"] = served_model(target)
-        s = Searcher(target, args, payloads)
+        s = Searcher(target, args, payloads, None if proc is None else proc.pid)
         for mo in modes:
             key = "memory_only" if mo else "every_step_full"
             print(f"{key}:", file=sys.stderr, flush=True)
@@ -493,10 +541,14 @@ def main(argv: Optional[list[str]] = None) -> int:
         )
     if "sweep" in result:
         print()
-        print(f"{'max batch':>9} {'wait ms':>8} {'robots':>7}   per measured N: p99 ms / Hz per robot / mean batch")
+        print(
+            f"{'max batch':>9} {'wait ms':>8} {'robots':>7}   per measured N: p99 ms / Hz per robot / mean batch"
+            " / server cores"
+        )
         for v in result["sweep"].values():
             cells = "  ".join(
-                f"N={c['robots']}: {c['all']['p99_ms']:.0f}/{c['rate_per_robot_hz']:.1f}/{c['mean_batch']:.1f}"
+                f"N={c['robots']}: {c['all']['p99_ms']:.0f}/{c['rate_per_robot_hz']:.1f}/{c['mean_batch']:.1f}/"
+                + ("n/a" if c["cpu"]["server_cores"] is None else f"{c['cpu']['server_cores']:.2f}")
                 for c in v["cells"]
             )
             print(f"{v['max_batch']:>9} {v['max_batch_wait_ms']:>8g} {v['robots_per_server']:>7}   {cells}")
