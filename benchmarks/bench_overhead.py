@@ -18,7 +18,8 @@ Two floors run in the same run, on the same payload, interleaved round by round 
 - openpi's websocket policy server (``openpi_server.WebsocketPolicyServer``, msgpack-numpy) serving a policy
   that does no work and answers a zero 16 x 7 chunk, driven by openpi's ``WebsocketClientPolicy``. openpi
   pins numpy 1.x, so it runs from its own interpreter: ``--openpi-python`` (a venv with
-  ``pip install openpi-client openpi-server``); without it that column is skipped;
+  ``pip install openpi-client openpi-server typing_extensions``: openpi-client 0.1.2 imports typing_extensions
+  without declaring it); without it that column is skipped;
 - a bare ``grpc.aio`` bidi stream that echoes the request bytes (no protobuf parsing, no work).
 
 and the same two with the same work as the model (``--work-ms``, default the service's median model time,
@@ -400,7 +401,11 @@ def main(argv: Optional[list[str]] = None) -> int:
                 if openpi is not None:
                     for port, into in ((openpi_port, openpi_rtt), (openpi_w_port, openpi_w_rtt)):
                         cmd = [args.openpi_python, "-c", OPENPI_CLIENT, str(port), kind, files[kind], str(per_round)]
-                        into[kind] += json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout)
+                        done = subprocess.run(cmd, capture_output=True, text=True)
+                        if done.returncode != 0:  # e.g. a package missing from that venv: say which
+                            why = done.stderr[-2000:]
+                            raise SystemExit(f"the openpi client in {args.openpi_python} failed:\n{why}")
+                        into[kind] += json.loads(done.stdout)
     finally:
         stop_server(srv)
         for p in (echo, echo_w, echo_i, openpi, openpi_w):
