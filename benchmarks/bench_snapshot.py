@@ -125,12 +125,16 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--steps", type=int, default=50, help="steps before the second measurement")
     ap.add_argument("--repeats", type=int, default=30)
     ap.add_argument("--threads", type=int, default=1, help="torch intra-op threads")
-    ap.add_argument("--dir", default=None, help="state directory to write in (default: a temporary one)")
+    ap.add_argument(
+        "--dir", default=None, help="write in a temporary folder inside this one (made if missing; default: /tmp)"
+    )
     ap.add_argument("--json", default=None, help="also write the JSON document here")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     policy = AtlasPolicy.from_preset(args.preset, seed=0)
     rows = {}
+    if args.dir is not None:  # e.g. the disk a server's --state-dir will be on
+        Path(args.dir).mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=args.dir) as tmp:
         for label, steps in (("empty memory", 0), (f"after {args.steps} steps", args.steps)):
             print(f"{label}: stepping and measuring ...", file=sys.stderr, flush=True)

@@ -3,7 +3,8 @@
 For the `paper` preset the network is built on the meta device: sizes are counted without
 allocating a byte of weights (an `openvla_weights` folder is checked, headers only, and not read).
 
-- `parameters`: per module group (MODULE_GROUPS) and in total.
+- `parameters`: per module group (MODULE_GROUPS; `other` holds any module no group names) and in total: the
+  groups add up to the total.
 - `parts`: the pretrained parts (`vision_towers`, `projector` = vis_proj, `llm` = the backbone) and
   `atlasvla` (everything else: memories, retrieval, DiT, depth head, embeddings, queries), as built.
 - `weight_bytes`: the parameters stored in bfloat16 (2 bytes each) and float32.
@@ -32,21 +33,32 @@ MODULE_GROUPS = {
     "depth_head": ["depth_head"],
     "world_state_embedding": ["vis_proj", "e_spatial", "e_temporal"],
     "backbone": ["backbone", "proprio", "q_ego"],
+    "keypoints": ["keypoints", "kp_to_queries", "kp_to_cond"],  # config.keypoints > 0 (ours)
     "ego_retrieval": ["ego_retrieval"],
     "world_retrieval": ["world_retrieval"],
     "action_dit": ["denoiser"],
+    "subgoal_head": ["subgoal_head"],  # config.subgoal_loss_weight > 0 or subgoal_cond (ours)
     "null_conditions": ["null_ego", "null_world"],
 }
 
 
 def count_parameters(model: torch.nn.Module) -> dict[str, int]:
+    """Parameters per MODULE_GROUPS group (a module a config leaves out counts 0), `other` for the direct
+    submodules and parameters no group names (0 when every one is named), and `total`."""
     counts = {}
+    named = set()
     for group, names in MODULE_GROUPS.items():
         n = 0
         for name in names:
-            obj = getattr(model, name)
-            n += obj.numel() if isinstance(obj, torch.nn.Parameter) else sum(p.numel() for p in obj.parameters())
+            named.add(name)
+            obj = getattr(model, name, None)
+            if isinstance(obj, torch.nn.Parameter):
+                n += obj.numel()
+            elif isinstance(obj, torch.nn.Module):
+                n += sum(p.numel() for p in obj.parameters())
         counts[group] = n
+    counts["other"] = sum(p.numel() for n, c in model.named_children() if n not in named for p in c.parameters())
+    counts["other"] += sum(p.numel() for n, p in model.named_parameters(recurse=False) if n not in named)
     counts["total"] = sum(p.numel() for p in model.parameters())
     return counts
 

@@ -4,10 +4,11 @@ allocating the 7B model."""
 import json
 
 import pytest
+import torch
 
 from atlasvla.cli import main
 from atlasvla.model.config import get_preset
-from atlasvla.model.info import describe
+from atlasvla.model.info import count_parameters, describe
 from atlasvla.model.network import AtlasVLA
 
 
@@ -61,3 +62,24 @@ def test_info_prints_for_the_tiny_preset(capsys, flag):
     assert main(["info", "--preset", "tiny", *flag]) == 0
     text = capsys.readouterr().out
     assert ("episode_state_bytes" in text) if flag else ("state per episode" in text and "bfloat16" in text)
+
+
+@pytest.mark.parametrize(
+    "preset, overrides",
+    [("tiny", {}), ("tiny", {"keypoints": 0, "subgoal_loss_weight": 0.0, "subgoal_cond": False}), ("paper", {})],
+)
+def test_the_parameter_groups_add_up_to_the_total_with_nothing_left_over(preset, overrides):
+    cfg = get_preset(preset, **overrides)
+    with torch.device("meta" if preset == "paper" else "cpu"):
+        model = AtlasVLA(cfg)
+    counts = count_parameters(model)
+    assert (
+        sum(v for k, v in counts.items() if k != "total")
+        == counts["total"]
+        == sum(p.numel() for p in model.parameters())
+    )
+    assert counts["other"] == 0  # every module of the network belongs to a named group
+    assert (counts["keypoints"] > 0) == (cfg.keypoints > 0)
+    assert counts["subgoal_head"] == (
+        0 if model.subgoal_head is None else sum(p.numel() for p in model.subgoal_head.parameters())
+    )
