@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from typing import NoReturn
 
@@ -73,6 +74,20 @@ def main(argv: list[str] | None = None) -> int:
         cmd_parser = argparse.ArgumentParser(prog=f"atlasvla {name}", description=COMMANDS[name][1])
         module.add_arguments(cmd_parser)
         args = cmd_parser.parse_args(rest)
-        return int(module.run(args) or 0)
+        code = int(module.run(args) or 0)
+        sys.stdout.flush()  # here, so that a reader who left shows below, not as an error at exit
+        return code
     except ModuleNotFoundError as exc:
         _exit_for_missing_extra(name, exc)
+    except BrokenPipeError:  # the reader of stdout left (`atlasvla info | head`): stop quietly, as a shell tool does
+        _silence_stdout()
+        return 141  # 128 + SIGPIPE
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that flushing it at exit raises no second BrokenPipeError."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout without a file descriptor (captured): nothing will flush to a pipe
+        pass

@@ -12,6 +12,7 @@ and exits 0; any RPC or contract failure prints the error and exits 1.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Any, Dict, List, Optional, Sequence
 
@@ -185,14 +186,20 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     args = _parser().parse_args(argv)
     try:
-        if args.command == "info":
-            return _cmd_info(args)
-        return _cmd_smoke(args)
+        code = _cmd_info(args) if args.command == "info" else _cmd_smoke(args)
+        sys.stdout.flush()  # here, so that a reader who left shows below, not as an error at exit
+        return code
     except AtlasVLAClientError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # the reader of stdout left (`atlasvla-client info ... | head`): stop quietly
+        try:  # stdout to /dev/null, so that flushing it at exit raises no second BrokenPipeError
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except (OSError, ValueError):  # stdout without a file descriptor (captured): nothing flushes to a pipe
+            pass
+        return 141  # 128 + SIGPIPE
 
 
 if __name__ == "__main__":

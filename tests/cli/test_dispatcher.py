@@ -61,3 +61,21 @@ def test_unknown_command_lists_every_command():
     assert r.returncode == 2
     for name in ("info", "serve", "collect", "train", "train-expert", "eval", "compare", "demo"):
         assert name in r.stdout + r.stderr
+
+
+def run_into_a_closed_pipe(cmd: list[str]) -> subprocess.CompletedProcess:
+    """`cmd` with its stdout a pipe whose reader has already left (as `cmd | head -0`): every write fails."""
+    import os
+
+    r, w = os.pipe()
+    os.close(r)
+    try:
+        return subprocess.run(cmd, stdout=w, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(w)
+
+
+def test_a_reader_that_leaves_the_pipe_ends_the_command_quietly():
+    done = run_into_a_closed_pipe([sys.executable, "-m", "atlasvla.cli", "info", "--preset", "tiny"])
+    assert done.returncode == 141, done.stderr[-2000:]  # 128 + SIGPIPE, as a shell tool ends
+    assert "Traceback" not in done.stderr and "BrokenPipeError" not in done.stderr and "Exception" not in done.stderr

@@ -505,6 +505,23 @@ def test_cli_smoke_and_info(fake, capsys) -> None:
     assert "UNAVAILABLE" in capsys.readouterr().err
 
 
+def test_cli_info_ends_quietly_when_its_reader_leaves_the_pipe(fake) -> None:
+    import os
+    import subprocess
+    import sys
+
+    r, w = os.pipe()
+    os.close(r)  # the reader has left (as `atlasvla-client info ... | head -0`): every write fails
+    try:
+        cmd = [sys.executable, "-m", "atlasvla_client.cli", "info", "--target", fake.target]
+        done = subprocess.run(cmd, stdout=w, stderr=subprocess.PIPE, text=True, timeout=120)
+    finally:
+        os.close(w)
+    assert done.returncode == 141, done.stderr[-2000:]  # 128 + SIGPIPE
+    assert "Traceback" not in done.stderr and "BrokenPipeError" not in done.stderr and "Exception" not in done.stderr
+    assert fake.calls["GetServerInfo"] == 1  # it did ask the server; only the printing had no reader
+
+
 # ---- configuration ---------------------------------------------------------------------------
 
 
