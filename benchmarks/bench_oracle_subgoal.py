@@ -121,7 +121,8 @@ def main() -> None:
                     "mode": mode,
                     "successes": sum(e["success"] for e in eps),
                     "episodes": len(eps),
-                    "episodes_with_a_cube_in_the_tray": sum(bool(e["entered"]) for e in eps),
+                    # the order task lists the cubes that entered; pick-place's one cube is in the tray on success
+                    "episodes_with_a_cube_in_the_tray": sum(bool(e["entered"]) or e["success"] for e in eps),
                     "median_first_close_offset_cm": round(float(np.median(offs)), 2) if offs else None,
                     "per_episode": eps,
                 }
