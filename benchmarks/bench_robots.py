@@ -94,11 +94,9 @@ def make_frames(n: int, seed: int = 0) -> list[np.ndarray]:
     return frames
 
 
-def process_cpu_s(pid: Optional[int]) -> Optional[float]:
-    """CPU seconds (user + system, every thread) used so far by process ``pid``, or by this process when ``pid``
-    is None; None where another process's cannot be read (no /proc)."""
-    if pid is None:
-        return time.process_time()
+def process_cpu_s(pid: int) -> Optional[float]:
+    """CPU seconds (user + system, every thread) used so far by process ``pid``; None where it cannot be read
+    (the process is gone, or no /proc)."""
     try:
         with open(f"/proc/{pid}/stat") as f:
             fields = f.read().rsplit(")", 1)[1].split()  # after the command name, which may hold spaces
@@ -109,13 +107,16 @@ def process_cpu_s(pid: Optional[int]) -> Optional[float]:
 
 async def cpu_window(t_measure: float, t_end: float, server_pid: Optional[int]) -> dict:
     """The server's and this process's CPU use between ``t_measure`` and ``t_end`` (perf_counter times), in cores."""
+
+    def server_s() -> Optional[float]:
+        return None if server_pid is None else process_cpu_s(server_pid)
+
     await asyncio.sleep(max(0.0, t_measure - time.perf_counter()))
-    w0, c0, s0 = time.perf_counter(), process_cpu_s(None), process_cpu_s(server_pid)
+    w0, c0, s0 = time.perf_counter(), time.process_time(), server_s()
     await asyncio.sleep(max(0.0, t_end - time.perf_counter()))
-    w1, c1, s1 = time.perf_counter(), process_cpu_s(None), process_cpu_s(server_pid)
+    w1, c1, s1 = time.perf_counter(), time.process_time(), server_s()
     dt = w1 - w0
-    assert c0 is not None and c1 is not None  # this process's own CPU time is always readable
-    server = None if s0 is None or s1 is None or server_pid is None else (s1 - s0) / dt
+    server = None if s0 is None or s1 is None else (s1 - s0) / dt
     return dict(server_cores=server, client_cores=(c1 - c0) / dt)
 
 

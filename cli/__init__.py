@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import sys
 from typing import NoReturn
 
@@ -80,14 +79,6 @@ def main(argv: list[str] | None = None) -> int:
     except ModuleNotFoundError as exc:
         _exit_for_missing_extra(name, exc)
     except BrokenPipeError:  # the reader of stdout left (`atlasvla info | head`): stop quietly, as a shell tool does
-        _silence_stdout()
-        return 141  # 128 + SIGPIPE
+        from atlasvla_client.cli import reader_left
 
-
-def _silence_stdout() -> None:
-    """Point stdout at /dev/null, so that flushing it at exit raises no second BrokenPipeError."""
-    try:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-    except (OSError, ValueError):  # stdout without a file descriptor (captured): nothing will flush to a pipe
-        pass
+        return reader_left()

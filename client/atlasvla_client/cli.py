@@ -194,12 +194,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 1
     except KeyboardInterrupt:
         return 130
-    except BrokenPipeError:  # the reader of stdout left (`atlasvla-client info ... | head`): stop quietly
-        try:  # stdout to /dev/null, so that flushing it at exit raises no second BrokenPipeError
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        except (OSError, ValueError):  # stdout without a file descriptor (captured): nothing flushes to a pipe
-            pass
-        return 141  # 128 + SIGPIPE
+    except BrokenPipeError:  # the reader of stdout left (`atlasvla-client info ... | head`)
+        return reader_left()
+
+
+def reader_left() -> int:
+    """A command's exit after its stdout's reader left: stdout pointed at /dev/null (so that flushing it at exit
+    raises no second BrokenPipeError) and 141 (128 + SIGPIPE), as a shell tool ends. Also `atlasvla`'s."""
+    try:
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except (OSError, ValueError):  # stdout without a file descriptor (captured): nothing flushes to a pipe
+        pass
+    return 141
 
 
 if __name__ == "__main__":

@@ -36,7 +36,7 @@ def test_a_process_cpu_reading_counts_another_process_busy_time():
             time.sleep(0.2)
             used = bench.process_cpu_s(child.pid)
         assert 0.55 <= used < 2.0
-        mine = bench.process_cpu_s(None)
+        mine = bench.process_cpu_s(os.getpid())
         assert mine is not None and mine > 0
     finally:
         child.kill()
