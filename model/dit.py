@@ -24,9 +24,11 @@ from .layers import (
     FeedForward,
     FixedContext,
     Linear,
+    ProjectedContext,
     gelu_tanh,
     layer_norm,
     multi_head_attention,
+    shared_context,
     sinusoidal,
     tracing,
     zero_init_mlp,
@@ -37,14 +39,14 @@ from .layers import (
 class BlockContext:
     """What one block's call needs besides the action tokens, fixed over the DDIM steps of a chunk: its
     weights in the layout its matmuls take ([in, out]) and its two cross-attentions folded over their
-    contexts (`layers.FixedContext`)."""
+    contexts (`layers.shared_context`)."""
 
     qkv: tuple[torch.Tensor, torch.Tensor]  # self-attention Q, K, V side by side: [dim, 3 dim], [3 dim]
     out: torch.Tensor  # self-attention output projection [dim, dim]
     ffn_in: torch.Tensor  # [dim, hidden]
     ffn_out: torch.Tensor  # [hidden, dim]
-    ego: FixedContext
-    world: FixedContext | None
+    ego: FixedContext | ProjectedContext
+    world: FixedContext | ProjectedContext | None
 
 
 @dataclass
@@ -73,13 +75,13 @@ class DiTBlock(nn.Module):
 
     def context(self, c_ego: torch.Tensor, c_world: torch.Tensor) -> BlockContext:
         """The block's `BlockContext` for the (already projected) contexts [B, N, dim]."""
-        world = FixedContext.of(self.world_attn, c_world) if self.world_cond else None
+        world = shared_context(self.world_attn, c_world) if self.world_cond else None
         return BlockContext(
             self.self_attn.qkv_weight_t(),
             self.self_attn.out.weight_t(),
             self.ffn.input_layer.weight_t(),
             self.ffn.output_layer.weight_t(),
-            FixedContext.of(self.ego_attn, c_ego),
+            shared_context(self.ego_attn, c_ego),
             world,
         )
 
@@ -158,7 +160,7 @@ class ActionDenoiser(nn.Module):
         """The global condition added to every action token [B, 1, dim], or None without one."""
         if self.goal is None or goal is None:
             return None
-        g = self.goal(goal)  # [B, dim]
+        g = self.goal(goal.to(self.pos.dtype))  # [B, dim]
         if goal_keep is not None:
             g = g * goal_keep.to(g.dtype)[:, None]
         return g[:, None, :]
@@ -174,7 +176,7 @@ class ActionDenoiser(nn.Module):
     ) -> torch.Tensor:
         """goal [B, goal_dim] (only with goal_dim > 0; None = absent); goal_keep [B] in {0, 1}: 0 drops
         the goal for that sample (condition dropout, and the unconditional branch of guidance)."""
-        t_emb = self.t_mlp(sinusoidal(k, self.dim))[:, None, :]  # [B, 1, dim]
+        t_emb = self.t_mlp(sinusoidal(k, self.dim).to(self.pos.dtype))[:, None, :]  # [B, 1, dim]
         x = self.inp(a_k) + self.pos + t_emb  # [B, T, dim]
         g = self.goal_term(goal, goal_keep)
         if g is not None:
@@ -201,7 +203,7 @@ class ActionDenoiser(nn.Module):
 
     def time_embedding(self, k: torch.Tensor) -> torch.Tensor:
         """Diffusion steps k [N] -> their embeddings [N, dim]."""
-        return self.t_mlp(sinusoidal(k, self.dim))
+        return self.t_mlp(sinusoidal(k, self.dim).to(self.pos.dtype))
 
     def denoise(self, a_k: torch.Tensor, t_emb: torch.Tensor, ctx: DenoiserContext) -> torch.Tensor:
         """`forward` from `prepare`'s context: a_k [B, T, A], t_emb [B, dim] (or [1, dim]: one k for all)."""

@@ -42,7 +42,8 @@ class ViT(nn.Module):
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, img: torch.Tensor) -> torch.Tensor:
-        x = self.patch((img - self.mean) / self.std).flatten(2).transpose(1, 2) + self.pos
+        pixels = ((img.float() - self.mean) / self.std).to(self.patch.weight.dtype)  # normalised in float32
+        x = self.patch(pixels).flatten(2).transpose(1, 2) + self.pos
         for b in self.blocks:
             x = b(x)
         return self.norm(x)

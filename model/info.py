@@ -110,7 +110,11 @@ def describe(
         cfg = cfg.with_ablations(ablations)
     device = "meta" if cfg.preset != "tiny" else "cpu"
     with torch.device(device):
-        model = AtlasVLA(cfg)
+        model = AtlasVLA(cfg, pretrained=False)
+    if cfg.openvla_weights:  # the folder's tensors checked against the model by name and shape, none read
+        from .openvla import load_openvla_weights
+
+        load_openvla_weights(model, cfg.openvla_weights, device="meta")
     params = count_parameters(model)
     out: dict[str, Any] = {
         "preset": cfg.preset,

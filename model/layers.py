@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import contextlib
 import math
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TypeVar
 
@@ -57,23 +56,11 @@ def derived(owner: nn.Module, name: str, sources: tuple[torch.Tensor, ...], make
 PRECISIONS: dict[str, torch.dtype] = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 
 
-@contextlib.contextmanager
-def reduced_precision(dtype: torch.dtype, device_type: str = "cpu") -> Iterator[None]:
-    """Inside: matmuls, convolutions and attention on `device_type` run in `dtype` (torch.autocast) unless it
-    is float32 (then a no-op). On the CPU `Linear` and `Attention` multiply by kept copies of their weights in
-    that dtype."""
-    if dtype == torch.float32:
-        yield
-        return
-    with torch.autocast(device_type, dtype=dtype):
-        yield
-
-
-def _autocast_dtype(x: torch.Tensor) -> torch.dtype | None:
-    """The CPU autocast dtype in effect for x's device, or None (off, or another device)."""
-    if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
-        return torch.get_autocast_dtype("cpu")
-    return None
+def kept_copies(w: torch.Tensor) -> bool:
+    """Whether the inference kernels keep re-laid-out copies of weight w (`Linear.weight_t`, the packed Q/K/V
+    of `Attention.qkv_weight_t`): in `fast_inference` and for float32 weights only. Those copies pay on the
+    small float32 `tiny` model; a model served in bfloat16 (the 8.95 B `paper`) keeps ONE copy of its weights."""
+    return fast_inference(w) and w.dtype == torch.float32
 
 
 def addmm_rows(x: torch.Tensor, wt: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
@@ -88,12 +75,9 @@ class Linear(nn.Linear):
     transposed copy of its weight, the layout the CPU GEMM runs fastest with on few rows."""
 
     def weight_t(self) -> torch.Tensor:
-        """The weight as [in, out]: the kept contiguous copy in `fast_inference`, else a transposed view."""
-        if not fast_inference(self.weight):
+        """The weight as [in, out]: the kept contiguous copy where `kept_copies`, else a transposed view."""
+        if not kept_copies(self.weight):
             return self.weight.t()
-        amp = _autocast_dtype(self.weight)
-        if amp is not None:  # under `reduced_precision`: a kept copy in that dtype, not a cast per call
-            return derived(self, "_weight_t_amp", (self.weight,), lambda: self.weight.t().to(amp).contiguous())
         return derived(self, "_weight_t", (self.weight,), lambda: self.weight.t().contiguous())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -103,6 +87,7 @@ class Linear(nn.Linear):
 
 
 GELU_C = 2.0 * math.sqrt(2.0 / math.pi)
+FOLD_MAX_RATIO = 4  # `Attention.folds_cheaply`
 
 
 def gelu_tanh(x: torch.Tensor) -> torch.Tensor:
@@ -169,17 +154,9 @@ class Attention(nn.Module):
             w, b = stack()
             return w.contiguous(), b
 
-        if not fast_inference(q.weight):
+        if not kept_copies(q.weight):
             return stack()
         sources = (q.weight, k.weight, v.weight, q.bias, k.bias, v.bias)
-        amp = _autocast_dtype(q.weight)
-        if amp is not None:  # under `reduced_precision`
-
-            def packed_amp() -> tuple[torch.Tensor, torch.Tensor]:
-                w, b = stack()
-                return w.to(amp).contiguous(), b.to(amp)
-
-            return derived(self, "_qkv_t_amp", sources, packed_amp)
         return derived(self, "_qkv_t", sources, packed)
 
     def context_folding(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -216,6 +193,13 @@ class Attention(nn.Module):
             return w.to(q.weight.dtype), b.to(q.weight.dtype)
 
         return derived(self, "_context_folding", (q.weight, k.weight, v.weight, o.weight, q.bias, k.bias, v.bias), fold)
+
+    def folds_cheaply(self) -> bool:
+        """Whether `context_folding`'s weight ([Dc, 2 h D + h]) is at most FOLD_MAX_RATIO x the K, V, Q and
+        out projections' ([Dc, 2 D] + [D, 2 D]): `tiny`'s 4 heads of 128 fold at 2x, the `paper` DiT's 16 heads
+        of 1024 would at 8x (1.9 GB over its 14 blocks), so there `ProjectedContext` serves instead."""
+        D, Dc, h = self.q.weight.shape[0], self.k.weight.shape[1], self.heads
+        return Dc * (2 * h * D + h) <= FOLD_MAX_RATIO * (2 * Dc * D + 2 * D * D)
 
     def self_attend(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Self-attention of x [B, L, D] -> [B, L, D]."""
@@ -304,6 +288,39 @@ class FixedContext:
         s = torch.baddbmm(self.scores_b, self.scores_w, x.transpose(1, 2))  # [B, heads * N, Lq]
         p = s.view(B, self.heads, -1, Lq).softmax(2).view(B, -1, Lq)
         return torch.baddbmm(self.bias, p.transpose(1, 2), self.values)
+
+
+@dataclass
+class ProjectedContext:
+    """An `Attention` over a context that many calls share, its keys and values projected once: what
+    `FixedContext` does for wide attentions, where folding would outweigh the projections (`folds_cheaply`).
+    The same function: softmax(q K_h^T / sqrt(dh)) V_h per head, then the output projection."""
+
+    attn: Attention
+    k: torch.Tensor  # [B, heads, N, dh]
+    v: torch.Tensor  # [B, heads, N, dh]
+
+    @staticmethod
+    def of(attn: Attention, ctx: torch.Tensor) -> "ProjectedContext":
+        """attn's keys and values of the context ctx [B, N, Dc]."""
+        B, N, _ = ctx.shape
+        h, D = attn.heads, attn.q.weight.shape[0]
+        k, v = (p(ctx).view(B, N, h, D // h).transpose(1, 2) for p in (attn.k, attn.v))
+        return ProjectedContext(attn, k, v)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """Queries x [B, Lq, D] -> the attention's output [B, Lq, D]."""
+        B, Lq, D = x.shape
+        h = self.attn.heads
+        q = self.attn.q(x).view(B, Lq, h, D // h).transpose(1, 2)
+        y = F.scaled_dot_product_attention(q, self.k, self.v)
+        return self.attn.out(y.transpose(1, 2).reshape(B, Lq, D))
+
+
+def shared_context(attn: Attention, ctx: torch.Tensor) -> "FixedContext | ProjectedContext":
+    """attn over a context ctx [B, N, Dc] that many calls share: folded (`FixedContext`) where that is cheap,
+    else with its keys and values projected once (`ProjectedContext`)."""
+    return FixedContext.of(attn, ctx) if attn.folds_cheaply() else ProjectedContext.of(attn, ctx)
 
 
 def zero_init_mlp(n_in: int, hidden: int, n_out: int, act: nn.Module) -> nn.Sequential:

@@ -14,13 +14,14 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from . import loading
 from .backbone import build_backbone
 from .config import AtlasConfig
 from .dit import ActionDenoiser
 from .ego_memory import EgoBank, consolidate, empty_ego_bank
 from .encoders import DepthHead, SpatialKeypoints3D, build_vis_proj, build_vision, depth_confidence_loss
 from .geometry import back_project, camera_extrinsics, patch_centres, patch_depth, sensor_confidence
-from .layers import Linear, fourier3d, reduced_precision, sinusoidal, zero_init_mlp
+from .layers import Linear, fourier3d, sinusoidal, zero_init_mlp
 from .retrieval import MemoryRetrieval
 from .scheduler import DDIMScheduler
 from .world_memory import WorldMemory, empty_world_memory, update_world_memory
@@ -77,28 +78,50 @@ class Percept:
     aux: dict[str, torch.Tensor]  # auxiliary training losses (depth head)
 
 
+# Stored and run in AtlasVLA.compute_dtype (bfloat16 when served so): the vision towers, the projector, the LLM,
+# both retrievals and the DiT. The rest (depth head, position / time / proprio embeddings, queries and null
+# conditions, keypoint stem, subgoal head) is small and stays float32, as do all buffers and both memories.
+COMPUTE_MODULES: tuple[str, ...] = ("vision", "vis_proj", "backbone", "ego_retrieval", "world_retrieval", "denoiser")
+
+
+def cast_parameters(module: nn.Module, dtype: torch.dtype) -> None:
+    """Replace each floating parameter of `module` by its cast to `dtype`, one at a time (the old one is freed
+    before the next is made), leaving buffers as they are. Meta parameters stay meta, in the new dtype."""
+    for m in module.modules():
+        for name, p in list(m._parameters.items()):
+            if p is not None and p.is_floating_point() and p.dtype != dtype:
+                m._parameters[name] = nn.Parameter(p.detach().to(dtype), requires_grad=p.requires_grad)
+
+
 class AtlasVLA(nn.Module):
     """The whole network; `observe` is one observation step, `sample` the action chunk (DDIM + CFG)."""
 
     uv: torch.Tensor  # buffer [P, 2]: pixel centres of the patches
     vision: nn.Module
-    # float32, or bfloat16 for the perception parts at inference (`perception_precision`; a serving setting,
-    # not part of the checkpoint)
-    inference_dtype: torch.dtype = torch.float32
+    # The precision of the COMPUTE_MODULES' weights and arithmetic (`set_compute_dtype`): float32, or bfloat16
+    # with one copy of their weights in bfloat16; everything else stays float32 (docs/model.md, "Precision").
+    compute_dtype: torch.dtype = torch.float32
 
-    def __init__(self, cfg: AtlasConfig) -> None:
+    def __init__(self, cfg: AtlasConfig, pretrained: bool = True) -> None:
+        """pretrained: load `cfg.openvla_weights` now (float32, on the CPU); False leaves OpenVLA's parts on the
+        meta device for `loading.build_network` to load in the served dtype and device."""
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
-        if cfg.vision_weights:  # paper: pretrained, frozen
-            from .hf_adapters import AdapterError, PretrainedDualVision
 
-            self.vision = PretrainedDualVision(cfg.vision_weights)
-            if self.vision.out_dim != cfg.vision_dim:
-                raise AdapterError(f"vision_dim is {cfg.vision_dim} but the weights give {self.vision.out_dim}")
-        else:
-            self.vision = build_vision(cfg)
-        self.vis_proj = build_vis_proj(cfg)  # X_t -> m_t features
+        def from_files() -> contextlib.AbstractContextManager[None]:  # OpenVLA's parts: their weights come from files
+            return loading.parameters_on_meta() if cfg.openvla_weights else contextlib.nullcontext()
+
+        with from_files():
+            if cfg.vision_weights:  # paper: pretrained, frozen
+                from .hf_adapters import AdapterError, PretrainedDualVision
+
+                self.vision = PretrainedDualVision(cfg.vision_weights)
+                if self.vision.out_dim != cfg.vision_dim:
+                    raise AdapterError(f"vision_dim is {cfg.vision_dim} but the weights give {self.vision.out_dim}")
+            else:
+                self.vision = build_vision(cfg)
+            self.vis_proj = build_vis_proj(cfg)  # X_t -> m_t features
         self.depth_head = DepthHead(
             cfg.vision_dim, cfg.grid, confidence="error" if cfg.depth_conf_loss_weight > 0 else "sigmoid"
         )
@@ -111,12 +134,13 @@ class AtlasVLA(nn.Module):
         self.e_spatial = nn.Sequential(Linear(pe_in, d), nn.GELU(), Linear(d, d))  # E_spatial (MLP)
         self.e_temporal = nn.Sequential(Linear(d, d), nn.GELU(), Linear(d, d))  # E_temporal (MLP)
         self.proprio = nn.Sequential(Linear(10, d), nn.GELU(), Linear(d, d))
-        self.backbone = build_backbone(cfg)
+        with from_files():
+            self.backbone = build_backbone(cfg)
         if cfg.backbone_weights:
             from .backbone import load_llama_weights
 
             load_llama_weights(self.backbone, cfg.backbone_weights)
-        if cfg.openvla_weights:  # towers, projector (vis_proj) and LLM from OpenVLA's release, strictly
+        if cfg.openvla_weights and pretrained:  # towers, projector (vis_proj) and LLM from OpenVLA's release
             from .openvla import load_openvla_weights
 
             load_openvla_weights(self, cfg.openvla_weights)
@@ -150,12 +174,15 @@ class AtlasVLA(nn.Module):
         self.register_buffer("uv", patch_centres(cfg.grid, cfg.patch_size), persistent=False)
 
     # ---- precision -----------------------------------------------------------------------------
-    def perception_precision(self) -> contextlib.AbstractContextManager[None]:
-        """Where the vision encoder and the backbone run in `inference_dtype` (at inference; geometry, both
-        memories, the retrievals and the action expert stay float32)."""
-        if self.training or self.inference_dtype == torch.float32:
-            return contextlib.nullcontext()
-        return reduced_precision(self.inference_dtype, self.uv.device.type)
+    def set_compute_dtype(self, dtype: torch.dtype) -> "AtlasVLA":
+        """Store and run the COMPUTE_MODULES' parameters in `dtype` (one copy: each parameter is replaced by
+        its cast); buffers (patch centres, pixel normalisation) and every other module stay float32, and so do
+        camera geometry, back-projection and both memories' state and updates. float32 -> bfloat16 rounds the
+        weights: going back to float32 does not restore the bits."""
+        for name in COMPUTE_MODULES:
+            cast_parameters(getattr(self, name), dtype)
+        self.compute_dtype = dtype
+        return self
 
     # ---- state -------------------------------------------------------------------------------
     def empty_memory(self, batch: int, device: torch.device | str = "cpu") -> MemoryState:
@@ -225,9 +252,9 @@ class AtlasVLA(nn.Module):
         the ONNX export traces this form, so one graph serves batches with and without sensor depth)."""
         c = self.cfg
         B = b.image.shape[0]
-        with self.perception_precision():
-            X = self.vision(b.image).float()  # X_t [B, P, Dv]
-        m = self.vis_proj(X)  # m_t features [B, P, d]
+        dt = self.compute_dtype  # the COMPUTE_MODULES' inputs are cast to it, their outputs back to float32
+        X = self.vision(b.image).float()  # X_t [B, P, Dv] (the encoder normalises pixels in float32, then casts)
+        m = self.vis_proj(X.to(dt)).float()  # m_t features [B, P, d]
 
         # depth D_t and confidence c_t per patch: sensor if sent, else the estimator. At inference the
         # estimator only runs when some episode sent no depth (training always runs it for its aux loss).
@@ -273,9 +300,10 @@ class AtlasVLA(nn.Module):
             rel = ((kp - b.ee_pose[:, None, :3, 3]) / 0.1).flatten(1).float()  # decimetres from the hand
             q = q + self.kp_to_queries(rel).view(B, c.ego_queries, -1)  # into the backbone (Eq. 6)
             kp_cond = self.kp_to_cond(rel).view(B, c.ego_queries, -1)  # and straight into C_ego
-        with self.perception_precision():
-            z_ego = self.backbone(b.text_ids, b.text_mask, m, None if c.no_world else m_hat, prop, q)  # Eq. 6
-        return Percept(m_hat, pts, pconf, e_t, z_ego.float(), kp_cond, aux)
+        world_in = None if c.no_world else m_hat.to(dt)
+        prop_in = None if prop is None else prop.to(dt)
+        z_ego = self.backbone(b.text_ids, b.text_mask, m.to(dt), world_in, prop_in, q.to(dt)).float()  # Eq. 6
+        return Percept(m_hat, pts, pconf, e_t, z_ego, kp_cond, aux)
 
     def _retrieve(
         self,
@@ -287,21 +315,24 @@ class AtlasVLA(nn.Module):
         kp_cond: torch.Tensor | None,
     ) -> Conditions:
         """C_ego (Eq. 8) from Z_ego [n, N, d] and the bank, C_world (Eq. 9) from C_ego and the world memory."""
-        c = self.cfg
+        c, dt = self.cfg, self.compute_dtype  # both memories are float32; the retrievals read them in dt
         n = z_ego.shape[0]
         if c.no_ego:  # w/o ego memory: no bank
-            c_ego = self.ego_retrieval(z_ego, entry, torch.ones(entry.shape[:2], dtype=torch.bool, device=entry.device))
+            ones = torch.ones(entry.shape[:2], dtype=torch.bool, device=entry.device)
+            c_ego = self.ego_retrieval(z_ego.to(dt), entry.to(dt), ones).float()
         else:
             L, N = ego.length, c.ego_queries
             c_ego = self.ego_retrieval(
-                z_ego, ego.entries.flatten(1, 2), ego.valid()[:, :, None].expand(n, L, N).reshape(n, L * N)
-            )  # Eq. 8
+                z_ego.to(dt),
+                ego.entries.flatten(1, 2).to(dt),
+                ego.valid()[:, :, None].expand(n, L, N).reshape(n, L * N),
+            ).float()  # Eq. 8
         if kp_cond is not None:
             c_ego = c_ego + kp_cond
         if c.no_world:
             c_world = self.null_world[None].expand(n, -1, -1)
         else:
-            c_world = self.world_retrieval(c_ego, world_feat, world_occupied)  # Eq. 9
+            c_world = self.world_retrieval(c_ego.to(dt), world_feat.to(dt), world_occupied).float()  # Eq. 9
         return Conditions(c_ego, c_world)
 
     def forward(
@@ -453,11 +484,12 @@ class AtlasVLA(nn.Module):
             c_ego, c_world = cond.ego, cond.world
         timesteps = sched.timesteps.tolist()
         if isinstance(self.denoiser, ActionDenoiser):  # the conditions' share, once per chunk (traced too)
-            ctx = self.denoiser.prepare(c_ego, c_world, goal, keep)
+            dt = self.compute_dtype  # the denoiser runs in it; the DDIM update (scheduler) stays float32
+            ctx = self.denoiser.prepare(c_ego.to(dt), c_world.to(dt), goal, keep)
             t_emb = self.denoiser.time_embedding(sched.timesteps.to(noise.device))  # [steps, dim]
 
             def denoise(x: torch.Tensor, i: int, k: int) -> torch.Tensor:
-                return self.denoiser.denoise(x, t_emb[i : i + 1], ctx)
+                return self.denoiser.denoise(x.to(dt), t_emb[i : i + 1], ctx).float()
 
         else:  # a stand-in with only the call signature (e.g. an ONNX Runtime session)
 

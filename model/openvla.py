@@ -48,6 +48,12 @@ SIGLIP_ID = "vit_so400m_patch14_siglip_224"
 ARCH = "no-align+fused-gelu-mlp"
 INDEX = "model.safetensors.index.json"
 SINGLE = "model.safetensors"
+# An AtlasVLA checkpoint's record of the OpenVLA folder it was built from (`write_record`): the release's
+# config.json and tokenizer files and this file (the towers' and the LLM's sizes), no weights: a trained
+# checkpoint holds all of those itself and loads without the OpenVLA folder.
+RECORD = "layout.json"
+TOKENIZER_FILES = ("tokenizer.json", "tokenizer.model", "tokenizer_config.json", "special_tokens_map.json")
+TOKENIZER_FILES += ("added_tokens.json",)
 
 # The release's tvf_normalize_params: ImageNet's mean / std rounded to bfloat16 (the converter ran with bf16 as
 # the default dtype), which OpenVLA's processor normalises with; SigLIP's 0.5 is exact in bfloat16.
@@ -240,7 +246,9 @@ class OpenVLAVision(nn.Module):
         return torch.cat([self.featurizer(dino), self.fused_featurizer(siglip)], dim=-1)
 
     def forward(self, img: torch.Tensor) -> torch.Tensor:
-        return self.features(self.preprocess(img))
+        """img [B, 3, S, S] in [0, 1] -> [B, 256, D]: resized and normalised in float32, then the towers in
+        their weights' dtype (as OpenVLA's processor output is cast to the model's)."""
+        return self.features(self.preprocess(img.float()).to(self.featurizer.pos_embed.dtype))
 
 
 class OpenVLAProjector(nn.Module):
@@ -482,6 +490,8 @@ def read_folder(folder: str | Path) -> OpenVLAFolder:
     if llm.rope_theta != 10000.0:
         unsupported["rope_theta"] = llm.rope_theta
     _need(not unsupported, folder, f"text_config fields this LLaMA-2 backbone does not implement: {unsupported}")
+    if (folder / RECORD).is_file() and not (folder / INDEX).is_file() and not (folder / SINGLE).is_file():
+        return _read_record(folder, cfg, llm, int(sizes[0]))
     files, shapes = _shard_headers(folder)
     towers = (
         _tower_spec(DINO_ID, "featurizer", shapes, folder),
@@ -503,6 +513,37 @@ def read_folder(folder: str | Path) -> OpenVLAFolder:
             f"wrong shape {bad[:8]}" + (f" (of {len(missing)}, {len(unexpected)}, {len(bad)})" if len(inv) > 8 else "")
         )
     return out
+
+
+def _read_record(folder: Path, cfg: dict[str, Any], llm: LlmSpec, image_size: int) -> OpenVLAFolder:
+    """A checkpoint's record (`write_record`) as an OpenVLAFolder without weights (files empty)."""
+    data = _read_json(folder / RECORD)
+    try:
+        towers = tuple(TowerSpec(**{**t, "mean": tuple(t["mean"]), "std": tuple(t["std"])}) for t in data["towers"])
+        recorded = LlmSpec(**data["llm"])
+    except (KeyError, TypeError) as e:
+        raise AdapterError(f"{folder / RECORD}: not a record of an OpenVLA layout: {e}") from e
+    _need(len(towers) == 2, folder, f"{RECORD} records {len(towers)} towers, not 2")
+    _need(recorded == llm, folder, f"{RECORD} records {recorded}, config.json's text_config gives {llm}")
+    inv, _ = inventory((towers[0], towers[1]), llm)
+    max_length = int(cfg.get("llm_max_length", 2048))
+    return OpenVLAFolder(folder, cfg, {}, inv, (towers[0], towers[1]), llm, image_size, max_length)
+
+
+def write_record(ov: OpenVLAFolder, dst: str | Path) -> Path:
+    """Write `ov`'s record into the folder dst: its config.json, its tokenizer files and RECORD (the towers'
+    and the LLM's sizes), so that a checkpoint built from it builds and tokenizes without it."""
+    import shutil
+    from dataclasses import asdict
+
+    dst = Path(dst)
+    dst.mkdir(parents=True, exist_ok=True)
+    for name in ("config.json",) + TOKENIZER_FILES:
+        if (ov.path / name).is_file():
+            shutil.copyfile(ov.path / name, dst / name)
+    record = {"towers": [asdict(t) for t in ov.towers], "llm": asdict(ov.llm)}
+    (dst / RECORD).write_text(json.dumps(record, indent=2) + "\n")
+    return dst
 
 
 def check_fits(cfg: AtlasConfig, ov: OpenVLAFolder) -> None:
@@ -543,22 +584,33 @@ def towers_for(cfg: AtlasConfig) -> tuple[TowerSpec, TowerSpec]:
     return ov.towers
 
 
-def load_openvla_weights(model: nn.Module, folder: str | Path) -> dict[str, list[str]]:
-    """Copy an OpenVLA folder's tensors into an AtlasVLA (`vision`, `vis_proj`, `backbone`), strictly.
+def load_openvla_weights(
+    model: nn.Module, folder: str | Path, device: torch.device | str | None = None
+) -> dict[str, list[str]]:
+    """Load an OpenVLA folder's tensors into an AtlasVLA (`vision`, `vis_proj`, `backbone`), strictly.
 
-    Every published tensor is either copied or one of the checked-and-skipped `UNUSED` ones, and every
-    parameter of those three modules receives one; dtypes are converted to the model's. Returns
-    {"loaded": AtlasVLA names, "skipped": published names}. On the meta device (parameter counting) the
-    check runs and nothing is copied."""
-    from safetensors import safe_open
+    Every published tensor is either loaded or one of the checked-and-skipped `UNUSED` ones, and every
+    parameter of those three modules receives one. A parameter on the meta device (`loading.parameters_on_meta`)
+    is replaced by the tensor read from its shard straight into that parameter's dtype on `device` (default:
+    the CPU): shard by shard, one tensor at a time, never a second copy. A real parameter is copied into, as
+    its dtype. Returns {"loaded": AtlasVLA names, "skipped": published names}. A model whose parameters are
+    all meta and `device` "meta" (parameter counting) is checked and nothing is read."""
+    from .loading import assign
+    from .safetensors_io import SafetensorsError, read_header, read_tensors
 
     ov = read_folder(folder)
     cfg = getattr(model, "cfg", None)
     if isinstance(cfg, AtlasConfig):
         check_fits(cfg, ov)
+    if not ov.files and (device is None or torch.device(device).type != "meta"):
+        raise AdapterError(f"{ov.path} holds no weights: it is a checkpoint's record of its OpenVLA layout")
     inv, unused = ov.inventory()
     used = {k: our_name(k) for k in inv if k not in unused}
-    own = {k: v for k, v in model.state_dict().items() if k.split(".")[0] in ("vision", "vis_proj", "backbone")}
+    own = {
+        k: v
+        for k, v in model.state_dict(keep_vars=True).items()
+        if k.split(".")[0] in ("vision", "vis_proj", "backbone")
+    }
     not_given = sorted(set(own) - set(used.values()))
     not_taken = sorted(v for v in used.values() if v not in own)
     wrong = [f"{v}: {tuple(own[v].shape)} != {inv[k]}" for k, v in used.items() if v in own and own[v].shape != inv[k]]
@@ -568,15 +620,22 @@ def load_openvla_weights(model: nn.Module, folder: str | Path) -> dict[str, list
             f"tensors the model has no place for {not_taken[:8]}, wrong shape {wrong[:8]}"
         )
     result = {"loaded": sorted(used.values()), "skipped": sorted(unused)}
-    if any(v.is_meta for v in own.values()):
+    if device is not None and torch.device(device).type == "meta":
         return result
-    by_file: dict[str, list[str]] = {}
+    target = torch.device(device or "cpu")
+    by_file: dict[str, dict[str, torch.dtype | None]] = {}
     for k in used:
-        by_file.setdefault(ov.files[k], []).append(k)
+        by_file.setdefault(ov.files[k], {})[k] = own[used[k]].dtype
     with torch.no_grad():
-        for name, keys in sorted(by_file.items()):
-            with safe_open(str(ov.path / name), framework="pt") as f:
-                for k in keys:
+        for name, wanted in sorted(by_file.items()):
+            try:
+                header = read_header(ov.path / name)
+                for k, t in read_tensors(header, wanted, target):
                     dst = own[used[k]]
-                    dst.copy_(f.get_tensor(k).to(dst.dtype))
+                    if dst.is_meta:
+                        assign(model, used[k], t)
+                    else:
+                        dst.copy_(t)
+            except SafetensorsError as e:
+                raise AdapterError(str(e)) from e
     return result

@@ -27,6 +27,7 @@ import torch
 from .checkpoint import CheckpointError, load_weights, read_config, save_checkpoint
 from .config import INFERENCE_FIELDS, AtlasConfig, get_preset
 from .layers import PRECISIONS
+from .loading import build_network, empty_network
 from .network import AtlasVLA, MemoryState, StepBatch
 from .normalize import ACTION_NAMES, ActionStats
 from .preprocess import intrinsics_matrix, preprocess_frames
@@ -144,6 +145,12 @@ class StepOutput:
     model_ms: float
 
 
+def _dtype(precision: str) -> torch.dtype:
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {precision!r}")
+    return PRECISIONS[precision]
+
+
 def noise_for(seed: int, step: int, shape: tuple[int, ...]) -> torch.Tensor:
     """Initial DDIM noise of one episode's step, independent of batching."""
     g = torch.Generator().manual_seed((int(seed) * 1_000_003 + int(step) * 7919) % (2**63 - 1))
@@ -191,14 +198,24 @@ class AtlasPolicy:
     # ---- construction --------------------------------------------------------------------------
     @classmethod
     def from_config(
-        cls, cfg: AtlasConfig, stats: ActionStats | None = None, seed: int = 0, device: str = "cpu"
+        cls,
+        cfg: AtlasConfig,
+        stats: ActionStats | None = None,
+        seed: int = 0,
+        device: str = "cpu",
+        precision: str = "float32",
     ) -> "AtlasPolicy":
-        torch.manual_seed(seed)
-        return cls(AtlasVLA(cfg), stats or ActionStats.default(), f"untrained:{cfg.preset}:{seed}", device)
+        """An untrained policy (its modules initialised from `seed`), except what `cfg.openvla_weights` provides:
+        OpenVLA's towers, projector and LLM, read shard by shard straight into `precision` on `device`."""
+        model = build_network(cfg, _dtype(precision), device, seed)
+        return cls(model, stats or ActionStats.default(), f"untrained:{cfg.preset}:{seed}", device)
 
     @classmethod
-    def from_preset(cls, name: str = "tiny", seed: int = 0, device: str = "cpu", **overrides: Any) -> "AtlasPolicy":
-        return cls.from_config(get_preset(name, **overrides), seed=seed, device=device)
+    def from_preset(
+        cls, name: str = "tiny", seed: int = 0, device: str = "cpu", precision: str = "float32", **overrides: Any
+    ) -> "AtlasPolicy":
+        """`from_config` of a preset with config overrides, e.g. ("paper", openvla_weights="/models/openvla-7b")."""
+        return cls.from_config(get_preset(name, **overrides), seed=seed, device=device, precision=precision)
 
     @classmethod
     def from_checkpoint(
@@ -207,8 +224,11 @@ class AtlasPolicy:
         device: str = "cpu",
         ablations: list[str] | tuple[str, ...] = (),
         overrides: dict[str, Any] | None = None,
+        precision: str = "float32",
     ) -> "AtlasPolicy":
-        """overrides: new values of config fields that shape no weights (INFERENCE_FIELDS: `cfg_scale`,
+        """A trained checkpoint (one model.safetensors, or shards + index), each tensor read straight into its
+        place: the compute modules in `precision`, the rest float32, on `device`.
+        overrides: new values of config fields that shape no weights (INFERENCE_FIELDS: `cfg_scale`,
         `noise_scale`, `ddim_steps`, `ddim_spacing`, `execute_steps`); ValueError for any other field."""
         other = sorted(set(overrides or {}) - INFERENCE_FIELDS)
         if other:
@@ -218,8 +238,8 @@ class AtlasPolicy:
             cfg = cfg.with_ablations(list(ablations))
         if overrides:
             cfg = cfg.replace(**overrides)
-        model = AtlasVLA(cfg)
-        ckpt_id = load_weights(folder, model)
+        model = empty_network(cfg, _dtype(precision))  # every parameter on meta until its tensor is read
+        ckpt_id = load_weights(folder, model, device)
         return cls(model, stats, ckpt_id, device)
 
     @classmethod
@@ -231,15 +251,21 @@ class AtlasPolicy:
 
     @property
     def precision(self) -> str:
-        """The compute precision: "float32", or "bfloat16" (the vision encoder and backbone run in bfloat16
-        under autocast while geometry, both memories, the retrievals and the action expert stay float32)."""
-        return next(k for k, v in PRECISIONS.items() if v == self.model.inference_dtype)
+        """The compute precision: "float32", or "bfloat16" (the vision towers, projector, LLM, retrievals and
+        DiT store one bfloat16 copy of their weights and run in it; camera geometry, back-projection and both
+        memories stay float32: docs/model.md, "Precision")."""
+        return next(k for k, v in PRECISIONS.items() if v == self.model.compute_dtype)
 
     def set_precision(self, name: str) -> "AtlasPolicy":
-        if name not in PRECISIONS:
-            raise ValueError(f"precision must be one of {sorted(PRECISIONS)}, got {name!r}")
-        self.model.inference_dtype = PRECISIONS[name]
+        """Cast the compute modules' weights to `name` in place (bfloat16 -> float32 does not restore the bits
+        bfloat16 rounded away; load the checkpoint again for those)."""
+        self.model.set_compute_dtype(_dtype(name))
         return self
+
+    @property
+    def weight_bytes(self) -> int:
+        """Bytes of the model's parameters and buffers as held."""
+        return sum(t.numel() * t.element_size() for t in self.model.state_dict().values())
 
     def save(self, folder: str | Path, meta: dict[str, Any] | None = None) -> Path:
         return save_checkpoint(folder, self.model, self.config, self.stats, meta)

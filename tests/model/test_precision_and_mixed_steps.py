@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from atlasvla.model.policy import AtlasPolicy, PolicyState
+from atlasvla.model.network import COMPUTE_MODULES
+from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy, PolicyState
 
 from .conftest import make_obs, make_spec
 
@@ -25,18 +26,13 @@ def _warm(policy, seeds, steps=6):
     return state, [make_obs(rng, steps) for _ in seeds]
 
 
-def test_bfloat16_perception_keeps_the_geometry_exact_and_the_actions_close(policy):
+def test_bfloat16_keeps_the_geometry_and_memories_float32_and_the_actions_close(policy):
+    low_policy = AtlasPolicy.from_checkpoint(DEFAULT_CHECKPOINT, precision="bfloat16")
+    assert low_policy.precision == "bfloat16" and low_policy.checkpoint_id == policy.checkpoint_id
     state, obs = _warm(policy, (1, 2))
     with torch.inference_mode():
         ref = policy.step(state, obs)
-        try:
-            policy.set_precision("bfloat16")
-            assert policy.precision == "bfloat16"
-            low = policy.step(state, obs)
-        finally:
-            policy.set_precision("float32")
-        again = policy.step(state, obs)
-    np.testing.assert_array_equal(again.actions, ref.actions)  # switching back restores float32 exactly
+        low = low_policy.step(state, obs)
     w_ref, w_low = ref.state.memory.world, low.state.memory.world
     for name in ("key", "weight", "centroid", "anchored", "last_seen"):  # voxels, confidences, positions: float32
         assert torch.equal(getattr(w_ref, name), getattr(w_low, name)), name
@@ -45,6 +41,24 @@ def test_bfloat16_perception_keeps_the_geometry_exact_and_the_actions_close(poli
     assert 0 < rel < 0.05  # bfloat16 did run, and stayed close
     assert np.abs(low.actions - ref.actions).max() < 0.02
     assert not np.array_equal(low.actions, ref.actions)
+
+
+def test_bfloat16_stores_one_copy_of_the_compute_modules_weights_and_float32_elsewhere():
+    low = AtlasPolicy.from_checkpoint(DEFAULT_CHECKPOINT, precision="bfloat16")
+    m = low.model
+    for name, t in m.state_dict().items():
+        if not t.is_floating_point():
+            continue
+        want = torch.bfloat16 if name.split(".")[0] in COMPUTE_MODULES else torch.float32
+        assert t.dtype == want, name
+    assert m.uv.dtype == torch.float32  # buffers (patch centres) stay float32
+    state, obs = _warm(low, (1,), steps=2)
+    with torch.inference_mode():
+        low.step(state, obs)
+    kept = [n for n, mod in m.named_modules() if any(k in mod.__dict__ for k in ("_weight_t", "_qkv_t"))]
+    assert kept == [] or all(not n.startswith(COMPUTE_MODULES) for n in kept)  # no second copy of those weights
+    bytes_fp32 = AtlasPolicy.default().weight_bytes
+    assert low.weight_bytes < 0.6 * bytes_fp32
 
 
 def test_an_unknown_precision_is_refused(policy):
