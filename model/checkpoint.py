@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -112,20 +114,25 @@ def weight_files(folder: str | Path) -> list[Path]:
     raise CheckpointError(f"{folder} is not a checkpoint: missing {WEIGHTS} (or {INDEX} and its shards)")
 
 
-def write_shards(folder: Path, state: dict[str, torch.Tensor], shard_bytes: int, metadata: dict[str, str]) -> None:
-    """state as shards of at most shard_bytes (in state order; a larger tensor alone in its shard) + the index,
-    each written one tensor at a time (`safetensors_io.write_safetensors`); earlier weights are removed."""
-    from .safetensors_io import write_safetensors
-
+def _shard_groups(sizes: list[tuple[str, int]], shard_bytes: int) -> list[list[str]]:
+    """Names in order, cut into groups of at most shard_bytes (a larger tensor alone in its group)."""
     groups: list[list[str]] = [[]]
     size = 0
-    for k, v in state.items():
-        n = v.numel() * v.element_size()
+    for k, n in sizes:
         if groups[-1] and size + n > shard_bytes:
             groups.append([])
             size = 0
         groups[-1].append(k)
         size += n
+    return groups
+
+
+def write_shards(folder: Path, state: dict[str, torch.Tensor], shard_bytes: int, metadata: dict[str, str]) -> None:
+    """state as shards of at most shard_bytes (in state order; a larger tensor alone in its shard) + the index,
+    each written one tensor at a time (`safetensors_io.write_safetensors`); earlier weights are removed."""
+    from .safetensors_io import write_safetensors
+
+    groups = _shard_groups([(k, v.numel() * v.element_size()) for k, v in state.items()], shard_bytes)
     old = set(shard_names(folder)) | ({WEIGHTS} if (folder / WEIGHTS).is_file() else set())
     weight_map: dict[str, str] = {}
     for i, keys in enumerate(groups, start=1):
@@ -278,22 +285,50 @@ def load_weights_for_finetuning(folder: str | Path, model: torch.nn.Module) -> l
     return sorted(set(own) - set(state))
 
 
+STORAGES = ("float16", "bfloat16", "float32", "as-stored")
+
+
+def storage_dtype(storage: str, name: str, dtype: torch.dtype) -> torch.dtype:
+    """The dtype tensor `name` (stored as `dtype`) is exported in: "float16" every float32 tensor in float16 (the
+    shipped `tiny`); "bfloat16" the compute modules' floating tensors in bfloat16, the rest as stored (the served
+    dtypes of `paper`); "float32" every floating tensor in float32; "as-stored" unchanged."""
+    from .network import COMPUTE_MODULES
+
+    if not dtype.is_floating_point or storage == "as-stored":
+        return dtype
+    if storage == "float16":
+        return torch.float16 if dtype == torch.float32 else dtype
+    if storage == "bfloat16":
+        return torch.bfloat16 if name.split(".")[0] in COMPUTE_MODULES else dtype
+    return torch.float32
+
+
 def export_checkpoint(
-    src: str | Path, dst: str | Path, half: bool = True, sampling: dict[str, Any] | None = None
+    src: str | Path,
+    dst: str | Path,
+    storage: str | None = None,
+    sampling: dict[str, Any] | None = None,
+    shard_bytes: int = SHARD_BYTES,
 ) -> Path:
-    """Copy a trained checkpoint for shipping: weights (float16 storage if `half`), config, stats,
-    meta, the loss curve and the conditioning probe log; never the optimizer state. `sampling`: new
-    values of inference-only config fields (INFERENCE_FIELDS: cfg_scale, noise_scale, ddim_steps,
-    ddim_spacing, execute_steps) written into the copy's config; CheckpointError on any other field
-    or an invalid value."""
+    """Copy a trained checkpoint for shipping: weights in `storage` (STORAGES; default "float16" for a
+    single-file checkpoint, "bfloat16" for a sharded one), config, stats, meta, the loss curve and the
+    conditioning probe log, the OpenVLA record of a paper checkpoint; never the optimizer state. A sharded
+    checkpoint is copied shard by shard, one tensor at a time, into shards of at most `shard_bytes`.
+    `sampling`: new values of inference-only config fields (INFERENCE_FIELDS: cfg_scale, noise_scale,
+    ddim_steps, ddim_spacing, execute_steps) written into the copy's config; CheckpointError on any other
+    field or an invalid value."""
     import shutil
 
-    from safetensors.torch import load_file, save_file
+    from .safetensors_io import SafetensorsError, read_header, read_tensors, write_safetensors
 
     src, dst = Path(src), Path(dst)
     cfg, _ = read_config(src)
     if dst.resolve() == src.resolve():
         raise CheckpointError(f"{dst} is the checkpoint itself: export into another folder")
+    sharded = bool(shard_names(src))
+    storage = storage or ("bfloat16" if sharded else "float16")
+    if storage not in STORAGES:
+        raise CheckpointError(f"storage must be one of {list(STORAGES)}, got {storage!r}")
     sampling = dict(sampling or {})
     other = sorted(set(sampling) - INFERENCE_FIELDS)
     if other:
@@ -303,13 +338,42 @@ def export_checkpoint(
     except (ConfigError, TypeError, ValueError) as e:
         raise CheckpointError(f"sampling options: {e}") from e
     dst.mkdir(parents=True, exist_ok=True)
-    state = load_file(str(src / WEIGHTS))
-    if half:
-        state = {k: v.half() if v.dtype == torch.float32 else v for k, v in state.items()}
-    save_file(state, str(dst / WEIGHTS), metadata={"format": "atlasvla", "storage": "float16" if half else "float32"})
+    meta = {"format": "atlasvla", "storage": storage}
+    try:
+        headers = [read_header(f) for f in weight_files(src)]
+        if not sharded:
+            h = headers[0]
+            state = {
+                k: t for k, t in read_tensors(h, {k: storage_dtype(storage, k, x.dtype) for k, x in h.entries.items()})
+            }
+            write_safetensors(dst / WEIGHTS, state, meta)
+        else:
+            entries = {k: x for h in headers for k, x in h.entries.items()}
+            out = {k: (storage_dtype(storage, k, x.dtype), x.shape) for k, x in entries.items()}
+            groups = _shard_groups(
+                [(k, math.prod(s) * torch.empty((), dtype=d).element_size()) for k, (d, s) in out.items()], shard_bytes
+            )
+            src_of = {k: h for h in headers for k in h.entries}
+            weight_map: dict[str, str] = {}
+            for i, keys in enumerate(groups, start=1):
+                name = f"model-{i:05d}-of-{len(groups):05d}.safetensors"
+
+                def tensors(keys: list[str] = keys) -> Iterator[tuple[str, torch.Tensor]]:
+                    for k in keys:  # one tensor in memory at a time
+                        yield from read_tensors(src_of[k], {k: out[k][0]})
+
+                write_safetensors(dst / name, tensors, meta, layout={k: out[k] for k in keys})
+                weight_map.update({k: name for k in keys})
+            total = sum(math.prod(s) * torch.empty((), dtype=d).element_size() for d, s in out.values())
+            index = {"metadata": {"total_size": total}, "weight_map": dict(sorted(weight_map.items()))}
+            (dst / INDEX).write_text(json.dumps(index, indent=2) + "\n")
+    except SafetensorsError as e:
+        raise CheckpointError(f"unreadable weights: {e}") from e
     for name in (CONFIG, NORM, META, "loss_curve.png", "losses.json", "probe.jsonl"):
         if (src / name).is_file():
             shutil.copyfile(src / name, dst / name)
+    if (src / RECORD_DIR).is_dir():
+        shutil.copytree(src / RECORD_DIR, dst / RECORD_DIR, dirs_exist_ok=True)
     if sampling:
         data = json.loads((src / CONFIG).read_text())  # the source's fields as written, these replaced
         data.update({k: getattr(new_cfg, k) for k in sampling})

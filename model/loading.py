@@ -7,9 +7,9 @@ A parameter a file provides is never initialised: the module that owns it is bui
 meta device (`parameters_on_meta`; buffers, all small, stay real), then each tensor is read from its shard
 straight into memory of the target dtype on the target device (`safetensors_io.read_tensors`) and assigned
 in place of the meta one (`assign`). AtlasVLA's own modules, when no file provides them (an untrained action
-head on OpenVLA's weights), are built for real under the seed, in float32 as their initialisers run, and cast
-to the compute dtype one parameter at a time before OpenVLA's weights arrive. Peak memory is thus the served
-weights plus the largest float32 module of ours, never a float32 copy of the whole model.
+head on OpenVLA's weights), are built for real under the seed, the compute ones (retrievals, DiT) made and
+initialised in the compute dtype (`default_dtype`). Peak memory is thus the served weights and the process
+itself, never a float32 copy of the model or of a part of it (measured: docs/research-log.md).
 """
 
 from __future__ import annotations
@@ -40,6 +40,18 @@ def parameters_on_meta() -> Iterator[None]:
         yield
     finally:
         nn.Module.register_parameter = original  # type: ignore[method-assign]
+
+
+@contextlib.contextmanager
+def default_dtype(dtype: torch.dtype) -> Iterator[None]:
+    """Inside, floating tensors made without a dtype (parameters and their initialisers) are `dtype`. For one
+    thread's construction: torch's default dtype is process-wide."""
+    before = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(before)
 
 
 def assign(model: nn.Module, name: str, value: torch.Tensor) -> None:
@@ -96,7 +108,7 @@ def build_network(
     from .network import AtlasVLA
 
     torch.manual_seed(seed)
-    model = AtlasVLA(cfg, pretrained=False)  # OpenVLA's parts (if any) on meta, ours real, float32
+    model = AtlasVLA(cfg, pretrained=False, dtype=dtype)  # OpenVLA's parts (if any) on meta, ours real
     model.set_compute_dtype(dtype)
     move_real(model, device)
     if cfg.openvla_weights:

@@ -102,9 +102,11 @@ class AtlasVLA(nn.Module):
     # with one copy of their weights in bfloat16; everything else stays float32 (docs/model.md, "Precision").
     compute_dtype: torch.dtype = torch.float32
 
-    def __init__(self, cfg: AtlasConfig, pretrained: bool = True) -> None:
+    def __init__(self, cfg: AtlasConfig, pretrained: bool = True, dtype: torch.dtype = torch.float32) -> None:
         """pretrained: load `cfg.openvla_weights` now (float32, on the CPU); False leaves OpenVLA's parts on the
-        meta device for `loading.build_network` to load in the served dtype and device."""
+        meta device for `loading.build_network` to load in the served dtype and device.
+        dtype: the dtype our own compute modules (retrievals, DiT) are made and initialised in (float32 for
+        training; `loading.build_network` passes the served one, so that no float32 copy of them is made)."""
         super().__init__()
         self.cfg = cfg
         d = cfg.d_model
@@ -151,21 +153,23 @@ class AtlasVLA(nn.Module):
             self.kp_to_queries = zero_init_mlp(3 * cfg.keypoints, d, cfg.ego_queries * d, nn.GELU())
             self.kp_to_cond = zero_init_mlp(3 * cfg.keypoints, d, cfg.ego_queries * d, nn.GELU())
         self.q_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)  # Q_ego [N, d]
-        self.ego_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.ego_retrieval_layers)  # Eq. 8
-        self.world_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.world_retrieval_layers)  # Eq. 9
+        with loading.default_dtype(dtype):  # our own compute modules, made and initialised in it
+            self.ego_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.ego_retrieval_layers)  # Eq. 8
+            self.world_retrieval = MemoryRetrieval(d, cfg.retrieval_heads, cfg.world_retrieval_layers)  # Eq. 9
         self.null_ego = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)  # learned null conditions
         self.null_world = nn.Parameter(torch.randn(cfg.ego_queries, d) * 0.02)
-        self.denoiser = ActionDenoiser(
-            cfg.action_dim,
-            cfg.chunk_len,
-            d,
-            cfg.dit_dim,
-            cfg.dit_depth,
-            cfg.dit_heads,
-            cfg.dit_ffn_mult,
-            world_cond=not cfg.no_world_cond,
-            goal_dim=3 if cfg.subgoal_cond else 0,
-        )
+        with loading.default_dtype(dtype):
+            self.denoiser = ActionDenoiser(
+                cfg.action_dim,
+                cfg.chunk_len,
+                d,
+                cfg.dit_dim,
+                cfg.dit_depth,
+                cfg.dit_heads,
+                cfg.dit_ffn_mult,
+                world_cond=not cfg.no_world_cond,
+                goal_dim=3 if cfg.subgoal_cond else 0,
+            )
         self.scheduler = DDIMScheduler(cfg.train_timesteps)
         self.subgoal_head = None  # ours (config.py): aux only
         if cfg.subgoal_loss_weight > 0:

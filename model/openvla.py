@@ -546,6 +546,22 @@ def write_record(ov: OpenVLAFolder, dst: str | Path) -> Path:
     return dst
 
 
+def folder_sizes(ov: OpenVLAFolder) -> dict[str, Any]:
+    """The config fields an OpenVLA folder fixes (those `check_fits` checks), read from it."""
+    llm = ov.llm
+    return {
+        "image_size": ov.image_size,
+        "patch_size": ov.towers[0].patch,
+        "vision_dim": sum(t.width for t in ov.towers),
+        "d_model": llm.hidden,
+        "backbone_depth": llm.layers,
+        "backbone_heads": llm.heads,
+        "backbone_ffn_mult": llm.intermediate / llm.hidden,
+        "vocab_size": llm.vocab,
+        "backbone_norm_eps": llm.rms_norm_eps,
+    }
+
+
 def check_fits(cfg: AtlasConfig, ov: OpenVLAFolder) -> None:
     """AdapterError listing every config field that disagrees with the folder's model."""
     llm, dv = ov.llm, sum(t.width for t in ov.towers)

@@ -214,7 +214,14 @@ class AtlasPolicy:
     def from_preset(
         cls, name: str = "tiny", seed: int = 0, device: str = "cpu", precision: str = "float32", **overrides: Any
     ) -> "AtlasPolicy":
-        """`from_config` of a preset with config overrides, e.g. ("paper", openvla_weights="/models/openvla-7b")."""
+        """`from_config` of a preset with config overrides, e.g. ("paper", openvla_weights="/models/openvla-7b").
+        With `openvla_weights`, the sizes the folder fixes (widths, depths, vocabulary: `openvla.folder_sizes`)
+        are read from it unless overridden, so a release of other depths loads too (checked: `check_fits`)."""
+        folder = overrides.get("openvla_weights")
+        if folder:
+            from .openvla import folder_sizes, read_folder
+
+            overrides = {**folder_sizes(read_folder(folder)), **overrides}
         return cls.from_config(get_preset(name, **overrides), seed=seed, device=device, precision=precision)
 
     @classmethod

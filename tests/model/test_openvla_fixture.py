@@ -4,7 +4,6 @@ in shards of at most 300 MB (~1.2 GB on tmp_path, removed after); the full-size 
 (names, shapes, shard cuts, index and headers) without writing 15 GB."""
 
 import hashlib
-import importlib.util
 import json
 import shutil
 import subprocess
@@ -46,14 +45,8 @@ def sha256(data: bytes) -> str:
 
 
 @pytest.fixture(scope="module")
-def fx():
-    spec = importlib.util.spec_from_file_location("openvla_fixture", ROOT / "benchmarks" / "openvla_fixture.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["openvla_fixture"] = module
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop("openvla_fixture", None)
+def fx(fixture_writer):
+    return fixture_writer
 
 
 @pytest.fixture(scope="module")
