@@ -12,15 +12,15 @@ For B episodes stepping together (--batch) and each variant of the DDIM loop (--
 - time per part: vision, depth, memory update (world + ego), backbone, retrieval (ego + world) and the DiT
   loop (`AtlasVLA.sample`), "other" is the rest of the step; measured in separate repeats with a device
   synchronisation around each part, so the parts add up to a slightly slower step than the plain one;
-- variants of the DDIM loop: `eager`, and `compiled`: the denoiser call of each DDIM step under torch.compile
-  (--compile-mode, default reduce-overhead: CUDA graphs), with its compile time (first step minus a timed
-  step) and its largest action difference from `eager` at the same step (the memories do not depend on the
-  actions, so both variants see the same states).
+- variants of the DDIM loop: `eager`, and `compiled`: `atlasvla serve --compile`'s `AtlasPolicy.compile`, the
+  denoiser call of each DDIM step under torch.compile (CUDA graphs on CUDA), with its compile time (first step
+  minus a timed step) and its largest action difference from `eager` at the same step (the memories do not
+  depend on the actions, so both variants see the same states). Every eager case runs before the first
+  compiled one.
 
-The network is built directly on the device in the chosen dtype (`build_policy`: nothing is allocated on
-the host first). In bf16 (`reduced_precision`) the weights are stored in bf16 and the step runs under
-autocast, except camera geometry (extrinsics, back-projection) and the memory updates: those run in
-float32, and the world memory and ego bank stay float32.
+The policy is the one `atlasvla serve` builds (`AtlasPolicy.from_config` / `from_preset` with `--openvla DIR`,
+`--precision`): in bfloat16 one copy of the compute modules' weights in bfloat16, camera geometry,
+back-projection and both memories in float32 (docs/model.md, "Precision"); no patches.
 
 The JSON (printed, and written to --json after every case, so an interrupted run keeps what it measured)
 has one row per (variant, batch); the target of issue 16 is <= 40 ms per step for one episode on one H100.
@@ -48,12 +48,10 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-import atlasvla.model.encoders as encoders_module  # noqa: E402
 import atlasvla.model.network as network_module  # noqa: E402
 from atlasvla.model.config import AtlasConfig, get_preset  # noqa: E402
 from atlasvla.model.info import count_parameters  # noqa: E402
 from atlasvla.model.network import AtlasVLA  # noqa: E402
-from atlasvla.model.normalize import ActionStats  # noqa: E402
 from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation, PolicyState, StepOutput  # noqa: E402
 from atlasvla_client.latency import latency_summary  # noqa: E402
 
@@ -74,11 +72,6 @@ FUNCTION_PARTS = {
     "depth": ("sensor_confidence", "patch_depth"),
     "memory": ("update_world_memory", "consolidate"),
 }
-# functions that run in float32 with autocast off under reduced precision: (module, names)
-FLOAT32_FUNCTIONS = (
-    (network_module, ("camera_extrinsics", "back_project", "update_world_memory", "consolidate")),
-    (encoders_module, ("back_project",)),
-)
 
 
 # ---- building -------------------------------------------------------------------------------------------
@@ -89,85 +82,17 @@ def meta_parameters(cfg: AtlasConfig) -> dict[str, int]:
     return count_parameters(model)
 
 
-@contextlib.contextmanager
-def default_dtype(dtype: torch.dtype) -> Iterator[None]:
-    old = torch.get_default_dtype()
-    torch.set_default_dtype(dtype)
-    try:
-        yield
-    finally:
-        torch.set_default_dtype(old)
-
-
-def build_policy(cfg: AtlasConfig, device: torch.device, dtype: torch.dtype, seed: int = 0) -> AtlasPolicy:
-    """`cfg`'s network with its own random initialisation, created directly on `device` with `dtype` as the
-    default dtype (so every parameter is in `dtype`; buffers the model creates with an explicit dtype keep it)."""
-    torch.manual_seed(seed)
-    with torch.device(device), default_dtype(dtype):
-        model = AtlasVLA(cfg)
-    return AtlasPolicy(model, ActionStats.default(), f"random:{cfg.preset}:{seed}", str(device))
-
-
-# ---- reduced precision ----------------------------------------------------------------------------------
-def _float32(x: Any) -> Any:
-    return x.float() if isinstance(x, torch.Tensor) and x.is_floating_point() else x
-
-
-def _in_float32(fn: Callable[..., Any], device_type: str) -> Callable[..., Any]:
-    @functools.wraps(fn)
-    def run(*args: Any, **kwargs: Any) -> Any:
-        with torch.autocast(device_type, enabled=False):
-            return fn(*[_float32(a) for a in args], **{k: _float32(v) for k, v in kwargs.items()})
-
-    return run
-
-
-def _norm_input_to_weight_dtype(module: torch.nn.LayerNorm, args: tuple[Any, ...]) -> tuple[Any, ...]:
-    """LayerNorm pre-hook: a float32 input (a memory read) to the weight's dtype (CPU layer_norm needs it)."""
-    dtype = module.weight.dtype
-    return tuple(a.to(dtype) if isinstance(a, torch.Tensor) and a.is_floating_point() else a for a in args)
-
-
-@contextlib.contextmanager
-def reduced_precision(model: torch.nn.Module, device: torch.device, dtype: torch.dtype) -> Iterator[None]:
-    """Steps of a model whose weights are in `dtype` (bf16): autocast to `dtype`; camera geometry and the
-    memory updates in float32 (FLOAT32_FUNCTIONS, inputs cast), so the memories stay float32. float32: nothing."""
-    if dtype == torch.float32:
-        yield
-        return
-    with contextlib.ExitStack() as stack:
-        for module, names in FLOAT32_FUNCTIONS:
-            for name in names:
-                fn = getattr(module, name)
-                setattr(module, name, _in_float32(fn, device.type))
-                stack.callback(setattr, module, name, fn)
-        for m in model.modules():
-            if isinstance(m, torch.nn.LayerNorm) and m.weight is not None:
-                stack.callback(m.register_forward_pre_hook(_norm_input_to_weight_dtype).remove)
-        stack.enter_context(torch.autocast(device.type, dtype=dtype))
-        yield
-
-
-# ---- DDIM-loop variants ---------------------------------------------------------------------------------
-@contextlib.contextmanager
-def compiled_denoiser(model: AtlasVLA, backend: str, mode: str | None) -> Iterator[str]:
-    """`model.sample` with the denoiser's per-step call (`denoise`, else `forward`) under torch.compile.
-    Each call starts a new CUDA-graph step and returns a copy, so no graph-owned output outlives the next call.
-    Yields the name of the compiled method."""
-    den = model.denoiser
-    name = "denoise" if hasattr(den, "denoise") else "forward"
-    fn = getattr(den, name)
-    compiled = torch.compile(fn, backend=backend, mode=mode if backend == "inductor" else None, dynamic=False)
-
-    def call(*args: Any, **kwargs: Any) -> torch.Tensor:
-        torch.compiler.cudagraph_mark_step_begin()
-        return compiled(*args, **kwargs).clone()
-
-    object.__setattr__(den, name, call)
-    try:
-        yield name
-    finally:
-        object.__delattr__(den, name)
+def build_policy(
+    cfg: AtlasConfig, device: torch.device, dtype: torch.dtype, seed: int = 0, openvla: str = ""
+) -> AtlasPolicy:
+    """The policy `atlasvla serve` builds for these settings: `cfg`'s network on `device` in `dtype`, OpenVLA's
+    weights from `openvla` when given, the rest from `seed`."""
+    precision = next(k for k, v in DTYPES.items() if v == dtype)
+    if openvla:
+        return AtlasPolicy.from_preset(
+            cfg.preset, seed=seed, device=str(device), precision=precision, openvla_weights=openvla
+        )
+    return AtlasPolicy.from_config(cfg, seed=seed, device=str(device), precision=precision)
 
 
 def _dynamo_counts() -> dict[str, int]:
@@ -291,9 +216,8 @@ def run_case(
     graphs_before = _dynamo_counts()
     with contextlib.ExitStack() as stack:
         stack.enter_context(torch.inference_mode())
-        stack.enter_context(reduced_precision(model, device, DTYPES[a.dtype]))
         if variant == "compiled":
-            row["compiled"] = stack.enter_context(compiled_denoiser(model, a.compile_backend, a.compile_mode))
+            row["compiled"] = "denoise"
             row["compile_backend"] = a.compile_backend
             row["compile_mode"] = a.compile_mode if a.compile_backend == "inductor" else None
         state = policy.new_state(episodes.specs())
@@ -403,12 +327,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default="cuda", help="cuda | cuda:N | cpu")
     ap.add_argument("--preset", default="paper")
+    ap.add_argument("--openvla", default="", help="an OpenVLA-7B folder for the paper preset (default: random weights)")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="config override (JSON value)")
     ap.add_argument("--dtype", default="bfloat16", choices=sorted(DTYPES))
     ap.add_argument("--batch", type=int, nargs="+", default=[1, 8])
     ap.add_argument("--variants", nargs="+", default=["eager", "compiled"], choices=["eager", "compiled"])
     ap.add_argument("--compile-backend", default="inductor", help="torch.compile backend (eager: tracing only)")
-    ap.add_argument("--compile-mode", default="reduce-overhead", help="inductor mode (reduce-overhead: CUDA graphs)")
+    ap.add_argument(
+        "--compile-mode", default=None, help="inductor mode (default: reduce-overhead, CUDA graphs, on CUDA)"
+    )
     ap.add_argument("--warmup-steps", type=int, default=10, help="steps of each case before timing")
     ap.add_argument("--repeats", type=int, default=30, help="timed steps per case")
     ap.add_argument("--part-repeats", type=int, default=10, help="steps per case with per-part timing")
@@ -469,7 +396,7 @@ def main(argv: list[str] | None = None) -> int:
         "meta_parameters": meta_parameters(cfg),
     }
     t0 = time.perf_counter()
-    policy = build_policy(cfg, device, dtype, a.seed)
+    policy = build_policy(cfg, device, dtype, a.seed, a.openvla)
     synchronize(device)
     result["build_s"] = time.perf_counter() - t0
     params = list(policy.model.parameters())
@@ -483,8 +410,10 @@ def main(argv: list[str] | None = None) -> int:
 
     failed = False
     eager_actions: dict[int, np.ndarray] = {}
-    for batch in a.batch:
-        for variant in a.variants:
+    for variant in sorted(a.variants, key=["eager", "compiled"].index):  # compiling is for good: eager first
+        if variant == "compiled":
+            policy.compile(a.compile_mode if a.compile_backend == "inductor" else None, backend=a.compile_backend)
+        for batch in a.batch:
             try:
                 row = run_case(policy, variant, batch, a, eager_actions)
             except Exception as e:  # reported in the row and on stderr; the exit status says it failed

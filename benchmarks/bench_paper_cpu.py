@@ -19,7 +19,6 @@ The JSON holds every figure; a table is printed. Tested on a reduced model by te
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import re
 import signal
@@ -296,7 +295,8 @@ def table(r: dict[str, Any]) -> str:
     s = r["snapshot"]
     rows.append(("snapshot on drain", f"{s['bytes'] / 1e6:.1f} MB in {s['files']} files, {s['write_s']} s"))
     if "resume" in r:
-        rows.append(("resumed episode's next step", f"step {r['resume']['resumed_step']}, {r['resume']['model_s']:.1f} s"))
+        res = r["resume"]
+        rows.append(("resumed episode's next step", f"step {res['resumed_step']}, {res['model_s']:.1f} s"))
     w = max(len(a) for a, _ in rows)
     return "\n".join(f"{a:<{w}}  {b}" for a, b in rows)
 

@@ -8,6 +8,7 @@ through a clip that starts at the episode's first frame) and infers.
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -17,7 +18,7 @@ import torch.nn.functional as F
 from . import loading
 from .backbone import build_backbone
 from .config import AtlasConfig
-from .dit import ActionDenoiser
+from .dit import ActionDenoiser, DenoiserContext
 from .ego_memory import EgoBank, consolidate, empty_ego_bank
 from .encoders import DepthHead, SpatialKeypoints3D, build_vis_proj, build_vision, depth_confidence_loss
 from .geometry import back_project, camera_extrinsics, patch_centres, patch_depth, sensor_confidence
@@ -111,8 +112,14 @@ class AtlasVLA(nn.Module):
         self.cfg = cfg
         d = cfg.d_model
 
-        def from_files() -> contextlib.AbstractContextManager[None]:  # OpenVLA's parts: their weights come from files
-            return loading.parameters_on_meta() if cfg.openvla_weights else contextlib.nullcontext()
+        @contextlib.contextmanager
+        def from_files() -> Iterator[None]:  # OpenVLA's parts: their weights come from files, made in dtype
+            with loading.default_dtype(dtype):
+                if cfg.openvla_weights:
+                    with loading.parameters_on_meta():
+                        yield
+                else:
+                    yield
 
         with from_files():
             if cfg.vision_weights:  # paper: pretrained, frozen
@@ -187,6 +194,28 @@ class AtlasVLA(nn.Module):
             cast_parameters(getattr(self, name), dtype)
         self.compute_dtype = dtype
         return self
+
+    def compile_denoiser(self, mode: str | None = None, backend: str = "inductor") -> None:
+        """Run the DiT's per-DDIM-step call (`ActionDenoiser.denoise`, ddim_steps x 2 rows per chunk with
+        guidance) through torch.compile (inductor). On CUDA the default `mode` is "reduce-overhead" (CUDA graphs):
+        each call then starts a new graph step and returns a copy, so no graph-owned output outlives the next
+        call. The same function as the eager one (tests/model/test_compile.py); the first chunk of each batch
+        size pays the compilation."""
+        den = self.denoiser
+        if not isinstance(den, ActionDenoiser):
+            raise TypeError(f"only the torch denoiser compiles, not {type(den).__name__}")
+        cuda = den.pos.device.type == "cuda"
+        if backend == "inductor":
+            mode = mode or ("reduce-overhead" if cuda else None)
+        compiled = torch.compile(den.denoise, backend=backend, mode=mode, dynamic=False)
+
+        def denoise(a_k: torch.Tensor, t_emb: torch.Tensor, ctx: DenoiserContext) -> torch.Tensor:
+            if cuda:
+                torch.compiler.cudagraph_mark_step_begin()
+                return compiled(a_k, t_emb, ctx).clone()
+            return compiled(a_k, t_emb, ctx)
+
+        object.__setattr__(den, "denoise", denoise)
 
     # ---- state -------------------------------------------------------------------------------
     def empty_memory(self, batch: int, device: torch.device | str = "cpu") -> MemoryState:

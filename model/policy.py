@@ -269,6 +269,11 @@ class AtlasPolicy:
         self.model.set_compute_dtype(_dtype(name))
         return self
 
+    def compile(self, mode: str | None = None, backend: str = "inductor") -> "AtlasPolicy":
+        """The DDIM loop's denoiser call through torch.compile (`AtlasVLA.compile_denoiser`; CUDA graphs on CUDA)."""
+        self.model.compile_denoiser(mode, backend)
+        return self
+
     @property
     def weight_bytes(self) -> int:
         """Bytes of the model's parameters and buffers as held."""

@@ -7,16 +7,14 @@ import json
 import os
 import subprocess
 import sys
-from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from torch.overrides import TorchFunctionMode
 
-import atlasvla.model.network as network_module
 from atlasvla.model.config import get_preset
+from atlasvla.model.network import COMPUTE_MODULES
 
 ROOT = Path(__file__).resolve().parents[2]
 CPU = torch.device("cpu")
@@ -40,49 +38,13 @@ def test_paper_preset_is_counted_on_the_meta_device(bench):
     assert 0.2e9 < counts["action_dit"] < 0.5e9
 
 
-# The ops CUDA's autocast runs in float32 (torch.amp docs, "CUDA Ops that can autocast to float32"). CPU autocast
-# keeps them in the lower precision; CudaAutocastFloat32 gives the CPU run the float32 outputs a GPU run has.
-CUDA_AUTOCAST_FLOAT32 = frozenset(
-    "__pow__ __rdiv__ __rpow__ __rtruediv__ acos asin cosh cumprod cumsum erfinv exp expm1 group_norm layer_norm "
-    "log log10 log1p log2 log_softmax norm normalize pow prod reciprocal rsqrt sinh softmax softmin softplus sum "
-    "tan".split()
-)
-
-
-class CudaAutocastFloat32(TorchFunctionMode):
-    """Under CPU autocast, runs CUDA_AUTOCAST_FLOAT32 ops as CUDA's autocast does: inputs cast to float32."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.calls = 0
-
-    def __torch_function__(self, func, types, args=(), kwargs=None):
-        kwargs = kwargs or {}
-        if getattr(func, "__name__", "") not in CUDA_AUTOCAST_FLOAT32 or not torch.is_autocast_enabled("cpu"):
-            return func(*args, **kwargs)
-        self.calls += 1
-
-        def f32(x):
-            return x.float() if isinstance(x, torch.Tensor) and x.is_floating_point() else x
-
-        with torch.autocast("cpu", enabled=False):
-            return func(*[f32(a) for a in args], **{k: f32(v) for k, v in kwargs.items()})
-
-
-def run_episode(bench, policy, depth: bool, steps: int = 3, cuda_like: bool = False):
+def run_episode(bench, policy, depth: bool, steps: int = 3):
     episodes = bench.Episodes(2, policy.config.image_size, no_depth=not depth)
     state = policy.new_state(episodes.specs())
-    mode = CudaAutocastFloat32()
-    dtype = next(policy.model.parameters()).dtype
-    with (
-        torch.inference_mode(),
-        bench.reduced_precision(policy.model, CPU, dtype),
-        mode if cuda_like else nullcontext(),
-    ):
+    with torch.inference_mode():
         for t in range(steps):
             out = policy.step(state, episodes.observations(t))
             state = out.state
-    assert not cuda_like or mode.calls > 0
     return out
 
 
@@ -93,14 +55,15 @@ def run_episode(bench, policy, depth: bool, steps: int = 3, cuda_like: bool = Fa
 )
 def test_bf16_runs_every_module_with_float32_geometry_and_memories(bench, overrides, depth):
     cfg = get_preset("tiny", **overrides)
-    policy = bench.build_policy(cfg, CPU, torch.bfloat16)
+    policy = bench.build_policy(cfg, CPU, torch.bfloat16)  # the product path: AtlasPolicy.from_config
     model = policy.model
-    assert {p.dtype for p in model.parameters()} == {torch.bfloat16}
+    for name, child in model.named_children():
+        dtypes = {p.dtype for p in child.parameters()}
+        assert dtypes <= ({torch.bfloat16} if name in COMPUTE_MODULES else {torch.float32}), name
     ran: set[str] = set()
     for name, child in model.named_children():
         for m in child.modules():
             m.register_forward_hook(lambda *_, name=name: ran.add(name))
-    originals = {n: getattr(network_module, n) for n in ("update_world_memory", "consolidate", "back_project")}
 
     out = run_episode(bench, policy, depth)
 
@@ -108,13 +71,10 @@ def test_bf16_runs_every_module_with_float32_geometry_and_memories(bench, overri
     expected = {n for n, c in model.named_children() if any(True for _ in c.parameters())}
     if depth:
         expected.discard("depth_head")  # sensor depth for every frame: the head does not run at inference
+    expected.discard("denoiser")  # the DDIM loop calls its methods, not the module (the dit part is timed below)
     assert expected <= ran, f"modules that did not run: {expected - ran}"
     world, ego = out.state.memory.world, out.state.memory.ego
     assert world.feat.dtype == world.centroid.dtype == world.weight.dtype == ego.entries.dtype == torch.float32
-    assert {n: getattr(network_module, n) for n in originals} == originals  # restored after the block
-
-    out = run_episode(bench, policy, depth, cuda_like=True)  # the dtypes CUDA's autocast would produce
-    assert np.isfinite(out.actions).all()
 
     if depth:  # geometry ran in float32: the same voxels as the float32 network's (they depend on geometry only)
         ref = run_episode(bench, bench.build_policy(cfg, CPU, torch.float32), depth)
@@ -124,10 +84,10 @@ def test_bf16_runs_every_module_with_float32_geometry_and_memories(bench, overri
 
 def check_result(r: dict, variants: list[str], batches: list[int], dtype: str) -> None:
     assert r["preset"] == "tiny" and r["dtype"] == dtype and r["device"]["type"] == "cpu"
-    assert r["parameter_dtypes"] == [dtype]
+    assert r["parameter_dtypes"] == sorted({dtype, "float32"})  # the compute modules in dtype, the rest float32
     assert r["meta_parameters"] == r["parameters"] and r["parameters"]["total"] > 0
     assert r["ddim_steps"] == 10 and r["cfg_scale"] > 1.0
-    assert [(row["variant"], row["batch"]) for row in r["rows"]] == [(v, b) for b in batches for v in variants]
+    assert [(row["variant"], row["batch"]) for row in r["rows"]] == [(v, b) for v in variants for b in batches]
     for row in r["rows"]:
         assert "error" not in row
         assert set(row["step_ms"]) == {"p50_ms", "p90_ms", "p99_ms", "mean_ms", "max_ms"}
