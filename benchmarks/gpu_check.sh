@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check: the `paper` preset (8.9 B parameters; random weights, or --openvla DIR) in bf16 on one GPU, 1 and 8
 # episodes, eager and compiled (`atlasvla serve --compile`: CUDA graphs) DDIM loop, built as `atlasvla serve` builds
-# it (AtlasPolicy.from_config / from_preset, one bf16 copy of the weights, no patches); prints a table and JSON to
+# it (AtlasPolicy.from_config / from_preset, one bf16 copy of the weights, no patches); prints a table and JSON and writes the JSON to
 # $GPU_CHECK_JSON (default benchmarks/results/gpu_check.json). Sized to finish within 5 minutes on one H100.
 #
 #   benchmarks/gpu_check.sh                      # the check
