@@ -17,13 +17,17 @@ step), so batched and unbatched stepping give the same actions (tested).
 With ``workers > 1`` each episode has a home worker (the one with the fewest episodes when it first steps; kept
 until ``forget``), and each worker batches only its own episodes, so two batches run at once on two cores: the
 model's forward pass only reads the shared weights (the kept weight copies of ``layers.derived`` are computed
-idempotently), and every episode's state is its own. Loading the policy and the other calls
-(:meth:`Batcher.call`: ``new_state``, ``world_map``) run on worker 0, between its batches.
+idempotently), and every episode's state is its own. Loading the policy and :meth:`Batcher.call` run on worker 0,
+between its batches; :meth:`Batcher.call_aside` runs calls that only read the config and a state (``new_state``,
+``world_map``) on a thread of their own, so a StartEpisode does not wait behind a batch, which takes tens of
+seconds with the paper preset on a CPU. ``longest_batch_s`` is the longest forward pass seen (the drain waits for
+in-flight steps by it).
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import logging
 import queue
 import threading
@@ -151,6 +155,8 @@ class Batcher:
         self._stopped = False
         self.loaded = threading.Event()
         self.load_error: Optional[BaseException] = None
+        self.longest_batch_s = 0.0  # the longest forward pass seen (warm-up included, see record_batch)
+        self._aside = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="atlasvla-aside")
 
     @property
     def workers(self) -> int:
@@ -206,6 +212,11 @@ class Batcher:
         for w in self._workers:
             if w.thread is not None:
                 w.thread.join(None if end is None else max(0.0, end - time.monotonic()))
+        self._aside.shutdown(wait=False, cancel_futures=True)
+
+    def record_batch(self, seconds: float) -> None:
+        """A forward pass took ``seconds`` (the warm-up's steps report theirs here too)."""
+        self.longest_batch_s = max(self.longest_batch_s, float(seconds))
 
     # -- hints -------------------------------------------------------------------------------------
     def incoming(self, delta: int, key: str = "") -> None:
@@ -260,6 +271,21 @@ class Batcher:
         fut: asyncio.Future[_T] = loop.create_future()
         self._workers[0].q.put(_CallItem(fn, loop, fut))
         return await fut
+
+    async def call_aside(self, fn: Callable[[AtlasPolicy], _T]) -> _T:
+        """Run ``fn(policy)`` on the side thread, beside the batches: only for calls that read the policy's
+        config and a state and touch no weights (``new_state``, ``world_map``)."""
+        if self._stopped:
+            raise BatcherStopped("inference worker stopped")
+        policy = self.policy
+        if policy is None:
+            raise BatcherStopped("the policy is not loaded")
+
+        def run() -> _T:
+            with torch.no_grad():
+                return fn(policy)
+
+        return await asyncio.get_running_loop().run_in_executor(self._aside, run)
 
     # -- worker ----------------------------------------------------------------------------------
     def _expected(self, w: _Worker, now: float) -> int:
@@ -427,6 +453,7 @@ class Batcher:
                 self._run_batch(policy, w, [it])
             return
         now = time.perf_counter()
+        self.record_batch(results[0].model_s)
         with self._lock:
             for it in batch:
                 w.recent[it.key] = now

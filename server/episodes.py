@@ -73,6 +73,7 @@ class EpisodeStore:
         self._expired: OrderedDict[str, float] = OrderedDict()  # id -> idle seconds at expiry
         self._ended: OrderedDict[str, None] = OrderedDict()  # ids ended by EndEpisode
         self._reserved = 0
+        self.limit_reason = ""  # why max_episodes is lower than --max-episodes ("" when it is not)
 
     # -- capacity ------------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -84,12 +85,18 @@ class EpisodeStore:
     def episodes(self) -> list[Episode]:
         return list(self._episodes.values())
 
+    def set_limit(self, max_episodes: int, reason: str = "") -> None:
+        """Hold at most ``max_episodes`` from now on; ``reason`` (e.g. the memory figures) goes into the refusals."""
+        self.max_episodes = int(max_episodes)
+        self.limit_reason = reason
+
     def reserve(self) -> None:
         """Claim a slot for an episode being created; RESOURCE_EXHAUSTED when full."""
         if len(self._episodes) + self._reserved >= self.max_episodes:
+            why = f", {self.limit_reason}" if self.limit_reason else ""
             raise ServiceError(
                 grpc.StatusCode.RESOURCE_EXHAUSTED,
-                f"server holds its maximum of {self.max_episodes} episodes; end one or retry later",
+                f"server holds its maximum of {self.max_episodes} episodes{why}; end one or retry later",
             )
         self._reserved += 1
 

@@ -5,10 +5,12 @@
 - ``PolicyServicer`` (``servicer``) answers the six RPCs of ``atlasvla.v1.PolicyService``;
 - ``AuthInterceptor`` (``auth``) rejects calls without a known bearer token when a tokens file is set;
 - ``grpc.health.v1`` reports NOT_SERVING while the model loads and while draining; reflection is on;
-- ``Batcher`` loads the policy and owns it on one worker thread; ``EpisodeStore`` holds the episodes and the
-  reaper drops idle ones;
-- ``drain()`` (SIGTERM in ``atlasvla serve``): stop accepting episodes, finish in-flight steps, write every
-  live episode's snapshot to ``--state-dir`` (when set), stop;
+- ``Batcher`` loads the policy (``policy_loading.load_policy``) and owns it on its worker threads; once it is
+  loaded, ``capacity.measure_capacity`` sizes one episode's state against the memory budget and the
+  ``EpisodeStore`` holds at most the episodes that fit; the reaper drops idle ones;
+- ``drain()`` (SIGTERM in ``atlasvla serve``): stop accepting episodes, finish in-flight steps (waiting up to
+  ``--drain-grace-s``, stretched to ``DRAIN_STEP_FACTOR`` x the longest step seen), write every live episode's
+  snapshot to ``--state-dir`` (when set), stop;
 - with ``--state-dir``, a starting server resumes the episodes snapshotted there before it reports SERVING
   (``snapshots``).
 """
@@ -31,100 +33,31 @@ from atlasvla_client._proto import policy_pb2_grpc
 
 from .auth import AuthInterceptor
 from .batcher import Batcher
+from .capacity import CapacityError, EpisodeCapacity, measure_capacity
 from .episodes import Episode, EpisodeStore
 from .errors import ServiceError
 from .metrics import ServiceMetrics
+from .policy_loading import PolicyLoadError, auto_workers, load_policy
 from .replica import ReplicaInterceptor
 from .servicer import SERVICE_NAME, PolicyServicer, ServedModel
 from .settings import ServerSettings, load_auth_tokens
 from .snapshots import LoadedSnapshot, SnapshotRejected, SnapshotStore, read_snapshot, rebuild_state
 from .warmup import warm_up
 
-__all__ = ["PolicyServer", "load_policy"]
+__all__ = ["DRAIN_STEP_FACTOR", "PolicyServer", "drain_wait_s"]
 
 log = logging.getLogger("atlasvla.server")
 
-
-def resolve_device(name: str) -> str:
-    """``auto`` -> ``cuda`` when torch sees a GPU, else ``cpu``; a CUDA device that is not there is an error."""
-    import torch
-
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"--device {name}: torch sees no CUDA device (this torch build: {torch.__version__})")
-    return name
+#: The drain waits for in-flight calls up to this many times the longest forward pass seen (a step in flight has
+#: at most one to go, and one batch of the steps queued behind it may still run), when that is longer than the grace.
+DRAIN_STEP_FACTOR = 3.0
 
 
-def auto_workers(threads: int, cores: Optional[int] = None) -> Callable[[AtlasPolicy], int]:
-    """``--inference-workers 0``: the worker count for the loaded policy. ONNX Runtime runs each part without the
-    GIL, so two workers batching different episodes use two cores (measured: 14 robots per server against 10 with
-    one, 2 cores); torch's eager small ops hold the GIL, and two workers were slower than one (4 robots
-    against 6). More than 2 is not measured."""
-
-    def choose(policy: AtlasPolicy) -> int:
-        from atlasvla.model.onnx_runtime import runtime_of
-
-        if runtime_of(policy) != "onnx":
-            return 1
-        n = cores if cores is not None else (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else 1)
-        return max(1, min(2, n // max(1, threads)))
-
-    return choose
-
-
-def load_policy(settings: ServerSettings) -> AtlasPolicy:
-    """The policy the settings ask for: ``checkpoint``, else an untrained ``preset``, else the bundled default,
-    on ``settings.device``."""
-    if settings.runtime == "onnx" and settings.device not in ("cpu", "auto"):
-        raise RuntimeError(f"--runtime onnx runs on ONNX Runtime's CPU provider; got --device {settings.device}")
-    device = "cpu" if settings.runtime == "onnx" else resolve_device(settings.device)
-    if settings.checkpoint:
-        policy = AtlasPolicy.from_checkpoint(settings.checkpoint, device=device)
-    elif settings.preset:
-        policy = AtlasPolicy.from_preset(settings.preset, seed=settings.seed, device=device)
-    else:
-        policy = AtlasPolicy.default(device=device)
-    policy.set_precision("float32" if settings.precision == "int8" else settings.precision)
-    if settings.runtime == "torch":
-        return policy
-    if settings.precision == "bfloat16":  # runtime auto (settings refuse onnx with it)
-        log.info("runtime auto: torch (--precision %s runs in torch)", settings.precision)
-        return policy
-    from atlasvla.model.onnx_export import MANIFEST, OnnxExportError
-    from atlasvla.model.onnx_runtime import attach_onnx
-
-    if settings.runtime == "auto":
-        say = log.warning if settings.precision == "int8" else log.info  # int8 was asked for and is not served
-        if device != "cpu":
-            say("runtime auto: torch on %s, float32 (ONNX Runtime serves the CPU only)", device)
-            return policy
-        if not settings.onnx_dir or not (Path(settings.onnx_dir) / MANIFEST).exists():
-            say(
-                "runtime auto: torch, float32 (no ONNX export in --onnx-dir; `atlasvla export-onnx%s` makes one)",
-                " --precision int8" if settings.precision == "int8" else "",
-            )
-            return policy
-        try:
-            onnx = attach_onnx(policy, settings.onnx_dir, threads=settings.threads, precision=settings.precision)
-        except OnnxExportError as exc:
-            log.warning("runtime auto: torch, float32: the export in %s does not fit: %s", settings.onnx_dir, exc)
-            return policy
-        log.info("runtime auto: onnx, %s (export in %s)", settings.precision, settings.onnx_dir)
-        return onnx
-    folder = (
-        Path(settings.onnx_dir) if settings.onnx_dir else default_onnx_dir(policy.checkpoint_id, settings.precision)
-    )
-    log.info("runtime onnx: %s export of checkpoint %s in %s", settings.precision, policy.checkpoint_id, folder)
-    return attach_onnx(policy, folder, threads=settings.threads, export_if_missing=True, precision=settings.precision)
-
-
-def default_onnx_dir(checkpoint_id: str, precision: str = "float32") -> Path:
-    """``$XDG_CACHE_HOME/atlasvla/onnx/<checkpoint id>`` (``~/.cache`` when unset), ``<checkpoint id>-int8`` for
-    an int8 export."""
-    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
-    name = checkpoint_id if precision == "float32" else f"{checkpoint_id}-{precision}"
-    return Path(cache) / "atlasvla" / "onnx" / name
+def drain_wait_s(grace_s: float, longest_step_s: float) -> float:
+    """How long a drain waits for in-flight calls: ``grace_s`` (``--drain-grace-s``), stretched to
+    ``DRAIN_STEP_FACTOR`` times the longest forward pass seen so a step in flight is answered even when a step
+    takes longer than the grace (the paper preset on a CPU: tens of seconds to minutes)."""
+    return max(float(grace_s), DRAIN_STEP_FACTOR * float(longest_step_s))
 
 
 def _server_credentials(settings: ServerSettings) -> grpc.ServerCredentials:
@@ -177,7 +110,7 @@ class PolicyServer:
 
             def load_and_warm_up() -> AtlasPolicy:
                 policy = load()
-                warm_up(policy, settings.max_batch)
+                self.batcher.record_batch(warm_up(policy, settings.max_batch))  # the drain's first step time
                 return policy
 
             self._loader = load_and_warm_up
@@ -275,10 +208,15 @@ class PolicyServer:
         """Wait for the worker to load the policy, hand it to the servicer and report SERVING."""
         t0 = time.perf_counter()
         try:
-            model = ServedModel.describe(await self.batcher.wait_loaded(), self.settings)
+            policy = await self.batcher.wait_loaded()
+            capacity = await self._limit_episodes()
+            model = ServedModel.describe(policy, self.settings, max_episodes=capacity.limit)
         except BaseException as exc:
             self.load_error = exc
-            log.error("could not load the policy: %r", exc, exc_info=exc)
+            if isinstance(exc, (PolicyLoadError, CapacityError)):  # the message says what to fix
+                log.error("could not load the policy: %s", exc)
+            else:
+                log.error("could not load the policy: %r", exc, exc_info=exc)
             self._ready.set()
             return
         if self.settings.state_dir:
@@ -302,6 +240,24 @@ class PolicyServer:
             info.precision,
         )
         self._ready.set()
+
+    async def _limit_episodes(self) -> EpisodeCapacity:
+        """Measure one episode's state and the memory budget, and hold at most the episodes that fit
+        (``capacity``); CapacityError when not even one does."""
+        s = self.settings
+        cap = await self.batcher.call(lambda p: measure_capacity(p, s.memory_budget_bytes, s.max_episodes, s.max_batch))
+        m = self.metrics
+        m.episode_state_bytes.set(cap.state_bytes)
+        m.memory_budget_bytes.set(cap.budget_bytes)
+        if cap.limit < 1:
+            raise CapacityError(
+                f"not one episode fits in memory: {cap.figures()}; free memory, lower --max-batch, or set "
+                "--memory-budget-bytes"
+            )
+        self.store.set_limit(cap.limit, cap.why_limited())
+        m.episode_limit.set(cap.limit)
+        (log.warning if cap.memory_bound else log.info)("%s", cap.describe())
+        return cap
 
     def _snapshot_store(self, directory: str, checkpoint_id: str) -> SnapshotStore:
         m = self.metrics
@@ -358,8 +314,9 @@ class PolicyServer:
         try:
             self.store.reserve()
         except ServiceError:
+            why = self.store.limit_reason or "--max-episodes"
             raise SnapshotRejected(
-                f"the server already holds its maximum of {self.store.max_episodes} episodes (--max-episodes)"
+                f"the server already holds its maximum of {self.store.max_episodes} episodes ({why})"
             ) from None
         try:
             state = await self.batcher.call(lambda p: rebuild_state(p.new_state([snap.spec]), snap.state_tensors))
@@ -420,7 +377,7 @@ class PolicyServer:
         """Wait until the policy is loaded; RuntimeError if loading failed."""
         await self._ready.wait()
         if self.load_error is not None:
-            raise RuntimeError(f"policy failed to load: {self.load_error}") from self.load_error
+            raise RuntimeError(f"could not load the policy: {self.load_error}") from self.load_error
 
     async def _reaper(self) -> None:
         interval = max(0.05, min(1.0, self.settings.episode_idle_timeout_s / 4))
@@ -443,8 +400,9 @@ class PolicyServer:
 
     async def drain(self, grace: Optional[float] = None, delay: Optional[float] = None) -> None:
         """Graceful stop: NOT_SERVING + no new episodes; after ``delay`` s close streams once their current
-        step is answered; wait up to ``grace`` s for in-flight calls; write the live episodes' snapshots (with
-        ``--state-dir``); stop the worker and the metrics server."""
+        step is answered; wait for in-flight calls up to ``grace`` s, stretched to ``DRAIN_STEP_FACTOR`` times the
+        longest step seen (:func:`drain_wait_s`); write the live episodes' snapshots (with ``--state-dir``) after
+        their in-flight steps, waiting as long; stop the worker and the metrics server."""
         if self.server is None or self._stopped.is_set():
             return
         grace = self.settings.drain_grace_s if grace is None else grace
@@ -462,12 +420,22 @@ class PolicyServer:
             except asyncio.TimeoutError:
                 pass  # the delay ran out: close the streams now
         self.servicer.streams_closing.set()
-        await self.server.stop(grace)
+        wait = drain_wait_s(grace, self.batcher.longest_batch_s)
+        if wait > grace:
+            log.info(
+                "draining: waiting up to %.1f s for in-flight steps (%g x the longest step, %.1f s; "
+                "--drain-grace-s %g)",
+                wait,
+                DRAIN_STEP_FACTOR,
+                self.batcher.longest_batch_s,
+                grace,
+            )
+        await self.server.stop(wait)
         for t in self._tasks:
             t.cancel()
         if self.servicer.snapshots is not None:
             try:
-                await self._write_snapshots(self.servicer.snapshots, max(1.0, grace))
+                await self._write_snapshots(self.servicer.snapshots, max(1.0, wait))
             except Exception:
                 log.exception("writing the episode snapshots failed")
         await asyncio.get_running_loop().run_in_executor(None, self.batcher.stop)

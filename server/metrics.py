@@ -13,7 +13,8 @@ __all__ = ["ServiceMetrics"]
 
 log = logging.getLogger("atlasvla.server.metrics")
 
-# Seconds: 0.5 ms .. 10 s (step latency of the tiny preset on CPU is tens of ms; the paper preset ~100 ms+).
+# Seconds: 0.5 ms .. 10 min (a step of the tiny preset on a CPU takes tens of ms; of the paper preset on a GPU
+# hundreds of ms, on a CPU tens of seconds to minutes).
 _LATENCY_BUCKETS = (
     0.0005,
     0.001,
@@ -37,6 +38,12 @@ _LATENCY_BUCKETS = (
     2.0,
     5.0,
     10.0,
+    20.0,
+    30.0,
+    60.0,
+    120.0,
+    300.0,
+    600.0,
 )
 _BATCH_BUCKETS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 64)
 
@@ -116,6 +123,21 @@ class ServiceMetrics:
         )
         self.max_episodes = Gauge(
             "atlasvla_max_episodes", "Configured episode capacity (--max-episodes) of this server", registry=r
+        )
+        self.episode_limit = Gauge(
+            "atlasvla_episode_limit",
+            "Episodes this server holds at most: --max-episodes, lowered at start to what fits in memory",
+            registry=r,
+        )
+        self.episode_state_bytes = Gauge(
+            "atlasvla_episode_state_bytes",
+            "Bytes of one episode's state (world memory, ego bank, instruction and camera tensors), measured at start",
+            registry=r,
+        )
+        self.memory_budget_bytes = Gauge(
+            "atlasvla_memory_budget_bytes",
+            "Bytes the episodes' states may take in all (--memory-budget-bytes, else measured at start)",
+            registry=r,
         )
         self.model_info = Gauge(
             "atlasvla_model_info",

@@ -71,8 +71,9 @@ async def serve(settings: ServerSettings) -> int:
     stopping = asyncio.ensure_future(stop.wait())
     await asyncio.wait((ready, stopping), return_when=asyncio.FIRST_COMPLETED)
     if ready.done():
-        if ready.exception() is not None:
-            log.error("%s", ready.exception())
+        failed = ready.exception()
+        if failed is not None:  # logged by the server, with a traceback only when it is a bug
+            print(f"atlasvla serve: {failed}", file=sys.stderr, flush=True)
             await server.drain(grace=0)
             return 1
         frozen = settle_heap()

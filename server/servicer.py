@@ -71,8 +71,9 @@ class ServedModel:
         return int(self.info.ego_capacity)
 
     @classmethod
-    def describe(cls, policy: AtlasPolicy, settings: ServerSettings) -> ServedModel:
-        """``policy`` with its ``ServerInfo`` (action space, image size, memory capacities, service limits)."""
+    def describe(cls, policy: AtlasPolicy, settings: ServerSettings, max_episodes: Optional[int] = None) -> ServedModel:
+        """``policy`` with its ``ServerInfo`` (action space, image size, memory capacities, service limits);
+        ``max_episodes``: the episode limit in force (default ``--max-episodes``)."""
         from atlasvla.model.onnx_runtime import describe as describe_runtime
 
         cfg = policy.config
@@ -96,7 +97,7 @@ class ServedModel:
             execute_steps=cfg.executed_per_chunk,
             image_height=int(cfg.image_size),
             image_width=int(cfg.image_size),
-            max_episodes=settings.max_episodes,
+            max_episodes=settings.max_episodes if max_episodes is None else max_episodes,
             max_message_bytes=settings.max_message_bytes,
             image_encodings=["jpeg", "png", "raw"],
             uses_sensor_depth=True,
@@ -193,7 +194,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         spec = validate_start(request)
         self.store.reserve()
         try:
-            state = await self.batcher.call(lambda p: p.new_state([spec]))
+            state = await self.batcher.call_aside(lambda p: p.new_state([spec]))  # not behind a long batch
             now = self.store.clock()
             ep = Episode(
                 episode_id=self.store.new_id(),
@@ -323,7 +324,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
             async with ep.lock:
                 state = ep.state
                 step = ep.next_step - 1
-            wm = await self.batcher.call(lambda p: p.world_map(state, 0))
+            wm = await self.batcher.call_aside(lambda p: p.world_map(state, 0))
         finally:
             ep.busy -= 1
             ep.last_seen = self.store.clock()

@@ -35,8 +35,28 @@ class ServerSettings(BaseSettings):
     metrics_host: Optional[str] = Field(None, description="address for /metrics (default: same as --host)")
     checkpoint: Optional[str] = Field(None, description="checkpoint directory (safetensors + json)")
     preset: Optional[str] = Field(None, description="serve an untrained preset instead of a checkpoint, e.g. tiny")
+    openvla_weights: Optional[str] = Field(
+        None,
+        description="local folder of the OpenVLA-7B release as downloaded (config.json, the safetensors shards and "
+        "their index, tokenizer.json): serve the paper preset built on its towers, projector and LLaMA-2 backbone "
+        "(alone it implies --preset paper; refused with another preset and with --checkpoint, whose trained weights "
+        "stand alone). Give --precision bfloat16 with it: about 18 GB of weights, float32 twice that",
+    )
     seed: int = Field(0, description="init seed for --preset")
-    max_episodes: int = Field(64, ge=1, description="concurrent episodes held at most (RESOURCE_EXHAUSTED beyond)")
+    max_episodes: int = Field(
+        64,
+        ge=1,
+        description="concurrent episodes held at most (RESOURCE_EXHAUSTED beyond); lowered at start to what fits in "
+        "--memory-budget-bytes (logged, and the gauge atlasvla_episode_limit)",
+    )
+    memory_budget_bytes: int = Field(
+        0,
+        ge=0,
+        description="bytes the episodes' states may take in all (each episode holds its world memory and ego bank: "
+        "about 1 MB with tiny, 35 MB with paper); 0 = measured once the model is loaded: the memory available (CPU: "
+        "MemAvailable, or the cgroup limit's headroom when lower; CUDA: the device's free memory) minus a reserve "
+        "of 10 percent, at least 1 GiB, for the steps' activations",
+    )
     episode_idle_timeout_s: float = Field(300.0, gt=0, description="an episode without a call expires after this")
     max_batch: int = Field(8, ge=1, description="episodes stepped together in one forward pass at most")
     max_batch_wait_ms: float = Field(
@@ -62,12 +82,12 @@ class ServerSettings(BaseSettings):
     precision: str = Field(
         "float32",
         pattern=r"^(float32|bfloat16|int8)$",
-        description="compute precision of the perception (vision encoder and backbone; geometry, memories, "
-        "retrievals and the action expert stay float32): bfloat16 (torch runtime) is faster on CPUs with AMX / "
-        "AVX512-BF16 and on GPUs, actions then differ from float32 by about 1e-3; int8 (ONNX Runtime: the "
-        "vision encoder's and backbone's GEMM weights in int8, from `atlasvla export-onnx --precision int8`, or "
-        "exported so into --onnx-dir by --runtime onnx) is faster on CPUs. --runtime onnx refuses an export of the "
-        "other precision; auto then serves torch in float32 and logs a warning",
+        description="compute precision: bfloat16 (torch runtime, cpu or cuda) builds the model with one bfloat16 "
+        "copy of its compute modules' weights (camera geometry and both memories stay float32; docs/model.md), faster "
+        "on CPUs with AMX / AVX512-BF16 and on GPUs, actions then differ from float32 by about 1e-3; int8 "
+        "(ONNX Runtime: the vision encoder's and backbone's GEMM weights in int8, from `atlasvla export-onnx "
+        "--precision int8`, or exported so into --onnx-dir by --runtime onnx) is faster on CPUs. --runtime "
+        "onnx refuses an export of the other precision; auto then serves torch in float32 and logs a warning",
     )
     warm_up: bool = Field(
         True,
@@ -109,8 +129,24 @@ class ServerSettings(BaseSettings):
         description="name sent as response metadata x-atlasvla-replica (a fleet's routing and logs)",
     )
 
+    @model_validator(mode="before")
+    @classmethod
+    def _openvla_implies_paper(cls, values: Any) -> Any:
+        """``--openvla-weights`` alone serves the paper preset: the preset is set to ``paper``."""
+        if isinstance(values, dict) and values.get("openvla_weights") and not values.get("preset"):
+            if not values.get("checkpoint"):
+                return {**values, "preset": "paper"}
+        return values
+
     @model_validator(mode="after")
     def _check(self) -> "ServerSettings":
+        if self.openvla_weights and self.checkpoint:
+            raise ValueError(
+                "give either --openvla-weights or --checkpoint, not both: a trained paper checkpoint holds all its "
+                "weights, --openvla-weights builds the untrained paper preset on OpenVLA-7B's"
+            )
+        if self.openvla_weights and self.preset != "paper":
+            raise ValueError(f"--openvla-weights serves the paper preset; got --preset {self.preset}")
         if self.checkpoint and self.preset:
             raise ValueError("give either --checkpoint or --preset, not both")
         if bool(self.tls_cert) != bool(self.tls_key):

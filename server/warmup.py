@@ -37,15 +37,18 @@ def _obs(policy: AtlasPolicy, depth: bool, rng: np.random.Generator) -> Observat
 
 
 def warm_up(policy: AtlasPolicy, max_batch: int) -> float:
-    """Run the warm-up steps on `policy`; returns their wall time in ms (also logged)."""
+    """Run the warm-up steps on `policy`; returns the longest one's wall time in seconds (the total is logged)."""
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
+    longest = 0.0
     # each graph once: perception with sensor depth, perception estimating it, the one-episode and the batched
     # sampler, both retrievals and both memory updates (a chunk's step does everything a memory-only one does)
     kinds = [(1, True), (1, False)] + ([(2, False)] if max_batch > 1 else [])
     for batch, depth in kinds:
         state = PolicyState.stack([policy.new_state([_spec(policy, i)]) for i in range(batch)])
+        t_step = time.perf_counter()
         policy.step(state, [_obs(policy, depth, rng) for _ in range(batch)], sample=True)
+        longest = max(longest, time.perf_counter() - t_step)
     ms = (time.perf_counter() - t0) * 1e3
-    log.info("warmed up in %.0f ms (%d throwaway steps)", ms, len(kinds))
-    return ms
+    log.info("warmed up in %.0f ms (%d throwaway steps, the longest %.0f ms)", ms, len(kinds), longest * 1e3)
+    return longest

@@ -50,7 +50,7 @@ class AsyncPolicyClient(ClientBase):
     async def _unary(self, method: str, request: Any) -> Any:
         fn = getattr(self._ensure(), method)
         return await self.retry.call_async(
-            lambda: fn(request, timeout=self.timeout_s, metadata=self.request_metadata(request)), method
+            lambda: fn(request, timeout=self.timeout_s, metadata=self.request_metadata(request)), method, self.timeout_s
         )
 
     async def server_info(self) -> policy_pb2.ServerInfo:

@@ -15,7 +15,7 @@ import grpc
 from atlasvla_client._proto import policy_pb2
 from atlasvla_client.errors import ContractError, PolicyError
 from atlasvla_client.requests import RequestBuilder, StepInput
-from atlasvla_client.retry import RetryPolicy
+from atlasvla_client.retry import RetryPolicy, deadline_hint
 from atlasvla_client.tensors import DEFAULT_RIGID_TOL
 
 __all__ = [
@@ -78,7 +78,7 @@ class StreamErrors:
         """No response within the per-step deadline."""
         return PolicyError(
             grpc.StatusCode.DEADLINE_EXCEEDED,
-            f"no response to step {request.step_index} within {timeout_s:g} s",
+            f"no response to step {request.step_index} within {timeout_s:g} s ({deadline_hint(timeout_s)})",
             cls.METHOD,
         )
 
@@ -133,7 +133,10 @@ class ClientBase:
             tls_client_cert, tls_client_key: PEM bytes or paths, for mutual TLS (both or neither).
             tls: force TLS on (True) or off (False); default: on iff a TLS file is given.
             server_name_override: TLS name to verify instead of the target host (tests, IPs).
-            timeout_s: deadline of each call attempt (for streams: of each step), seconds.
+            timeout_s: deadline of each call attempt (for streams: of each step), seconds. The default suits
+                the bundled tiny model (a step takes tens of ms); a step of the paper preset takes tens of
+                seconds to minutes on a CPU: set it above the server's step time (``timing.total_ms`` of a
+                step, or the server's ``atlasvla_step_latency_seconds``).
             retries: extra attempts on ``UNAVAILABLE`` (0 disables retrying).
             backoff_initial_s, backoff_max_s: exponential backoff between attempts, seconds
                 (doubled per attempt, capped, with 50-100 % jitter).

@@ -162,7 +162,12 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--tls-client-cert", default=None, help="PEM client certificate (mutual TLS)")
         sp.add_argument("--tls-client-key", default=None, help="PEM client key (mutual TLS)")
         sp.add_argument("--server-name-override", default=None, help="TLS server name to verify")
-        sp.add_argument("--timeout", type=float, default=30.0, help="per-call deadline, seconds")
+        sp.add_argument(
+            "--timeout",
+            type=float,
+            default=30.0,
+            help="per-call deadline, seconds (a paper-preset step on a CPU takes tens of seconds to minutes: raise it)",
+        )
         sp.add_argument("--retries", type=int, default=3, help="retries on UNAVAILABLE")
 
     common(sub.add_parser("info", help="print GetServerInfo as JSON"))

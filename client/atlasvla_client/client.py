@@ -72,7 +72,7 @@ class PolicyClient(ClientBase):
     def _unary(self, method: str, request: Any) -> Any:
         fn = getattr(self._stub, method)
         return self.retry.call(
-            lambda: fn(request, timeout=self.timeout_s, metadata=self.request_metadata(request)), method
+            lambda: fn(request, timeout=self.timeout_s, metadata=self.request_metadata(request)), method, self.timeout_s
         )
 
     def server_info(self) -> policy_pb2.ServerInfo:

@@ -16,13 +16,13 @@ import asyncio
 import random
 import time
 from dataclasses import dataclass
-from typing import Awaitable, Callable, TypeVar
+from typing import Awaitable, Callable, Optional, TypeVar
 
 import grpc
 
 from atlasvla_client.errors import PolicyError
 
-__all__ = ["RetryPolicy", "rpc_error"]
+__all__ = ["RetryPolicy", "deadline_hint", "rpc_error"]
 
 T = TypeVar("T")
 
@@ -44,9 +44,23 @@ def _code(exc: grpc.RpcError) -> object:
     return code
 
 
-def rpc_error(exc: grpc.RpcError, method: str) -> PolicyError:
-    """The :class:`PolicyError` of a failed call: its status code and the server's message."""
-    return PolicyError(_code(exc), _details(exc) or str(exc), method, cause=exc)
+def deadline_hint(timeout_s: float) -> str:
+    """What a DEADLINE_EXCEEDED message adds: the deadline used and how to raise it."""
+    return (
+        f"the client's deadline was timeout_s={timeout_s:g} s; a model whose step takes longer (the paper preset on "
+        "a CPU: tens of seconds to minutes) needs a larger one: PolicyClient(..., timeout_s=...), "
+        "atlasvla-client --timeout ..."
+    )
+
+
+def rpc_error(exc: grpc.RpcError, method: str, timeout_s: Optional[float] = None) -> PolicyError:
+    """The :class:`PolicyError` of a failed call: its status code and the server's message; for a call that ran
+    past its deadline ``timeout_s``, which deadline that was and how to raise it."""
+    code = _code(exc)
+    details = _details(exc) or str(exc)
+    if code == grpc.StatusCode.DEADLINE_EXCEEDED and timeout_s is not None:
+        details = f"{details} ({deadline_hint(timeout_s)})"
+    return PolicyError(code, details, method, cause=exc)
 
 
 @dataclass(frozen=True)
@@ -70,19 +84,22 @@ class RetryPolicy:
     def _retryable(self, exc: grpc.RpcError, attempt: int) -> bool:
         return _code(exc) == grpc.StatusCode.UNAVAILABLE and attempt < self.retries
 
-    def call(self, attempt_fn: Callable[[], T], method: str) -> T:
-        """Run ``attempt_fn`` until it returns, retrying ``UNAVAILABLE`` (blocking sleeps)."""
+    def call(self, attempt_fn: Callable[[], T], method: str, timeout_s: Optional[float] = None) -> T:
+        """Run ``attempt_fn`` until it returns, retrying ``UNAVAILABLE`` (blocking sleeps); ``timeout_s``: the
+        attempts' deadline, named in a DEADLINE_EXCEEDED error."""
         attempt = 0
         while True:
             try:
                 return attempt_fn()
             except grpc.RpcError as exc:
                 if not self._retryable(exc, attempt):
-                    raise rpc_error(exc, method) from exc
+                    raise rpc_error(exc, method, timeout_s) from exc
             time.sleep(self.delay(attempt))
             attempt += 1
 
-    async def call_async(self, attempt_fn: Callable[[], Awaitable[T]], method: str) -> T:
+    async def call_async(
+        self, attempt_fn: Callable[[], Awaitable[T]], method: str, timeout_s: Optional[float] = None
+    ) -> T:
         """:meth:`call` for coroutines (``asyncio.sleep`` between attempts)."""
         attempt = 0
         while True:
@@ -90,6 +107,6 @@ class RetryPolicy:
                 return await attempt_fn()
             except grpc.RpcError as exc:
                 if not self._retryable(exc, attempt):
-                    raise rpc_error(exc, method) from exc
+                    raise rpc_error(exc, method, timeout_s) from exc
             await asyncio.sleep(self.delay(attempt))
             attempt += 1

@@ -30,7 +30,7 @@ def test_serving_works_with_the_training_packages_absent():
         f"import sys; {blocked}\n"
         "import atlasvla.cli, atlasvla.server.serve, atlasvla.server.servicer, atlasvla.server.lifecycle\n"
         "from atlasvla.server.settings import ServerSettings\n"
-        "from atlasvla.server.lifecycle import load_policy\n"
+        "from atlasvla.server.policy_loading import load_policy\n"
         "policy = load_policy(ServerSettings())\n"
         "print('loaded', policy.config.preset)"
     )

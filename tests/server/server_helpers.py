@@ -170,6 +170,24 @@ def gated_policy_step(policy: Any) -> Iterator[threading.Event]:
         del policy.step
 
 
+@contextlib.contextmanager
+def noticed_policy_step(policy: Any) -> Iterator[threading.Event]:
+    """Yields an event set whenever ``policy.step`` (the real one, run as it is) is entered; at exit
+    ``policy.step`` is the class's again."""
+    entered = threading.Event()
+    real_step = policy.step
+
+    def noticed_step(state, obs, sample=True, on_memory=None):
+        entered.set()
+        return real_step(state, obs, sample=sample, on_memory=on_memory)
+
+    policy.step = noticed_step
+    try:
+        yield entered
+    finally:
+        del policy.step
+
+
 TINY_SERVE_ARGS = ("--preset", "tiny", "--port", "0", "--metrics-port", "-1")
 
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from atlasvla.server.lifecycle import load_policy, resolve_device
+from atlasvla.server.policy_loading import load_policy, resolve_device
 from atlasvla.server.settings import ServerSettings
 
 

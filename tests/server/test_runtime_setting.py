@@ -9,10 +9,9 @@ import threading
 import numpy as np
 import pytest
 
-from atlasvla.model.onnx_export import OnnxExportError
 from atlasvla.model.onnx_runtime import runtime_of
 from atlasvla.server.background import BackgroundServer
-from atlasvla.server.lifecycle import auto_workers, default_onnx_dir, load_policy
+from atlasvla.server.policy_loading import PolicyLoadError, auto_workers, default_onnx_dir, load_policy
 from atlasvla_client._proto import policy_pb2 as pb
 
 from .server_helpers import actions_of, make_settings, run_stream, stub_for
@@ -159,7 +158,7 @@ def test_int8_precision_exports_serves_and_reports_int8_and_float32_refuses_it(e
     arm = float32[..., :6]
     diff = np.abs(int8[..., :6] - arm).max()
     assert 0 < diff < 0.05 * max(1.0, float(np.abs(arm).max())), diff  # int8 ran, and stayed close
-    with pytest.raises(OnnxExportError, match="is int8, float32 was asked"):
+    with pytest.raises(PolicyLoadError, match="is int8, float32 was asked"):
         load_policy(make_settings(runtime="onnx", onnx_dir=str(folder), **TINY))
     with caplog.at_level(logging.WARNING, logger="atlasvla.server"):
         assert runtime_of(load_policy(make_settings(runtime="auto", onnx_dir=str(folder), **TINY))) == "torch"
