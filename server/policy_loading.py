@@ -122,6 +122,9 @@ def load_policy(settings: ServerSettings) -> AtlasPolicy:
         raise _failed(settings, exc) from exc
     if policy.precision != stored:  # the bundled default is built in float32
         policy.set_precision(stored)
+    if settings.compile:  # the settings refuse it beside onnx / int8: this policy runs in torch
+        log.info("--compile: the DDIM loop's denoiser through torch.compile")
+        return policy.compile()
     if settings.runtime == "torch":
         return policy
     if settings.precision == "bfloat16":  # runtime auto (settings refuse onnx with it)

@@ -94,6 +94,11 @@ class ServerSettings(BaseSettings):
         description="after loading and before reporting SERVING, run a few throwaway steps (with and without "
         "depth, one and two episodes) so the first robots do not pay the runtimes' first-call costs",
     )
+    compile: bool = Field(
+        False,
+        description="run the DDIM loop's denoiser through torch.compile (CUDA graphs on CUDA); the first chunk of "
+        "each batch size pays the compilation (during the warm-up when on). torch runtime only",
+    )
     onnx_dir: Optional[str] = Field(
         None,
         description="folder of an `atlasvla export-onnx` export of the served checkpoint (--runtime onnx without it: "
@@ -157,6 +162,8 @@ class ServerSettings(BaseSettings):
             raise ValueError("--precision int8 needs --runtime onnx or auto (int8 runs in ONNX Runtime only)")
         if self.snapshot_every_steps and not self.state_dir:
             raise ValueError("--snapshot-every-steps needs --state-dir")
+        if self.compile and (self.runtime == "onnx" or self.precision == "int8"):
+            raise ValueError("--compile compiles the torch runtime's DDIM loop: not with --runtime onnx or int8")
         if self.tls_client_ca and not self.tls_cert:
             raise ValueError("--tls-client-ca (mTLS) needs --tls-cert and --tls-key")
         return self

@@ -102,3 +102,14 @@ def test_bfloat16_on_cuda_is_refused_by_neither_the_settings_nor_the_loader():
         return
     policy = load_policy(s)  # pragma: no cover - a GPU host
     assert policy.precision == "bfloat16" and next(policy.model.parameters()).device.type == "cuda"
+
+
+def test_compile_installs_the_compiled_ddim_loop_and_is_refused_beside_onnx():
+    s = _parse("--compile", "true", "--runtime", "torch")
+    assert s.compile is True
+    policy = load_policy(s)
+    assert "denoise" in vars(policy.model.denoiser)  # the compiled call in place of the method (parity: test_compile)
+    with pytest.raises(ValueError, match="--compile"):
+        _parse("--compile", "true", "--runtime", "onnx")
+    with pytest.raises(ValueError, match="--compile"):
+        _parse("--compile", "true", "--precision", "int8")
