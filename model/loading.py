@@ -16,11 +16,15 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator
+from typing import TYPE_CHECKING
 
 import torch
 import torch.nn as nn
 
 from .config import AtlasConfig
+
+if TYPE_CHECKING:
+    from .network import AtlasVLA
 
 
 @contextlib.contextmanager
@@ -35,7 +39,7 @@ def parameters_on_meta() -> Iterator[None]:
             param = nn.Parameter(param.detach().to("meta"), requires_grad=param.requires_grad)
         original(module, name, param)
 
-    nn.Module.register_parameter = register  # type: ignore[method-assign]
+    nn.Module.register_parameter = register  # type: ignore[method-assign,assignment]
     try:
         yield
     finally:
@@ -90,7 +94,7 @@ def meta_names(model: nn.Module) -> list[str]:
     return [k for k, v in model.state_dict(keep_vars=True).items() if v.is_meta]
 
 
-def empty_network(cfg: AtlasConfig, dtype: torch.dtype = torch.float32) -> nn.Module:
+def empty_network(cfg: AtlasConfig, dtype: torch.dtype = torch.float32) -> "AtlasVLA":
     """AtlasVLA for `cfg` with every parameter on the meta device, the COMPUTE_MODULES' in `dtype` and the
     rest in float32: what a checkpoint is loaded into (`checkpoint.load_weights`)."""
     from .network import AtlasVLA
@@ -102,7 +106,7 @@ def empty_network(cfg: AtlasConfig, dtype: torch.dtype = torch.float32) -> nn.Mo
 
 def build_network(
     cfg: AtlasConfig, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu", seed: int = 0
-) -> nn.Module:
+) -> "AtlasVLA":
     """AtlasVLA for `cfg`, untrained except what `cfg.openvla_weights` provides (loaded strictly, shard by
     shard, straight into `dtype` on `device`); its own modules initialised from `seed`."""
     from .network import AtlasVLA

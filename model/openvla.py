@@ -52,8 +52,8 @@ SINGLE = "model.safetensors"
 # config.json and tokenizer files and this file (the towers' and the LLM's sizes), no weights: a trained
 # checkpoint holds all of those itself and loads without the OpenVLA folder.
 RECORD = "layout.json"
-TOKENIZER_FILES = ("tokenizer.json", "tokenizer.model", "tokenizer_config.json", "special_tokens_map.json")
-TOKENIZER_FILES += ("added_tokens.json",)
+TOKENIZER_FILES: tuple[str, ...] = ("tokenizer.json", "tokenizer.model", "tokenizer_config.json")
+TOKENIZER_FILES += ("special_tokens_map.json", "added_tokens.json")
 
 # The release's tvf_normalize_params: ImageNet's mean / std rounded to bfloat16 (the converter ran with bf16 as
 # the default dtype), which OpenVLA's processor normalises with; SigLIP's 0.5 is exact in bfloat16.

@@ -90,13 +90,15 @@ def read_header(path: str | Path) -> Header:
         try:
             dtype = DTYPES[v["dtype"]]
             shape = tuple(int(x) for x in v["shape"])
-            b, e = (int(x) for x in v["data_offsets"])
+            begin, end = (int(x) for x in v["data_offsets"])
         except (KeyError, TypeError, ValueError) as err:
             raise SafetensorsError(f"{path}: tensor {name!r}: bad header entry {v!r} ({err})") from err
         want = math.prod(shape) * torch.empty((), dtype=dtype).element_size()
-        if e - b != want or b < 0 or start + e > size:
-            raise SafetensorsError(f"{path}: tensor {name!r} {v['dtype']}{list(shape)} has a bad byte range [{b}, {e})")
-        entries.append(Entry(name, dtype, shape, start + b, start + e))
+        if end - begin != want or begin < 0 or start + end > size:
+            raise SafetensorsError(
+                f"{path}: tensor {name!r} {v['dtype']}{list(shape)} has a bad byte range [{begin}, {end})"
+            )
+        entries.append(Entry(name, dtype, shape, start + begin, start + end))
     entries.sort(key=lambda x: x.begin)
     return Header(path, {x.name: x for x in entries}, {str(k): str(v) for k, v in meta.items()}, start, size)
 
@@ -136,7 +138,7 @@ def read_tensors(
                 f.seek(x.begin)
             buf = torch.empty(x.nbytes, dtype=torch.uint8)
             if x.nbytes:
-                _read_into(f, memoryview(buf.numpy()), path, x.name)
+                _read_into(f, memoryview(buf.numpy()), path, x.name)  # type: ignore[arg-type]
             pos = x.end
             if hasher is not None:
                 hasher.update(buf.numpy())
@@ -201,12 +203,13 @@ def write_safetensors(
         f.write(raw)
         names = iter(layout.items())
         for name, t in source():
-            want, (dtype, shape) = next(names, (None, (None, None)))
-            if name != want or t.dtype != dtype or tuple(t.shape) != shape:
-                raise ValueError(f"write_safetensors: got {name!r} {t.dtype}{list(t.shape)}, the layout says {want!r}")
+            expected = next(names, None)
+            if expected is None or name != expected[0] or (t.dtype, tuple(t.shape)) != expected[1]:
+                said = None if expected is None else expected[0]
+                raise ValueError(f"write_safetensors: got {name!r} {t.dtype}{list(t.shape)}, the layout says {said!r}")
             data = t.detach().to("cpu").contiguous().reshape(-1)
             if data.numel():
-                f.write(memoryview(data.view(torch.uint8).numpy()))
+                f.write(memoryview(data.view(torch.uint8).numpy()))  # type: ignore[arg-type]
         if next(names, None) is not None:
             raise ValueError(f"write_safetensors: fewer tensors than the layout's {len(layout)}")
         f.flush()
