@@ -81,11 +81,11 @@ def model_bytes(args: argparse.Namespace) -> dict[str, int]:
     import torch
 
     from atlasvla.model.checkpoint import read_config
-    from atlasvla.model.config import get_preset
     from atlasvla.model.loading import empty_network
+    from atlasvla.model.openvla import config_for
     from atlasvla.model.policy import PRECISIONS
 
-    cfg = read_config(args.checkpoint)[0] if args.checkpoint else get_preset("paper", openvla_weights=args.openvla)
+    cfg = read_config(args.checkpoint)[0] if args.checkpoint else config_for(args.openvla)
     model = empty_network(cfg, PRECISIONS[args.precision])
     weights = sum(t.numel() * t.element_size() for t in model.state_dict().values())
     mem = model.empty_memory(1, device="meta")

@@ -562,6 +562,15 @@ def folder_sizes(ov: OpenVLAFolder) -> dict[str, Any]:
     }
 
 
+def config_for(folder: str | Path, preset: str = "paper", **overrides: Any) -> AtlasConfig:
+    """The preset's config for an OpenVLA folder: the sizes the folder fixes (`folder_sizes`) read from it, then
+    `overrides` (checked against the folder when the model is built: `check_fits`)."""
+    from .config import get_preset
+
+    sizes = folder_sizes(read_folder(folder))
+    return get_preset(preset, **{**sizes, **overrides, "openvla_weights": str(folder)})
+
+
 def check_fits(cfg: AtlasConfig, ov: OpenVLAFolder) -> None:
     """AdapterError listing every config field that disagrees with the folder's model."""
     llm, dv = ov.llm, sum(t.width for t in ov.towers)

@@ -217,12 +217,14 @@ class AtlasPolicy:
         """`from_config` of a preset with config overrides, e.g. ("paper", openvla_weights="/models/openvla-7b").
         With `openvla_weights`, the sizes the folder fixes (widths, depths, vocabulary: `openvla.folder_sizes`)
         are read from it unless overridden, so a release of other depths loads too (checked: `check_fits`)."""
-        folder = overrides.get("openvla_weights")
+        folder = overrides.pop("openvla_weights", "")
         if folder:
-            from .openvla import folder_sizes, read_folder
+            from .openvla import config_for
 
-            overrides = {**folder_sizes(read_folder(folder)), **overrides}
-        return cls.from_config(get_preset(name, **overrides), seed=seed, device=device, precision=precision)
+            cfg = config_for(folder, name, **overrides)
+        else:
+            cfg = get_preset(name, **overrides)
+        return cls.from_config(cfg, seed=seed, device=device, precision=precision)
 
     @classmethod
     def from_checkpoint(
