@@ -246,8 +246,8 @@ def inprocess_split(imgs: dict[str, pb.Image], reps: int) -> dict[str, dict[str,
     """p50 ms of the server-side pieces, with the server's own functions on the same payloads."""
     from atlasvla.model.policy import AtlasPolicy, EpisodeSpec
     from atlasvla.model.preprocess import preprocess_frames
-    from atlasvla.server.batcher import Batcher, StepResult
-    from atlasvla.server.episodes import Episode
+    from atlasvla.server.batcher import Batcher, InferenceResult
+    from atlasvla.server.episode_store import LiveEpisode
     from atlasvla.server.servicer import PolicyServicer, ServedModel
     from atlasvla.server.settings import ServerSettings
     from atlasvla.server.validation import validate_step
@@ -273,8 +273,8 @@ def inprocess_split(imgs: dict[str, pb.Image], reps: int) -> dict[str, dict[str,
             val.append((t1 - t0) * 1e3)
             res.append((t2 - t1) * 1e3)
         out[kind] = dict(validate_decode_ms=summary(val)["p50_ms"], resize_ms=summary(res)["p50_ms"])
-    # building a full response (16 actions) from a StepResult
-    sr = StepResult(
+    # building a full response (16 actions) from a InferenceResult
+    sr = InferenceResult(
         actions=np.zeros((policy.config.chunk_len, policy.config.action_dim), np.float32),
         state=state,
         world_tokens=1,
@@ -285,7 +285,7 @@ def inprocess_split(imgs: dict[str, pb.Image], reps: int) -> dict[str, dict[str,
         model_preprocess_ms=0.1,
         batch_size=1,
     )
-    ep = Episode(
+    ep = LiveEpisode(
         episode_id="ep", owner="x", robot_id="x", spec=spec, state=state, created=0.0, last_seen=0.0, world_capacity=1
     )
     build = []

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation, PolicyState
-from atlasvla.server.episodes import Episode
+from atlasvla.server.episode_store import LiveEpisode
 from atlasvla.server.snapshots import capture, flatten_tensors, read_snapshot, rebuild_state, write_snapshot
 from atlasvla_client._proto import policy_pb2
 from atlasvla_client.latency import latency_summary
@@ -55,12 +55,12 @@ def observation(rng: np.random.Generator, t: int) -> Observation:
     )
 
 
-def episode_after(policy: AtlasPolicy, steps: int, seed: int = 0) -> Episode:
+def episode_after(policy: AtlasPolicy, steps: int, seed: int = 0) -> LiveEpisode:
     """A live episode as the server holds it, after ``steps`` full steps (actions and a last response)."""
     spec = make_spec(seed)
     state = policy.new_state([spec])
     rng = np.random.default_rng(seed)
-    ep = Episode(
+    ep = LiveEpisode(
         episode_id=f"ep_bench{steps}",
         owner="robot-bench",
         robot_id="robot-bench",
@@ -90,7 +90,7 @@ def same_state(a: PolicyState, b: PolicyState) -> bool:
     return fa.keys() == fb.keys() and all(torch.equal(fa[k], fb[k]) for k in fa)
 
 
-def measure(policy: AtlasPolicy, ep: Episode, repeats: int, directory: Path) -> dict[str, Any]:
+def measure(policy: AtlasPolicy, ep: LiveEpisode, repeats: int, directory: Path) -> dict[str, Any]:
     ckpt = str(policy.checkpoint_id)
     snap = capture(ep, time.monotonic())
     write_ms, restore_ms = [], []

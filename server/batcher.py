@@ -40,7 +40,7 @@ import torch
 
 from atlasvla.model.policy import AtlasPolicy, Observation, PolicyState, StepOutput
 
-__all__ = ["Batcher", "StepResult", "BatcherStopped"]
+__all__ = ["Batcher", "InferenceResult", "BatcherStopped"]
 
 log = logging.getLogger("atlasvla.server.batcher")
 
@@ -56,7 +56,7 @@ class BatcherStopped(RuntimeError):
 
 
 @dataclass
-class StepResult:
+class InferenceResult:
     """One episode's share of a batched ``policy.step``."""
 
     actions: np.ndarray  # float32 [chunk_len, action_dim]; [0, action_dim] for a memory-only step
@@ -80,7 +80,7 @@ class _StepItem:
         key: str,
         sample: bool,
         loop: asyncio.AbstractEventLoop,
-        future: asyncio.Future[StepResult],
+        future: asyncio.Future[InferenceResult],
     ) -> None:
         self.state = state
         self.obs = obs
@@ -251,13 +251,13 @@ class Batcher:
         return w
 
     # -- submission ------------------------------------------------------------------------------
-    async def step(self, state: PolicyState, obs: Observation, key: str, sample: bool = True) -> StepResult:
+    async def step(self, state: PolicyState, obs: Observation, key: str, sample: bool = True) -> InferenceResult:
         """Step episode ``key`` (state of batch 1) with ``obs``; ``sample=False`` updates the memories only
         and returns no actions."""
         if self._stopped:
             raise BatcherStopped("inference worker stopped")
         loop = asyncio.get_running_loop()
-        fut: asyncio.Future[StepResult] = loop.create_future()
+        fut: asyncio.Future[InferenceResult] = loop.create_future()
         with self._lock:
             w = self._route(key)
         w.q.put(_StepItem(state, obs, key, sample, loop, fut))
@@ -398,7 +398,7 @@ class Batcher:
         the action expert for those that sample."""
         self._run_batch(policy, w, batch)
 
-    def _forward(self, policy: AtlasPolicy, batch: list[_StepItem]) -> list[StepResult]:
+    def _forward(self, policy: AtlasPolicy, batch: list[_StepItem]) -> list[InferenceResult]:
         """One ``policy.step`` over ``batch`` (sampling and memory-only steps together). In a batch of both,
         the memory-only steps are answered (``answered``) as soon as the memories are updated, before the
         action expert samples the others' chunks."""
@@ -408,8 +408,8 @@ class Batcher:
         states: list[PolicyState] = []
         mixed = any(flags) and not all(flags)
 
-        def result(out: StepOutput, i: int, model_s: float) -> StepResult:
-            return StepResult(
+        def result(out: StepOutput, i: int, model_s: float) -> InferenceResult:
+            return InferenceResult(
                 actions=out.actions[i] if out.sampled[i] else np.zeros((0, out.actions.shape[-1]), np.float32),
                 state=states[i],
                 world_tokens=int(out.world_tokens[i]),

@@ -34,7 +34,7 @@ from atlasvla_client._proto import policy_pb2_grpc
 from .auth import AuthInterceptor
 from .batcher import Batcher
 from .capacity import CapacityError, EpisodeCapacity, measure_capacity
-from .episodes import Episode, EpisodeStore
+from .episode_store import EpisodeStore, LiveEpisode
 from .errors import ServiceError
 from .metrics import ServiceMetrics
 from .policy_loading import PolicyLoadError, auto_workers, load_policy
@@ -324,7 +324,7 @@ class PolicyServer:
             self.store.release_reservation()
             raise
         now = self.store.clock()
-        ep = Episode(
+        ep = LiveEpisode(
             episode_id=snap.episode_id,
             owner=snap.owner,
             robot_id=snap.robot_id,

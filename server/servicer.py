@@ -27,8 +27,8 @@ from atlasvla_client.latency import latency_summary
 from atlasvla_client.tensors import numpy_to_tensor
 
 from .auth import caller_identity
-from .batcher import Batcher, BatcherStopped, StepResult
-from .episodes import Episode, EpisodeStore
+from .batcher import Batcher, BatcherStopped, InferenceResult
+from .episode_store import EpisodeStore, LiveEpisode
 from .errors import ServiceError, unavailable
 from .metrics import ServiceMetrics
 from .settings import ServerSettings
@@ -196,7 +196,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         try:
             state = await self.batcher.call_aside(lambda p: p.new_state([spec]))  # not behind a long batch
             now = self.store.clock()
-            ep = Episode(
+            ep = LiveEpisode(
                 episode_id=self.store.new_id(),
                 owner=identity,
                 robot_id=identity if self.tokens is not None else (request.robot_id or identity),
@@ -409,9 +409,9 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
 
     def _commit(
         self,
-        ep: Episode,
+        ep: LiveEpisode,
         idx: int,
-        res: StepResult,
+        res: InferenceResult,
         resp: policy_pb2.StepResponse,
         t_recv: float,
         t_valid: float,
@@ -435,7 +435,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
 
     @staticmethod
     def _response(
-        model: ServedModel, ep: Episode, idx: int, res: StepResult, t_recv: float, t_valid: float
+        model: ServedModel, ep: LiveEpisode, idx: int, res: InferenceResult, t_recv: float, t_valid: float
     ) -> policy_pb2.StepResponse:
         """The StepResponse of ``res``: the action chunk (none for a memory-only step), timings, memory stats."""
         resp = policy_pb2.StepResponse(episode_id=ep.episode_id, step_index=idx)

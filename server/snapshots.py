@@ -48,7 +48,7 @@ from safetensors.torch import save as save_tensors
 from atlasvla.model.policy import EpisodeSpec, PolicyState
 from atlasvla_client._proto import policy_pb2
 
-from .episodes import Episode
+from .episode_store import LiveEpisode
 
 __all__ = [
     "SNAPSHOT_FORMAT",
@@ -150,7 +150,7 @@ class EpisodeSnapshot:
     age_s: float  # seconds since the episode started
 
 
-def capture(ep: Episode, now: float) -> EpisodeSnapshot:
+def capture(ep: LiveEpisode, now: float) -> EpisodeSnapshot:
     """The snapshot of ``ep`` as it stands (after its last committed step)."""
     return EpisodeSnapshot(
         episode_id=ep.episode_id,
@@ -404,7 +404,7 @@ class SnapshotStore:
         self._pending: dict[str, EpisodeSnapshot] = {}
 
     # -- writing ----------------------------------------------------------------------------------
-    def save(self, ep: Episode) -> None:
+    def save(self, ep: LiveEpisode) -> None:
         """Queue a snapshot of ``ep`` as it stands now (a newer one replaces a queued older one)."""
         snap = capture(ep, self.clock())
         with self._lock:

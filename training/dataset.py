@@ -50,7 +50,7 @@ action is the one that completed the task)::
       "success": ..., "num_steps": ..., "instruction": ..., "image_size": [H, W]}, ...],
      "num_episodes": N, "num_steps": total, "tasks": {"pick-place": n, ...}}
 
-API: :func:`write_episode`, :func:`read_episode` (-> :class:`Episode`), :func:`read_episode_attrs`,
+API: :func:`write_episode`, :func:`read_episode` (-> :class:`RecordedEpisode`), :func:`read_episode_attrs`,
 :func:`is_complete`, :func:`list_episodes`, :func:`episode_path`, :func:`write_index`,
 :func:`load_index`. Reading validates the schema version and every shape and raises
 :class:`DatasetError` with the file name on any mismatch. Writes go to a temporary file in the same
@@ -82,7 +82,7 @@ __all__ = [
     "FORMAT",
     "ACTION_NAMES",
     "DatasetError",
-    "Episode",
+    "RecordedEpisode",
     "write_episode",
     "read_episode",
     "read_episode_attrs",
@@ -102,7 +102,7 @@ ALL_FIELDS = ("wrist_rgb", "depth", "ee_pose", "gripper", "joints", "actions")
 
 
 @dataclass
-class Episode:
+class RecordedEpisode:
     """One demonstration. Arrays are indexed by control step t = 0..T-1 (see module docstring).
 
     ``depth`` is always float32 metres here (0 = missing), whatever the on-disk encoding.
@@ -169,7 +169,7 @@ def read_episode_attrs(path: str) -> Dict[str, Any]:
     return attrs
 
 
-def read_episode(path: str, fields: Optional[Iterable[str]] = None) -> Episode:
+def read_episode(path: str, fields: Optional[Iterable[str]] = None) -> RecordedEpisode:
     """Read and validate one episode. ``fields`` limits which per-step arrays are loaded
     (default all of ``wrist_rgb, depth, ee_pose, gripper, joints, actions``)."""
     want = set(ALL_FIELDS if fields is None else fields)
@@ -230,7 +230,7 @@ def read_episode(path: str, fields: Optional[Iterable[str]] = None) -> Episode:
                 units = _attr_str(f[name].attrs.get("units", "m" if arr.dtype == np.float32 else "mm"))
                 arr = arr.astype(np.float32) / 1000.0 if units == "mm" else arr.astype(np.float32)
             out[name] = arr
-        return Episode(
+        return RecordedEpisode(
             **out,
             intrinsics=intr,
             hand_to_camera=f["hand_to_camera"][()],

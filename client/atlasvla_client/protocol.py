@@ -13,10 +13,10 @@ import numpy as np
 
 from atlasvla_client.requests import StepInput
 
-__all__ = ["EpisodeClient", "EpisodeHandle", "EpisodeSession", "StepOutput"]
+__all__ = ["EpisodeClient", "EpisodeHandle", "EpisodeSession", "StepReply"]
 
 
-class StepOutput(Protocol):
+class StepReply(Protocol):
     """The result of a step: ``actions`` float ``[N, D]``, ``action_steps`` int ``[N]`` (the
     environment step of each action) and server ``timing`` in milliseconds (``total_ms`` when known).
     A memory-only step (``observe``) has N = 0."""
@@ -41,11 +41,11 @@ class EpisodeHandle(Protocol):
 class EpisodeSession(Protocol):
     """A stream of steps of one episode, in order of ``step_index`` (0, 1, 2, ...)."""
 
-    def step(self, inp: StepInput, /) -> StepOutput:
+    def step(self, inp: StepInput, /) -> StepReply:
         """Send a frame and get an action chunk for it."""
         ...
 
-    def observe(self, inp: StepInput, /) -> StepOutput:
+    def observe(self, inp: StepInput, /) -> StepReply:
         """Send a frame for the episode's memory only (the caller needs no chunk for it)."""
         ...
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from atlasvla.model.policy import EpisodeSpec, Observation
-from atlasvla.server.batcher import Batcher, BatcherStopped, StepResult
+from atlasvla.server.batcher import Batcher, BatcherStopped, InferenceResult
 
 from .server_helpers import H, W, depth_map, ee_pose, frame
 
@@ -57,7 +57,7 @@ def run(policy, body: Callable[[Batcher], Awaitable[Any]], start: bool = True, *
     return asyncio.run(main())
 
 
-async def queued_then_started(batcher: Batcher, steps: Sequence[Awaitable[StepResult]]) -> list[Any]:
+async def queued_then_started(batcher: Batcher, steps: Sequence[Awaitable[InferenceResult]]) -> list[Any]:
     """Queue every step before the worker starts, so the worker finds them all waiting (one gathered batch)."""
     tasks = [asyncio.ensure_future(s) for s in steps]
     await asyncio.sleep(0)  # each task runs up to its wait on the worker
@@ -69,7 +69,7 @@ def test_steps_of_several_episodes_are_batched_and_match_stepping_alone(policy):
     seeds = (1, 2, 3)
     states = [policy.new_state([spec(s)]) for s in seeds]
 
-    async def alone(batcher: Batcher) -> list[StepResult]:
+    async def alone(batcher: Batcher) -> list[InferenceResult]:
         return [await batcher.step(st, observation(s, 0), key=f"ep{s}") for st, s in zip(states, seeds)]
 
     async def together(batcher: Batcher) -> list[Any]:
@@ -138,7 +138,7 @@ def test_memory_only_steps_are_answered_before_the_chunks_of_their_batch_are_sam
     order: list[str] = []
 
     async def body(batcher: Batcher) -> list[Any]:
-        async def step(k: int, sample: bool) -> StepResult:
+        async def step(k: int, sample: bool) -> InferenceResult:
             res = await batcher.step(states[k], observation(seeds[k], 0), key=f"ep{k}", sample=sample)
             order.append("full" if sample else "memory")
             return res
@@ -171,7 +171,7 @@ def test_a_failing_step_fails_only_its_own_caller(policy):
 
     good_a, bad, good_b = run(policy, body, start=False, max_wait_ms=50.0)
     assert isinstance(bad, Exception) and not isinstance(bad, BatcherStopped)
-    assert isinstance(good_a, StepResult) and isinstance(good_b, StepResult)
+    assert isinstance(good_a, InferenceResult) and isinstance(good_b, InferenceResult)
     assert good_a.batch_size == good_b.batch_size == 1  # re-run one by one after the batch failed
 
 

@@ -8,7 +8,7 @@ import grpc
 import numpy as np
 import pytest
 
-from atlasvla.server.episodes import Episode, EpisodeStore
+from atlasvla.server.episode_store import EpisodeStore, LiveEpisode
 from atlasvla.server.errors import ServiceError
 
 
@@ -44,10 +44,10 @@ def spec_and_state(policy):
 def new_episode(spec_and_state):
     spec, state = spec_and_state
 
-    def make(store: EpisodeStore, owner: str = "robot-a", world_tokens: int = 0) -> Episode:
+    def make(store: EpisodeStore, owner: str = "robot-a", world_tokens: int = 0) -> LiveEpisode:
         store.reserve()
         now = store.clock()
-        ep = Episode(
+        ep = LiveEpisode(
             episode_id=store.new_id(),
             owner=owner,
             robot_id=owner,

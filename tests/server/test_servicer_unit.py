@@ -59,7 +59,7 @@ async def fails(ctx: StandInContext, call: Awaitable[Any]) -> None:
 def run_servicer(policy) -> Callable[..., None]:
     """``run_servicer(body, tokens=None, **settings)``: ``await body(servicer)`` with a started worker."""
     from atlasvla.server.batcher import Batcher
-    from atlasvla.server.episodes import EpisodeStore
+    from atlasvla.server.episode_store import EpisodeStore
     from atlasvla.server.metrics import ServiceMetrics
     from atlasvla.server.servicer import PolicyServicer, ServedModel
 

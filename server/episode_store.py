@@ -21,13 +21,13 @@ from atlasvla_client._proto import policy_pb2
 
 from .errors import ServiceError, not_found, permission_denied
 
-__all__ = ["Episode", "EpisodeStore"]
+__all__ = ["LiveEpisode", "EpisodeStore"]
 
 _V = TypeVar("_V")
 
 
 @dataclass(eq=False)
-class Episode:
+class LiveEpisode:
     """One live episode: its constants, the policy state after its last committed step, and bookkeeping."""
 
     episode_id: str
@@ -69,7 +69,7 @@ class EpisodeStore:
         self.remember_expired = int(remember_expired)
         self.clock = clock
         self.on_change = on_change
-        self._episodes: dict[str, Episode] = {}
+        self._episodes: dict[str, LiveEpisode] = {}
         self._expired: OrderedDict[str, float] = OrderedDict()  # id -> idle seconds at expiry
         self._ended: OrderedDict[str, None] = OrderedDict()  # ids ended by EndEpisode
         self._reserved = 0
@@ -82,7 +82,7 @@ class EpisodeStore:
     def __contains__(self, episode_id: str) -> bool:
         return episode_id in self._episodes
 
-    def episodes(self) -> list[Episode]:
+    def episodes(self) -> list[LiveEpisode]:
         return list(self._episodes.values())
 
     def set_limit(self, max_episodes: int, reason: str = "") -> None:
@@ -107,14 +107,14 @@ class EpisodeStore:
     def new_id() -> str:
         return "ep_" + secrets.token_urlsafe(18)  # 144 random bits
 
-    def add(self, episode: Episode) -> None:
+    def add(self, episode: LiveEpisode) -> None:
         """Insert an episode created under a reservation (which it consumes)."""
         self.release_reservation()
         self._episodes[episode.episode_id] = episode
         self._changed()
 
     # -- lookup --------------------------------------------------------------------------------
-    def get(self, episode_id: str, identity: str) -> Episode:
+    def get(self, episode_id: str, identity: str) -> LiveEpisode:
         """The live episode, touched; NOT_FOUND (saying why) or PERMISSION_DENIED otherwise."""
         if not episode_id:
             raise ServiceError(grpc.StatusCode.INVALID_ARGUMENT, "episode_id: missing")
@@ -133,7 +133,7 @@ class EpisodeStore:
         ep.last_seen = self.clock()
         return ep
 
-    def remove(self, episode_id: str) -> Optional[Episode]:
+    def remove(self, episode_id: str) -> Optional[LiveEpisode]:
         ep = self._episodes.pop(episode_id, None)
         if ep is not None:
             self._remember(self._ended, episode_id, None)
@@ -141,10 +141,10 @@ class EpisodeStore:
         return ep
 
     # -- expiry --------------------------------------------------------------------------------
-    def reap(self) -> list[Episode]:
+    def reap(self) -> list[LiveEpisode]:
         """Drop every idle, non-busy episode past the timeout; returns them."""
         now = self.clock()
-        gone: list[Episode] = []
+        gone: list[LiveEpisode] = []
         for ep in list(self._episodes.values()):
             idle = now - ep.last_seen
             if ep.busy == 0 and not ep.lock.locked() and idle > self.idle_timeout_s:
