@@ -9,9 +9,9 @@ The loop every bridge runs::
         stop on success, on `failed(obs)`, or at max_steps
     EndEpisode(success)
 
-The simulator side is duck-typed: ``env.instruction``, ``env.intrinsics`` (with ``as_dict()``),
-``env.hand_to_camera`` and ``env.step(action) -> obs``, where ``obs`` holds ``rgb``, ``depth`` (metres),
-``ee_pose`` (4x4, base frame), ``gripper``, ``joints`` and ``success``.
+The simulator or robot side is an :class:`~atlasvla_client.environment.Environment`: ``env.instruction``,
+``env.intrinsics``, ``env.hand_to_camera`` and ``env.step(action) -> obs``, where ``obs`` holds ``rgb``,
+``depth`` (metres), ``ee_pose`` (4x4, base frame), ``gripper``, ``joints`` and ``success``.
 """
 
 from __future__ import annotations
@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any, Callable, Dict, List, Optional
 
 import numpy as np
 
+from atlasvla_client.environment import Environment
 from atlasvla_client.protocol import EpisodeClient
 from atlasvla_client.requests import StepInput
 
@@ -53,7 +54,7 @@ class LoopRecord:
 
 def drive_episode(
     client: EpisodeClient,
-    env: Any,
+    env: Environment,
     executor: "ActionChunkExecutor",
     obs: Dict[str, Any],
     *,
