@@ -12,11 +12,12 @@ Steps are idempotent per ``step_index``: a retry of the last committed index get
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import time
 from dataclasses import dataclass
 from importlib import metadata
-from typing import AsyncIterator, NoReturn, Optional
+from typing import Any, AsyncIterator, Awaitable, Callable, NoReturn, Optional, TypeVar
 
 import grpc
 import numpy as np
@@ -114,6 +115,28 @@ class ServedModel:
         return cls(policy=policy, info=info)
 
 
+_Req = TypeVar("_Req")
+_Resp = TypeVar("_Resp")
+
+
+def unary_rpc(
+    body: Callable[[Any, _Req, grpc.aio.ServicerContext], Awaitable[_Resp]],
+) -> Callable[[Any, _Req, grpc.aio.ServicerContext], Awaitable[_Resp]]:
+    """A unary RPC from its body: an exception ends the call with the status `PolicyServicer._fail` maps it to
+    (named after the method, with the request's episode id when it has one)."""
+
+    @functools.wraps(body)
+    async def rpc(self: Any, request: _Req, context: grpc.aio.ServicerContext) -> _Resp:
+        try:
+            return await body(self, request, context)
+        except Exception as exc:
+            err = exc  # abort outside the handler: the status, not a chained traceback
+        await self._fail(context, err, body.__name__, getattr(request, "episode_id", ""))
+        raise AssertionError("unreachable: _fail raises")
+
+    return rpc
+
+
 class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
     """The RPC handlers. ``model`` is None until the policy has loaded (calls get UNAVAILABLE meanwhile);
     ``draining`` refuses new episodes; ``streams_closing`` ends open streams after their current step;
@@ -164,27 +187,16 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         await context.abort(code, msg)
         raise AssertionError("context.abort returned instead of raising")
 
-    # -- RPCs -------------------------------------------------------------------------------------
+    # -- RPCs: the unary ones are `unary_rpc` of their bodies --------------------------------------
+    @unary_rpc
     async def GetServerInfo(
         self, request: policy_pb2.GetServerInfoRequest, context: grpc.aio.ServicerContext
     ) -> policy_pb2.ServerInfo:
-        try:
-            self.identity(context)
-            return self._ready().info
-        except Exception as exc:
-            err = exc
-        await self._fail(context, err, "GetServerInfo")
+        self.identity(context)
+        return self._ready().info
 
+    @unary_rpc
     async def StartEpisode(
-        self, request: policy_pb2.StartEpisodeRequest, context: grpc.aio.ServicerContext
-    ) -> policy_pb2.StartEpisodeResponse:
-        try:
-            return await self._start(request, context)
-        except Exception as exc:
-            err = exc
-        await self._fail(context, err, "StartEpisode")
-
-    async def _start(
         self, request: policy_pb2.StartEpisodeRequest, context: grpc.aio.ServicerContext
     ) -> policy_pb2.StartEpisodeResponse:
         identity = self.identity(context)
@@ -224,14 +236,10 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
             episode_id=ep.episode_id, server=model.info, idle_timeout_s=self.store.idle_timeout_s
         )
 
+    @unary_rpc
     async def Step(self, request: policy_pb2.StepRequest, context: grpc.aio.ServicerContext) -> policy_pb2.StepResponse:
         t_recv = time.perf_counter()
-        try:
-            identity = self.identity(context)
-            return await self._step_shielded(request, identity, t_recv)
-        except Exception as exc:
-            err = exc
-        await self._fail(context, err, "Step", request.episode_id)
+        return await self._step_shielded(request, self.identity(context), t_recv)
 
     async def StreamSteps(
         self, request_iterator: AsyncIterator[policy_pb2.StepRequest], context: grpc.aio.ServicerContext
@@ -263,16 +271,8 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         finally:
             closing.cancel()
 
+    @unary_rpc
     async def EndEpisode(
-        self, request: policy_pb2.EndEpisodeRequest, context: grpc.aio.ServicerContext
-    ) -> policy_pb2.EndEpisodeResponse:
-        try:
-            return await self._end(request, context)
-        except Exception as exc:
-            err = exc
-        await self._fail(context, err, "EndEpisode", request.episode_id)
-
-    async def _end(
         self, request: policy_pb2.EndEpisodeRequest, context: grpc.aio.ServicerContext
     ) -> policy_pb2.EndEpisodeResponse:
         identity = self.identity(context)
@@ -304,16 +304,8 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         )
         return resp
 
+    @unary_rpc
     async def GetWorldState(
-        self, request: policy_pb2.GetWorldStateRequest, context: grpc.aio.ServicerContext
-    ) -> policy_pb2.WorldState:
-        try:
-            return await self._world_state(request, context)
-        except Exception as exc:
-            err = exc
-        await self._fail(context, err, "GetWorldState", request.episode_id)
-
-    async def _world_state(
         self, request: policy_pb2.GetWorldStateRequest, context: grpc.aio.ServicerContext
     ) -> policy_pb2.WorldState:
         identity = self.identity(context)
