@@ -28,10 +28,12 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import logging
 import queue
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, Callable, Generic, Optional, TypeVar, Union
 
@@ -219,11 +221,17 @@ class Batcher:
         self.longest_batch_s = max(self.longest_batch_s, float(seconds))
 
     # -- hints -------------------------------------------------------------------------------------
-    def incoming(self, delta: int, key: str = "") -> None:
-        """Steps of episode ``key`` being validated right now (+1 before, -1 after): its worker waits for them
-        to batch."""
+    @contextlib.contextmanager
+    def expecting(self, key: str = "") -> Iterator[None]:
+        """Inside, a step of episode ``key`` is on its way (being validated): its worker waits for it to batch."""
         with self._lock:
-            self._route(key).incoming += delta
+            w = self._route(key)
+            w.incoming += 1
+        try:
+            yield
+        finally:
+            with self._lock:
+                w.incoming -= 1
 
     def forget(self, key: str) -> None:
         """An episode ended: stop expecting steps from it and free its place on its worker."""
@@ -354,7 +362,7 @@ class Batcher:
                         deferred.append(nxt)
                         continue
                     batch.append(nxt)
-            self._run_gathered(policy, w, batch)
+            self._run_batch(policy, w, batch)  # one policy.step: both memories for all, chunks for those that sample
             for c in deferred:
                 self._run_call(policy, c)
             deferred.clear()
@@ -392,11 +400,6 @@ class Batcher:
             item.loop.call_soon_threadsafe(_resolve, item.future, None, exc)
             return
         item.loop.call_soon_threadsafe(_resolve, item.future, res, None)
-
-    def _run_gathered(self, policy: AtlasPolicy, w: _Worker, batch: list[_StepItem]) -> None:
-        """Run the gathered steps as one ``policy.step``: perception and both memory updates for all of them,
-        the action expert for those that sample."""
-        self._run_batch(policy, w, batch)
 
     def _forward(self, policy: AtlasPolicy, batch: list[_StepItem]) -> list[InferenceResult]:
         """One ``policy.step`` over ``batch`` (sampling and memory-only steps together). In a batch of both,

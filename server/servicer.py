@@ -385,11 +385,8 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                         f"step_index {idx} is out of order for episode {ep.episode_id}: {hint}",
                     )
                 check_message_size(req, self.settings.max_message_bytes)
-                self.batcher.incoming(1, ep.episode_id)
-                try:
+                with self.batcher.expecting(ep.episode_id):
                     obs = validate_step(req, ep.spec)
-                finally:
-                    self.batcher.incoming(-1, ep.episode_id)
                 t_valid = time.perf_counter()
                 res = await self.batcher.step(ep.state, obs, key=ep.episode_id, sample=not req.memory_only)
                 resp = self._response(model, ep, idx, res, t_recv, t_valid)

@@ -68,11 +68,11 @@ class AsyncPolicyClient(ClientBase):
 
     async def step(self, episode_id: str, *args: Any, **kwargs: Any) -> StepResult:
         """Unary ``Step``; arguments as :meth:`PolicyClient.step <atlasvla_client.client.PolicyClient.step>`."""
-        return await self.step_request(self.build_step_request(episode_id, step_input(*args, **kwargs)))
+        return await self.step_request(self.requests.step(episode_id, step_input(*args, **kwargs)))
 
     async def observe(self, episode_id: str, *args: Any, **kwargs: Any) -> StepResult:
         """Unary memory-only ``Step`` (arguments as :meth:`step`): the result has no actions."""
-        req = self.build_step_request(episode_id, step_input(*args, **kwargs), memory_only=True)
+        req = self.requests.step(episode_id, step_input(*args, **kwargs), memory_only=True)
         return await self.step_request(req)
 
     async def step_request(self, request: policy_pb2.StepRequest) -> StepResult:
@@ -126,11 +126,11 @@ class AsyncStreamSession:
 
     async def step(self, *args: Any, **kwargs: Any) -> StepResult:
         """Send one :class:`~atlasvla_client.requests.StepInput` (or its fields) and await its response."""
-        return await self.step_request(self._client.build_step_request(self.episode_id, step_input(*args, **kwargs)))
+        return await self.step_request(self._client.requests.step(self.episode_id, step_input(*args, **kwargs)))
 
     async def observe(self, *args: Any, **kwargs: Any) -> StepResult:
         """A memory-only step on the stream (arguments as :meth:`step`): the result has no actions."""
-        req = self._client.build_step_request(self.episode_id, step_input(*args, **kwargs), memory_only=True)
+        req = self._client.requests.step(self.episode_id, step_input(*args, **kwargs), memory_only=True)
         return await self.step_request(req)
 
     async def _write_read(self, request: policy_pb2.StepRequest) -> Any:

@@ -14,7 +14,7 @@ import grpc
 
 from atlasvla_client._proto import policy_pb2
 from atlasvla_client.errors import ContractError, PolicyError
-from atlasvla_client.requests import RequestBuilder, StepInput
+from atlasvla_client.requests import RequestBuilder
 from atlasvla_client.retry import RetryPolicy, deadline_hint
 from atlasvla_client.tensors import DEFAULT_RIGID_TOL
 
@@ -222,9 +222,3 @@ class ClientBase:
         """After ``EndEpisode``: the episode is gone from the server."""
         with self._routes_lock:
             self._routes.pop(episode_id, None)
-
-    def build_step_request(
-        self, episode_id: str, inp: StepInput, *, memory_only: bool = False
-    ) -> policy_pb2.StepRequest:
-        """The ``StepRequest`` this client sends for ``inp`` (see :meth:`RequestBuilder.step`)."""
-        return self.requests.step(episode_id, inp, memory_only=memory_only)

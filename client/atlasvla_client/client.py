@@ -91,11 +91,11 @@ class PolicyClient(ClientBase):
 
     def step(self, episode_id: str, *args: Any, **kwargs: Any) -> StepResult:
         """Unary ``Step`` of a :class:`StepInput` (or its fields). Retries on UNAVAILABLE are replay-safe."""
-        return self.step_request(self.build_step_request(episode_id, step_input(*args, **kwargs)))
+        return self.step_request(self.requests.step(episode_id, step_input(*args, **kwargs)))
 
     def observe(self, episode_id: str, *args: Any, **kwargs: Any) -> StepResult:
         """Unary memory-only ``Step`` (arguments as :meth:`step`): the result has no actions."""
-        return self.step_request(self.build_step_request(episode_id, step_input(*args, **kwargs), memory_only=True))
+        return self.step_request(self.requests.step(episode_id, step_input(*args, **kwargs), memory_only=True))
 
     def step_request(self, request: policy_pb2.StepRequest) -> StepResult:
         """Send a prebuilt ``StepRequest``."""
@@ -187,11 +187,11 @@ class StreamSession:
 
     def step(self, *args: Any, **kwargs: Any) -> StepResult:
         """Send one :class:`StepInput` (or its fields) on the stream and wait for its response."""
-        return self.step_request(self._client.build_step_request(self.episode_id, step_input(*args, **kwargs)))
+        return self.step_request(self._client.requests.step(self.episode_id, step_input(*args, **kwargs)))
 
     def observe(self, *args: Any, **kwargs: Any) -> StepResult:
         """A memory-only step on the stream (arguments as :meth:`step`): the result has no actions."""
-        req = self._client.build_step_request(self.episode_id, step_input(*args, **kwargs), memory_only=True)
+        req = self._client.requests.step(self.episode_id, step_input(*args, **kwargs), memory_only=True)
         return self.step_request(req)
 
     def _exchange(self, request: policy_pb2.StepRequest) -> policy_pb2.StepResponse:

@@ -79,7 +79,7 @@ def test_sync_and_async_clients_share_the_builder_configuration() -> None:
     try:
         assert sync.requests == aio.requests == RequestBuilder("raw", 70, False, 0.01)
         inp = _input(timestamp=2.0)
-        assert sync.build_step_request("e", inp, memory_only=True) == aio.build_step_request("e", inp, memory_only=True)
+        assert sync.requests.step("e", inp, memory_only=True) == aio.requests.step("e", inp, memory_only=True)
         assert sync.requests.start_episode("x", INTRINSICS, np.eye(4), "r", 4) == aio.requests.start_episode(
             "x", INTRINSICS, np.eye(4), "r", 4
         )

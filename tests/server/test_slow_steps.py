@@ -73,6 +73,7 @@ def test_health_stays_serving_and_other_calls_answer_at_once_while_a_step_takes_
         eid = stub.StartEpisode(start_request(1)).episode_id
         polls: list[tuple[float, int]] = []
         answered: dict[str, float] = {}
+        during: dict[str, bool] = {}  # the call came back while the step was still running (not queued behind it)
         with noticed_policy_step(slow_policy) as entered:
             step, result = _in_thread(stub.Step, step_request(eid, 0, 1), timeout=120)
             assert entered.wait(30)
@@ -84,18 +85,21 @@ def test_health_stays_serving_and_other_calls_answer_at_once_while_a_step_takes_
                     t0 = time.perf_counter()
                     stub.GetServerInfo(pb.GetServerInfoRequest(), timeout=5)
                     answered["info"] = time.perf_counter() - t0
+                    during["info"] = step.is_alive()
                 elif "start" not in answered:  # a second robot starts its episode while the first one steps
                     t0 = time.perf_counter()
                     stub.StartEpisode(start_request(2), timeout=5)
                     answered["start"] = time.perf_counter() - t0
+                    during["start"] = step.is_alive()
                 time.sleep(0.05)
             step.join()
         ch.close()
     assert result["value"].step_index == 0 and len(result["value"].actions) == 16
     assert result["s"] > 0.8, result["s"]  # the step did last about a second or more: the checks ran during it
-    assert answered.keys() == {"info", "start"} and max(answered.values()) < 0.5, answered
+    assert during == {"info": True, "start": True}, (during, answered, result["s"])
+    assert max(answered.values()) < result["s"] / 2, answered  # far less than a step: not behind it
     assert {status for _, status in polls} == {SERVING}
-    assert len(polls) >= 5 and max(s for s, _ in polls) < 0.5, polls
+    assert len(polls) >= 5 and max(s for s, _ in polls) < result["s"] / 2, polls  # health never waited for the step
 
 
 def test_a_drain_started_mid_step_answers_that_step_and_its_snapshot_holds_it(slow_policy, tmp_path):
