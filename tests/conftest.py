@@ -46,15 +46,6 @@ def make_env():
 @pytest.fixture(scope="session")
 def fixture_writer():
     """benchmarks/openvla_fixture.py as a module: the random-weight OpenVLA-7B folder writer (release layout)."""
-    import importlib.util
-    import sys
-    from pathlib import Path
+    from tests.tooling import openvla_fixture_writer
 
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "openvla_fixture.py"
-    spec = importlib.util.spec_from_file_location("openvla_fixture", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules["openvla_fixture"] = module
-    spec.loader.exec_module(module)
-    yield module
-    sys.modules.pop("openvla_fixture", None)
+    return openvla_fixture_writer()

@@ -86,3 +86,21 @@ class ServeProcess:
                 self.proc.wait(10)
         self._reader.join(10)
         return int(self.proc.returncode)
+
+
+def openvla_fixture_writer():
+    """benchmarks/openvla_fixture.py as a module (loaded once): the writer of random-weight OpenVLA-7B folders in
+    the release's layout, and the release's config.json (`config_json`)."""
+    import importlib.util
+    from pathlib import Path
+
+    name = "openvla_fixture"
+    if name in sys.modules:
+        return sys.modules[name]
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "openvla_fixture.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module

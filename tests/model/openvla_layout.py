@@ -132,58 +132,18 @@ def build_tokenizer(folder: Path) -> int:
 
 
 def config_json(pad: int) -> dict:
-    """The release's config.json fields, with the small LLaMA's sizes in text_config."""
-    return {
-        "arch_specifier": "no-align+fused-gelu-mlp",
-        "architectures": ["OpenVLAForActionPrediction"],
-        "auto_map": {
-            "AutoConfig": "configuration_prismatic.OpenVLAConfig",
-            "AutoModelForVision2Seq": "modeling_prismatic.OpenVLAForActionPrediction",
-        },
-        "hf_llm_id": "meta-llama/Llama-2-7b-hf",
-        "image_resize_strategy": "resize-naive",
-        "image_sizes": [224, 224],
-        "llm_backbone_id": "llama2-7b-pure",
-        "llm_max_length": 2048,
-        "model_type": "openvla",
-        "n_action_bins": 256,
-        "norm_stats": {
-            "bridge_orig": {
-                "action": {
-                    "mean": [0.0] * 7,
-                    "std": [1.0] * 7,
-                    "max": [1.0] * 7,
-                    "min": [-1.0] * 7,
-                    "q01": [-1.0] * 7,
-                    "q99": [1.0] * 7,
-                    "mask": [True] * 6 + [False],
-                },
-                "proprio": {k: [0.0] * 7 for k in ("mean", "std", "max", "min", "q01", "q99")},
-                "num_transitions": 10,
-                "num_trajectories": 1,
-            }
-        },
-        "output_projector_states": False,
-        "pad_to_multiple_of": 64,
-        "pad_token_id": pad,
-        "text_config": {
-            "model_type": "llama",
-            "pad_token_id": pad,
-            "torch_dtype": "bfloat16",
-            "vocab_size": VOCAB,
-            "hidden_size": HIDDEN,
-            "intermediate_size": INTER,
-            "num_hidden_layers": LAYERS,
-            "num_attention_heads": HEADS,
-            "num_key_value_heads": HEADS,
-        },
-        "timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"],
-        "timm_override_act_layers": [None, None],
-        "torch_dtype": "bfloat16",
-        "transformers_version": "4.40.1",
-        "use_fused_vision_backbone": True,
-        "vision_backbone_id": "dinosiglip-vit-so-224px",
-    }
+    """The release's config.json (as the full-size fixture writes it), with the small LLaMA's sizes in text_config."""
+    from tests.tooling import openvla_fixture_writer
+
+    cfg = openvla_fixture_writer().config_json(pad, VOCAB)
+    cfg["text_config"].update(
+        hidden_size=HIDDEN,
+        intermediate_size=INTER,
+        num_hidden_layers=LAYERS,
+        num_attention_heads=HEADS,
+        num_key_value_heads=HEADS,
+    )
+    return cfg
 
 
 def write_openvla(
