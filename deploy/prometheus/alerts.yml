@@ -87,16 +87,17 @@ groups:
       - alert: AtlasVLAEpisodesNearLimit
         expr: >-
           sum by (job, instance) (atlasvla_active_episodes)
-          / sum by (job, instance) (atlasvla_max_episodes)
+          / sum by (job, instance) (atlasvla_episode_limit)
           > 0.9
         for: 5m
         labels:
           severity: ticket
         annotations:
-          summary: "AtlasVLA {{ $labels.instance }} holds {{ $value | humanizePercentage }} of its --max-episodes"
+          summary: "AtlasVLA {{ $labels.instance }} holds {{ $value | humanizePercentage }} of its episode limit"
           description: >-
-            Active episodes on {{ $labels.instance }} have stayed above 90 % of --max-episodes for 5 minutes; new
-            episodes will soon be refused with RESOURCE_EXHAUSTED.
+            Active episodes on {{ $labels.instance }} have stayed above 90 % of its episode limit (--max-episodes,
+            or fewer when that many states would not fit in memory) for 5 minutes; new episodes will soon be refused
+            with RESOURCE_EXHAUSTED.
 
       - alert: AtlasVLAClientErrors
         expr: >-

@@ -155,11 +155,11 @@ tests:
     input_series:
       - series: 'atlasvla_active_episodes{job="atlasvla", instance="a:9464"}'
         values: "50 60 62 64 64 64 64 64 64 64 64 64"
-      - series: 'atlasvla_max_episodes{job="atlasvla", instance="a:9464"}'
+      - series: 'atlasvla_episode_limit{job="atlasvla", instance="a:9464"}'
         values: "64x11"
       - series: 'atlasvla_active_episodes{job="atlasvla", instance="b:9464"}'
         values: "10x11"
-      - series: 'atlasvla_max_episodes{job="atlasvla", instance="b:9464"}'
+      - series: 'atlasvla_episode_limit{job="atlasvla", instance="b:9464"}'
         values: "64x11"
       - series: 'atlasvla_errors_total{job="atlasvla", instance="a:9464", code="RESOURCE_EXHAUSTED"}'
         values: "0 0 0 0+2x8"
@@ -171,10 +171,11 @@ tests:
         exp_alerts:
           - exp_labels: {severity: ticket, job: atlasvla, instance: "a:9464"}
             exp_annotations:
-              summary: "AtlasVLA a:9464 holds 100% of its --max-episodes"
+              summary: "AtlasVLA a:9464 holds 100% of its episode limit"
               description: >-
-                Active episodes on a:9464 have stayed above 90 % of --max-episodes for 5 minutes; new episodes will
-                soon be refused with RESOURCE_EXHAUSTED.
+                Active episodes on a:9464 have stayed above 90 % of its episode limit (--max-episodes, or fewer when
+                that many states would not fit in memory) for 5 minutes; new episodes will soon be refused with
+                RESOURCE_EXHAUSTED.
       - alertname: AtlasVLAEpisodesRefused
         eval_time: 6m
       - alertname: AtlasVLAEpisodesRefused
