@@ -16,7 +16,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,7 @@ from .checkpoint import CheckpointError, load_weights, read_config, save_checkpo
 from .config import INFERENCE_FIELDS, AtlasConfig, get_preset
 from .layers import PRECISIONS
 from .loading import build_network, empty_network
-from .network import AtlasVLA, MemoryState, StepBatch
+from .network import AtlasVLA, Conditions, MemoryState, StepBatch
 from .normalize import ACTION_NAMES, ActionStats
 from .preprocess import intrinsics_matrix, preprocess_frames
 from .tokenizer import ByteTokenizer, TextTokenizer, tokenizer_for
@@ -143,6 +143,17 @@ class StepOutput:
     ego_entries: np.ndarray  # int64 [B]
     preprocess_ms: float
     model_ms: float
+
+
+@dataclass
+class Observed:
+    """`AtlasPolicy.observe`'s result, what `act` samples the chunks from."""
+
+    output: StepOutput  # the step's output less the actions
+    cond: Conditions  # (C_ego, C_world) of the episodes that sample, in their order
+    steps: list[int]  # each episode's environment step (seeds its noise)
+    seeds: list[int]
+    t_model: float  # perf_counter() when the model started (model_ms counts from it)
 
 
 def _dtype(precision: str) -> torch.dtype:
@@ -327,20 +338,19 @@ class AtlasPolicy:
 
     # ---- stepping --------------------------------------------------------------------------------
     @torch.no_grad()
-    def step(
-        self,
-        state: PolicyState,
-        obs: list[Observation],
-        sample: bool | Sequence[bool] = True,
-        on_memory: Callable[[StepOutput], None] | None = None,
-    ) -> StepOutput:
-        """One observation per episode -> actions and the new state. `sample` says, for all episodes or per
-        episode, whether an action chunk is wanted: both memories are updated for every episode, the
-        retrievals and the DDIM loop run only for those that want a chunk. `actions` is [B, chunk, 7] when any
-        episode sampled (rows of the others are zero; `sampled` marks which), else [B, 0, 7].
-        on_memory: called once the memories are updated and before the DDIM loop, with this step's output
-        less the actions ([B, 0, 7]; `sampled` already marks the episodes that will get a chunk), so the
-        memory-only episodes of a batch can be answered before the others' chunks are sampled."""
+    def step(self, state: PolicyState, obs: list[Observation], sample: bool | Sequence[bool] = True) -> StepOutput:
+        """One observation per episode -> actions and the new state: `observe`, then `act`. `sample` says, for
+        all episodes or per episode, whether an action chunk is wanted: both memories are updated for every
+        episode, the retrievals and the DDIM loop run only for those that want a chunk. `actions` is
+        [B, chunk, 7] when any episode sampled (rows of the others are zero; `sampled` marks which), else
+        [B, 0, 7]."""
+        return self.act(self.observe(state, obs, sample))
+
+    @torch.no_grad()
+    def observe(self, state: PolicyState, obs: list[Observation], sample: bool | Sequence[bool] = True) -> Observed:
+        """The first half of `step`: both memories updated for every episode and the conditions retrieved for
+        those that sample. Its `output` is the step's less the actions ([B, 0, 7]; `sampled` marks the episodes
+        `act` will give a chunk), so that a caller can answer the memory-only episodes of a batch first."""
         if len(obs) != state.batch_size:
             raise ValueError(f"got {len(obs)} observations for {state.batch_size} episodes")
         B = len(obs)
@@ -350,7 +360,6 @@ class AtlasPolicy:
         t0 = time.perf_counter()
         batch = preprocess(self.config, state, obs, self.device)
         t1 = time.perf_counter()
-        c = self.config
         cond, mem, _ = self.model.observe(state.memory, batch, need=torch.from_numpy(want).to(self.device))
         new = PolicyState(
             memory=mem,
@@ -365,30 +374,38 @@ class AtlasPolicy:
         tokens = mem.world.num_tokens().cpu().numpy().astype(np.int64)
         anchored = (mem.world.anchored & mem.world.occupied()).sum(1).cpu().numpy().astype(np.int64)
         entries = mem.ego.filled().cpu().numpy().astype(np.int64)
-        if on_memory is not None:
-            no_actions = np.zeros((B, 0, c.action_dim), np.float32)
-            ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
-            on_memory(StepOutput(no_actions, want, new, tokens, anchored, entries, *ms))
+        no_actions = np.zeros((B, 0, self.config.action_dim), np.float32)
+        ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+        out = StepOutput(no_actions, want, new, tokens, anchored, entries, *ms)
+        seeds = [int(state.seed[i]) for i in range(B)]
+        return Observed(out, cond, [int(o.step) for o in obs], seeds, t1)
+
+    @torch.no_grad()
+    def act(self, observed: Observed) -> StepOutput:
+        """The second half of `step`: the chunks of the episodes that sample (the DDIM loop on their
+        conditions, seeded noise), unnormalised; the step's output with them and its whole model time."""
+        c, out = self.config, observed.output
+        want = out.sampled
+        B = want.shape[0]
         if want.any():
             rows = np.flatnonzero(want)
             noise = c.noise_scale * torch.stack(
-                [noise_for(int(state.seed[i]), int(obs[i].step), (c.chunk_len, c.action_dim)) for i in rows]
+                [noise_for(observed.seeds[i], observed.steps[i], (c.chunk_len, c.action_dim)) for i in rows]
             ).to(self.device)
-            chunks = self.stats.unnormalize(self.model.sample(cond, noise).cpu().numpy())
+            chunks = self.stats.unnormalize(self.model.sample(observed.cond, noise).cpu().numpy())
             actions = np.zeros((B, c.chunk_len, c.action_dim), np.float32)
             actions[rows] = chunks
         else:
             actions = np.zeros((B, 0, c.action_dim), np.float32)
-        t2 = time.perf_counter()
         return StepOutput(
             actions=actions.astype(np.float32),
             sampled=want,
-            state=new,
-            world_tokens=tokens,
-            world_anchored=anchored,
-            ego_entries=entries,
-            preprocess_ms=(t1 - t0) * 1e3,
-            model_ms=(t2 - t1) * 1e3,
+            state=out.state,
+            world_tokens=out.world_tokens,
+            world_anchored=out.world_anchored,
+            ego_entries=out.ego_entries,
+            preprocess_ms=out.preprocess_ms,
+            model_ms=(time.perf_counter() - observed.t_model) * 1e3,
         )
 
     def world_map(self, state: PolicyState, i: int = 0) -> dict[str, Any]:

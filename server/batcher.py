@@ -402,9 +402,9 @@ class Batcher:
         item.loop.call_soon_threadsafe(_resolve, item.future, res, None)
 
     def _forward(self, policy: AtlasPolicy, batch: list[_StepItem]) -> list[InferenceResult]:
-        """One ``policy.step`` over ``batch`` (sampling and memory-only steps together). In a batch of both,
-        the memory-only steps are answered (``answered``) as soon as the memories are updated, before the
-        action expert samples the others' chunks."""
+        """One policy step over ``batch`` (sampling and memory-only steps together): ``policy.observe``, then
+        ``policy.act``. In a batch of both, the memory-only steps are answered (``answered``) between the two, as
+        soon as the memories are updated, before the action expert samples the others' chunks."""
         n = len(batch)
         t0 = time.perf_counter()
         flags = [it.sample for it in batch]
@@ -424,20 +424,17 @@ class Batcher:
                 batch_size=n,
             )
 
-        def on_memory(out: StepOutput) -> None:
-            states.extend([out.state] if n == 1 else out.state.unstack())
-            if not mixed:
-                return
-            model_s = time.perf_counter() - t0
-            for i, it in enumerate(batch):
-                if not it.sample:
-                    it.answered = True
-                    it.loop.call_soon_threadsafe(_resolve, it.future, result(out, i, model_s), None)
-
         with torch.no_grad():
             state = batch[0].state if n == 1 else PolicyState.stack([it.state for it in batch])
-            obs = [it.obs for it in batch]
-            out = policy.step(state, obs, sample=flags[0] if n == 1 else flags, on_memory=on_memory)
+            observed = policy.observe(state, [it.obs for it in batch], sample=flags[0] if n == 1 else flags)
+            states.extend([observed.output.state] if n == 1 else observed.output.state.unstack())
+            if mixed:  # the memory-only steps are done: answered before the others' chunks are sampled
+                model_s = time.perf_counter() - t0
+                for i, it in enumerate(batch):
+                    if not it.sample:
+                        it.answered = True
+                        it.loop.call_soon_threadsafe(_resolve, it.future, result(observed.output, i, model_s), None)
+            out = policy.act(observed)
         model_s = time.perf_counter() - t0
         return [result(out, i, model_s) for i in range(n)]
 

@@ -149,43 +149,43 @@ def chunks(it: Iterable, n: int):
 
 @contextlib.contextmanager
 def gated_policy_step(policy: Any) -> Iterator[threading.Event]:
-    """Holds every ``policy.step`` call (the real model, once released) until the block ends.
+    """Holds every ``policy.observe`` call (the real model, once released) until the block ends.
 
-    Yields the event set when a step has entered the model; at exit the held steps run and ``policy.step`` is the
+    Yields the event set when a step has entered the model; at exit the held steps run and ``policy.observe`` is the
     class's again.
     """
     entered, release = threading.Event(), threading.Event()
-    real_step = policy.step
+    real_step = policy.observe
 
-    def gated_step(state, obs, sample=True, on_memory=None):
+    def gated_step(state, obs, sample=True):
         entered.set()
         release.wait(30)
-        return real_step(state, obs, sample=sample, on_memory=on_memory)
+        return real_step(state, obs, sample=sample)
 
-    policy.step = gated_step
+    policy.observe = gated_step
     try:
         yield entered
     finally:
         release.set()
-        del policy.step
+        del policy.observe
 
 
 @contextlib.contextmanager
 def noticed_policy_step(policy: Any) -> Iterator[threading.Event]:
-    """Yields an event set whenever ``policy.step`` (the real one, run as it is) is entered; at exit
-    ``policy.step`` is the class's again."""
+    """Yields an event set whenever ``policy.observe`` (the real one, run as it is) is entered; at exit
+    ``policy.observe`` is the class's again."""
     entered = threading.Event()
-    real_step = policy.step
+    real_step = policy.observe
 
-    def noticed_step(state, obs, sample=True, on_memory=None):
+    def noticed_step(state, obs, sample=True):
         entered.set()
-        return real_step(state, obs, sample=sample, on_memory=on_memory)
+        return real_step(state, obs, sample=sample)
 
-    policy.step = noticed_step
+    policy.observe = noticed_step
     try:
         yield entered
     finally:
-        del policy.step
+        del policy.observe
 
 
 TINY_SERVE_ARGS = ("--preset", "tiny", "--port", "0", "--metrics-port", "-1")

@@ -271,19 +271,19 @@ def test_internal_error_is_short_and_episode_survives(make_server, policy, caplo
     stub, ch = stub_for(srv.target)
     eid = stub.StartEpisode(start_request(43)).episode_id
     stub.Step(step_request(eid, 0, 43))
-    real_step = policy.step
+    real_step = policy.observe
     calls = {"n": 0}
 
-    def exploding(state, obs, sample=True, on_memory=None):
+    def exploding(state, obs, sample=True):
         calls["n"] += 1
         raise RuntimeError("simulated model failure (secret detail)")
 
-    policy.step = exploding
+    policy.observe = exploding
     try:
         err = rpc_error(stub.Step, step_request(eid, 1, 43))
     finally:
-        del policy.step  # restore the bound method
-    assert policy.step == real_step
+        del policy.observe  # restore the bound method
+    assert policy.observe == real_step
     assert calls["n"] >= 1
     assert err.code() == grpc.StatusCode.INTERNAL
     assert eid in err.details() and "secret" not in err.details() and "Traceback" not in err.details()

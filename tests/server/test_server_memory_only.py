@@ -116,22 +116,22 @@ def test_mixed_batch_gives_the_full_step_its_own_actions(make_server, policy):
 
     entered, release = threading.Event(), threading.Event()
     calls: list[tuple[int, bool]] = []  # (episodes, sample) of each policy.step after the gate
-    real_step = policy.step
+    real_step = policy.observe
 
-    def recording_step(state, obs, sample=True, on_memory=None):
+    def recording_step(state, obs, sample=True):
         if not entered.is_set():  # hold the worker in the first step while the other two queue up
             entered.set()
             release.wait(30)
         else:
             calls.append((len(obs), sample))
-        return real_step(state, obs, sample=sample, on_memory=on_memory)
+        return real_step(state, obs, sample=sample)
 
     out: dict = {}
 
     def call(name, fn):
         out[name] = fn()
 
-    policy.step = recording_step
+    policy.observe = recording_step
     threads: list[threading.Thread] = []
     try:
         tg = threading.Thread(target=call, args=("gate", lambda: stub.Step(step_request(gate_eid, 0, 94), timeout=60)))
@@ -151,7 +151,7 @@ def test_mixed_batch_gives_the_full_step_its_own_actions(make_server, policy):
         release.set()
         for t in threads:
             t.join(60)
-        del policy.step  # restore the bound method
+        del policy.observe  # restore the bound method
     assert len(calls) == 1 and calls[0][0] == 2 and sorted(calls[0][1]) == [False, True]  # one policy.step
     assert len(out["mem"].actions) == 0 and out["mem"].memory.world_tokens > 0
     assert out["full"].timing.batch_size == 2

@@ -228,17 +228,17 @@ def test_model_failure_is_internal_without_details(run_servicer, policy):
         eid = (await servicer.StartEpisode(start_request(9), StandInContext())).episode_id
         bad = step_request(eid, 0, 9)
         ctx = StandInContext()
-        real_step = policy.step
+        real_step = policy.observe
 
-        def exploding(state, obs, sample=True, on_memory=None):
+        def exploding(state, obs, sample=True):
             raise RuntimeError("simulated model failure (secret detail)")
 
-        policy.step = exploding
+        policy.observe = exploding
         try:
             await fails(ctx, servicer.Step(bad, ctx))
         finally:
-            del policy.step  # restore the bound method
-        assert policy.step == real_step
+            del policy.observe  # restore the bound method
+        assert policy.observe == real_step
         assert ctx.code == grpc.StatusCode.INTERNAL and eid in ctx.details and "secret" not in ctx.details
         assert servicer.store.get(eid, "anonymous").next_step == 0
         assert (await servicer.Step(bad, StandInContext())).step_index == 0
