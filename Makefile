@@ -5,12 +5,13 @@
 #                         (TEST_WORKERS=2 pytest-xdist processes, a test file's tests in one; 0 = one process)
 #   make demo             serve + closed-loop simulator episodes, prints the success rate, writes a GIF
 #   make libero-venv      LIBERO + the client in .venv-libero (its own venv: LIBERO pins numpy 1.26, no torch)
+#   make lerobot-venv     LeRobot 0.7.1 + the client + the simulated Panda plugin in .venv-lerobot (Python 3.12)
 PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup serve test demo bench proto check-proto lint libero-venv
+.PHONY: setup serve test demo bench proto check-proto lint libero-venv lerobot-venv
 
 setup: $(STAMP)
 
@@ -51,6 +52,12 @@ LIBERO_VENV ?= .venv-libero
 
 libero-venv:
 	PYTHON=$(PYTHON) scripts/libero_venv.sh $(LIBERO_VENV)
+
+LEROBOT_VENV ?= .venv-lerobot
+
+# Python 3.12 from $PYTHON312, else python3.12 on PATH, else `pyenv prefix 3.12` (LeRobot 0.7.1 needs >= 3.12)
+lerobot-venv:
+	scripts/lerobot_venv.sh $(LEROBOT_VENV)
 
 bench: setup
 	$(PY) benchmarks/bench_model.py

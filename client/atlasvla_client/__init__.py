@@ -16,9 +16,10 @@ validators), ``requests`` (StepInput, RequestBuilder), ``results`` (StepResult, 
 
 from __future__ import annotations
 
-import importlib
 import os
-from typing import Any, Dict, List
+from typing import Dict, List
+
+from atlasvla_client._lazy import lazy_exports
 
 __version__ = "0.1.0"
 
@@ -79,14 +80,4 @@ _EXPORTS: Dict[str, str] = {
 __all__: List[str] = sorted(_EXPORTS) + ["__version__"]
 
 
-def __getattr__(name: str) -> Any:
-    module = _EXPORTS.get(name)
-    if module is None:
-        raise AttributeError(f"module 'atlasvla_client' has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"atlasvla_client.{module}"), name)
-    globals()[name] = value  # cache
-    return value
-
-
-def __dir__() -> List[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS, globals())
