@@ -352,14 +352,16 @@ class PandaTabletopEnv:
             self._p.resetJointState(self._robot, j, float(v))
         for f in FINGER_JOINTS:
             self._p.resetJointState(self._robot, f, float(fingers))
-        self._apply_arm(np.asarray(q, dtype=np.float64))
+        self.apply_arm(np.asarray(q, dtype=np.float64))
         self._apply_gripper(0.0)
 
     def teleport_ee(self, pos, R=DOWN) -> None:
         """Place the arm (kinematically, zero velocity) so the EE is at ``pos`` with rotation ``R``."""
         self.set_joint_positions(self._ik(pos, R, q_start=HOME_JOINTS))
 
-    def _apply_arm(self, q) -> None:
+    def apply_arm(self, q) -> None:
+        """Command the 7 arm joints to positions q (radians; position control, the arm's forces), for the next
+        simulation steps (the simulated LeRobot robot's joint-space actions go through here)."""
         self._p.setJointMotorControlArray(
             self._robot,
             ARM_JOINTS,
@@ -435,7 +437,7 @@ class PandaTabletopEnv:
         task_obj.reset(self, self.rng)  # places objects, may move the arm to its start pose
         # let objects settle with the arm holding still
         self._hold_q = self.joint_positions()
-        self._apply_arm(self._hold_q)
+        self.apply_arm(self._hold_q)
         for _ in range(24):
             self._p.stepSimulation()
         task_obj.update(self)
@@ -462,7 +464,7 @@ class PandaTabletopEnv:
         self._apply_gripper(self._gripper_cmd)
         for i in range(self.substeps):
             alpha = min(1.0, (i + 1) / ramp)
-            self._apply_arm(q0 + alpha * (q1 - q0))
+            self.apply_arm(q0 + alpha * (q1 - q0))
             self._p.stepSimulation()
         self.step_count += 1
         if self.task is None:

@@ -154,7 +154,7 @@ class AtlasvlaPanda(Robot):
         return out
 
     def _drive(self, q1: np.ndarray, grip_percent: float) -> None:
-        """The simulator's arm controller (``PandaTabletopEnv._apply_arm``, position control) ramped from the
+        """The simulator's arm controller (``PandaTabletopEnv.apply_arm``, position control) ramped from the
         current angles to ``q1`` as its DELTA_EE step does; the fingers to ``grip_percent`` open."""
         from atlasvla_client.sim.env import FINGER_JOINTS, FINGER_MAX
 
@@ -174,7 +174,7 @@ class AtlasvlaPanda(Robot):
         ramp = max(1, int(env.substeps * 2 / 3))
         for i in range(env.substeps):
             alpha = min(1.0, (i + 1) / ramp)
-            env._apply_arm(q0 + alpha * (q1 - q0))
+            env.apply_arm(q0 + alpha * (q1 - q0))
             P.stepSimulation()
 
     # -- what a simulator knows and a real arm does not -------------------------------------------
