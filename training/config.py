@@ -68,6 +68,7 @@ class TrainConfig:
     save_every: int = 100  # optimizer steps between checkpoints
     resume: bool = False  # continue from `out` if it holds a train state
     init_from: str = ""  # warm start from this checkpoint folder ("" = from scratch)
+    stats_from_data: bool = False  # a warm start's action normalisation from the data, not from its checkpoint
     max_episodes: int = 0  # at most this many episodes per dataset (0 = all)
     probe_episodes: int = 16  # episodes of the conditioning probe at each save (0 = off)
     progress: bool = True  # a tqdm bar
@@ -170,6 +171,12 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         metavar="CKPT",
         help="warm start from a checkpoint folder: its config (plus --set / --ablate) and action "
         "normalisation, its weights; modules it lacks start fresh (new optimizer and schedule)",
+    )
+    p.add_argument(
+        "--stats-from-data",
+        action="store_true",
+        help="with --init-from: normalise actions by the data's q01 / q99, not the checkpoint's (a warm start on "
+        "another task or robot, e.g. LIBERO from the pick-place checkpoint, whose actions the old range would clip)",
     )
     p.add_argument(
         "--max-episodes", type=int, default=d.max_episodes, help="use at most N episodes per dataset (0 = all)"

@@ -43,7 +43,7 @@ def _model_config(
 ) -> tuple[AtlasConfig, ActionStats]:
     """The network config and action statistics of the run: the run's own when resuming; else the
     warm start's (--init-from) or the preset's, with --set and --ablate applied, and statistics of
-    the dataset's actions unless the warm start brings its own."""
+    the dataset's actions unless the warm start brings its own (and --stats-from-data does not ask for the data's)."""
     from atlasvla.model.checkpoint import read_config
 
     if resume:
@@ -52,7 +52,7 @@ def _model_config(
     cfg = cfg.replace(**parse_overrides(tc.overrides, cfg)) if tc.overrides else cfg
     if tc.ablate:
         cfg = cfg.with_ablations(list(tc.ablate))
-    if stats is None:
+    if stats is None or tc.stats_from_data:
         stats = ActionStats.from_actions(episodes_actions())
     return cfg, stats
 

@@ -147,3 +147,28 @@ def test_a_run_without_progress_bar_logs_a_json_line_at_start_and_after_each_sav
     )
     first = json.loads(next(x for x in resumed.stdout.splitlines() if x.startswith('{"event"')))
     assert (first["event"], first["step"]) == ("start", 3)
+
+
+def test_a_warm_start_keeps_its_checkpoints_action_range_unless_told_to_take_the_datas(tmp_path):
+    """A warm start on another task (LIBERO from the pick-place checkpoint): by default the checkpoint's q01 / q99,
+    which would clip wider actions; `--stats-from-data` normalises by the new data's."""
+    import argparse
+
+    from atlasvla.model.checkpoint import read_config
+    from atlasvla.model.normalize import ActionStats
+    from atlasvla.model.policy import DEFAULT_CHECKPOINT
+    from atlasvla.training.config import TrainConfig, add_train_arguments
+    from atlasvla.training.train import _model_config
+
+    rng = np.random.default_rng(0)
+    actions = rng.normal(0.0, 0.3, (400, 7))  # ten times the checkpoint's translation range
+    actions[:, 6] = rng.integers(0, 2, 400)
+    p = argparse.ArgumentParser()
+    add_train_arguments(p)
+    argv = ["--data", "d", "--out", str(tmp_path / "o"), "--init-from", str(DEFAULT_CHECKPOINT)]
+    kept = _model_config(TrainConfig.from_args(p.parse_args(argv)), False, lambda: actions)[1]
+    assert kept == read_config(DEFAULT_CHECKPOINT)[1]
+    tc = TrainConfig.from_args(p.parse_args(argv + ["--stats-from-data"]))
+    assert tc.stats_from_data
+    taken = _model_config(tc, False, lambda: actions)[1]
+    assert taken == ActionStats.from_actions(actions) and taken.q99[0] > 5 * kept.q99[0]
