@@ -18,7 +18,7 @@ setup: $(STAMP)
 $(STAMP): pyproject.toml client/pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -c constraints.txt -e "./client[sim]" -e ".[dev,train]"
+	$(PY) -m pip install --quiet -c constraints.txt -e "./client[pybullet]" -e ".[dev,train]"
 	touch $(STAMP)
 
 # perception precision of `make serve`: int8 (the vision encoder's and backbone's weights; validated in closed loop

@@ -41,7 +41,7 @@ def main(argv: List[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="also write the JSON result here")
     args = ap.parse_args(argv)
 
-    from atlasvla_client.libero.env import LiberoEnv
+    from atlasvla_client.envs.libero.env import LiberoEnv
 
     hard: List[float] = []
     soft: List[float] = []

@@ -42,10 +42,10 @@ def _current_target(task) -> str:
 def _run(checkpoint: str, mode: str, seeds: list[int], image_size: int, task: str = "pick-place") -> list[dict]:
     from atlasvla.model.policy import AtlasPolicy
     from atlasvla.training.local_client import LocalPolicyClient
+    from atlasvla_client.envs.pybullet.bridge import run_episode
+    from atlasvla_client.envs.pybullet.env import PandaTabletopEnv
+    from atlasvla_client.envs.pybullet.tasks import TABLE_Z
     from atlasvla_client.executor import ActionChunkExecutor
-    from atlasvla_client.sim.bridge import run_episode
-    from atlasvla_client.sim.env import PandaTabletopEnv
-    from atlasvla_client.sim.tasks import TABLE_Z
 
     pol = AtlasPolicy.from_checkpoint(checkpoint)
     m = pol.model

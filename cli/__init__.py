@@ -39,8 +39,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("atlasvla.training.demo", "serve the bundled checkpoint and run closed-loop episodes"),
 }
 
-# third-party modules that only the [train] extra (or the client's [sim] extra) installs
-_EXTRA_MODULES = {"h5py": "train", "tqdm": "train", "matplotlib": "train", "pybullet": "sim"}
+# third-party modules that only the [train] extra (or the client's [pybullet] extra) installs
+_EXTRA_MODULES = {"h5py": "train", "tqdm": "train", "matplotlib": "train", "pybullet": "pybullet"}
 
 
 def _exit_for_missing_extra(name: str, exc: ModuleNotFoundError) -> NoReturn:
@@ -48,7 +48,7 @@ def _exit_for_missing_extra(name: str, exc: ModuleNotFoundError) -> NoReturn:
     extra = _EXTRA_MODULES.get((exc.name or "").split(".")[0])
     if extra is None:
         raise exc
-    where = "atlasvla-client[sim]" if extra == "sim" else "atlasvla[train]"
+    where = "atlasvla-client[pybullet]" if extra == "pybullet" else "atlasvla[train]"
     print(
         f"atlasvla {name}: needs {exc.name!r}, which the server install leaves out; "
         f"install it with: pip install '{where}'",

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Create the LeRobot venv: LeRobot 0.7.1 with its `kinematics` extra (placo), the torch-free client with its `sim`
+# Create the LeRobot venv: LeRobot 0.7.1 with its `kinematics` (placo) and `dataset` (LeRobotDataset: pyarrow,
+# PyAV, torchcodec) extras, the torch-free client with its `pybullet`
 # and `lerobot` extras, and the simulated Panda robot plugin (client/lerobot_robot_atlasvla_panda, so that
 # `--robot.type=atlasvla_panda` works through LeRobot's factory). It lives apart from the main venv: LeRobot 0.7.1
 # needs Python >= 3.12 and brings its own torch (the CUDA build from PyPI, about 5.8 GB installed).
@@ -42,9 +43,10 @@ python="$(find_python312)"
 echo "lerobot venv: $venv from $python"
 "$python" -m venv "$venv"
 "$venv/bin/python" -m pip install --quiet --upgrade pip
-"$venv/bin/python" -m pip install --quiet "lerobot[kinematics]==0.7.1" -e "$root/client[sim,lerobot]" \
+"$venv/bin/python" -m pip install --quiet "lerobot[kinematics,dataset]==0.7.1" -e "$root/client[pybullet,lerobot]" \
   -e "$root/client/lerobot_robot_atlasvla_panda"
 "$venv/bin/python" -m pip check
-"$venv/bin/python" -c "import lerobot, placo, atlasvla_client.lerobot.bridge, lerobot_robot_atlasvla_panda
+"$venv/bin/python" -c "import lerobot, placo, atlasvla_client.envs.lerobot.bridge, lerobot_robot_atlasvla_panda
 from lerobot.model.kinematics import RobotKinematics
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
 print('lerobot venv ready: lerobot', lerobot.__version__)"

@@ -29,7 +29,7 @@ def pytest_collection_modifyitems(session, config, items):
 def make_env():
     """Factory: ``make_env(task, **kwargs)`` -> PandaTabletopEnv (real pybullet), closed at teardown."""
     pytest.importorskip("pybullet")
-    from atlasvla_client.sim.env import PandaTabletopEnv
+    from atlasvla_client.envs.pybullet.env import PandaTabletopEnv
 
     envs = []
 

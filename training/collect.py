@@ -19,12 +19,12 @@ On-policy data (DAgger, Ross et al., 2011)::
 
 With ``--policy`` a trained checkpoint drives the arm (in-process, its chunks executed as ``atlasvla
 eval`` executes them) while the scripted expert, in follow mode, labels every visited state with the
-action it would take there (:class:`~atlasvla_client.sim.expert.ScriptedExpert`, ``follow=True``).
+action it would take there (:class:`~atlasvla_client.envs.pybullet.expert.ScriptedExpert`, ``follow=True``).
 The file records the policy's frames and the expert's labels as ``actions``, source ``"dagger"``,
 and ``success`` = the policy's outcome; it is written whatever the outcome (training uses on-policy
 episodes either way: :func:`atlasvla.training.dataset.trainable`), one attempt per seed. With
 ``--chunk-labels`` every visited state also gets the expert's own plan from it, its next ``chunk_len``
-actions simulated ahead from that state and undone (:func:`~atlasvla_client.sim.expert.expert_plan`),
+actions simulated ahead from that state and undone (:func:`~atlasvla_client.envs.pybullet.expert.expert_plan`),
 stored as ``action_chunks``; training uses those as the state's target chunk instead of the next
 ``chunk_len`` labels along the policy's path.
 """
@@ -44,8 +44,8 @@ import numpy as np
 from atlasvla.training.dataset import episode_path, is_complete, write_episode, write_index
 
 if TYPE_CHECKING:
+    from atlasvla_client.envs.pybullet.env import PandaTabletopEnv
     from atlasvla_client.protocol import EpisodeClient
-    from atlasvla_client.sim.env import PandaTabletopEnv
 
 SEED_STRIDE = 1_000_003
 
@@ -180,8 +180,8 @@ def collect_episode(
 ) -> Dict[str, Any]:
     """Roll out the expert for episode ``index`` (retrying other seeds on failure unless
     ``keep_failures``), write it, and return a summary dict. ``perturb`` > 0: DART disturbance
-    of the executed actions (:class:`~atlasvla_client.sim.expert.ApproachPerturbation`)."""
-    from atlasvla_client.sim.expert import ApproachPerturbation, run_expert_episode
+    of the executed actions (:class:`~atlasvla_client.envs.pybullet.expert.ApproachPerturbation`)."""
+    from atlasvla_client.envs.pybullet.expert import ApproachPerturbation, run_expert_episode
 
     path = episode_path(out, index)
     t0 = time.perf_counter()
@@ -247,9 +247,9 @@ def collect_on_policy_episode(
     and with ``chunk_labels`` = K > 0 also gives its own next K actions from it (``expert_plan``).
     Writes it whatever the outcome and returns a summary dict."""
     from atlasvla.training.dataset import SOURCE_DAGGER
+    from atlasvla_client.envs.pybullet.bridge import run_episode
+    from atlasvla_client.envs.pybullet.expert import ScriptedExpert, expert_plan
     from atlasvla_client.executor import ActionChunkExecutor
-    from atlasvla_client.sim.bridge import run_episode
-    from atlasvla_client.sim.expert import ScriptedExpert, expert_plan
 
     path = episode_path(out, index)
     t0 = time.perf_counter()
@@ -319,7 +319,7 @@ _WORKER: Dict[str, Any] = {}
 
 
 def _worker_init(task: str, image_size: int, options: Dict[str, Any], policy: Optional[Dict[str, Any]] = None) -> None:
-    from atlasvla_client.sim.env import PandaTabletopEnv
+    from atlasvla_client.envs.pybullet.env import PandaTabletopEnv
 
     _WORKER["env"] = PandaTabletopEnv(task, image_size=image_size, on_slow_render="warn")
     _WORKER["task"] = task
@@ -403,7 +403,7 @@ def collect(
 ) -> Dict[str, Any]:
     """Collect episodes ``0..episodes-1`` into ``out`` (skipping complete ones); returns a summary.
     With ``policy`` (a checkpoint folder) the episodes are on-policy, expert-labelled (module docstring)."""
-    from atlasvla_client.sim.tasks import task_names
+    from atlasvla_client.envs.pybullet.tasks import task_names
 
     if task not in task_names():
         raise ValueError(f"unknown task {task!r}; known: {', '.join(task_names())}")

@@ -122,9 +122,9 @@ def run_episodes(
     each (seed, success, steps, latency_ms of the chunk steps, failed_early, task_state); `video` records the
     first. `total`: the episodes of the whole run, for the progress lines (default len(seeds))."""
     total = len(seeds) if total is None else total
+    from atlasvla_client.envs.pybullet.bridge import run_episode
+    from atlasvla_client.envs.pybullet.env import PandaTabletopEnv
     from atlasvla_client.executor import ActionChunkExecutor
-    from atlasvla_client.sim.bridge import run_episode
-    from atlasvla_client.sim.env import PandaTabletopEnv
 
     results: list[dict[str, Any]] = []
     with PandaTabletopEnv(image_size=image_size, on_slow_render="warn") as env:

@@ -35,7 +35,7 @@ MAX_IMAGE_SIDE = 4096
 ACTION_NAMES = ("dx", "dy", "dz", "drx", "dry", "drz", "gripper")
 
 #: ``format`` attribute and schema version of a demonstration episode file (``atlasvla.training.dataset``), shared
-#: by the schema's writer (``atlasvla_client.episodes``) and its reader (the training package).
+#: by the schema's writer (``atlasvla_client.envs.demonstrations``) and its reader (the training package).
 EPISODE_FORMAT = "atlasvla-episode"
 EPISODE_SCHEMA_VERSION = 1
 

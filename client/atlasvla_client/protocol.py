@@ -2,7 +2,7 @@
 
 :class:`EpisodeClient` is implemented by the gRPC :class:`~atlasvla_client.client.PolicyClient` and by
 in-process stand-ins (``atlasvla.training.local_client.LocalPolicyClient``), so the simulator bridge
-(:func:`atlasvla_client.sim.bridge.run_episode`) does the same work per step with either.
+(:func:`atlasvla_client.envs.pybullet.bridge.run_episode`) does the same work per step with either.
 """
 
 from __future__ import annotations

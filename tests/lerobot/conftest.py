@@ -54,7 +54,7 @@ def lerobot_python() -> str:
             str(python),
             "-c",
             "import lerobot, placo, lerobot_robot_atlasvla_panda\n"
-            "import atlasvla_client.lerobot.bridge as m; print(m.__file__)",
+            "import atlasvla_client.envs.lerobot.bridge as m; print(m.__file__)",
         ],
         capture_output=True,
         text=True,
@@ -64,7 +64,7 @@ def lerobot_python() -> str:
     )
     if probe.returncode != 0:
         missing(f"the LeRobot venv {_venv()} cannot import LeRobot: {probe.stderr.strip()[-500:]}")
-    here = (ROOT / "client" / "atlasvla_client" / "lerobot").resolve()
+    here = (ROOT / "client" / "atlasvla_client" / "envs" / "lerobot").resolve()
     if Path(probe.stdout.strip().splitlines()[-1]).resolve().parent != here:
         missing(f"the LeRobot venv {_venv()} imports another atlasvla_client; recreate it with {SETUP}")
     return str(python)
@@ -74,12 +74,12 @@ def lerobot_python() -> str:
 def run_lerobot(
     lerobot_python: str, tmp_path_factory: pytest.TempPathFactory
 ) -> Callable[..., subprocess.CompletedProcess]:
-    """``run_lerobot(*args, expect=0, timeout=...)``: ``python -m atlasvla_client.lerobot ARGS`` in the lerobot venv;
-    fails the test (with its output) unless it exits ``expect``."""
+    """``run_lerobot(*args, expect=0, timeout=...)``: ``python -m atlasvla_client.envs.lerobot ARGS`` in the lerobot
+    venv; fails the test (with its output) unless it exits ``expect``."""
     tmp = tmp_path_factory.mktemp("lerobot-home")
 
     def run(*args: str, expect: int = 0, timeout: float = 600.0) -> subprocess.CompletedProcess:
-        cmd = [lerobot_python, "-m", "atlasvla_client.lerobot", *args]
+        cmd = [lerobot_python, "-m", "atlasvla_client.envs.lerobot", *args]
         proc = subprocess.run(
             cmd, capture_output=True, text=True, env=lerobot_env(tmp), stdin=subprocess.DEVNULL, timeout=timeout
         )

@@ -16,10 +16,10 @@ import numpy as np
 def kinematics(seed: int = 0, configurations: int = 20) -> Dict[str, Any]:
     """Forward kinematics of random joint configurations against pybullet's ``panda_grasptarget`` link pose, and
     inverse kinematics to targets 1-4 cm / up to 0.1 rad away, checked by pybullet's pose at the solution."""
-    from atlasvla_client.lerobot.kinematics import ArmKinematics
-    from atlasvla_client.lerobot.sim import SIM_EE_FRAME, panda_urdf_path
-    from atlasvla_client.sim.env import HOME_JOINTS, PandaTabletopEnv
-    from atlasvla_client.sim.geometry import so3_exp, so3_log
+    from atlasvla_client.envs.lerobot.kinematics import ArmKinematics
+    from atlasvla_client.envs.lerobot.sim import SIM_EE_FRAME, panda_urdf_path
+    from atlasvla_client.envs.pybullet.env import HOME_JOINTS, PandaTabletopEnv
+    from atlasvla_client.envs.pybullet.geometry import so3_exp, so3_log
 
     joints = [f"panda_joint{i}" for i in range(1, 8)]
     kin = ArmKinematics(panda_urdf_path(), SIM_EE_FRAME, joints, units="deg")
@@ -55,7 +55,7 @@ def kinematics(seed: int = 0, configurations: int = 20) -> Dict[str, Any]:
 def robot() -> Dict[str, Any]:
     """``--robot.type=atlasvla_panda`` through LeRobot's draccus parsing, plugin discovery and
     ``make_robot_from_config``; what it reports, and that a hold (its own joint readings) keeps it still."""
-    from atlasvla_client.lerobot.robots import known_robot_types, make_robot
+    from atlasvla_client.envs.lerobot.robots import known_robot_types, make_robot
 
     r = make_robot(["--robot.type=atlasvla_panda", "--robot.seed=100001", "--robot.image_size=64"])
     features = {k: (list(v) if isinstance(v, tuple) else v.__name__) for k, v in r.observation_features.items()}

@@ -12,13 +12,13 @@ import numpy as np
 import pytest
 
 from atlasvla_client.camera import CameraIntrinsics
+from atlasvla_client.envs.lerobot.bridge import DeadlineClient, LeRobotArmEnv, inspect_robot, run_lerobot_episode
+from atlasvla_client.envs.lerobot.calibration import CameraCalibration
+from atlasvla_client.envs.lerobot.errors import BridgeInputError
+from atlasvla_client.envs.lerobot.kinematics import ArmKinematics, check_urdf_joints, read_urdf
+from atlasvla_client.envs.lerobot.safety import GripperMapping, SafetyLimits
 from atlasvla_client.errors import PolicyError
 from atlasvla_client.executor import ActionChunkExecutor
-from atlasvla_client.lerobot.bridge import DeadlineClient, LeRobotArmEnv, inspect_robot, run_lerobot_episode
-from atlasvla_client.lerobot.calibration import CameraCalibration
-from atlasvla_client.lerobot.errors import BridgeInputError
-from atlasvla_client.lerobot.kinematics import ArmKinematics, check_urdf_joints, read_urdf
-from atlasvla_client.lerobot.safety import GripperMapping, SafetyLimits
 from tests.lerobot.conftest import FakeArm, FakeKinematics
 
 LIMITS = SafetyLimits(
@@ -94,7 +94,7 @@ def test_a_robot_without_the_gripper_joint_or_with_non_position_actions_is_refus
 @pytest.fixture(scope="module")
 def panda_urdf() -> str:
     pytest.importorskip("pybullet_data")
-    from atlasvla_client.lerobot.sim import panda_urdf_path
+    from atlasvla_client.envs.lerobot.sim import panda_urdf_path
 
     return panda_urdf_path()
 

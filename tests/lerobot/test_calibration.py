@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from atlasvla_client.camera import CameraIntrinsics
-from atlasvla_client.lerobot.calibration import load_calibration, parse_calibration, write_calibration
-from atlasvla_client.lerobot.errors import BridgeInputError
+from atlasvla_client.envs.lerobot.calibration import load_calibration, parse_calibration, write_calibration
+from atlasvla_client.envs.lerobot.errors import BridgeInputError
 
 T_H2E = [[0.0, -0.98481, -0.17365, 0.06], [1.0, 0.0, 0.0, 0.0], [0.0, -0.17365, 0.98481, -0.08], [0.0, 0.0, 0.0, 1.0]]
 GOOD: Dict[str, Any] = {
@@ -105,8 +105,8 @@ def test_a_calibration_file_that_does_not_parse_is_refused_naming_the_file(tmp_p
 
 def test_the_simulated_panda_calibration_is_the_simulators_own_camera(tmp_path: Path):
     pytest.importorskip("pybullet")
-    from atlasvla_client.lerobot.sim import write_sim_calibration
-    from atlasvla_client.sim.env import PandaTabletopEnv
+    from atlasvla_client.envs.lerobot.sim import write_sim_calibration
+    from atlasvla_client.envs.pybullet.env import PandaTabletopEnv
 
     write_sim_calibration(str(tmp_path / "sim.json"), image_size=96, fov_deg=50.0)
     cal = load_calibration(str(tmp_path / "sim.json"))

@@ -56,7 +56,7 @@ def server():
 
 def test_importing_the_bridge_imports_neither_lerobot_nor_torch(lerobot_python: str):
     code = (
-        "import sys, atlasvla_client, atlasvla_client.lerobot.bridge, atlasvla_client.lerobot.cli\n"
+        "import sys, atlasvla_client, atlasvla_client.envs.lerobot.bridge, atlasvla_client.envs.lerobot.cli\n"
         "print(sorted(m for m in ('lerobot', 'torch', 'placo', 'draccus') if m in sys.modules))"
     )
     proc = subprocess.run(
@@ -115,7 +115,7 @@ def test_run_refuses_a_robot_without_the_calibrations_camera_before_connecting_a
 
 
 def test_run_refuses_a_urdf_whose_joints_are_not_the_robots(run_lerobot: Run, sim_calibration: Path, tmp_path: Path):
-    from atlasvla_client.lerobot.sim import panda_urdf_path  # this environment's pybullet_data: same URDF
+    from atlasvla_client.envs.lerobot.sim import panda_urdf_path  # this environment's pybullet_data: same URDF
 
     urdf = tmp_path / "panda_renamed.urdf"
     urdf.write_text(Path(panda_urdf_path()).read_text().replace('"panda_joint7"', '"wrist_roll"'))

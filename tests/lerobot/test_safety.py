@@ -8,15 +8,15 @@ import logging
 import numpy as np
 import pytest
 
-from atlasvla_client.lerobot.errors import BridgeInputError
-from atlasvla_client.lerobot.safety import (
+from atlasvla_client.envs.lerobot.errors import BridgeInputError
+from atlasvla_client.envs.lerobot.safety import (
     GripperMapping,
     SafetyEvents,
     SafetyLimits,
     limit_joint_step,
     safe_target_pose,
 )
-from atlasvla_client.sim.geometry import so3_exp, so3_log
+from atlasvla_client.envs.pybullet.geometry import so3_exp, so3_log
 
 LIMITS = SafetyLimits(
     max_joint_step=5.0,
@@ -62,7 +62,7 @@ def test_a_rotation_over_the_step_limit_is_scaled_to_it_about_the_same_axis():
 
 def test_a_target_outside_the_workspace_box_is_clipped_to_it_and_logged(caplog: pytest.LogCaptureFixture):
     T, ev = _pose(p=(0.69, 0.0, 0.06)), SafetyEvents()
-    with caplog.at_level(logging.WARNING, logger="atlasvla_client.lerobot.safety"):
+    with caplog.at_level(logging.WARNING, logger="atlasvla_client.envs.lerobot.safety"):
         out = safe_target_pose(T, [0.02, 0.0, -0.02, 0, 0, 0, 0], LIMITS, ev, step=7)
     np.testing.assert_allclose(out[:3, 3], [0.7, 0.0, 0.05])
     assert ev.workspace == 1

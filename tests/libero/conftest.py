@@ -46,7 +46,7 @@ def libero_python() -> str:
     if not python.exists():
         missing(f"no LIBERO venv at {_venv()}; create it with {SETUP}")
     probe = subprocess.run(
-        [str(python), "-c", "import libero.libero, robosuite, atlasvla_client.libero as m; print(m.__file__)"],
+        [str(python), "-c", "import libero.libero, robosuite, atlasvla_client.envs.libero as m; print(m.__file__)"],
         capture_output=True,
         text=True,
         env=libero_env(),
@@ -55,7 +55,7 @@ def libero_python() -> str:
     )
     if probe.returncode != 0:
         missing(f"the LIBERO venv {_venv()} cannot import LIBERO: {probe.stderr.strip()[-500:]}")
-    here = (ROOT / "client" / "atlasvla_client" / "libero").resolve()
+    here = (ROOT / "client" / "atlasvla_client" / "envs" / "libero").resolve()
     if Path(probe.stdout.strip().splitlines()[-1]).resolve().parent != here:
         missing(f"the LIBERO venv {_venv()} imports another atlasvla_client; recreate it with {SETUP}")
     return str(python)
@@ -63,11 +63,11 @@ def libero_python() -> str:
 
 @pytest.fixture(scope="session")
 def run_libero(libero_python: str) -> Callable[..., subprocess.CompletedProcess]:
-    """``run_libero(*args, timeout=...)``: ``python -m atlasvla_client.libero ARGS`` in the libero venv; fails the
+    """``run_libero(*args, timeout=...)``: ``python -m atlasvla_client.envs.libero ARGS`` in the libero venv; fails the
     test (with its output) unless it exits 0."""
 
     def run(*args: str, timeout: float = 600.0) -> subprocess.CompletedProcess:
-        cmd = [libero_python, "-m", "atlasvla_client.libero", *args]
+        cmd = [libero_python, "-m", "atlasvla_client.envs.libero", *args]
         proc = subprocess.run(
             cmd, capture_output=True, text=True, env=libero_env(), stdin=subprocess.DEVNULL, timeout=timeout, cwd=ROOT
         )
@@ -82,8 +82,9 @@ def run_libero(libero_python: str) -> Callable[..., subprocess.CompletedProcess]
 def replay(
     run_libero: Callable[..., subprocess.CompletedProcess], tmp_path_factory: pytest.TempPathFactory
 ) -> Iterator[Callable[..., Dict[str, np.ndarray]]]:
-    """``replay(actions, *flags)`` -> the arrays ``python -m atlasvla_client.libero replay`` saved for LIBERO-Object
-    task 0, initial state 0, after executing ``actions`` (a ``[T, 7]`` list; results are cached per call)."""
+    """``replay(actions, *flags)`` -> the arrays ``python -m atlasvla_client.envs.libero replay`` saved for
+    LIBERO-Object task 0, initial state 0, after executing ``actions`` (a ``[T, 7]`` list; results are cached per
+    call)."""
     cache: Dict[str, Dict[str, np.ndarray]] = {}
     root = tmp_path_factory.mktemp("libero-replay")
 

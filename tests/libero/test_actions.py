@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from atlasvla_client.libero.actions import OscPoseMapping, step_fraction
+from atlasvla_client.envs.libero.actions import OscPoseMapping, step_fraction
 from tests.libero.conftest import MOTION
 
 

@@ -1,4 +1,4 @@
-"""LIBERO episodes through a real ``atlasvla serve`` (bundled tiny checkpoint): ``python -m atlasvla_client.libero
+"""LIBERO episodes through a real ``atlasvla serve`` (bundled tiny checkpoint): ``python -m atlasvla_client.envs.libero
 eval`` in the libero venv against the server on a loopback port, checked through its results JSON; and the
 results bookkeeping (ranges, summaries, resuming) in this environment."""
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from atlasvla_client.libero.run import EvalSettings, evaluate, format_table, parse_range, summarise
+from atlasvla_client.envs.libero.run import EvalSettings, evaluate, format_table, parse_range, summarise
 from tests.tooling import ServeProcess
 
 

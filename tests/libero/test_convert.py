@@ -182,7 +182,7 @@ def test_actions_map_back_onto_the_recorded_osc_inputs(converted):
 
 def test_convert_refuses_to_overwrite_and_resumes(converted, run_libero, libero_python):
     src, out, _, _ = converted
-    cmd = [libero_python, "-m", "atlasvla_client.libero", "convert", src / "official.hdf5", "--out", out]
+    cmd = [libero_python, "-m", "atlasvla_client.envs.libero", "convert", src / "official.hdf5", "--out", out]
     proc = subprocess.run(
         [*cmd, "--first-index", "10"],
         capture_output=True,

@@ -1,6 +1,6 @@
 """LiberoEnv's camera conventions against the simulator's ground truth: an object's position projected with the
 env's intrinsics and ``ee_pose @ hand_to_camera`` lands in that object's segmentation mask, and the depth there
-lifts back onto the object (LIBERO-Object task 0 in the libero venv, through ``atlasvla_client.libero replay``)."""
+lifts back onto the object (LIBERO-Object task 0 in the libero venv, through ``atlasvla_client.envs.libero replay``)."""
 
 from __future__ import annotations
 
@@ -100,7 +100,7 @@ def test_depth_is_metres_along_the_optical_axis(replay):
 _REUSE_SCRIPT = r"""
 import json
 import numpy as np
-from atlasvla_client.libero.env import LiberoEnv
+from atlasvla_client.envs.libero.env import LiberoEnv
 
 used = LiberoEnv("libero_object", 0, image_size=64)
 used.reset(0)

@@ -65,7 +65,18 @@ def test_collect_resumes_and_refuses_to_overwrite(collected, run_libero, libero_
     assert start["already_complete"] == 1
     assert os.stat(path).st_mtime_ns == before
     again = subprocess.run(
-        [libero_python, "-m", "atlasvla_client.libero", "collect", "--tasks", "0", "--per-task", "1", "--out", out],
+        [
+            libero_python,
+            "-m",
+            "atlasvla_client.envs.libero",
+            "collect",
+            "--tasks",
+            "0",
+            "--per-task",
+            "1",
+            "--out",
+            out,
+        ],
         capture_output=True,
         text=True,
         env=libero_env(),

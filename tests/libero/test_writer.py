@@ -1,6 +1,6 @@
-"""One schema, one writer: the torch-free episode writer (``atlasvla_client.episodes``, which the training package
-re-exports) writes, also from the LIBERO venv, files that the training reader (``atlasvla.training.dataset``) reads
-back exactly, with the same constants and the same ``index.json``."""
+"""One schema, one writer: the torch-free episode writer (``atlasvla_client.envs.demonstrations``, which the training
+package re-exports) writes, also from the LIBERO venv, files that the training reader (``atlasvla.training.dataset``)
+reads back exactly, with the same constants and the same ``index.json``."""
 
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import pytest
 from atlasvla.model.normalize import ACTION_NAMES as MODEL_ACTION_NAMES
 from atlasvla.training import dataset
 from atlasvla_client import contract
-from atlasvla_client import episodes as writer
+from atlasvla_client.envs import demonstrations as writer
 from tests.libero.conftest import ROOT, libero_env
 
 
@@ -106,7 +106,7 @@ def test_client_index_equals_the_training_index(tmp_path):
 _WRITE_IN_LIBERO_VENV = r"""
 import json, sys
 import numpy as np
-from atlasvla_client.episodes import write_episode, write_index
+from atlasvla_client.envs.demonstrations import write_episode, write_index
 out = sys.argv[1]
 rng = np.random.default_rng(7)
 T, H, W = 4, 16, 12

@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from atlasvla_client.sim.expert import ScriptedExpert, run_expert_episode
+from atlasvla_client.envs.pybullet.expert import ScriptedExpert, run_expert_episode
 
 TASK_NAMES = ["pick-place", "pick-place-order", "return-to-start"]
 
@@ -158,7 +158,7 @@ def test_collect_refuses_a_policy_that_is_not_a_checkpoint(tmp_path, capsys):
 
 
 def test_follow_expert_realigns_a_low_hand_beside_the_cube_without_backing_up(make_env):
-    from atlasvla_client.sim.env import DOWN
+    from atlasvla_client.envs.pybullet.env import DOWN
 
     env = make_env("pick-place", image_size=64, render_wrist=False)
     obs = env.reset(8, task="pick-place")
@@ -179,7 +179,7 @@ def _snapshot(env, obs):
 
 
 def test_a_lookahead_leaves_the_episode_as_it_was(make_env):
-    from atlasvla_client.sim.expert import expert_plan
+    from atlasvla_client.envs.pybullet.expert import expert_plan
 
     env, twin = make_env("pick-place", image_size=64), make_env("pick-place", image_size=64)
     obs, obs_twin = env.reset(11, task="pick-place"), twin.reset(11, task="pick-place")
@@ -198,7 +198,7 @@ def test_a_lookahead_leaves_the_episode_as_it_was(make_env):
 
 
 def test_the_experts_plan_is_the_chunk_its_own_rollout_records(make_env):
-    from atlasvla_client.sim.expert import expert_plan
+    from atlasvla_client.envs.pybullet.expert import expert_plan
 
     env = make_env("pick-place", image_size=64, render_wrist=False)
     rec: list[np.ndarray] = []

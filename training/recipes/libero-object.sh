@@ -71,7 +71,7 @@ export OMP_NUM_THREADS=$THREADS
 stage() { echo "== [$(date -u +%H:%M:%S)] $*"; }
 
 stage "demonstrations: LIBERO-Object tasks $TASKS x $PER_TASK, scripted expert, 128 x 128 wrist RGB-D"
-"$libero_py" -m atlasvla_client.libero collect --suite libero_object --tasks "$TASKS" --per-task "$PER_TASK" \
+"$libero_py" -m atlasvla_client.envs.libero collect --suite libero_object --tasks "$TASKS" --per-task "$PER_TASK" \
     --out "$work/data" --workers "$WORKERS" --resume
 
 for variant in "${VARIANTS[@]}"; do
@@ -105,7 +105,7 @@ for variant in "${VARIANTS[@]}"; do
     done
     [[ -n $target ]] || { echo "the server was not ready"; kill "$server"; exit 1; }
     rc=0
-    "$libero_py" -m atlasvla_client.libero eval --target "$target" --suite libero_object --tasks "$TASKS" \
+    "$libero_py" -m atlasvla_client.envs.libero eval --target "$target" --suite libero_object --tasks "$TASKS" \
         --init-states "$INIT_STATES" --workers "$WORKERS" --json "$work/eval-$variant.json" \
         ${EVAL_EXTRA[@]+"${EVAL_EXTRA[@]}"} || rc=$?
     kill -TERM "$server"

@@ -43,7 +43,8 @@ FINGER_SPEED_M_S = 0.3
 
 
 class AtlasvlaPanda(Robot):
-    """This project's pybullet Panda (``atlasvla_client.sim.env.PandaTabletopEnv``) behind LeRobot's Robot API."""
+    """This project's pybullet Panda (``atlasvla_client.envs.pybullet.env.PandaTabletopEnv``) behind LeRobot's
+    Robot API."""
 
     config_class = AtlasvlaPandaConfig
     name = "atlasvla_panda"
@@ -76,7 +77,7 @@ class AtlasvlaPanda(Robot):
         """The URDF for kinematics: ``config.urdf_path``, else pybullet_data's Panda (the simulator's own)."""
         if self.config.urdf_path:
             return str(self.config.urdf_path)
-        from atlasvla_client.lerobot.sim import panda_urdf_path
+        from atlasvla_client.envs.lerobot.sim import panda_urdf_path
 
         return panda_urdf_path()
 
@@ -93,7 +94,7 @@ class AtlasvlaPanda(Robot):
     @check_if_already_connected
     def connect(self, calibrate: bool = True) -> None:
         """Build the simulator and lay out ``config.task`` at ``config.seed``."""
-        from atlasvla_client.sim.env import PandaTabletopEnv
+        from atlasvla_client.envs.pybullet.env import PandaTabletopEnv
 
         env = PandaTabletopEnv(
             self.config.task,
@@ -156,7 +157,7 @@ class AtlasvlaPanda(Robot):
     def _drive(self, q1: np.ndarray, grip_percent: float) -> None:
         """The simulator's arm controller (``PandaTabletopEnv.apply_arm``, position control) ramped from the
         current angles to ``q1`` as its DELTA_EE step does; the fingers to ``grip_percent`` open."""
-        from atlasvla_client.sim.env import FINGER_JOINTS, FINGER_MAX
+        from atlasvla_client.envs.pybullet.env import FINGER_JOINTS, FINGER_MAX
 
         env = self._env
         P = env.bullet

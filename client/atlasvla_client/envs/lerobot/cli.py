@@ -1,0 +1,435 @@
+"""``python -m atlasvla_client.envs.lerobot``: drive a LeRobot robot through the policy service (the LeRobot venv).
+
+    python -m atlasvla_client.envs.lerobot run --robot.type=TYPE [--robot.FIELD=VALUE ...] --target HOST:PORT \\
+        --task "put the red cube in the tray" --calibration CAL.json [--urdf ARM.urdf] \\
+        --workspace XMIN YMIN ZMIN XMAX YMAX ZMAX [--camera KEY] [--depth auto|none|KEY] [--gripper NAME] \\
+        [--gripper-open POS] [--gripper-closed POS] [--joint-units deg|rad] [--max-joint-step DEG] \\
+        [--max-translation M] [--max-rotation RAD] [--fps HZ] [--step-deadline S] [--max-steps N] [--json OUT]
+    python -m atlasvla_client.envs.lerobot check --robot.type=TYPE [...] --calibration CAL.json [--urdf ...] \
+        --workspace ...
+    python -m atlasvla_client.envs.lerobot sim-calibration --out CAL.json [--image-size 128] [--fov 60]
+    python -m atlasvla_client.envs.lerobot export-dataset SRC ROOT [--repo-id ID] [--images] [--no-depth]
+    python -m atlasvla_client.envs.lerobot import-dataset ROOT OUT [--depth auto|none] [--task NAME] \
+        [--calibration CAL.json --urdf ARM.urdf ...]      (the last: a plain joint-space recording)
+
+``run --record ROOT`` also records the episode into the LeRobotDataset at ROOT (created, or appended to), with
+``--ask-success`` asking the operator whether it succeeded. ``export-dataset`` writes demonstration files
+(``atlasvla collect``, the LIBERO collector, an import) as a LeRobotDataset; ``import-dataset`` writes a
+LeRobotDataset as demonstration files for ``atlasvla train --data OUT`` (:mod:`.dataset` has the layout).
+
+``--robot.*`` options are LeRobot's own (draccus, as ``lerobot-record`` takes them); the robot is made by LeRobot's
+``make_robot_from_config``, third-party plugins included. ``check`` validates the calibration file, the robot's
+cameras and joints and the URDF without connecting the robot or a service. ``run`` then connects the service, the
+robot, and runs one episode (every control step through the service; see :mod:`.bridge` for what happens on a
+lost service). ``sim-calibration`` writes the simulated Panda's (``--robot.type=atlasvla_panda``) calibration.
+
+Exit status: 0 the episode ran (whatever its outcome); 2 a bad input, found before any action was sent; 3 the
+service was lost or slow during the episode and the arm was held; 1 any other error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import sys
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+from atlasvla_client.errors import AtlasVLAClientError
+
+from .errors import BridgeInputError
+
+__all__ = ["main"]
+
+log = logging.getLogger("atlasvla_client.envs.lerobot")
+
+EXIT_OK, EXIT_ERROR, EXIT_BAD_INPUT, EXIT_SERVER_LOST = 0, 1, 2, 3
+
+
+def _split_robot_args(argv: Sequence[str]) -> Tuple[List[str], List[str]]:
+    """(this command's arguments, LeRobot's ``--robot.*`` arguments)."""
+    ours: List[str] = []
+    robot: List[str] = []
+    it = iter(argv)
+    for a in it:
+        if a.startswith("--robot."):
+            robot.append(a)
+            if "=" not in a:  # --robot.x VALUE
+                nxt = next(it, None)
+                if nxt is not None:
+                    robot.append(nxt)
+        else:
+            ours.append(a)
+    return ours, robot
+
+
+def _arm_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--calibration", required=True, help="the wrist camera's calibration JSON (docs/lerobot.md)")
+    p.add_argument("--urdf", default=None, help="the arm's URDF (default: the robot's urdf_path, if it has one)")
+    p.add_argument("--camera", default=None, help="the wrist camera's key (default: the calibration's camera)")
+    p.add_argument(
+        "--depth",
+        default="auto",
+        help="depth map key; auto (default): <camera>_depth when the robot gives it; none: send no depth "
+        "(the service's learned depth)",
+    )
+    p.add_argument("--gripper", default="gripper", help="the gripper joint's name (feature NAME.pos; default gripper)")
+    p.add_argument("--gripper-open", type=float, default=100.0, help="gripper position fully open (default 100)")
+    p.add_argument("--gripper-closed", type=float, default=0.0, help="gripper position closed (default 0)")
+    p.add_argument("--joints", default=None, help="comma-separated arm joints (default: every .pos but the gripper)")
+    p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="the robot's joint units (deg)")
+    p.add_argument(
+        "--ik-orientation-weight",
+        type=float,
+        default=1.0,
+        help="orientation weight of inverse kinematics against position 1 (default 1; e.g. 0.01 for a 5-joint arm)",
+    )
+    p.add_argument(
+        "--workspace",
+        type=float,
+        nargs=6,
+        required=True,
+        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
+        help="box the end effector is kept in, base frame, metres",
+    )
+    p.add_argument("--max-joint-step", type=float, default=10.0, help="max joint change per step, joint units (10)")
+    p.add_argument("--max-translation", type=float, default=0.05, help="max end-effector step, metres (0.05)")
+    p.add_argument("--max-rotation", type=float, default=0.25, help="max end-effector rotation per step, rad (0.25)")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="python -m atlasvla_client.envs.lerobot",
+        description=__doc__.split("\n")[0],
+        epilog="--robot.* options are LeRobot's (e.g. --robot.type=so101_follower --robot.port=/dev/ttyACM0).",
+    )
+    sub = ap.add_subparsers(dest="cmd", required=True)
+
+    run = sub.add_parser("run", help="one episode on the robot through the policy service")
+    _arm_arguments(run)
+    run.add_argument("--target", required=True, help="policy service address, host:port")
+    run.add_argument("--task", default=None, help="the instruction (default: a simulated robot's own)")
+    run.add_argument("--max-steps", type=int, default=150, help="control steps before the episode ends (150)")
+    run.add_argument("--fps", type=float, default=10.0, help="control rate, Hz (10; 0: no waiting, simulators)")
+    run.add_argument(
+        "--step-deadline", type=float, default=1.0, help="seconds a step's service call may take before the arm holds"
+    )
+    run.add_argument(
+        "--timeout", type=float, default=10.0, help="seconds GetServerInfo, StartEpisode and EndEpisode may take (10)"
+    )
+    run.add_argument("--seed", type=int, default=0, help="the service's action-noise seed (0)")
+    run.add_argument("--robot-id", default=None, help="robot id sent to the service (default: the robot's id or type)")
+    run.add_argument("--mode", choices=("open_loop", "blend"), default="open_loop", help="action-chunk executor")
+    run.add_argument("--open-loop-steps", type=int, default=None, help="default: ServerInfo.execute_steps")
+    run.add_argument("--token", default=None, help="bearer token")
+    run.add_argument("--tls-root-cert", default=None, help="PEM file of the CA (enables TLS)")
+    run.add_argument("--retries", type=int, default=0, help="retries of a call failing with UNAVAILABLE (0)")
+    run.add_argument("--json", default=None, help="write the episode's result here")
+    run.add_argument("--record", default=None, metavar="ROOT", help="record the episode into this LeRobotDataset")
+    run.add_argument("--repo-id", default="local/atlasvla-rollouts", help="the recording's repo id (local/...)")
+    run.add_argument("--record-images", action="store_true", help="PNG frames instead of video (lossless, larger)")
+    run.add_argument("--ask-success", action="store_true", help="ask on the terminal whether the episode succeeded")
+    run.set_defaults(func=_cmd_run)
+
+    exp = sub.add_parser("export-dataset", help="demonstration files -> a new LeRobotDataset")
+    exp.add_argument("source", help="folder of episode_NNNNNN.h5 files")
+    exp.add_argument("root", help="the LeRobotDataset folder to create")
+    exp.add_argument("--repo-id", default="local/atlasvla", help="the dataset's repo id (local/atlasvla)")
+    exp.add_argument("--images", action="store_true", help="PNG frames instead of video (lossless, larger)")
+    exp.add_argument("--no-depth", action="store_true", help="leave the depth maps out")
+    exp.add_argument("--include-failed", action="store_true", help="export failed episodes too")
+    exp.set_defaults(func=_cmd_export)
+
+    imp = sub.add_parser("import-dataset", help="a LeRobotDataset -> demonstration files for atlasvla train")
+    imp.add_argument("root", help="the LeRobotDataset folder")
+    imp.add_argument("out", help="folder for episode_NNNNNN.h5 files (episodes already there are kept)")
+    imp.add_argument("--repo-id", default="local/dataset", help="the dataset's repo id (local/dataset)")
+    imp.add_argument("--depth", choices=("auto", "none"), default="auto", help="none: train without depth")
+    imp.add_argument("--task", default="lerobot", help="the task name the episodes get (lerobot)")
+    imp.add_argument("--calibration", default=None, help="joint-space recordings: the wrist camera's calibration")
+    imp.add_argument("--urdf", default=None, help="joint-space recordings: the arm's URDF")
+    imp.add_argument(
+        "--depth-key", default=None, help="joint-space recordings: the depth camera (observation.images.KEY)"
+    )
+    imp.add_argument("--gripper", default="gripper", help="the gripper joint's name (gripper)")
+    imp.add_argument("--gripper-open", type=float, default=100.0, help="gripper position fully open (100)")
+    imp.add_argument("--gripper-closed", type=float, default=0.0, help="gripper position closed (0)")
+    imp.add_argument("--joints", default=None, help="comma-separated arm joints (default: the URDF chain's)")
+    imp.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="the recording's joint units (deg)")
+    imp.set_defaults(func=_cmd_import)
+
+    check = sub.add_parser("check", help="validate calibration, cameras, joints and URDF; connect nothing")
+    _arm_arguments(check)
+    check.set_defaults(func=_cmd_check)
+
+    simcal = sub.add_parser("sim-calibration", help="write the simulated Panda's wrist-camera calibration")
+    simcal.add_argument("--out", required=True, help="calibration JSON to write")
+    simcal.add_argument("--image-size", type=int, default=128, help="the robot's --robot.image_size (128)")
+    simcal.add_argument("--fov", type=float, default=60.0, help="the robot's --robot.fov_deg (60)")
+    simcal.set_defaults(func=_cmd_sim_calibration)
+    return ap
+
+
+def _prepare(args: argparse.Namespace, robot_args: Sequence[str]) -> Dict[str, Any]:
+    """Everything validated before anything is connected: limits, calibration, robot features, URDF, kinematics."""
+    from .calibration import load_calibration
+    from .safety import SafetyLimits
+
+    limits = SafetyLimits(
+        max_joint_step=args.max_joint_step,
+        max_translation_m=args.max_translation,
+        max_rotation_rad=args.max_rotation,
+        workspace_low=tuple(args.workspace[:3]),
+        workspace_high=tuple(args.workspace[3:]),
+    )
+    calibration = load_calibration(args.calibration)
+    from .bridge import inspect_robot
+    from .kinematics import ArmKinematics, check_urdf_joints, read_urdf
+    from .robots import make_robot
+    from .safety import GripperMapping
+
+    robot = make_robot(robot_args)
+    joints = None if args.joints is None else [j.strip() for j in args.joints.split(",") if j.strip()]
+    layout = inspect_robot(
+        robot, calibration, camera=args.camera, depth=args.depth, gripper=args.gripper, joints=joints
+    )
+    gripper = GripperMapping(layout.gripper, args.gripper_open, args.gripper_closed)
+    urdf = args.urdf or getattr(robot, "urdf_path", None)
+    if not urdf:
+        raise BridgeInputError("urdf", f"missing: give --urdf FILE (robot type {robot.name!r} names none)")
+    check_urdf_joints(read_urdf(str(urdf)), layout.joints, calibration.ee_frame)
+    kin = ArmKinematics(
+        str(urdf),
+        calibration.ee_frame,
+        layout.joints,
+        units=args.joint_units,
+        orientation_weight=args.ik_orientation_weight,
+    )
+    return dict(robot=robot, calibration=calibration, layout=layout, limits=limits, gripper=gripper, kin=kin)
+
+
+def _summary(p: Dict[str, Any]) -> Dict[str, Any]:
+    layout, cal = p["layout"], p["calibration"]
+    return {
+        "robot": p["robot"].name,
+        "camera": layout.camera,
+        "image_size": list(layout.image_size),
+        "depth": layout.depth,
+        "joints": layout.joints,
+        "gripper": layout.gripper,
+        "urdf": p["kin"].urdf_path,
+        "ee_frame": cal.ee_frame,
+        "limits": p["limits"].as_dict(),
+    }
+
+
+def _cmd_check(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
+    p = _prepare(args, robot_args)
+    print(json.dumps({"check": "ok", **_summary(p)}))
+    return EXIT_OK
+
+
+def _cmd_sim_calibration(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
+    if robot_args:
+        raise BridgeInputError("robot", f"sim-calibration takes no --robot.* options, got {list(robot_args)}")
+    from .sim import write_sim_calibration
+
+    cal = write_sim_calibration(args.out, args.image_size, args.fov)
+    print(json.dumps({"out": os.path.abspath(args.out), **cal.to_json()}))
+    return EXIT_OK
+
+
+def _instruction(args: argparse.Namespace, robot: Any) -> str:
+    own = str(getattr(robot, "instruction", "") or "")
+    if args.task is None:
+        if not own:
+            raise BridgeInputError("task", "missing: give --task INSTRUCTION (the robot has no instruction of its own)")
+        return own
+    if own and own != args.task:
+        log.warning("--task %r differs from the simulated robot's own instruction %r", args.task, own)
+    return str(args.task)
+
+
+def _cmd_run(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
+    from atlasvla_client.client import PolicyClient
+    from atlasvla_client.executor import ActionChunkExecutor
+
+    from .bridge import LeRobotArmEnv, run_lerobot_episode
+
+    if args.max_steps < 1:
+        raise BridgeInputError("max_steps", f"must be >= 1, got {args.max_steps}")
+    for name in ("step_deadline", "timeout"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v > 0):
+            raise BridgeInputError(name, f"must be finite and > 0 seconds, got {v}")
+    p = _prepare(args, robot_args)
+    robot = p["robot"]
+    if args.task is None and not hasattr(type(robot), "instruction"):
+        raise BridgeInputError("task", "missing: give --task INSTRUCTION (the robot has no instruction of its own)")
+    robot_id = args.robot_id or robot.id or robot.name
+    recorder = _recorder(args, robot, p) if args.record else None
+    kw: Dict[str, Any] = {"retries": args.retries, "robot_id": robot_id}
+    if args.token:
+        kw["token"] = args.token
+    if args.tls_root_cert:
+        kw["tls_root_cert"] = args.tls_root_cert
+    # StartEpisode / EndEpisode / GetServerInfo wait up to --timeout; a step's call no longer than its deadline
+    with PolicyClient(args.target, timeout_s=args.timeout, **kw) as client:
+        with PolicyClient(args.target, timeout_s=args.step_deadline, **kw) as step_client:
+            info = client.server_info()  # the service answers before the robot is connected
+            executor = ActionChunkExecutor.for_server(info, args.mode, **_executor_kwargs(args))
+            robot.connect()
+            try:
+                env = LeRobotArmEnv(
+                    robot,
+                    p["layout"],
+                    p["calibration"],
+                    p["kin"],
+                    p["limits"],
+                    p["gripper"],
+                    _instruction(args, robot),
+                    fps=args.fps,
+                    recorder=recorder,
+                )
+                result = _run_holding(
+                    env,
+                    lambda: run_lerobot_episode(
+                        client,
+                        env,
+                        executor,
+                        max_steps=args.max_steps,
+                        deadline_s=args.step_deadline,
+                        seed=args.seed,
+                        robot_id=robot_id,
+                        step_client=step_client,
+                        judge=_ask_success if args.ask_success else None,
+                    ),
+                )
+            finally:
+                robot.disconnect()
+                if recorder is not None:
+                    recorder.discard()  # an episode cut short by an error is not saved
+                    recorder.close()
+    doc = result.to_json()
+    doc.update(robot=robot.name, seed=args.seed, target=args.target)
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)) or ".", exist_ok=True)
+        with open(args.json, "w", encoding="utf-8") as f:
+            json.dump(doc, f, indent=2)
+    print(json.dumps(doc))
+    if result.server_lost:
+        print(f"error: {result.server_lost}", file=sys.stderr)
+        return EXIT_SERVER_LOST
+    return EXIT_OK
+
+
+def _recorder(args: argparse.Namespace, robot: Any, p: Dict[str, Any]) -> Any:
+    from .dataset import LeRobotRecorder
+
+    fps = args.fps if args.fps > 0 else float(getattr(robot, "fps", 0) or 10)
+    if float(fps).is_integer() is False:
+        raise BridgeInputError("fps", f"a recording needs a whole number of frames a second, got {fps}")
+    return LeRobotRecorder(
+        args.record,
+        repo_id=args.repo_id,
+        fps=int(fps),
+        image_size=p["layout"].image_size,
+        joint_names=p["layout"].joints,
+        depth=p["layout"].depth is not None,
+        use_videos=not args.record_images,
+        robot_type=robot.name,
+        robot_action_names=list(robot.action_features),
+    )
+
+
+def _ask_success(result: Any) -> bool:
+    answer = input(f"episode of {result.steps} steps: did it succeed? [y/N] ")
+    return answer.strip().lower() in ("y", "yes")
+
+
+def _cmd_export(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
+    if robot_args:
+        raise BridgeInputError("robot", f"export-dataset takes no --robot.* options, got {list(robot_args)}")
+    from .dataset import export_demonstrations
+
+    doc = export_demonstrations(
+        args.source,
+        args.root,
+        repo_id=args.repo_id,
+        use_videos=not args.images,
+        include_failed=args.include_failed,
+        depth=not args.no_depth,
+    )
+    print(json.dumps(doc))
+    return EXIT_OK
+
+
+def _cmd_import(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
+    if robot_args:
+        raise BridgeInputError("robot", f"import-dataset takes no --robot.* options, got {list(robot_args)}")
+    from .dataset import JointSpaceSource, import_lerobot_dataset
+
+    source = None
+    if args.calibration or args.urdf:
+        if not (args.calibration and args.urdf):
+            raise BridgeInputError("urdf" if args.calibration else "calibration", "a joint-space recording needs both")
+        from .calibration import load_calibration
+        from .kinematics import ArmKinematics, check_urdf_joints, read_urdf
+        from .safety import GripperMapping
+
+        cal = load_calibration(args.calibration)
+        model = read_urdf(args.urdf)
+        joints = (
+            model.movable_chain(cal.ee_frame)
+            if args.joints is None
+            else [j.strip() for j in args.joints.split(",") if j.strip()]
+        )
+        check_urdf_joints(model, joints, cal.ee_frame)
+        kin = ArmKinematics(args.urdf, cal.ee_frame, joints, units=args.joint_units)
+        grip = GripperMapping(f"{args.gripper}.pos", args.gripper_open, args.gripper_closed)
+        source = JointSpaceSource(kin, cal, grip, depth_key=args.depth_key)
+    doc = import_lerobot_dataset(
+        args.root, args.out, repo_id=args.repo_id, depth=args.depth, joint_space=source, task=args.task
+    )
+    print(json.dumps(doc))
+    return EXIT_OK
+
+
+def _executor_kwargs(args: argparse.Namespace) -> Dict[str, Any]:
+    return {} if args.open_loop_steps is None else {"open_loop_steps": args.open_loop_steps}
+
+
+def _run_holding(env: Any, fn: Callable[[], Any]) -> Any:
+    """``fn()``; if it raises (Ctrl-C included) after actions were sent, hold the arm once, then let the error
+    propagate (a bad input found then becomes a RuntimeError: actions were sent before it)."""
+    try:
+        return fn()
+    except BaseException as exc:
+        if env.steps == 0:
+            raise
+        try:
+            env.hold()
+        except Exception:  # the original error matters more; the failed hold is logged with its traceback
+            log.exception("holding the arm after %s failed", type(exc).__name__)
+        if isinstance(exc, BridgeInputError):
+            raise RuntimeError(f"{exc} (after {env.steps} actions; the arm was held)") from exc
+        raise
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    ours, robot_args = _split_robot_args(sys.argv[1:] if argv is None else argv)
+    args = _parser().parse_args(ours)
+    try:
+        return int(args.func(args, robot_args))
+    except BridgeInputError as exc:
+        print(f"error: {exc} (no action was sent to the robot)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except (AtlasVLAClientError, OSError, ValueError, RuntimeError) as exc:
+        print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    except KeyboardInterrupt:
+        print("interrupted (an arm that had moved was held)", file=sys.stderr)
+        return 130

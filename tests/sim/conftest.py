@@ -1,5 +1,0 @@
-"""The simulator tests need pybullet (the client's [sim] extra); `make_env` is in tests/conftest.py."""
-
-import pytest
-
-pytest.importorskip("pybullet")
