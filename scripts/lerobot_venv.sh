@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Create the LeRobot venv: LeRobot 0.7.1 with its `kinematics` (placo) and `dataset` (LeRobotDataset: pyarrow,
-# PyAV, torchcodec) extras, the torch-free client with its `pybullet`
-# and `lerobot` extras, and the simulated Panda robot plugin (client/lerobot_robot_atlasvla_panda, so that
+# Create the LeRobot venv: LeRobot 0.7.1 with its `kinematics` (placo), `dataset` (LeRobotDataset: pyarrow, PyAV,
+# torchcodec) and `remote` (eclipse-zenoh, msgpack: lerobot-rollout's remote inference) extras, the torch-free client
+# with its `pybullet` and `lerobot` extras, and the simulated Panda robot plugin (client/lerobot_robot_atlasvla_panda, so that
 # `--robot.type=atlasvla_panda` works through LeRobot's factory). It lives apart from the main venv: LeRobot 0.7.1
 # needs Python >= 3.12 and brings its own torch (the CUDA build from PyPI, about 5.8 GB installed).
 #   scripts/lerobot_venv.sh [DIR]    DIR defaults to .venv-lerobot at the repository root
@@ -43,7 +43,7 @@ python="$(find_python312)"
 echo "lerobot venv: $venv from $python"
 "$python" -m venv "$venv"
 "$venv/bin/python" -m pip install --quiet --upgrade pip
-"$venv/bin/python" -m pip install --quiet "lerobot[kinematics,dataset]==0.7.1" -e "$root/client[pybullet,lerobot]" \
+"$venv/bin/python" -m pip install --quiet "lerobot[kinematics,dataset,remote]==0.7.1" -e "$root/client[pybullet,lerobot]" \
   -e "$root/client/lerobot_robot_atlasvla_panda"
 "$venv/bin/python" -m pip check
 "$venv/bin/python" -c "import lerobot, placo, atlasvla_client.envs.lerobot.bridge, lerobot_robot_atlasvla_panda
