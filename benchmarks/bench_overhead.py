@@ -20,18 +20,24 @@ Two floors run in the same run, on the same payload, interleaved round by round 
   pins numpy 1.x, so it runs from its own interpreter: ``--openpi-python`` (a venv with
   ``pip install openpi-client openpi-server typing_extensions``: openpi-client 0.1.2 imports typing_extensions
   without declaring it); without it that column is skipped;
-- a bare ``grpc.aio`` bidi stream that echoes the request bytes (no protobuf parsing, no work).
+- a bare ``grpc.aio`` server (no protobuf parsing, no work) answering each request with as many bytes as the
+  service's response to it (measured first), over a bidi stream and a unary method.
 
-and the same two with the same work as the model (``--work-ms``, default the service's median model time,
-measured first): openpi's policy and the echo's handler (on a worker thread, as the service's) run a busy numpy
-loop that long (the echo once more with the work on the event loop's thread: the cost of the hop), and their
-overhead is the round trip minus the work they report (openpi's
-``server_timing.infer_ms``). A process that computes for tens of milliseconds answers its next message from cold
-caches and sleeping threads, which costs both floors about a millisecond more than back-to-back no-work calls do,
-so "same work" is the like-for-like floor of a model-serving round trip.
+and the same with the same work as the model (``--work-ms``, default the service's median model time, measured
+first): openpi's policy and the bare server's handler (awaiting a one-thread executor, as the service's
+inference worker) run a busy numpy loop that long, and their overhead is the round trip minus the work they
+report (openpi's ``server_timing.infer_ms``). That is **gRPC's floor** for this work: the same payload, the same
+client (``--loop``: uvloop by default, as ``atlasvla serve`` runs; the bare server too), the same hop to a worker
+thread, a reply of the service's size. A process that computes for tens of milliseconds answers its next message
+from cold caches and sleeping threads, which costs every floor about a millisecond more than back-to-back no-work
+calls do, so "same work" is the like-for-like floor of a model-serving round trip.
 
-Target: service overhead p50 <= openpi's no-work round trip p50 (reported too: against openpi at the same
-work). Prints a table and a JSON document (also written to ``--json``).
+Earlier versions echoed the whole request back (150 KB for a raw frame, where the service answers ~0.5 KB) on
+plain asyncio: ``--factors`` measures those choices side by side (reply size x event loop, work on a thread) so the
+two floors can be told apart.
+
+Target (issue 35): service overhead p50 <= 1.25 x gRPC's floor, raw and JPEG, stream and unary. Prints a table and
+a JSON document (also written to ``--json``).
 """
 
 from __future__ import annotations
@@ -61,6 +67,11 @@ from bench_service import intrinsics, make_frames, pose, start_request  # noqa: 
 
 SIZE = 224
 ECHO_METHOD = "/bench.Echo/Stream"
+UNARY_METHOD = "/bench.Echo/Unary"
+#: --factors: the floor's choices side by side, (name, reply: "echo" = the request back | "service" = the
+#: service's response size, event loop of the bare server and the client)
+FACTORS = (("echo_asyncio", "echo", "asyncio"), ("echo_uvloop", "echo", "uvloop"),
+           ("small_asyncio", "service", "asyncio"), ("small_uvloop", "service", "uvloop"))  # fmt: skip
 
 # The openpi side, run by --openpi-python: a no-work policy behind openpi's own server class (only `run` is
 # overridden, to bind port 0 and print the port), and openpi's own client timing `infer` round trips.
@@ -141,28 +152,42 @@ def step_request(img: pb.Image, episode_id: str, i: int) -> pb.StepRequest:
 # --- the service --------------------------------------------------------------------------------------
 
 
-async def service_round(target: str, img: pb.Image, n: int, seed: int) -> list[tuple[float, ...]]:
-    """One episode of ``n`` full steps on one stream: (round trip, model, preprocess, queue, total) ms each."""
+async def service_round(target: str, img: pb.Image, n: int, seed: int, unary: bool = False) -> list[tuple[float, ...]]:
+    """One episode of ``n`` full steps on one stream (or ``unary`` Step calls): (round trip, model, preprocess,
+    queue, total, response bytes) each, times in ms."""
     import grpc
 
     rows = []
     async with grpc.aio.insecure_channel(target) as ch:
         stub = pbg.PolicyServiceStub(ch)
         eid = (await stub.StartEpisode(start_request(seed))).episode_id
-        call = stub.StreamSteps()
         reqs = [step_request(img, eid, i) for i in range(n)]
+        call = None if unary else stub.StreamSteps()
         for req in reqs:
             t0 = time.perf_counter()
-            await call.write(req)
-            resp = await call.read()
+            if call is None:
+                resp = await stub.Step(req)
+            else:
+                await call.write(req)
+                resp = await call.read()
             rtt = (time.perf_counter() - t0) * 1e3
             t = resp.timing
-            rows.append((rtt, t.model_ms, t.preprocess_ms, t.queue_ms, t.total_ms))
-        await call.done_writing()
-        while await call.read() is not grpc.aio.EOF:
-            pass
+            rows.append((rtt, t.model_ms, t.preprocess_ms, t.queue_ms, t.total_ms, float(resp.ByteSize())))
+        if call is not None:
+            await call.done_writing()
+            while await call.read() is not grpc.aio.EOF:
+                pass
         await stub.EndEpisode(pb.EndEpisodeRequest(episode_id=eid))
     return rows
+
+
+def run_loop(loop: str, coro: Any) -> Any:
+    """``coro`` on a fresh event loop: uvloop's (as ``atlasvla serve`` runs) or asyncio's own."""
+    if loop == "uvloop":
+        import uvloop
+
+        return uvloop.run(coro)
+    return asyncio.run(coro)
 
 
 # --- the bare grpc.aio echo ------------------------------------------------------------------------------
@@ -177,31 +202,39 @@ def busy(seconds: float) -> float:
     return time.perf_counter() - t0
 
 
-def run_echo_server(work_ms: float, inline: bool) -> None:
-    """``--echo-server W``: a grpc.aio server with one bidi method that writes back each request's bytes;
-    with W > 0 it first runs W ms of busy work on a worker thread (the service's thread hop; on the event loop's
-    thread with ``inline``) and prefixes the reply with the work's duration (float64 seconds)."""
+def run_echo_server(work_ms: float, reply_bytes: int, loop: str) -> None:
+    """``--echo-server W``: a bare grpc.aio server (on ``loop``) with a bidi method and a unary one that answer
+    each request with ``reply_bytes`` bytes (-1: the request's own bytes back); with W > 0 the handler first
+    awaits W ms of busy work on a one-thread executor (the service's hop to its inference worker). The reply
+    starts with the work's duration (float64 seconds)."""
     import concurrent.futures
 
     import grpc
 
     pool = concurrent.futures.ThreadPoolExecutor(1)
 
-    async def echo(request_iterator: Any, context: Any) -> Any:
-        loop = asyncio.get_running_loop()
+    async def answer(msg: bytes) -> bytes:
+        took = 0.0
+        if work_ms > 0:
+            took = await asyncio.get_running_loop().run_in_executor(pool, busy, work_ms / 1000)
+        head = np.float64(took).tobytes()
+        return head + (msg if reply_bytes < 0 else bytes(max(0, reply_bytes - len(head))))
+
+    async def stream(request_iterator: Any, context: Any) -> Any:
         async for msg in request_iterator:
-            if work_ms <= 0:
-                yield msg
-            elif inline:
-                yield np.float64(busy(work_ms / 1000)).tobytes() + msg
-            else:
-                took = await loop.run_in_executor(pool, busy, work_ms / 1000)
-                yield np.float64(took).tobytes() + msg
+            yield await answer(msg)
+
+    async def unary(msg: bytes, context: Any) -> bytes:
+        return await answer(msg)
 
     async def main() -> None:
         server = grpc.aio.server(options=[("grpc.max_receive_message_length", 64 << 20)])
         handler = grpc.method_handlers_generic_handler(
-            "bench.Echo", {"Stream": grpc.stream_stream_rpc_method_handler(echo)}
+            "bench.Echo",
+            {
+                "Stream": grpc.stream_stream_rpc_method_handler(stream),
+                "Unary": grpc.unary_unary_rpc_method_handler(unary),
+            },
         )
         server.add_generic_rpc_handlers((handler,))
         port = server.add_insecure_port("127.0.0.1:0")
@@ -209,23 +242,28 @@ def run_echo_server(work_ms: float, inline: bool) -> None:
         print(port, flush=True)
         await server.wait_for_termination()
 
-    asyncio.run(main())
+    run_loop(loop, main())
 
 
-async def echo_round(target: str, data: bytes, n: int, with_work: bool = False) -> list[float]:
-    """Round trips in ms (minus the server's reported work with ``with_work``)."""
+async def echo_round(target: str, data: bytes, n: int, with_work: bool = False, unary: bool = False) -> list[float]:
+    """Round trips in ms (minus the server's reported work with ``with_work``), on a stream or ``unary``."""
     import grpc
 
     out = []
     async with grpc.aio.insecure_channel(target, options=[("grpc.max_receive_message_length", 64 << 20)]) as ch:
-        call = ch.stream_stream(ECHO_METHOD)()
+        call = None if unary else ch.stream_stream(ECHO_METHOD)()
+        once = ch.unary_unary(UNARY_METHOD)
         for _ in range(n):
             t0 = time.perf_counter()
-            await call.write(data)
-            reply = await call.read()
+            if call is None:
+                reply = await once(data)
+            else:
+                await call.write(data)
+                reply = await call.read()
             rtt = (time.perf_counter() - t0) * 1e3
             out.append(rtt - float(np.frombuffer(reply[:8], np.float64)[0]) * 1e3 if with_work else rtt)
-        await call.done_writing()
+        if call is not None:
+            await call.done_writing()
     return out
 
 
@@ -317,11 +355,18 @@ def inprocess_split(imgs: dict[str, pb.Image], reps: int) -> dict[str, dict[str,
 
 def main(argv: Optional[list[str]] = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--steps", type=int, default=200, help="measured steps per payload and system")
+    ap.add_argument("--steps", type=int, default=200, help="measured steps per payload, transport and system")
     ap.add_argument("--rounds", type=int, default=4, help="the steps are split into this many interleaved rounds")
     ap.add_argument("--warmup", type=int, default=5, help="unmeasured steps at the start of each round")
     ap.add_argument("--jpeg-quality", type=int, default=90)
-    ap.add_argument("--threads", type=int, default=1, help="server torch threads")
+    ap.add_argument("--threads", type=int, default=1, help="server torch / ORT threads")
+    ap.add_argument("--onnx-dir", default=None, help="serve with ONNX Runtime from this export (as make serve)")
+    ap.add_argument("--precision", default=None, help="the served precision (make serve: int8 with --onnx-dir)")
+    ap.add_argument("--transports", default="stream,unary", help="comma-separated: stream (StreamSteps), unary (Step)")
+    ap.add_argument(
+        "--loop", choices=("uvloop", "asyncio"), default="uvloop", help="the clients' and bare servers' loop"
+    )
+    ap.add_argument("--factors", action="store_true", help="also the floor's reply size x event loop, side by side")
     ap.add_argument("--openpi-python", default=os.environ.get("OPENPI_PYTHON"), help="interpreter with openpi")
     ap.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the bundled one)")
     ap.add_argument("--json", default=None, help="also write the JSON result here")
@@ -332,11 +377,14 @@ def main(argv: Optional[list[str]] = None) -> int:
         help="busy work of the 'same work' floors (default: the service's median model time, measured first)",
     )
     ap.add_argument("--echo-server", type=float, default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--inline", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--reply-bytes", type=int, default=-1, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.echo_server is not None:
-        run_echo_server(args.echo_server, args.inline)
+        run_echo_server(args.echo_server, args.reply_bytes, args.loop)
         return 0
+    transports = [t.strip() for t in args.transports.split(",") if t.strip()]
+    if not transports or set(transports) - {"stream", "unary"}:
+        ap.error(f"--transports: stream and/or unary, got {args.transports!r}")
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     # the floors' busy work runs on one core, as the model's (--threads 1): no BLAS threads spinning beside it
     for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "OMP_NUM_THREADS"):
@@ -355,20 +403,33 @@ def main(argv: Optional[list[str]] = None) -> int:
         payload_bytes={k: len(image_bytes(v)) for k, v in imgs.items()},
         steps=per_round * args.rounds,
         threads=args.threads,
+        loop=args.loop,
+        runtime="onnx" if args.onnx_dir else "torch",
+        precision=args.precision,
         cpu_count=os.cpu_count(),
         python=platform.python_version(),
         load_avg_start=list(os.getloadavg()),
     )
     serve = ["--threads", str(args.threads), "--log-level", "WARNING", "--drain-grace-s", "2"]
-    srv, target = start_server(args.checkpoint, 180, serve_args=serve, stderr=subprocess.DEVNULL)
+    if args.onnx_dir:
+        serve += ["--runtime", "onnx", "--onnx-dir", args.onnx_dir]
+    if args.precision:
+        serve += ["--precision", args.precision]
+    srv, target = start_server(args.checkpoint, 600, serve_args=serve, stderr=subprocess.DEVNULL)
+    warm = run_loop(args.loop, service_round(target, imgs["raw"], 30, seed=99))
     if args.work_ms is None:  # the floors' work: what the model takes on this machine now
-        warm = asyncio.run(service_round(target, imgs["raw"], 30, seed=99))
         args.work_ms = float(np.median([r[1] for r in warm[5:]]))
-    result["work_ms"] = args.work_ms
+    reply = int(np.median([r[5] for r in warm[5:]]))  # the service's response size: the floors answer as much
+    result["work_ms"], result["reply_bytes"] = args.work_ms, reply
     me = [sys.executable, os.path.abspath(__file__), "--echo-server"]
-    echo, echo_port = spawn_port_printer([*me, "0"])
-    echo_w, echo_w_port = spawn_port_printer([*me, str(args.work_ms)])
-    echo_i, echo_i_port = spawn_port_printer([*me, str(args.work_ms), "--inline"])
+
+    def bare(work: float, reply_bytes: int, loop: str) -> tuple[subprocess.Popen[str], int]:
+        return spawn_port_printer([*me, str(work), "--reply-bytes", str(reply_bytes), "--loop", loop])
+
+    servers = {"no_work": bare(0, reply, args.loop), "same_work": bare(args.work_ms, reply, args.loop)}
+    if args.factors:
+        for name, kind, loop in FACTORS:
+            servers[f"factor_{name}"] = bare(args.work_ms, -1 if kind == "echo" else reply, loop)
     openpi: Optional[subprocess.Popen[str]] = None
     openpi_w: Optional[subprocess.Popen[str]] = None
     openpi_port = openpi_w_port = 0
@@ -382,22 +443,30 @@ def main(argv: Optional[list[str]] = None) -> int:
         for k, v in imgs.items():
             files[k] = os.path.join(tmp, f"{k}.bin")
             Path(files[k]).write_bytes(image_bytes(v))
-    service: dict[str, list[tuple[float, ...]]] = {k: [] for k in imgs}
+    cells = [(k, t) for k in imgs for t in transports]
+    service: dict[tuple[str, str], list[tuple[float, ...]]] = {c: [] for c in cells}
+    floors: dict[tuple[str, str], dict[str, list[float]]] = {c: {n: [] for n in servers} for c in cells}
     openpi_rtt: dict[str, list[float]] = {k: [] for k in imgs}
-    echo_rtt: dict[str, list[float]] = {k: [] for k in imgs}
     openpi_w_rtt: dict[str, list[float]] = {k: [] for k in imgs}
-    echo_w_rtt: dict[str, list[float]] = {k: [] for k in imgs}
-    echo_i_rtt: dict[str, list[float]] = {k: [] for k in imgs}
     try:
         for r in range(args.rounds):
             for kind, img in imgs.items():
-                print(f"round {r + 1}/{args.rounds} {kind} ...", file=sys.stderr, flush=True)
-                rows = asyncio.run(service_round(target, img, per_round + args.warmup, seed=r))
-                service[kind] += rows[args.warmup :]
                 data = step_request(img, "e", 0).SerializeToString()
-                echo_rtt[kind] += asyncio.run(echo_round(f"127.0.0.1:{echo_port}", data, per_round))
-                echo_w_rtt[kind] += asyncio.run(echo_round(f"127.0.0.1:{echo_w_port}", data, per_round, True))
-                echo_i_rtt[kind] += asyncio.run(echo_round(f"127.0.0.1:{echo_i_port}", data, per_round, True))
+                for tr in transports:
+                    print(f"round {r + 1}/{args.rounds} {kind} {tr} ...", file=sys.stderr, flush=True)
+                    rows = run_loop(args.loop, service_round(target, img, per_round + args.warmup, r, tr == "unary"))
+                    service[(kind, tr)] += rows[args.warmup :]
+                    for name, (_, port) in servers.items():
+                        if name.startswith("factor_") and tr == "unary":
+                            continue
+                        loop = next((lp for n, _, lp in FACTORS if name == f"factor_{n}"), args.loop)
+                        got = run_loop(
+                            loop,
+                            echo_round(
+                                f"127.0.0.1:{port}", data, per_round + args.warmup, name != "no_work", tr == "unary"
+                            ),
+                        )
+                        floors[(kind, tr)][name] += got[args.warmup :]
                 if openpi is not None:
                     for port, into in ((openpi_port, openpi_rtt), (openpi_w_port, openpi_w_rtt)):
                         cmd = [args.openpi_python, "-c", OPENPI_CLIENT, str(port), kind, files[kind], str(per_round)]
@@ -408,19 +477,19 @@ def main(argv: Optional[list[str]] = None) -> int:
                         into[kind] += json.loads(done.stdout)
     finally:
         stop_server(srv)
-        for p in (echo, echo_w, echo_i, openpi, openpi_w):
+        for p in [proc for proc, _ in servers.values()] + [openpi, openpi_w]:
             if p is not None:
                 p.terminate()
                 p.wait(10)
     print("in-process split ...", file=sys.stderr, flush=True)
     split = inprocess_split(imgs, reps=200)
     result["in_process_split_p50_ms"] = split
-    table = {}
-    for kind in imgs:
-        a = np.asarray(service[kind])
-        rtt, model, pre, queue, total = a.T
+    table: dict[str, dict[str, Any]] = {}
+    for kind, tr in cells:
+        a = np.asarray(service[(kind, tr)])
+        rtt, model, pre, queue, total = a.T[:5]
         overhead = rtt - model
-        row = dict(
+        row: dict[str, Any] = dict(
             round_trip=summary(rtt),
             model=summary(model),
             overhead=summary(overhead),
@@ -430,27 +499,27 @@ def main(argv: Optional[list[str]] = None) -> int:
             server_total_minus_model=summary(total - model),
             round_trip_minus_server_total=summary(rtt - total),
             server_after_model=summary(total - model - pre - queue),  # hop back + response build
-            grpc_echo_round_trip=summary(echo_rtt[kind]),
-            grpc_echo_same_work_overhead=summary(echo_w_rtt[kind]),
-            grpc_echo_same_work_inline_overhead=summary(echo_i_rtt[kind]),
+            grpc_no_work_round_trip=summary(floors[(kind, tr)]["no_work"]),
+            grpc_floor=summary(floors[(kind, tr)]["same_work"]),
         )
+        for name, _, _ in FACTORS:
+            if floors[(kind, tr)].get(f"factor_{name}"):
+                row[f"floor_factor_{name}"] = summary(floors[(kind, tr)][f"factor_{name}"])
+        row["overhead_over_grpc_floor_p50"] = row["overhead"]["p50_ms"] / row["grpc_floor"]["p50_ms"]
+        row["target_overhead_le_1_25_floor"] = bool(row["overhead_over_grpc_floor_p50"] <= 1.25)
         if openpi is not None:
             row["openpi_no_work_round_trip"] = summary(openpi_rtt[kind])
             row["openpi_same_work_overhead"] = summary(openpi_w_rtt[kind])
-            row["overhead_over_openpi_p50"] = row["overhead"]["p50_ms"] / row["openpi_no_work_round_trip"]["p50_ms"]
-            row["target_overhead_le_openpi"] = bool(row["overhead_over_openpi_p50"] <= 1.0)
-            same = row["overhead"]["p50_ms"] / row["openpi_same_work_overhead"]["p50_ms"]
-            row["overhead_over_openpi_same_work_p50"] = same
-            row["overhead_le_openpi_same_work"] = bool(same <= 1.0)
-        table[kind] = row
+        table[f"{kind}/{tr}"] = row
     result["results"] = table
     result["load_avg_end"] = list(os.getloadavg())
 
     print()
     print(
         f"AtlasVLA serving overhead: {SIZE}x{SIZE} frames (raw {result['payload_bytes']['raw']} B, JPEG q"
-        f"{args.jpeg_quality} {result['payload_bytes']['jpeg']} B) over StreamSteps, loopback, "
-        f"{result['steps']} steps each, {os.cpu_count()} CPUs; p50 / p99 ms"
+        f"{args.jpeg_quality} {result['payload_bytes']['jpeg']} B), {result['runtime']} runtime, loopback, "
+        f"{args.loop} clients, {result['steps']} steps each, {os.cpu_count()} CPUs; reply {reply} B, work "
+        f"{args.work_ms:.1f} ms; p50 / p99 ms"
     )
     keys = [
         ("round_trip", "service round trip"),
@@ -460,29 +529,28 @@ def main(argv: Optional[list[str]] = None) -> int:
         ("server_queue", "  server: queue + hop in"),
         ("server_after_model", "  server: hop back + response"),
         ("round_trip_minus_server_total", "  transport (rtt - server total)"),
+        ("grpc_no_work_round_trip", "bare grpc.aio, no work"),
+        ("grpc_floor", "gRPC floor: same work on a thread"),
+        *((f"floor_factor_{n}", f"  floor, reply {k}, {lp}") for n, k, lp in FACTORS),
         ("openpi_no_work_round_trip", "openpi websocket, no work"),
-        ("grpc_echo_round_trip", "bare grpc.aio bidi echo"),
         ("openpi_same_work_overhead", "openpi, same work: rtt - infer"),
-        ("grpc_echo_same_work_inline_overhead", "grpc.aio echo, same work inline"),
-        ("grpc_echo_same_work_overhead", "grpc.aio echo, same work on a thread"),
     ]
-    print(f"{'':<34}" + "".join(f"{k:>18}" for k in imgs))
+    cols = list(table)
+    print(f"{'':<36}" + "".join(f"{c:>18}" for c in cols))
     for key, label in keys:
-        if key not in table["raw"]:
+        have = [c for c in cols if key in table[c]]
+        if not have:
             continue
-        cells = "".join(f"{table[k][key]['p50_ms']:>9.2f} /{table[k][key]['p99_ms']:>7.2f}" for k in imgs)
-        print(f"{label:<34}{cells}")
-    if openpi is not None:
-        print(
-            f"{'overhead / openpi (p50)':<34}"
-            + "".join(f"{table[k]['overhead_over_openpi_p50']:>17.2f}x" for k in imgs)
-            + "   target <= 1"
+        row_cells = "".join(
+            f"{table[c][key]['p50_ms']:>9.2f} /{table[c][key]['p99_ms']:>7.2f}" if key in table[c] else f"{'-':>18}"
+            for c in cols
         )
-        print(
-            f"{'overhead / openpi same work (p50)':<34}"
-            + "".join(f"{table[k]['overhead_over_openpi_same_work_p50']:>17.2f}x" for k in imgs)
-            + f"   (work {args.work_ms:.1f} ms)"
-        )
+        print(f"{label:<36}{row_cells}")
+    print(
+        f"{'overhead / gRPC floor (p50)':<36}"
+        + "".join(f"{table[c]['overhead_over_grpc_floor_p50']:>17.2f}x" for c in cols)
+        + "   target <= 1.25"
+    )
     c = split["common"]
     print(
         "in-process p50: "
