@@ -4,8 +4,10 @@ Modules: :mod:`.calibration` (the wrist camera's calibration file: intrinsics an
 joint checks; forward / inverse kinematics with LeRobot's ``RobotKinematics``), :mod:`.safety` (per-step joint and
 Cartesian limits, the workspace box, the gripper mapping), :mod:`.bridge` (the env adapter of the shared closed
 loop, the step deadline and the hold on a lost service), :mod:`.robots` (a robot from ``--robot.*`` options by
-LeRobot's factory), :mod:`.sim` (the simulated Panda's URDF and calibration), :mod:`.cli`
-(``python -m atlasvla_client.envs.lerobot run | check | sim-calibration``); docs/lerobot.md.
+LeRobot's factory), :mod:`.sim` (the simulated Panda's URDF and calibration), :mod:`.dataset` (LeRobotDataset in
+and out, recording), :mod:`.remote` (a LeRobot remote-inference front end: ``lerobot-rollout
+--inference.type=remote`` through the service), :mod:`.cli` (``python -m atlasvla_client.envs.lerobot run | check |
+sim-calibration | remote | export-dataset | import-dataset``); docs/lerobot.md.
 
 Importing this package, or any module but :mod:`.robots`, imports neither lerobot nor torch: LeRobot (and with it
 torch) is imported when a robot is made or kinematics are solved.

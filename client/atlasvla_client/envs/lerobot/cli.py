@@ -8,6 +8,8 @@
     python -m atlasvla_client.envs.lerobot check --robot.type=TYPE [...] --calibration CAL.json [--urdf ...] \
         --workspace ...
     python -m atlasvla_client.envs.lerobot sim-calibration --out CAL.json [--image-size 128] [--fov 60]
+    python -m atlasvla_client.envs.lerobot remote --target HOST:PORT --calibration CAL.json --urdf ARM.urdf \
+        --workspace ... [--listen tcp/HOST:PORT] [...]   (lerobot-rollout --inference.type=remote; see .remote)
     python -m atlasvla_client.envs.lerobot export-dataset SRC ROOT [--repo-id ID] [--images] [--no-depth]
     python -m atlasvla_client.envs.lerobot import-dataset ROOT OUT [--depth auto|none] [--task NAME] \
         [--calibration CAL.json --urdf ARM.urdf ...]      (the last: a plain joint-space recording)
@@ -169,6 +171,9 @@ def _parser() -> argparse.ArgumentParser:
     simcal.add_argument("--image-size", type=int, default=128, help="the robot's --robot.image_size (128)")
     simcal.add_argument("--fov", type=float, default=60.0, help="the robot's --robot.fov_deg (60)")
     simcal.set_defaults(func=_cmd_sim_calibration)
+
+    # listed for --help only: main() hands `remote ...` to .remote.main, which has its own options
+    sub.add_parser("remote", help="serve lerobot-rollout --inference.type=remote (remote --help for its options)")
     return ap
 
 
@@ -419,8 +424,13 @@ def _run_holding(env: Any, fn: Callable[[], Any]) -> Any:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["remote"]:  # a long-running server with its own parser and logging, no --robot.* options
+        from .remote import main as remote_main
+
+        return remote_main(argv[1:])
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    ours, robot_args = _split_robot_args(sys.argv[1:] if argv is None else argv)
+    ours, robot_args = _split_robot_args(argv)
     args = _parser().parse_args(ours)
     try:
         return int(args.func(args, robot_args))
