@@ -49,7 +49,7 @@ def _obs(rng: np.random.Generator, t: int, size: int, depth: bool) -> Observatio
 
 
 def _capture(policy: AtlasPolicy, run: Callable[[], Any]) -> dict[str, tuple[Any, ...]]:
-    """The positional inputs of each part's first call (through its forward) during `run()`."""
+    """The positional inputs of each ORT part's first call (through its forward) during `run()`."""
     seen: dict[str, tuple[Any, ...]] = {}
     hooks = []
     for name in PARTS:
@@ -57,7 +57,9 @@ def _capture(policy: AtlasPolicy, run: Callable[[], Any]) -> dict[str, tuple[Any
         def hook(_m: torch.nn.Module, args: tuple[Any, ...], name: str = name) -> None:
             seen.setdefault(name, args)
 
-        hooks.append(getattr(policy.model, name).register_forward_pre_hook(hook))
+        part = getattr(policy.runtime, name, None)  # the OnnxRuntime's stand-in, when the policy attached it
+        if part is not None:
+            hooks.append(part.register_forward_pre_hook(hook))
     try:
         run()
     finally:
@@ -103,19 +105,21 @@ def bench(
     # the ORT policy calls each part through forward (the torch sampler calls the denoiser's pieces instead);
     # the denoiser's inputs come from a policy whose only ORT part is the denoiser (the per-call DDIM loop)
     # (the parts' inputs from a policy without the perception graph, which would bypass vision and backbone)
-    inputs = _capture(vp, lambda: vp.model.observe(state.memory, batch))
-    inputs |= _capture(dp, lambda: dp.model.sample(cond, noise))
+    inputs = _capture(vp, lambda: vp.model.observe(state.memory, batch, parts=vp.runtime.parts))
+    inputs |= _capture(dp, lambda: dp.runtime.parts.sample(cond, noise))
     rows: dict[str, Any] = {}
     for name in PARTS:
         args = inputs[name]
         rows[name] = _time_pair(
-            lambda n=name, a=args: getattr(tp.model, n)(*a), lambda n=name, a=args: getattr(op.model, n)(*a), repeats
+            lambda n=name, a=args: getattr(tp.model, n)(*a), lambda n=name, a=args: getattr(op.runtime, n)(*a), repeats
         )
-    rows["perception"] = _time_pair(lambda: tp.model.perceive(batch), lambda: op.model.perceive(batch), repeats)
+    rows["perception"] = _time_pair(lambda: tp.model.perceive(batch), lambda: op.runtime.perceive(batch), repeats)
     rows["observe"] = _time_pair(
-        lambda: tp.model.observe(state.memory, batch), lambda: op.model.observe(state.memory, batch), repeats
+        lambda: tp.model.observe(state.memory, batch),
+        lambda: op.model.observe(state.memory, batch, parts=op.runtime.parts),
+        repeats,
     )
-    rows["dit_loop"] = _time_pair(lambda: tp.model.sample(cond, noise), lambda: op.model.sample(cond, noise), repeats)
+    rows["dit_loop"] = _time_pair(lambda: tp.model.sample(cond, noise), lambda: op.runtime.sample(cond, noise), repeats)
     rows["step"] = _time_pair(lambda: tp.step(state, obs), lambda: op.step(state, obs), repeats)
     world_tokens = int(state.memory.world.num_tokens().max())
     return {"episodes": B, "world_tokens": world_tokens, "parts": rows}

@@ -174,11 +174,14 @@ class PartTimer:
 
     @contextlib.contextmanager
     def installed(self) -> Iterator[PartTimer]:
-        model = self.policy.model
+        # the parts live on the network, or for an ONNX Runtime policy on its runtime (model/runtime.py; a
+        # reference checkout from before runtimes were composed keeps them on its network subclass)
+        runtime = getattr(self.policy, "runtime", None)
+        owner = runtime if self.ort and getattr(runtime, "name", "") == "onnx" else self.policy.model
         undo: list[Callable[[], None]] = []
         for part, names in self.module_parts.items():
             for name in names:
-                obj = getattr(model, name, None)
+                obj = getattr(owner, name, None)
                 if obj is None:
                     continue
                 if isinstance(obj, torch.nn.Module):
@@ -186,8 +189,8 @@ class PartTimer:
                     obj.forward = self._wrap(part, orig)
                     undo.append(lambda obj=obj: delattr(obj, "forward"))
                 else:  # a bound method: shadow it on the instance
-                    object.__setattr__(model, name, self._wrap(part, obj))
-                    undo.append(lambda name=name: object.__delattr__(model, name))
+                    object.__setattr__(owner, name, self._wrap(part, obj))
+                    undo.append(lambda name=name: object.__delattr__(owner, name))
         for part, (module_name, names) in self.function_parts.items():
             module = importlib.import_module(f"{self.package}.{module_name}")
             for name in names:
@@ -196,7 +199,7 @@ class PartTimer:
                     setattr(module, name, self._wrap(part, fn))
                     undo.append(lambda module=module, name=name, fn=fn: setattr(module, name, fn))
         if self.ort:
-            from atlasvla.model.onnx_runtime import ort_parts
+            ort_parts = importlib.import_module(f"{self.package}.onnx_runtime").ort_parts
 
             for part in ort_parts(self.policy).values():
                 session = part.session

@@ -8,7 +8,7 @@ through a clip that starts at the episode's first frame) and infers.
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import torch
@@ -77,6 +77,22 @@ class Percept:
     z_ego: torch.Tensor  # Z_ego [B, N, d] the intent queries after the backbone (Eq. 6)
     kp_cond: torch.Tensor | None  # [B, N, d] keypoint term added to C_ego (config.keypoints), or None
     aux: dict[str, torch.Tensor]  # auxiliary training losses (depth head)
+
+
+Retrieval = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]  # (queries, memory, valid) -> out
+
+
+@dataclass(frozen=True)
+class StepParts:
+    """The compute parts a step runs, in the paper's order: perception (Eq. 2-3, 6: the observation alone), the
+    ego and world retrievals (Eq. 8-9) and the action chunk (Eq. 10-11: DDIM + CFG over the denoiser). The
+    network's own are `AtlasVLA.step_parts()`; a runtime gives others of the same signatures (onnx_runtime.py:
+    exported graphs in ONNX Runtime) while the maths between them (both memory updates) stays the network's."""
+
+    perceive: Callable[[StepBatch], Percept]
+    ego_retrieval: Retrieval
+    world_retrieval: Retrieval
+    sample: Callable[[Conditions, torch.Tensor], torch.Tensor]  # (conditions, noise [B, T, A]) -> actions
 
 
 # Stored and run in AtlasVLA.compute_dtype (bfloat16 when served so): the vision towers, the projector, the LLM,
@@ -237,13 +253,16 @@ class AtlasVLA(nn.Module):
         b: StepBatch,
         active: torch.Tensor | None = None,
         need: torch.Tensor | None = None,
+        parts: StepParts | None = None,
     ) -> tuple[Conditions, MemoryState, dict[str, torch.Tensor]]:
         """Eq. 2-9 for one observation per episode: both memories updated for all B episodes, the conditions
         (C_ego, C_world) retrieved for the episodes in `need` (bool [B]; None = all), in their order: the
-        retrievals (Eq. 8-9) only feed the action expert, so a memory-only step skips them.
+        retrievals (Eq. 8-9) only feed the action expert, so a memory-only step skips them. `parts`: the
+        perception and retrievals to run (default `step_parts()`, this network's own).
         Returns (conditions [n, N, d] each, the new memory, auxiliary training losses)."""
         c = self.cfg
-        p = self.perceive(b)
+        parts = self.step_parts() if parts is None else parts
+        p = parts.perceive(b)
         z_ego, e_t, kp_cond = p.z_ego, p.e_t, p.kp_cond
         world = mem.world
         if not c.no_world:  # Eq. 4-5
@@ -264,11 +283,12 @@ class AtlasVLA(nn.Module):
         ego = mem.ego if c.no_ego else consolidate(mem.ego, entry, b.step, active)  # Eq. 7
         new_mem = MemoryState(world, ego)
         if need is None or bool(need.all()):
-            return self._retrieve(z_ego, entry, ego, world.feat, world.occupied(), kp_cond), new_mem, aux
+            return self._retrieve(parts, z_ego, entry, ego, world.feat, world.occupied(), kp_cond), new_mem, aux
         if not bool(need.any()):  # a memory-only step: no conditions
             return Conditions(z_ego[:0], z_ego[:0]), new_mem, aux
         idx = need.nonzero()[:, 0]
         cond = self._retrieve(
+            parts,
             z_ego[idx],
             entry[idx],
             ego.select(idx),
@@ -278,15 +298,25 @@ class AtlasVLA(nn.Module):
         )
         return cond, new_mem, aux
 
-    def perceive(self, b: StepBatch, estimate: bool = False) -> Percept:
+    def perceive(
+        self,
+        b: StepBatch,
+        estimate: bool = False,
+        vision: Callable[[torch.Tensor], torch.Tensor] | None = None,
+        backbone: Callable[..., torch.Tensor] | None = None,
+    ) -> Percept:
         """Everything of a step that reads only the observation, not the memories: the patch tokens and
         their 3D positions (Eq. 2-3), the keypoint stem, and the backbone's Z_ego (Eq. 6).
         estimate: run the depth estimator even when every episode sent depth (its values are then unused:
-        the ONNX export traces this form, so one graph serves batches with and without sensor depth)."""
+        the ONNX export traces this form, so one graph serves batches with and without sensor depth).
+        vision, backbone: stand-ins of the same signatures for the encoder and the backbone (default this
+        network's own: a runtime's, onnx_runtime.py)."""
         c = self.cfg
         B = b.image.shape[0]
+        vision = self.vision if vision is None else vision
+        backbone = self.backbone if backbone is None else backbone
         dt = self.compute_dtype  # the COMPUTE_MODULES' inputs are cast to it, their outputs back to float32
-        X = self.vision(b.image).float()  # X_t [B, P, Dv] (the encoder normalises pixels in float32, then casts)
+        X = vision(b.image).float()  # X_t [B, P, Dv] (the encoder normalises pixels in float32, then casts)
         m = self.vis_proj(X.to(dt)).float()  # m_t features [B, P, d]
 
         # depth D_t and confidence c_t per patch: sensor if sent, else the estimator. At inference the
@@ -335,11 +365,16 @@ class AtlasVLA(nn.Module):
             kp_cond = self.kp_to_cond(rel).view(B, c.ego_queries, -1)  # and straight into C_ego
         world_in = None if c.no_world else m_hat.to(dt)
         prop_in = None if prop is None else prop.to(dt)
-        z_ego = self.backbone(b.text_ids, b.text_mask, m.to(dt), world_in, prop_in, q.to(dt)).float()  # Eq. 6
+        z_ego = backbone(b.text_ids, b.text_mask, m.to(dt), world_in, prop_in, q.to(dt)).float()  # Eq. 6
         return Percept(m_hat, pts, pconf, e_t, z_ego, kp_cond, aux)
+
+    def step_parts(self) -> StepParts:
+        """This network's own compute parts (its modules as they are now: a part replaced since is seen)."""
+        return StepParts(self.perceive, self.ego_retrieval, self.world_retrieval, self.sample)
 
     def _retrieve(
         self,
+        parts: StepParts,
         z_ego: torch.Tensor,
         entry: torch.Tensor,
         ego: EgoBank,
@@ -352,10 +387,10 @@ class AtlasVLA(nn.Module):
         n = z_ego.shape[0]
         if c.no_ego:  # w/o ego memory: no bank
             ones = torch.ones(entry.shape[:2], dtype=torch.bool, device=entry.device)
-            c_ego = self.ego_retrieval(z_ego.to(dt), entry.to(dt), ones).float()
+            c_ego = parts.ego_retrieval(z_ego.to(dt), entry.to(dt), ones).float()
         else:
             L, N = ego.length, c.ego_queries
-            c_ego = self.ego_retrieval(
+            c_ego = parts.ego_retrieval(
                 z_ego.to(dt),
                 ego.entries.flatten(1, 2).to(dt),
                 ego.valid()[:, :, None].expand(n, L, N).reshape(n, L * N),
@@ -365,7 +400,7 @@ class AtlasVLA(nn.Module):
         if c.no_world:
             c_world = self.null_world[None].expand(n, -1, -1)
         else:
-            c_world = self.world_retrieval(c_ego.to(dt), world_feat.to(dt), world_occupied).float()  # Eq. 9
+            c_world = parts.world_retrieval(c_ego.to(dt), world_feat.to(dt), world_occupied).float()  # Eq. 9
         return Conditions(c_ego, c_world)
 
     def forward(
@@ -493,48 +528,62 @@ class AtlasVLA(nn.Module):
             return None
         return self.predict_subgoal(cond).detach()
 
+    def guidance_inputs(
+        self, cond: Conditions, scale: float
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """The denoiser's conditions for classifier-free guidance at `scale`: (C_ego, C_world, goal, goal_keep)
+        of the B conditional rows, then (s != 1) B unconditional ones: null conditions, no goal."""
+        B = cond.ego.shape[0]
+        goal = self.goal_condition(cond)  # [B, 3] or None
+        keep = torch.ones(B, dtype=torch.bool, device=cond.ego.device)
+        if scale == 1.0:
+            return cond.ego, cond.world, goal, keep
+        null = self.null_conditions(B)
+        return (
+            torch.cat([cond.ego, null.ego]),
+            torch.cat([cond.world, null.world]),
+            None if goal is None else torch.cat([goal, goal]),
+            torch.cat([keep, torch.zeros_like(keep)]),  # unconditional: no goal
+        )
+
+    def inference_scheduler(self, steps: int | None = None) -> DDIMScheduler:
+        """The DDIM scheduler of `steps` inference steps (default the config's), the config's spacing."""
+        sched = DDIMScheduler(self.cfg.train_timesteps)
+        sched.set_timesteps(self.cfg.ddim_steps if steps is None else steps, self.cfg.ddim_spacing)
+        return sched
+
     @torch.no_grad()
     def sample(
         self, cond: Conditions, noise: torch.Tensor, steps: int | None = None, cfg_scale: float | None = None
     ) -> torch.Tensor:
         """DDIM + classifier-free guidance: eps = eps_u + s (eps_c - eps_u); s = 1 is the conditional
         branch alone. noise [B, T, A] -> normalised actions [B, T, A]."""
-        steps = self.cfg.ddim_steps if steps is None else steps
         s = self.cfg.cfg_scale if cfg_scale is None else cfg_scale
-        B = noise.shape[0]
-        sched = DDIMScheduler(self.cfg.train_timesteps)
-        sched.set_timesteps(steps, self.cfg.ddim_spacing)
-        guided = s != 1.0
-        goal = self.goal_condition(cond)  # [B, 3] or None
-        keep = torch.ones(B, dtype=torch.bool, device=noise.device)
+        sched = self.inference_scheduler(steps)
+        c_ego, c_world, goal, keep = self.guidance_inputs(cond, s)
+        dt = self.compute_dtype  # the denoiser runs in it; the DDIM update (scheduler) stays float32
+        ctx = self.denoiser.prepare(c_ego.to(dt), c_world.to(dt), goal, keep)  # the conditions' share, once
+        t_emb = self.denoiser.time_embedding(sched.timesteps.to(noise.device))  # [steps, dim]
+
+        def denoise(x: torch.Tensor, i: int, k: int) -> torch.Tensor:
+            return self.denoiser.denoise(x.to(dt), t_emb[i : i + 1], ctx).float()
+
+        return guided_ddim(denoise, noise, sched, s)
+
+
+def guided_ddim(
+    denoise: Callable[[torch.Tensor, int, int], torch.Tensor], noise: torch.Tensor, sched: DDIMScheduler, scale: float
+) -> torch.Tensor:
+    """The DDIM loop with classifier-free guidance (Eq. 11): at the i-th timestep k, eps from one call
+    `denoise(x, i, k)` on the conditional rows and, for scale != 1, the unconditional ones stacked below them
+    ([a; a], as `AtlasVLA.guidance_inputs` orders the conditions), eps = eps_u + s (eps_c - eps_u); then the
+    scheduler's update. noise [B, T, A] -> a_0 [B, T, A]."""
+    guided = scale != 1.0
+    a = noise
+    for i, k in enumerate(sched.timesteps.tolist()):
+        eps = denoise(torch.cat([a, a]) if guided else a, i, k)
         if guided:
-            null = self.null_conditions(B)
-            c_ego = torch.cat([cond.ego, null.ego])
-            c_world = torch.cat([cond.world, null.world])
-            goal = None if goal is None else torch.cat([goal, goal])
-            keep = torch.cat([keep, torch.zeros_like(keep)])  # unconditional: no goal
-        else:
-            c_ego, c_world = cond.ego, cond.world
-        timesteps = sched.timesteps.tolist()
-        if isinstance(self.denoiser, ActionDenoiser):  # the conditions' share, once per chunk (traced too)
-            dt = self.compute_dtype  # the denoiser runs in it; the DDIM update (scheduler) stays float32
-            ctx = self.denoiser.prepare(c_ego.to(dt), c_world.to(dt), goal, keep)
-            t_emb = self.denoiser.time_embedding(sched.timesteps.to(noise.device))  # [steps, dim]
-
-            def denoise(x: torch.Tensor, i: int, k: int) -> torch.Tensor:
-                return self.denoiser.denoise(x.to(dt), t_emb[i : i + 1], ctx).float()
-
-        else:  # a stand-in with only the call signature (e.g. an ONNX Runtime session)
-
-            def denoise(x: torch.Tensor, i: int, k: int) -> torch.Tensor:
-                kk = torch.full((c_ego.shape[0],), k, dtype=torch.long, device=noise.device)
-                return self.denoiser(x, kk, c_ego, c_world, goal, keep)
-
-        a = noise
-        for i, k in enumerate(timesteps):
-            eps = denoise(torch.cat([a, a]) if guided else a, i, k)
-            if guided:
-                e_c, e_u = eps.chunk(2)
-                eps = e_u + s * (e_c - e_u)
-            a = sched.step(eps, k, a)
-        return a
+            e_c, e_u = eps.chunk(2)
+            eps = e_u + scale * (e_c - e_u)
+        a = sched.step(eps, k, a)
+    return a

@@ -4,33 +4,33 @@
     onnx_policy = attach_onnx(policy, folder, threads=1)   # folder from onnx_export.export_onnx
     out = onnx_policy.step(state, obs)                       # same API, same state, same noise
 
-`attach_onnx` returns a new `AtlasPolicy` whose perception (the exported `perception` graph when every
-episode of a batch sent depth, else `perception_mixed`, which estimates the missing depth in the graph),
-retrievals and DDIM loop (the exported `sampler`; the `denoiser` part for other step counts or guidance
-scales) run in ORT sessions; everything else (preprocessing, memory updates) is the torch policy's own code
-and weights, shared with `policy`, which is left as it was. Only the CPU is supported.
+`attach_onnx` returns a new `AtlasPolicy` over the same network whose runtime (runtime.py) is an `OnnxRuntime`:
+its perception (the exported `perception` graph when every episode of a batch sent depth, else
+`perception_mixed`, which estimates the missing depth in the graph), retrievals and DDIM loop (the exported
+`sampler`; the `denoiser` part for other step counts or guidance scales) run in ORT sessions; everything else
+(preprocessing, memory updates) is the network's own torch code and weights, shared with `policy`, which is left
+as it was (its runtime is its own). Only the CPU is supported.
 """
 
 from __future__ import annotations
 
-import copy
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, cast
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import onnxruntime as ort
 import torch
 import torch.nn as nn
 
-from .network import AtlasVLA, Conditions, Percept, StepBatch
+from .network import AtlasVLA, Conditions, Percept, StepBatch, StepParts, guided_ddim
 from .onnx_export import MANIFEST, PARTS, PRECISIONS, OnnxExportError, check_manifest, export_once, read_manifest
 from .retrieval import compact
 
 if TYPE_CHECKING:
     from .policy import AtlasPolicy
 
-__all__ = ["ONNX_PARTS", "RUNTIMES", "OnnxAtlasVLA", "OrtPart", "attach_onnx", "describe", "runtime_of", "with_runtime"]
+__all__ = ["ONNX_PARTS", "RUNTIMES", "OnnxRuntime", "OrtPart", "attach_onnx", "describe", "runtime_of", "with_runtime"]
 
 RUNTIMES = ("torch", "onnx")
 ONNX_PARTS: tuple[str, ...] = PARTS
@@ -127,7 +127,7 @@ class OrtRetrieval(nn.Module):
 
 
 class OrtDenoiser(nn.Module):
-    """The DiT denoiser, called as the torch one: (a_k, k, c_ego, c_world, goal, goal_keep) -> eps."""
+    """The DiT denoiser as one call per DDIM step: (a_k, k, c_ego, c_world, goal, goal_keep) -> eps."""
 
     def __init__(self, part: OrtPart, goal: bool) -> None:
         super().__init__()
@@ -151,24 +151,52 @@ class OrtDenoiser(nn.Module):
         return self.part(*xs)[0]
 
 
-class OnnxAtlasVLA(AtlasVLA):
-    """An `AtlasVLA` whose per-step parts are ORT stand-ins (`attach_onnx` builds it). `sample` at the
-    config's DDIM steps and guidance scale runs the exported `sampler` graph; other settings loop in torch
-    over the `denoiser` part."""
+class OnnxRuntime:
+    """The exported parts of `model` in ORT sessions (`attach_onnx` builds it); a part not attached is the
+    network's own. `sample` at the config's DDIM steps and guidance scale runs the exported `sampler` graph (its
+    batch-1 trace for one episode); other settings run the DDIM loop over the `denoiser` part."""
 
-    onnx_sampler: OrtPart | None
-    onnx_sampler_1: OrtPart | None = None  # the same loop traced at batch 1 (static shapes)
-    onnx_perception: OrtPart | None = None  # batches whose every episode sent depth
-    onnx_perception_mixed: OrtPart | None = None  # any batch (has_depth says which sent depth)
-    trim_text: bool = False
-    onnx_precision: str = "float32"  # of the export: "int8" = the perception graphs' GEMM weights in int8
+    name = "onnx"
 
-    def perceive(self, b: StepBatch, estimate: bool = False) -> Percept:
-        """At inference the `perception` graph when every episode sent depth, else `perception_mixed`; without
-        those parts the torch code over the `vision` and `backbone` stand-ins."""
-        part = self.onnx_perception if bool(b.has_depth.all()) and not estimate else self.onnx_perception_mixed
-        if part is None or self.training:
-            return super().perceive(b, estimate)
+    def __init__(
+        self,
+        model: AtlasVLA,
+        sessions: dict[str, OrtPart],
+        *,
+        trim_text: bool,
+        precision: str,
+        denoiser_goal: bool,
+    ) -> None:
+        self.model = model
+        self.sessions = dict(sessions)  # part name -> its session (onnx_export.PARTS)
+        self.trim_text = trim_text
+        self.precision = precision  # of the export: "int8" = the perception graphs' GEMM weights in int8
+        g = self.sessions.get
+        self.vision = OrtVision(g("vision")) if "vision" in self.sessions else None  # type: ignore[arg-type]
+        self.backbone = OrtBackbone(self.sessions["backbone"], trim_text) if "backbone" in self.sessions else None
+        self.ego_retrieval = OrtRetrieval(self.sessions["ego_retrieval"]) if "ego_retrieval" in self.sessions else None
+        self.world_retrieval = (
+            OrtRetrieval(self.sessions["world_retrieval"]) if "world_retrieval" in self.sessions else None
+        )
+        self.denoiser = OrtDenoiser(self.sessions["denoiser"], denoiser_goal) if "denoiser" in self.sessions else None
+
+    @property
+    def parts(self) -> StepParts:
+        m = self.model
+        return StepParts(
+            self.perceive,
+            m.ego_retrieval if self.ego_retrieval is None else self.ego_retrieval,
+            m.world_retrieval if self.world_retrieval is None else self.world_retrieval,
+            self.sample,
+        )
+
+    def perceive(self, b: StepBatch) -> Percept:
+        """The `perception` graph when every episode sent depth, else `perception_mixed`; without those parts the
+        network's perception over the `vision` and `backbone` parts (or its own modules)."""
+        name = "perception" if bool(b.has_depth.all()) else "perception_mixed"
+        part = self.sessions.get(name)
+        if part is None:
+            return self.model.perceive(b, vision=self.vision, backbone=self.backbone)
         text_ids, text_mask = b.text_ids, b.text_mask
         if self.trim_text:
             text_ids, text_mask = trim_text_padding(text_ids, text_mask)
@@ -192,11 +220,35 @@ class OnnxAtlasVLA(AtlasVLA):
     def sample(
         self, cond: Conditions, noise: torch.Tensor, steps: int | None = None, cfg_scale: float | None = None
     ) -> torch.Tensor:
-        same = steps in (None, self.cfg.ddim_steps) and cfg_scale in (None, self.cfg.cfg_scale)
-        graph = self.onnx_sampler_1 if noise.shape[0] == 1 and self.onnx_sampler_1 is not None else self.onnx_sampler
-        if graph is None or not same:
-            return super().sample(cond, noise, steps, cfg_scale)
-        return graph(cond.ego, cond.world, noise)[0].to(noise.device)
+        """Normalised actions [B, T, A] from noise [B, T, A], as `AtlasVLA.sample`."""
+        cfg = self.model.cfg
+        same = steps in (None, cfg.ddim_steps) and cfg_scale in (None, cfg.cfg_scale)
+        graph = self.sessions.get("sampler_1") if noise.shape[0] == 1 else None
+        graph = graph or self.sessions.get("sampler")
+        if graph is not None and same:
+            return graph(cond.ego, cond.world, noise)[0].to(noise.device)
+        if self.denoiser is None:
+            return self.model.sample(cond, noise, steps, cfg_scale)
+        s = cfg.cfg_scale if cfg_scale is None else cfg_scale
+        sched = self.model.inference_scheduler(steps)
+        c_ego, c_world, goal, keep = self.model.guidance_inputs(cond, s)
+        denoiser = self.denoiser
+
+        def denoise(x: torch.Tensor, i: int, k: int) -> torch.Tensor:
+            kk = torch.full((c_ego.shape[0],), k, dtype=torch.long, device=noise.device)
+            return denoiser(x, kk, c_ego, c_world, goal, keep)
+
+        return guided_ddim(denoise, noise, sched, s)
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "runtime": "onnx",
+            "precision": self.precision,
+            "parts": {
+                k: {"file": str(p.path), "threads": p.session.get_session_options().intra_op_num_threads}
+                for k, p in self.sessions.items()
+            },
+        }
 
 
 def attach_onnx(
@@ -207,7 +259,8 @@ def attach_onnx(
     parts: Sequence[str] = ONNX_PARTS,
     precision: str | None = None,
 ) -> AtlasPolicy:
-    """A policy that runs the per-step parts exported in `folder` in ORT (`threads` intra-op threads each).
+    """A policy over the same network that runs the per-step parts exported in `folder` in ORT (`threads`
+    intra-op threads each).
 
     parts: which of them (default all; `sampler` is the DDIM loop, `sampler_1` the same at batch 1, `denoiser`
     the per-call fallback for other DDIM settings).
@@ -234,36 +287,23 @@ def attach_onnx(
             f"the export in {folder} is {manifest['precision']}, {precision} was asked for: serve it with precision"
             f" {manifest['precision']}, or export {precision} (atlasvla export-onnx --precision {precision})"
         )
-
-    def part(name: str) -> OrtPart:
+    sessions = {}
+    for name in parts:
         p = manifest["parts"][name]
-        return OrtPart(folder / p["file"], p["inputs"], threads)
-
-    model = cast(OnnxAtlasVLA, copy.copy(policy.model))  # shares every parameter and buffer with policy.model
-    model.__class__ = OnnxAtlasVLA
-    model._modules = dict(policy.model._modules)  # its own table of submodules: the swap leaves policy as it was
-    stand_ins: dict[str, Callable[[], nn.Module]] = {
-        "vision": lambda: OrtVision(part("vision")),
-        "backbone": lambda: OrtBackbone(part("backbone"), bool(manifest["trim_text"])),
-        "ego_retrieval": lambda: OrtRetrieval(part("ego_retrieval")),
-        "world_retrieval": lambda: OrtRetrieval(part("world_retrieval")),
-        "denoiser": lambda: OrtDenoiser(part("denoiser"), "goal" in manifest["parts"]["denoiser"]["inputs"]),
-    }
-    for name, make in stand_ins.items():
-        if name in parts:
-            model.add_module(name, make())
-    model.onnx_sampler = part("sampler") if "sampler" in parts else None
-    model.onnx_sampler_1 = part("sampler_1") if "sampler_1" in parts else None
-    model.onnx_perception = part("perception") if "perception" in parts else None
-    model.onnx_perception_mixed = part("perception_mixed") if "perception_mixed" in parts else None
-    model.trim_text = bool(manifest["trim_text"])
-    model.onnx_precision = str(manifest["precision"])
-    return AtlasPolicy(model, policy.stats, policy.checkpoint_id, "cpu")
+        sessions[name] = OrtPart(folder / p["file"], p["inputs"], threads)
+    runtime = OnnxRuntime(
+        policy.model,
+        sessions,
+        trim_text=bool(manifest["trim_text"]),
+        precision=str(manifest["precision"]),
+        denoiser_goal="goal" in manifest["parts"]["denoiser"]["inputs"],
+    )
+    return AtlasPolicy(policy.model, policy.stats, policy.checkpoint_id, "cpu", runtime=runtime)
 
 
 def runtime_of(policy: AtlasPolicy) -> str:
     """'onnx' for a policy from `attach_onnx`, else 'torch'."""
-    return "onnx" if isinstance(policy.model, OnnxAtlasVLA) else "torch"
+    return str(policy.runtime.name)
 
 
 def with_runtime(
@@ -286,35 +326,13 @@ def with_runtime(
 
 def ort_parts(policy: AtlasPolicy) -> dict[str, OrtPart]:
     """The ORT sessions a policy runs, by part name (empty for a torch policy)."""
-    m = policy.model
-    if not isinstance(m, OnnxAtlasVLA):
-        return {}
-    found: dict[str, OrtPart] = {}
-    for name, module in m.named_children():
-        p = getattr(module, "part", None)
-        if isinstance(p, OrtPart):
-            found[name] = p
-    if m.onnx_sampler is not None:
-        found["sampler"] = m.onnx_sampler
-    if m.onnx_sampler_1 is not None:
-        found["sampler_1"] = m.onnx_sampler_1
-    if m.onnx_perception is not None:
-        found["perception"] = m.onnx_perception
-    if m.onnx_perception_mixed is not None:
-        found["perception_mixed"] = m.onnx_perception_mixed
-    return found
+    rt = policy.runtime
+    return dict(rt.sessions) if isinstance(rt, OnnxRuntime) else {}
 
 
 def describe(policy: AtlasPolicy) -> dict[str, Any]:
     """The runtime, the perception's precision and, for ONNX, each part's graph file and intra-op threads."""
-    m = policy.model
-    if not isinstance(m, OnnxAtlasVLA):
+    rt = policy.runtime
+    if not isinstance(rt, OnnxRuntime):
         return {"runtime": "torch", "precision": policy.precision}
-    return {
-        "runtime": "onnx",
-        "precision": m.onnx_precision,
-        "parts": {
-            k: {"file": str(p.path), "threads": p.session.get_session_options().intra_op_num_threads}
-            for k, p in ort_parts(policy).items()
-        },
-    }
+    return rt.describe()

@@ -31,6 +31,7 @@ from .loading import build_network, empty_network
 from .network import AtlasVLA, Conditions, MemoryState, StepBatch
 from .normalize import ACTION_NAMES, ActionStats
 from .preprocess import intrinsics_matrix, preprocess_frames
+from .runtime import Runtime, TorchRuntime
 from .tokenizer import ByteTokenizer, TextTokenizer, tokenizer_for
 from .world_memory import voxel_centres
 
@@ -199,12 +200,24 @@ def preprocess(cfg: AtlasConfig, state: PolicyState, obs: list[Observation], dev
 
 
 class AtlasPolicy:
-    def __init__(self, model: AtlasVLA, stats: ActionStats, checkpoint_id: str, device: str = "cpu") -> None:
+    """A network with its action statistics and checkpoint id, stepped per episode batch. ``runtime`` runs the
+    network's compute parts (runtime.py): the network's own modules by default, ONNX Runtime's graphs from
+    ``onnx_runtime.attach_onnx``."""
+
+    def __init__(
+        self,
+        model: AtlasVLA,
+        stats: ActionStats,
+        checkpoint_id: str,
+        device: str = "cpu",
+        runtime: Runtime | None = None,
+    ) -> None:
         self.model = model.to(device).eval()
         self.config: AtlasConfig = model.cfg
         self.stats = stats
         self.checkpoint_id = checkpoint_id
         self.device = torch.device(device)
+        self.runtime: Runtime = TorchRuntime(self.model) if runtime is None else runtime
 
     # ---- construction --------------------------------------------------------------------------
     @classmethod
@@ -360,7 +373,8 @@ class AtlasPolicy:
         t0 = time.perf_counter()
         batch = preprocess(self.config, state, obs, self.device)
         t1 = time.perf_counter()
-        cond, mem, _ = self.model.observe(state.memory, batch, need=torch.from_numpy(want).to(self.device))
+        need = torch.from_numpy(want).to(self.device)
+        cond, mem, _ = self.model.observe(state.memory, batch, need=need, parts=self.runtime.parts)
         new = PolicyState(
             memory=mem,
             text_ids=state.text_ids,
@@ -392,7 +406,7 @@ class AtlasPolicy:
             noise = c.noise_scale * torch.stack(
                 [noise_for(observed.seeds[i], observed.steps[i], (c.chunk_len, c.action_dim)) for i in rows]
             ).to(self.device)
-            chunks = self.stats.unnormalize(self.model.sample(observed.cond, noise).cpu().numpy())
+            chunks = self.stats.unnormalize(self.runtime.parts.sample(observed.cond, noise).cpu().numpy())
             actions = np.zeros((B, c.chunk_len, c.action_dim), np.float32)
             actions[rows] = chunks
         else:

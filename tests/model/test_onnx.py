@@ -58,6 +58,7 @@ def test_export_writes_every_part_and_a_manifest_naming_the_checkpoint(policy, e
 def test_onnx_steps_match_torch_for_the_same_noise(policy, exported, batch):
     onnx_policy = attach_onnx(policy, exported)
     assert runtime_of(onnx_policy) == "onnx" and runtime_of(policy) == "torch"  # the torch policy is untouched
+    assert onnx_policy.model is policy.model  # a runtime by composition: the same network, its own parts in ORT
     specs = [make_spec(seed=i + 1, instruction="put the red cube in the tray"[: 10 + 6 * i]) for i in range(batch)]
     s_torch, s_onnx = policy.new_state(specs), onnx_policy.new_state(specs)
     rng = np.random.default_rng(batch)
@@ -74,8 +75,7 @@ def test_onnx_steps_match_torch_for_the_same_noise(policy, exported, batch):
 
 def test_steps_with_and_without_sensor_depth_run_perception_as_one_graph(policy, exported):
     onnx_policy = attach_onnx(policy, exported)
-    m = onnx_policy.model
-    parts = {"perception": m.onnx_perception, "perception_mixed": m.onnx_perception_mixed}
+    parts = {name: onnx_policy.runtime.sessions[name] for name in ("perception", "perception_mixed")}
     calls = []
     runs = {name: p.session.run for name, p in parts.items()}
     for name, p in parts.items():  # records which graph each step ran
@@ -125,7 +125,7 @@ def test_other_ddim_settings_use_the_denoiser_part(policy, exported):
     noise = torch.randn(3, c.chunk_len, c.action_dim, generator=g)
     for steps, scale in ((None, None), (5, 2.0)):
         a = policy.model.sample(cond, noise, steps, scale)
-        b = onnx_policy.model.sample(cond, noise, steps, scale)
+        b = onnx_policy.runtime.sample(cond, noise, steps, scale)
         torch.testing.assert_close(b, a, atol=1e-4, rtol=0)
 
 
@@ -203,7 +203,7 @@ def test_a_single_episodes_chunk_is_sampled_by_the_batch_one_graph(policy, expor
     onnx_policy = attach_onnx(policy, exported)
     assert read_manifest(exported)["parts"]["sampler_1"]["batch"] == 1
     calls: dict[str, list[int]] = {"sampler": [], "sampler_1": []}
-    parts = {"sampler": onnx_policy.model.onnx_sampler, "sampler_1": onnx_policy.model.onnx_sampler_1}
+    parts = {name: onnx_policy.runtime.sessions[name] for name in ("sampler", "sampler_1")}
     runs = {name: p.session.run for name, p in parts.items()}
     for name, p in parts.items():
         p.session.run = lambda *a, _n=name, **k: (calls[_n].append(1), runs[_n](*a, **k))[1]
@@ -213,7 +213,7 @@ def test_a_single_episodes_chunk_is_sampled_by_the_batch_one_graph(policy, expor
         for batch in (1, 2, 1):
             cond = Conditions(*(torch.randn(batch, c.ego_queries, c.d_model, generator=g) for _ in range(2)))
             noise = torch.randn(batch, c.chunk_len, c.action_dim, generator=g)
-            torch.testing.assert_close(onnx_policy.model.sample(cond, noise), policy.model.sample(cond, noise),
+            torch.testing.assert_close(onnx_policy.runtime.parts.sample(cond, noise), policy.model.sample(cond, noise),
                                        atol=1e-4, rtol=0)  # fmt: skip
     finally:
         for name, p in parts.items():

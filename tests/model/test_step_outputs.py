@@ -11,7 +11,7 @@ import torch.nn.functional as F
 from atlasvla.model.config import get_preset
 from atlasvla.model.dit import ActionDenoiser
 from atlasvla.model.layers import Attention, FixedContext, GELUTanh, Linear, gelu_tanh
-from atlasvla.model.network import AtlasVLA, Conditions
+from atlasvla.model.network import AtlasVLA, Conditions, guided_ddim
 from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy
 
 from .conftest import make_obs, make_spec
@@ -69,24 +69,22 @@ def test_the_prepared_denoiser_computes_what_its_forward_does(overrides):
     torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
 
 
-class CallOnly(torch.nn.Module):
-    """A denoiser with only the call signature (as the ONNX Runtime stand-in has)."""
-
-    def __init__(self, inner: torch.nn.Module) -> None:
-        super().__init__()
-        self.inner = inner
-
-    def forward(self, *args: torch.Tensor | None) -> torch.Tensor:
-        return self.inner(*args)
-
-
 def test_sampling_with_the_prepared_denoiser_equals_calling_it_each_step():
+    """`AtlasVLA.sample` prepares the conditions' share once per chunk; the DDIM loop over plain forward calls
+    (what the exported per-step `denoiser` part is, and what a runtime's fallback loop runs) gives the same chunk."""
     torch.manual_seed(0)
     m = AtlasVLA(get_preset("tiny")).eval()
     cond, noise = _conditions(3), torch.randn(3, 16, 7)
     prepared = m.sample(cond, noise)
-    m.denoiser = CallOnly(m.denoiser)
-    torch.testing.assert_close(prepared, m.sample(cond, noise), rtol=1e-4, atol=1e-5)
+    s = m.cfg.cfg_scale
+    c_ego, c_world, goal, keep = m.guidance_inputs(cond, s)
+
+    def each_step(x: torch.Tensor, i: int, k: int) -> torch.Tensor:
+        return m.denoiser(x, torch.full((x.shape[0],), k), c_ego, c_world, goal, keep)
+
+    with torch.no_grad():
+        called = guided_ddim(each_step, noise, m.inference_scheduler(), s)
+    torch.testing.assert_close(prepared, called, rtol=1e-4, atol=1e-5)
 
 
 def test_a_fixed_context_is_the_attention_over_that_context():
