@@ -34,14 +34,13 @@ from atlasvla_client._proto import policy_pb2_grpc
 from .auth import AuthInterceptor
 from .batcher import Batcher
 from .capacity import CapacityError, EpisodeCapacity, measure_capacity
-from .episode_store import EpisodeStore, LiveEpisode
-from .errors import ServiceError
+from .episode_store import EpisodeStore
 from .metrics import ServiceMetrics
 from .policy_loading import PolicyLoadError, auto_workers, load_policy
 from .replica import ReplicaInterceptor
+from .resume import resume_episodes, snapshot_store, write_snapshots
 from .servicer import SERVICE_NAME, PolicyServicer, ServedModel
 from .settings import ServerSettings, load_auth_tokens
-from .snapshots import LoadedSnapshot, SnapshotRejected, SnapshotStore, read_snapshot, rebuild_state
 from .warmup import warm_up
 
 __all__ = ["DRAIN_STEP_FACTOR", "PolicyServer", "drain_wait_s"]
@@ -220,7 +219,9 @@ class PolicyServer:
             self._ready.set()
             return
         if self.settings.state_dir:
-            await self._resume(model, self.settings.state_dir)
+            snaps = snapshot_store(self.settings.state_dir, model.info.checkpoint_id, self.store, self.metrics)
+            await resume_episodes(snaps, self.store, self.batcher, self.metrics, model)
+            self.servicer.snapshots = snaps
         self.servicer.model = model
         if not self.servicer.draining:
             await self._set_health(health_pb2.HealthCheckResponse.SERVING)
@@ -258,120 +259,6 @@ class PolicyServer:
         m.episode_limit.set(cap.limit)
         (log.warning if cap.memory_bound else log.info)("%s", cap.describe())
         return cap
-
-    def _snapshot_store(self, directory: str, checkpoint_id: str) -> SnapshotStore:
-        m = self.metrics
-
-        def written(size: int, seconds: float) -> None:
-            m.snapshots_written.inc()
-            m.snapshot_write.observe(seconds)
-
-        return SnapshotStore(
-            directory,
-            checkpoint_id,
-            clock=self.store.clock,
-            on_written=written,
-            on_failed=m.snapshot_failures.inc,
-        )
-
-    async def _resume(self, model: ServedModel, directory: str) -> None:
-        """Load every snapshot in ``directory`` into the store (refusing the bad ones), then hand the
-        snapshot store to the servicer. Runs before the servicer has the model: no call sees half of it."""
-        snaps = self._snapshot_store(directory, model.info.checkpoint_id)
-        loop = asyncio.get_running_loop()
-        t0 = time.perf_counter()
-        resumed = 0
-        try:
-            paths = await loop.run_in_executor(None, snaps.manifests)
-        except OSError as exc:
-            log.error("cannot list snapshots in %s: %s; starting without them", directory, exc)
-            paths = []
-        for path in paths:
-            try:
-                await self._resume_one(path, snaps, model)
-            except Exception as exc:
-                reason = str(exc) if isinstance(exc, SnapshotRejected) else f"{exc.__class__.__name__}: {exc}"
-                await loop.run_in_executor(None, snaps.reject, path, reason)
-                self.metrics.snapshots_rejected.inc()
-                continue
-            resumed += 1
-        await loop.run_in_executor(None, snaps.remove_strays)
-        self.servicer.snapshots = snaps
-        if paths:
-            log.info(
-                "resumed %d of %d snapshotted episode(s) from %s in %.2f s",
-                resumed,
-                len(paths),
-                directory,
-                time.perf_counter() - t0,
-            )
-
-    async def _resume_one(self, path: Path, snaps: SnapshotStore, model: ServedModel) -> None:
-        loop = asyncio.get_running_loop()
-        snap: LoadedSnapshot = await loop.run_in_executor(None, read_snapshot, path, snaps.checkpoint_id)
-        if snap.episode_id in self.store:
-            raise SnapshotRejected(f"episode {snap.episode_id} is already live")
-        try:
-            self.store.reserve()
-        except ServiceError:
-            why = self.store.limit_reason or "--max-episodes"
-            raise SnapshotRejected(
-                f"the server already holds its maximum of {self.store.max_episodes} episodes ({why})"
-            ) from None
-        try:
-            state = await self.batcher.call(lambda p: rebuild_state(p.new_state([snap.spec]), snap.state_tensors))
-        except BaseException:
-            self.store.release_reservation()
-            raise
-        now = self.store.clock()
-        ep = LiveEpisode(
-            episode_id=snap.episode_id,
-            owner=snap.owner,
-            robot_id=snap.robot_id,
-            spec=snap.spec,
-            state=state,
-            created=now - snap.age_s,
-            last_seen=now,  # the idle clock restarts at resume
-            world_capacity=model.world_capacity,
-            next_step=snap.next_step,
-            last_response=snap.last_response,
-            world_tokens=snap.world_tokens,
-            latencies_ms=snap.latencies_ms,
-            resumed_at=snap.next_step,
-        )
-        self.store.add(ep)
-        self.metrics.episodes_resumed.inc()
-        log.info(
-            "episode %s of %s resumed from its snapshot: next step_index %d", ep.episode_id, ep.robot_id, ep.next_step
-        )
-
-    async def _write_snapshots(self, snaps: SnapshotStore, wait_s: float) -> None:
-        """Drain: every live episode's snapshot, after its in-flight step (waiting up to ``wait_s`` each)."""
-        t0 = time.perf_counter()
-        episodes = self.store.episodes()
-        for ep in episodes:
-            try:
-                await asyncio.wait_for(ep.lock.acquire(), wait_s)
-            except asyncio.TimeoutError:
-                log.warning(
-                    "episode %s still has a step in progress; snapshotting its last committed step %d",
-                    ep.episode_id,
-                    ep.next_step - 1,
-                )
-                snaps.save(ep)
-                continue
-            try:
-                snaps.save(ep)
-            finally:
-                ep.lock.release()
-        await snaps.close()
-        if episodes:
-            log.info(
-                "wrote %d episode snapshot(s) to %s in %.2f s",
-                len(episodes),
-                snaps.directory,
-                time.perf_counter() - t0,
-            )
 
     async def wait_ready(self) -> None:
         """Wait until the policy is loaded; RuntimeError if loading failed."""
@@ -435,7 +322,7 @@ class PolicyServer:
             t.cancel()
         if self.servicer.snapshots is not None:
             try:
-                await self._write_snapshots(self.servicer.snapshots, max(1.0, wait))
+                await write_snapshots(self.servicer.snapshots, self.store, max(1.0, wait))
             except Exception:
                 log.exception("writing the episode snapshots failed")
         await asyncio.get_running_loop().run_in_executor(None, self.batcher.stop)

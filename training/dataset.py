@@ -5,6 +5,8 @@ training code has always used. Imports numpy and h5py only (no torch).
 
 from __future__ import annotations
 
+import h5py  # noqa: F401  the training commands read these files: without h5py they stop at start, saying which extra
+
 from atlasvla_client.contract import ACTION_NAMES
 from atlasvla_client.contract import EPISODE_FORMAT as FORMAT
 from atlasvla_client.contract import EPISODE_SCHEMA_VERSION as SCHEMA_VERSION

@@ -104,10 +104,17 @@ def _tiny(**kw) -> AtlasVLA:
 @pytest.mark.parametrize("spacing, first", [("leading", 90), ("trailing", 99), ("linspace", 99)])
 def test_sampling_visits_the_configured_spacing(spacing, first):
     m = _tiny(ddim_spacing=spacing).eval()
-    m.denoiser = _RecordingDenoiser()
+    den = m.denoiser
+    embedded: list[list[int]] = []  # the timesteps sample embeds, once per chunk, in the order it visits them
+    denoised: list[torch.Tensor] = []  # one row of those embeddings per DDIM step
+    time_embedding, denoise = den.time_embedding, den.denoise
+    den.time_embedding = lambda k: (embedded.append(k.tolist()), time_embedding(k))[1]
+    den.denoise = lambda a, t_emb, ctx: (denoised.append(t_emb), denoise(a, t_emb, ctx))[1]
     cond = Conditions(torch.randn(1, 4, 128), torch.randn(1, 4, 128))
     m.sample(cond, torch.randn(1, 16, 7), cfg_scale=1.0)
-    assert m.denoiser.ks == ddim_timesteps(100, 10, spacing).tolist() and m.denoiser.ks[0] == first
+    assert embedded == [ddim_timesteps(100, 10, spacing).tolist()] and embedded[0][0] == first
+    table = time_embedding(torch.tensor(embedded[0]))
+    assert len(denoised) == 10 and all(torch.equal(t[0], table[i]) for i, t in enumerate(denoised))
 
 
 def test_old_checkpoints_keep_leading_spacing_and_independent_dropout_new_ones_get_the_defaults():

@@ -42,6 +42,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 from atlasvla_client.errors import AtlasVLAClientError
 
 from .errors import BridgeInputError
+from .options import add_arm_options, add_safety_options, chain_joints, joint_list, safety_limits
 
 __all__ = ["main"]
 
@@ -77,28 +78,8 @@ def _arm_arguments(p: argparse.ArgumentParser) -> None:
         help="depth map key; auto (default): <camera>_depth when the robot gives it; none: send no depth "
         "(the service's learned depth)",
     )
-    p.add_argument("--gripper", default="gripper", help="the gripper joint's name (feature NAME.pos; default gripper)")
-    p.add_argument("--gripper-open", type=float, default=100.0, help="gripper position fully open (default 100)")
-    p.add_argument("--gripper-closed", type=float, default=0.0, help="gripper position closed (default 0)")
-    p.add_argument("--joints", default=None, help="comma-separated arm joints (default: every .pos but the gripper)")
-    p.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="the robot's joint units (deg)")
-    p.add_argument(
-        "--ik-orientation-weight",
-        type=float,
-        default=1.0,
-        help="orientation weight of inverse kinematics against position 1 (default 1; e.g. 0.01 for a 5-joint arm)",
-    )
-    p.add_argument(
-        "--workspace",
-        type=float,
-        nargs=6,
-        required=True,
-        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
-        help="box the end effector is kept in, base frame, metres",
-    )
-    p.add_argument("--max-joint-step", type=float, default=10.0, help="max joint change per step, joint units (10)")
-    p.add_argument("--max-translation", type=float, default=0.05, help="max end-effector step, metres (0.05)")
-    p.add_argument("--max-rotation", type=float, default=0.25, help="max end-effector rotation per step, rad (0.25)")
+    add_arm_options(p, joints_default="every .pos but the gripper")
+    add_safety_options(p)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -155,11 +136,7 @@ def _parser() -> argparse.ArgumentParser:
     imp.add_argument(
         "--depth-key", default=None, help="joint-space recordings: the depth camera (observation.images.KEY)"
     )
-    imp.add_argument("--gripper", default="gripper", help="the gripper joint's name (gripper)")
-    imp.add_argument("--gripper-open", type=float, default=100.0, help="gripper position fully open (100)")
-    imp.add_argument("--gripper-closed", type=float, default=0.0, help="gripper position closed (0)")
-    imp.add_argument("--joints", default=None, help="comma-separated arm joints (default: the URDF chain's)")
-    imp.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="the recording's joint units (deg)")
+    add_arm_options(imp, joints_default="the URDF chain's", units_of="the recording's")
     imp.set_defaults(func=_cmd_import)
 
     check = sub.add_parser("check", help="validate calibration, cameras, joints and URDF; connect nothing")
@@ -180,15 +157,8 @@ def _parser() -> argparse.ArgumentParser:
 def _prepare(args: argparse.Namespace, robot_args: Sequence[str]) -> Dict[str, Any]:
     """Everything validated before anything is connected: limits, calibration, robot features, URDF, kinematics."""
     from .calibration import load_calibration
-    from .safety import SafetyLimits
 
-    limits = SafetyLimits(
-        max_joint_step=args.max_joint_step,
-        max_translation_m=args.max_translation,
-        max_rotation_rad=args.max_rotation,
-        workspace_low=tuple(args.workspace[:3]),
-        workspace_high=tuple(args.workspace[3:]),
-    )
+    limits = safety_limits(args)
     calibration = load_calibration(args.calibration)
     from .bridge import inspect_robot
     from .kinematics import ArmKinematics, check_urdf_joints, read_urdf
@@ -196,7 +166,7 @@ def _prepare(args: argparse.Namespace, robot_args: Sequence[str]) -> Dict[str, A
     from .safety import GripperMapping
 
     robot = make_robot(robot_args)
-    joints = None if args.joints is None else [j.strip() for j in args.joints.split(",") if j.strip()]
+    joints = joint_list(args.joints)
     layout = inspect_robot(
         robot, calibration, camera=args.camera, depth=args.depth, gripper=args.gripper, joints=joints
     )
@@ -381,18 +351,14 @@ def _cmd_import(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
         if not (args.calibration and args.urdf):
             raise BridgeInputError("urdf" if args.calibration else "calibration", "a joint-space recording needs both")
         from .calibration import load_calibration
-        from .kinematics import ArmKinematics, check_urdf_joints, read_urdf
+        from .kinematics import ArmKinematics
         from .safety import GripperMapping
 
         cal = load_calibration(args.calibration)
-        model = read_urdf(args.urdf)
-        joints = (
-            model.movable_chain(cal.ee_frame)
-            if args.joints is None
-            else [j.strip() for j in args.joints.split(",") if j.strip()]
+        joints = chain_joints(args.urdf, cal, args.joints)
+        kin = ArmKinematics(
+            args.urdf, cal.ee_frame, joints, units=args.joint_units, orientation_weight=args.ik_orientation_weight
         )
-        check_urdf_joints(model, joints, cal.ee_frame)
-        kin = ArmKinematics(args.urdf, cal.ee_frame, joints, units=args.joint_units)
         grip = GripperMapping(f"{args.gripper}.pos", args.gripper_open, args.gripper_closed)
         source = JointSpaceSource(kin, cal, grip, depth_key=args.depth_key)
     doc = import_lerobot_dataset(

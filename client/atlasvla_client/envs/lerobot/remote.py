@@ -65,6 +65,7 @@ from atlasvla_client.requests import StepInput
 from .calibration import CameraCalibration
 from .errors import BridgeInputError
 from .kinematics import ArmKinematics
+from .options import add_arm_options, add_safety_options, chain_joints, safety_limits
 from .safety import GripperMapping, SafetyEvents, SafetyLimits, limit_joint_step, safe_target_pose
 
 if TYPE_CHECKING:
@@ -560,23 +561,8 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--target", required=True, help="policy service address, host:port")
     ap.add_argument("--calibration", required=True, help="the wrist camera's calibration JSON (docs/lerobot.md)")
     ap.add_argument("--urdf", required=True, help="the arm's URDF (forward / inverse kinematics)")
-    ap.add_argument("--joints", default=None, help="comma-separated arm joints (default: the URDF chain to ee_frame)")
-    ap.add_argument("--gripper", default="gripper", help="the gripper joint's name (feature NAME.pos; gripper)")
-    ap.add_argument("--gripper-open", type=float, default=100.0, help="gripper position fully open (100)")
-    ap.add_argument("--gripper-closed", type=float, default=0.0, help="gripper position closed (0)")
-    ap.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="the robot's joint units (deg)")
-    ap.add_argument("--ik-orientation-weight", type=float, default=1.0, help="IK orientation weight (1)")
-    ap.add_argument(
-        "--workspace",
-        type=float,
-        nargs=6,
-        required=True,
-        metavar=("XMIN", "YMIN", "ZMIN", "XMAX", "YMAX", "ZMAX"),
-        help="box the end effector is kept in, base frame, metres",
-    )
-    ap.add_argument("--max-joint-step", type=float, default=10.0, help="max joint change per action, joint units")
-    ap.add_argument("--max-translation", type=float, default=0.05, help="max end-effector step, metres (0.05)")
-    ap.add_argument("--max-rotation", type=float, default=0.25, help="max end-effector rotation per step, rad")
+    add_arm_options(ap, joints_default="the URDF chain to the calibration's ee_frame")
+    add_safety_options(ap)
     ap.add_argument("--fps", type=float, default=10.0, help="the action rate; lerobot-rollout --fps must match (10)")
     ap.add_argument("--execute-steps", type=int, default=None, help="actions per chunk (ServerInfo.execute_steps)")
     ap.add_argument("--seed", type=int, default=0, help="the service's action-noise seed (0)")
@@ -605,27 +591,14 @@ def _positive(name: str, value: float) -> float:
 
 def _serve(args: argparse.Namespace) -> int:
     from .calibration import load_calibration
-    from .kinematics import check_urdf_joints, read_urdf
 
     for name in ("fps", "step_deadline", "timeout", "action_deadline", "idle_timeout"):
         _positive(name, getattr(args, name))
     if args.max_sessions < 0:
         raise BridgeInputError("max_sessions", f"must be >= 0, got {args.max_sessions}")
-    limits = SafetyLimits(
-        max_joint_step=args.max_joint_step,
-        max_translation_m=args.max_translation,
-        max_rotation_rad=args.max_rotation,
-        workspace_low=tuple(args.workspace[:3]),
-        workspace_high=tuple(args.workspace[3:]),
-    )
+    limits = safety_limits(args)
     calibration = load_calibration(args.calibration)
-    model = read_urdf(args.urdf)
-    joints = (
-        model.movable_chain(calibration.ee_frame)
-        if args.joints is None
-        else [j.strip() for j in args.joints.split(",") if j.strip()]
-    )
-    check_urdf_joints(model, joints, calibration.ee_frame)
+    joints = chain_joints(args.urdf, calibration, args.joints)
     layout = remote_layout(calibration, joints, args.gripper)
     gripper = GripperMapping(layout.gripper, args.gripper_open, args.gripper_closed)
     listen = args.listen if args.listen is not None else ([] if args.connect else [DEFAULT_LISTEN])
