@@ -34,8 +34,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-from _report import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
-from bench_step import gemm_roof  # noqa: E402
+from _common import emit_json, gemm_roof  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from atlasvla.model.onnx_runtime import describe  # noqa: E402
 from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy, EpisodeSpec, Observation, PolicyState  # noqa: E402

@@ -20,7 +20,7 @@ import time
 from typing import Any, Dict, List
 
 import numpy as np
-from _report import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from _common import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 
 def _hard_reset(env: Any, init_state: int) -> Dict[str, Any]:

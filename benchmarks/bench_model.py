@@ -20,39 +20,20 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _common import model_obs, model_spec  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from atlasvla.model.info import count_parameters  # noqa: E402
-from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation  # noqa: E402
+from atlasvla.model.policy import AtlasPolicy  # noqa: E402
 from atlasvla.model.world_memory import empty_world_memory, update_world_memory  # noqa: E402
 from atlasvla_client.latency import latency_summary  # noqa: E402
 
 
-def _spec(i, size):
-    f = (size / 2) / np.tan(np.radians(30))
-    h2e = np.eye(4)
-    h2e[:3, 3] = [0.06, 0, -0.08]
-    return EpisodeSpec("put the red cube in the tray", f, f, size / 2, size / 2, size, size, h2e, i)
-
-
-def _obs(rng, t, size):
-    pose = np.eye(4)
-    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])
-    pose[:3, 3] = [0.4 + 0.005 * t, 0.1 * np.sin(t / 10), 0.3]
-    return Observation(
-        rng.integers(0, 256, (size, size, 3), dtype=np.uint8),
-        pose,
-        0.0,
-        t,
-        rng.uniform(0.2, 0.5, (size, size)).astype(np.float32),
-    )
-
-
 def bench_step(policy, B, repeats, size):
     rng = np.random.default_rng(0)
-    state = policy.new_state([_spec(i, size) for i in range(B)])
+    state = policy.new_state([model_spec(i, size) for i in range(B)])
     times = []
     for t in range(repeats + 5):
-        obs = [_obs(rng, t, size) for _ in range(B)]
+        obs = [model_obs(rng, t, size) for _ in range(B)]
         t0 = time.perf_counter()
         out = policy.step(state, obs)
         dt = time.perf_counter() - t0

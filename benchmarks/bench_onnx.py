@@ -24,28 +24,14 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _common import model_obs, model_spec  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 from atlasvla.model.onnx_export import export_onnx  # noqa: E402
 from atlasvla.model.onnx_runtime import ONNX_PARTS, attach_onnx  # noqa: E402
-from atlasvla.model.policy import AtlasPolicy, EpisodeSpec, Observation, noise_for, preprocess  # noqa: E402
+from atlasvla.model.policy import AtlasPolicy, noise_for, preprocess  # noqa: E402
 from atlasvla_client.latency import latency_summary  # noqa: E402
 
 PARTS = ("vision", "backbone", "ego_retrieval", "world_retrieval", "denoiser")  # the sampler is `dit_loop`
-
-
-def _spec(i: int, size: int) -> EpisodeSpec:
-    f = (size / 2) / np.tan(np.radians(30))
-    h2e = np.eye(4)
-    h2e[:3, 3] = [0.06, 0, -0.08]
-    return EpisodeSpec("put the red cube in the tray", f, f, size / 2, size / 2, size, size, h2e, i)
-
-
-def _obs(rng: np.random.Generator, t: int, size: int, depth: bool) -> Observation:
-    pose = np.eye(4)
-    pose[:3, :3] = np.diag([1.0, -1.0, -1.0])
-    pose[:3, 3] = [0.4 + 0.005 * t, 0.1 * np.sin(t / 10), 0.3]
-    d = rng.uniform(0.2, 0.5, (size, size)).astype(np.float32) if depth else None
-    return Observation(rng.integers(0, 256, (size, size, 3), dtype=np.uint8), pose, 0.0, t, d)
 
 
 def _capture(policy: AtlasPolicy, run: Callable[[], Any]) -> dict[str, tuple[Any, ...]]:
@@ -94,10 +80,10 @@ def bench(
     depth: bool,
 ) -> dict[str, Any]:
     rng = np.random.default_rng(B)
-    state = tp.new_state([_spec(i, size) for i in range(B)])
+    state = tp.new_state([model_spec(i, size) for i in range(B)])
     for t in range(warmup_steps):
-        state = tp.step(state, [_obs(rng, t, size, depth) for _ in range(B)], sample=False).state
-    obs = [_obs(rng, warmup_steps, size, depth) for _ in range(B)]
+        state = tp.step(state, [model_obs(rng, t, size, depth) for _ in range(B)], sample=False).state
+    obs = [model_obs(rng, warmup_steps, size, depth) for _ in range(B)]
     c = tp.config
     batch = preprocess(c, state, obs, tp.device)
     noise = torch.stack([noise_for(int(state.seed[i]), o.step, (c.chunk_len, c.action_dim)) for i, o in enumerate(obs)])

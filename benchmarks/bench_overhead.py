@@ -59,13 +59,10 @@ from atlasvla.training.demo import start_server, stop_server
 from atlasvla_client._proto import policy_pb2 as pb
 from atlasvla_client._proto import policy_pb2_grpc as pbg
 from atlasvla_client.images import decode_image, encode_image
-from atlasvla_client.latency import latency_summary
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import emit_json  # noqa: E402
-from bench_service import intrinsics, make_frames, pose, start_request  # noqa: E402
+from _common import SIZE, ee_pose, emit_json, start_request, summary, synthetic_frames  # noqa: E402
 
-SIZE = 224
 ECHO_METHOD = "/bench.Echo/Stream"
 UNARY_METHOD = "/bench.Echo/Unary"
 #: --factors: the floor's choices side by side, (name, reply: "echo" = the request back | "service" = the
@@ -125,15 +122,11 @@ print(json.dumps(out))
 """
 
 
-def summary(values: Any) -> dict[str, float]:
-    return latency_summary(values, empty=float("nan"))
-
-
 # --- payloads ---------------------------------------------------------------------------------------
 
 
 def payloads(quality: int) -> dict[str, pb.Image]:
-    frame = make_frames(1)[0]
+    frame = synthetic_frames(1)[0]
     return {"raw": encode_image(frame, "raw"), "jpeg": encode_image(frame, "jpeg", quality=quality)}
 
 
@@ -144,7 +137,7 @@ def image_bytes(img: pb.Image) -> bytes:
 def step_request(img: pb.Image, episode_id: str, i: int) -> pb.StepRequest:
     r = pb.StepRequest(episode_id=episode_id, step_index=i)
     r.wrist_rgb.CopyFrom(img)
-    r.proprio.ee_pose.values.extend(pose(i).reshape(-1).tolist())
+    r.proprio.ee_pose.values.extend(ee_pose(i).reshape(-1).tolist())
     r.proprio.gripper = 0.0
     return r
 
@@ -292,7 +285,7 @@ def inprocess_split(imgs: dict[str, pb.Image], reps: int) -> dict[str, dict[str,
 
     policy = AtlasPolicy.default()
     S = policy.config.image_size
-    i = intrinsics()
+    i = start_request(0).intrinsics
     spec = EpisodeSpec("put the red cube in the bowl", i.fx, i.fy, i.cx, i.cy, SIZE, SIZE, np.eye(4), 0)
     state = policy.new_state([spec])
     model = ServedModel.describe(policy, ServerSettings())

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _report import emit_json  # noqa: E402
+from _common import emit_json  # noqa: E402
 
 GiB = 1024**3
 

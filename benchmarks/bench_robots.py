@@ -42,7 +42,9 @@ from dataclasses import dataclass, field
 from typing import Optional
 
 import numpy as np
-from _report import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
+# benchmarks/ is on sys.path when run as a script
+from _common import ee_pose, emit_json, gemm_roof, start_request, synthetic_frames  # noqa: E402
 
 from atlasvla.training.demo import start_server, stop_server
 from atlasvla_client._proto import policy_pb2 as pb
@@ -52,6 +54,13 @@ from atlasvla_client.images import encode_image
 from atlasvla_client.latency import latency_summary
 
 SIZE = 128
+
+
+def robot_pose(step: int) -> np.ndarray:
+    """The robots' end effector: a slow drift that restarts every 200 steps."""
+    return ee_pose(step, per_step=(0.0005, -0.0003), cycle=200)
+
+
 CHUNK = 16
 OPEN_LOOP_STEPS = 8
 
@@ -63,35 +72,7 @@ def default_checkpoint() -> str:
     return str(DEFAULT_CHECKPOINT)
 
 
-def gemm_roof_1thread() -> float:
-    """GFLOP/s of a one-thread float32 1024^3 matmul in this process (median of 10): how fast the machine
-    is right now, so that runs on a shared machine can be told apart."""
-    import torch
-    from bench_step import gemm_roof
-
-    threads = torch.get_num_threads()
-    try:
-        return gemm_roof(1)["wall"]
-    finally:
-        torch.set_num_threads(threads)
-
-
 # --- inputs ---------------------------------------------------------------------------------------
-
-
-def make_frames(n: int, seed: int = 0) -> list[np.ndarray]:
-    """Smooth synthetic scenes (blobs on a gradient), ``SIZE`` x ``SIZE`` RGB."""
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:SIZE, 0:SIZE].astype(np.float32)
-    frames = []
-    for _ in range(n):
-        img = (xx / SIZE)[..., None] * rng.uniform(40, 120, 3)
-        for _ in range(6):
-            cx, cy, r = rng.uniform(0, SIZE), rng.uniform(0, SIZE), rng.uniform(6, 30)
-            mask = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * r * r))
-            img = img + mask[..., None] * rng.uniform(0, 200, 3)
-        frames.append(np.clip(img, 0, 255).astype(np.uint8))
-    return frames
 
 
 def process_cpu_s(pid: int) -> Optional[float]:
@@ -120,33 +101,15 @@ async def cpu_window(t_measure: float, t_end: float, server_pid: Optional[int]) 
     return dict(server_cores=server, client_cores=(c1 - c0) / dt)
 
 
-def pose(step: int) -> np.ndarray:
-    T = np.diag([1.0, -1.0, -1.0, 1.0])
-    T[:3, 3] = [0.45 + 0.0005 * (step % 200), 0.0, 0.35 - 0.0003 * (step % 200)]
-    return T
-
-
-def start_request(seed: int) -> pb.StartEpisodeRequest:
-    h2c = np.eye(4)
-    h2c[:3, 3] = [0.0, 0.06, 0.03]
-    return pb.StartEpisodeRequest(
-        instruction="put the red cube in the bowl",
-        intrinsics=pb.Intrinsics(fx=110.0, fy=110.0, cx=SIZE / 2, cy=SIZE / 2, width=SIZE, height=SIZE),
-        hand_to_camera=pb.Matrix4x4(values=h2c.reshape(-1).tolist()),
-        seed=seed,
-        robot_id=f"bench-robot-{seed}",
-    )
-
-
 class Payloads:
     """Prebuilt step requests (frame + pose) cycled by step index; a robot copies one and sets its fields."""
 
     def __init__(self, n: int = 16) -> None:
         self.templates = []
-        for i, frame in enumerate(make_frames(n)):
+        for i, frame in enumerate(synthetic_frames(n, SIZE, radius=(6.0, 30.0), noise_std=0.0)):
             r = pb.StepRequest()
             encode_image(frame, "raw", out=r.wrist_rgb)
-            r.proprio.ee_pose.values.extend(pose(i).reshape(-1).tolist())
+            r.proprio.ee_pose.values.extend(robot_pose(i).reshape(-1).tolist())
             r.proprio.gripper = 0.0
             self.templates.append(r)
 
@@ -157,7 +120,7 @@ class Payloads:
         req.step_index = step
         req.memory_only = memory_only
         del req.proprio.ee_pose.values[:]
-        req.proprio.ee_pose.values.extend(pose(step).reshape(-1).tolist())
+        req.proprio.ee_pose.values.extend(robot_pose(step).reshape(-1).tolist())
         return req
 
 
@@ -197,7 +160,11 @@ async def robot(
     executor = ActionChunkExecutor(mode="open_loop", open_loop_steps=execute, chunk_length=CHUNK)
     async with grpc.aio.insecure_channel(target) as ch:
         stub = pbg.PolicyServiceStub(ch)
-        eid = (await stub.StartEpisode(start_request(1000 + k))).episode_id
+        eid = (
+            await stub.StartEpisode(
+                start_request(1000 + k, size=SIZE, focal_px=110.0, robot_id=f"bench-robot-{1000 + k}")
+            )
+        ).episode_id
         call = stub.StreamSteps()
         tick = t_start + phase_s
         t = 0
@@ -486,7 +453,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         cpu_count=os.cpu_count(),
         python=platform.python_version(),
         load_avg_start=list(os.getloadavg()),
-        gemm_roof_gflops_start=gemm_roof_1thread(),
+        gemm_roof_gflops_start=gemm_roof(1)["wall"],
     )
     modes = [] if args.sweep_only else [False] if args.no_memory_only else [True, False]
     proc, target = (
@@ -520,7 +487,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     if args.sweep_batch and args.sweep_wait_ms:
         result["sweep"] = sweep(args, payloads)
     result["load_avg_end"] = list(os.getloadavg())
-    result["gemm_roof_gflops_end"] = gemm_roof_1thread()
+    result["gemm_roof_gflops_end"] = gemm_roof(1)["wall"]
 
     print()
     print(

@@ -27,60 +27,16 @@ import time
 from typing import Optional
 
 import numpy as np
-from _report import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
+# benchmarks/ is on sys.path when run as a script
+from _common import SIZE, ee_pose, emit_json, hand_to_camera, start_request, summary, synthetic_frames  # noqa: E402
 
 from atlasvla.training.demo import start_server, stop_server
 from atlasvla_client._proto import policy_pb2 as pb
 from atlasvla_client._proto import policy_pb2_grpc as pbg
 from atlasvla_client.images import encode_image
-from atlasvla_client.latency import latency_summary
-
-SIZE = 224
-
 
 # --- inputs ---------------------------------------------------------------------------------------
-
-
-def make_frames(n: int, seed: int = 0) -> list[np.ndarray]:
-    """Smooth synthetic scenes (blobs on a gradient) so the JPEGs have realistic sizes."""
-    rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:SIZE, 0:SIZE].astype(np.float32)
-    frames = []
-    for _ in range(n):
-        img = np.zeros((SIZE, SIZE, 3), np.float32)
-        img += (xx / SIZE)[..., None] * rng.uniform(40, 120, 3)
-        for _ in range(6):
-            cx, cy, r = rng.uniform(0, SIZE), rng.uniform(0, SIZE), rng.uniform(10, 50)
-            mask = np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * r * r))
-            img += mask[..., None] * rng.uniform(0, 200, 3)
-        img += rng.normal(0, 4, img.shape)
-        frames.append(np.clip(img, 0, 255).astype(np.uint8))
-    return frames
-
-
-def pose(step: int) -> np.ndarray:
-    T = np.diag([1.0, -1.0, -1.0, 1.0])
-    T[:3, 3] = [0.45 + 0.002 * step, 0.0, 0.35 - 0.001 * step]
-    return T
-
-
-def intrinsics() -> pb.Intrinsics:
-    return pb.Intrinsics(fx=200.0, fy=200.0, cx=SIZE / 2, cy=SIZE / 2, width=SIZE, height=SIZE)
-
-
-def h2c() -> np.ndarray:
-    T = np.eye(4)
-    T[:3, 3] = [0.0, 0.06, 0.03]
-    return T
-
-
-def start_request(seed: int) -> pb.StartEpisodeRequest:
-    return pb.StartEpisodeRequest(
-        instruction="put the red cube in the bowl",
-        intrinsics=intrinsics(),
-        hand_to_camera=pb.Matrix4x4(values=h2c().reshape(-1).tolist()),
-        seed=seed,
-    )
 
 
 def step_requests(jpegs: list[bytes], n: int) -> list[pb.StepRequest]:
@@ -89,15 +45,10 @@ def step_requests(jpegs: list[bytes], n: int) -> list[pb.StepRequest]:
     for i in range(n):
         r = pb.StepRequest(step_index=i)
         r.wrist_rgb.jpeg = jpegs[i % len(jpegs)]
-        r.proprio.ee_pose.values.extend(pose(i).reshape(-1).tolist())
+        r.proprio.ee_pose.values.extend(ee_pose(i).reshape(-1).tolist())
         r.proprio.gripper = 0.0
         reqs.append(r)
     return reqs
-
-
-def summary(values) -> dict[str, float]:
-    """:func:`latency_summary` of ``values`` (ms), NaN for every key when there are none."""
-    return latency_summary(values, empty=float("nan"))
 
 
 # --- in-process baseline --------------------------------------------------------------------------
@@ -123,7 +74,7 @@ class InProcessPolicy:
             cy=SIZE / 2,
             width=SIZE,
             height=SIZE,
-            hand_to_camera=h2c(),
+            hand_to_camera=hand_to_camera(),
             seed=0,
         )
         self.state = self.policy.new_state([spec])
@@ -131,7 +82,9 @@ class InProcessPolicy:
         self.info = dict(preset=cfg.preset, image_size=cfg.image_size, checkpoint_id=self.policy.checkpoint_id)
 
     def step(self, i: int) -> float:
-        obs = self.Observation(rgb=self.frames[i % len(self.frames)], ee_pose=pose(i), gripper=0.0, step=i, depth=None)
+        obs = self.Observation(
+            rgb=self.frames[i % len(self.frames)], ee_pose=ee_pose(i), gripper=0.0, step=i, depth=None
+        )
         t0 = time.perf_counter()
         out = self.policy.step(self.state, [obs])
         dt = (time.perf_counter() - t0) * 1e3
@@ -297,7 +250,7 @@ def main(argv: Optional[list[str]] = None) -> int:
     # same OpenMP policy as `atlasvla serve` (see atlasvla.server.serve._quiet_openmp), before torch loads
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-    frames = make_frames(16)
+    frames = synthetic_frames(16)
     jpegs = [encode_image(f, "jpeg", quality=args.jpeg_quality).jpeg for f in frames]
     # the in-process baseline gets exactly the pixels the server decodes
     from atlasvla_client.images import decode_image

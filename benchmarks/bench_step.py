@@ -51,6 +51,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from _common import gemm_roof, matmul_gflops  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 from torch.utils.flop_counter import FlopCounterMode  # noqa: E402
 
 import atlasvla.model.policy as current_policy  # noqa: E402
@@ -82,30 +83,6 @@ ORT_FUNCTION_PARTS = {k: FUNCTION_PARTS[k] for k in ("preprocess", "memory")}
 GRAPHS = "graphs"  # ONNX Runtime rows: the CPU time inside the graphs' run calls (overlaps the parts)
 
 
-def gemm_roof(threads: int, n: int = 1024, repeats: int = 10, dtype: torch.dtype = torch.float32) -> dict[str, float]:
-    """Median GFLOP/s of an n^3 matmul in `dtype` (fp32 by default) at `threads` torch threads, by the wall
-    clock and (1 thread) by the thread's CPU time."""
-    torch.set_num_threads(threads)
-    g = torch.Generator().manual_seed(0)
-    a, b = (torch.randn(n, n, generator=g).to(dtype) for _ in range(2))
-    out = torch.empty(n, n, dtype=dtype)
-    return _matmul_gflops(lambda: torch.mm(a, b, out=out), n, repeats)
-
-
-def _matmul_gflops(run: Callable[[], Any], n: int, repeats: int) -> dict[str, float]:
-    """Median GFLOP/s of `run`, one n^3 matmul: by the wall clock and by the calling thread's CPU time."""
-    for _ in range(3):
-        run()
-    wall, cpu = [], []
-    for _ in range(repeats):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        run()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.thread_time() - c0)
-    flop = 2 * n**3 / 1e9
-    return {"wall": flop / float(np.median(wall)), "cpu": flop / float(np.median(cpu))}
-
-
 def ort_gemm_roof(threads: int, n: int = 1024, repeats: int = 10) -> dict[str, float]:
     """Median GFLOP/s of ONNX Runtime's fp32 n^3 MatMul at `threads` intra-op threads (wall clock, and CPU
     time of the calling thread: at 1 thread ORT computes on it)."""
@@ -126,7 +103,7 @@ def ort_gemm_roof(threads: int, n: int = 1024, repeats: int = 10) -> dict[str, f
     sess = ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
     rng = np.random.default_rng(0)
     feed = {x: rng.standard_normal((n, n), dtype=np.float32) for x in ("a", "b")}
-    return _matmul_gflops(lambda: sess.run(None, feed), n, repeats)
+    return matmul_gflops(lambda: sess.run(None, feed), n, repeats)
 
 
 def load_model_package(folder: str, name: str = "reference_model") -> ModuleType:

@@ -25,7 +25,7 @@ import tempfile
 import time
 from typing import Any, Dict, List, Tuple
 
-from _report import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+from _common import emit_json  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
 
 EPISODES_PER_STEP = 8
 

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from .test_training import write_synthetic_dataset
+from tests.training.test_training import write_synthetic_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
 BENCH = ROOT / "benchmarks" / "bench_train.py"

@@ -16,7 +16,7 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 def load_bench():
-    if str(ROOT / "benchmarks") not in sys.path:  # its sibling modules (_report, bench_step)
+    if str(ROOT / "benchmarks") not in sys.path:  # its sibling module _common
         sys.path.insert(0, str(ROOT / "benchmarks"))
     spec = importlib.util.spec_from_file_location("bench_robots", ROOT / "benchmarks" / "bench_robots.py")
     mod = importlib.util.module_from_spec(spec)
