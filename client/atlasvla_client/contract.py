@@ -118,10 +118,10 @@ def check_proprio(
         raise ContractError(f"{field}.gripper", f"must be finite and in [0, 1] (0 open, 1 closed), got {g}")
     if len(msg.joint_positions) > max_joints:
         raise ContractError(f"{field}.joint_positions", f"{len(msg.joint_positions)} values exceed {max_joints}")
-    q = np.array(msg.joint_positions, dtype=np.float64)
-    if not np.isfinite(q).all():
+    joints = list(msg.joint_positions)
+    if not all(map(math.isfinite, joints)):
         raise ContractError(f"{field}.joint_positions", "contains NaN or infinite values")
-    return T, g, q
+    return T, g, np.array(joints, dtype=np.float64)
 
 
 def decode_depth(

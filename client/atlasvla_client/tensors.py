@@ -11,7 +11,7 @@ each raises :class:`~atlasvla_client.errors.ContractError` naming the offending 
 from __future__ import annotations
 
 import math
-from typing import Any, Iterable, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
@@ -245,14 +245,14 @@ def proto_to_matrix(
     """
     if not isinstance(m, policy_pb2.Matrix4x4):
         raise ContractError(field, f"expected a Matrix4x4 message, got {type(m).__name__}")
-    if len(m.values) != 16:
-        raise ContractError(field, f"expected 16 values (4x4 row-major), got {len(m.values)}")
-    T = np.array(m.values, dtype=np.float64).reshape(4, 4)
-    if not np.isfinite(T).all():
+    vals = list(m.values)
+    if len(vals) != 16:
+        raise ContractError(field, f"expected 16 values (4x4 row-major), got {len(vals)}")
+    if not all(map(math.isfinite, vals)):
         raise ContractError(field, "contains NaN or infinite values")
     if rigid:
-        check_rigid(T, field=field, tol=tol)
-    return T
+        _check_rigid_values(vals, field, tol)
+    return np.array(vals, dtype=np.float64).reshape(4, 4)
 
 
 def check_rigid(T: Any, field: str, tol: float = DEFAULT_RIGID_TOL) -> np.ndarray:
@@ -268,14 +268,31 @@ def check_rigid(T: Any, field: str, tol: float = DEFAULT_RIGID_TOL) -> np.ndarra
     arr = np.asarray(T, dtype=np.float64)
     if arr.shape != (4, 4):
         raise ContractError(field, f"expected a 4x4 matrix, got shape {arr.shape}")
-    if not np.isfinite(arr).all():
+    vals = arr.ravel().tolist()
+    if not all(map(math.isfinite, vals)):
         raise ContractError(field, "contains NaN or infinite values")
-    last = arr[3]
-    if np.abs(last - np.array([0.0, 0.0, 0.0, 1.0])).max() > tol:
-        raise ContractError(field, f"last row must be (0, 0, 0, 1), got {tuple(float(v) for v in last)}")
-    R = arr[:3, :3]
-    ortho_err = float(np.abs(R.T @ R - np.eye(3)).max())
-    det = float(np.linalg.det(R))
+    _check_rigid_values(vals, field, tol)
+    return arr
+
+
+def _check_rigid_values(v: List[float], field: str, tol: float) -> None:
+    """:func:`check_rigid` on 16 finite row-major floats, as plain arithmetic: a step validates one pose, and
+    a dozen small numpy calls cost more than the sums (0.2 ms a step in the server, from cold caches)."""
+    last = v[12:16]
+    if max(abs(last[0]), abs(last[1]), abs(last[2]), abs(last[3] - 1.0)) > tol:
+        raise ContractError(field, f"last row must be (0, 0, 0, 1), got {tuple(float(x) for x in last)}")
+    cols = ((v[0], v[4], v[8]), (v[1], v[5], v[9]), (v[2], v[6], v[10]))  # the columns of R
+    ortho_err = 0.0
+    for i in range(3):
+        for j in range(i, 3):
+            a, b = cols[i], cols[j]
+            dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]  # (R^T R)_ij
+            ortho_err = max(ortho_err, abs(dot - (1.0 if i == j else 0.0)))
+    det = (
+        v[0] * (v[5] * v[10] - v[6] * v[9])
+        - v[1] * (v[4] * v[10] - v[6] * v[8])
+        + v[2] * (v[4] * v[9] - v[5] * v[8])
+    )
     if det < 0:
         raise ContractError(field, f"rotation is a reflection (det {det:.6g}); expected det +1")
     if ortho_err > tol:
@@ -284,4 +301,3 @@ def check_rigid(T: Any, field: str, tol: float = DEFAULT_RIGID_TOL) -> np.ndarra
         )
     if abs(det - 1.0) > tol:
         raise ContractError(field, f"rotation determinant {det:.6g} is not +1 (tol {tol:g})")
-    return arr
