@@ -10,6 +10,10 @@
     python -m atlasvla_client.envs.lerobot sim-calibration --out CAL.json [--image-size 128] [--fov 60]
     python -m atlasvla_client.envs.lerobot remote --target HOST:PORT --calibration CAL.json --urdf ARM.urdf \
         --workspace ... [--listen tcp/HOST:PORT] [...]   (lerobot-rollout --inference.type=remote; see .remote)
+    python -m atlasvla_client.envs.lerobot capture-calibration --robot.type=TYPE [...] --camera KEY --out SESSION \
+        [--views 20]
+    python -m atlasvla_client.envs.lerobot calibrate SESSION --board 9x6 --square 0.025 --ee-frame LINK \
+        --out CAL.json [--urdf ARM.urdf --joints ... --joint-units deg]
     python -m atlasvla_client.envs.lerobot export-dataset SRC ROOT [--repo-id ID] [--images] [--no-depth]
     python -m atlasvla_client.envs.lerobot import-dataset ROOT OUT [--depth auto|none] [--task NAME] \
         [--calibration CAL.json --urdf ARM.urdf ...]      (the last: a plain joint-space recording)
@@ -42,7 +46,15 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 from atlasvla_client.errors import AtlasVLAClientError
 
 from .errors import BridgeInputError
-from .options import add_arm_options, add_safety_options, chain_joints, joint_list, safety_limits
+from .options import (
+    add_arm_options,
+    add_safety_options,
+    arm_kinematics,
+    chain_joints,
+    client_options,
+    joint_list,
+    safety_limits,
+)
 
 __all__ = ["main"]
 
@@ -149,6 +161,24 @@ def _parser() -> argparse.ArgumentParser:
     simcal.add_argument("--fov", type=float, default=60.0, help="the robot's --robot.fov_deg (60)")
     simcal.set_defaults(func=_cmd_sim_calibration)
 
+    cap = sub.add_parser("capture-calibration", help="record a checkerboard session: an image and the joints per view")
+    cap.add_argument("--camera", required=True, help="the robot's camera key to calibrate (e.g. wrist)")
+    cap.add_argument("--out", required=True, help="the session folder to write (session.json and the images)")
+    cap.add_argument("--views", type=int, default=20, help="views to record (20); move the arm between them")
+    cap.add_argument("--interval", type=float, default=None, help="seconds between views instead of asking (Enter)")
+    cap.set_defaults(func=_cmd_capture)
+
+    cal = sub.add_parser("calibrate", help="a calibration file from a checkerboard session (intrinsics, T_h2e)")
+    cal.add_argument("session", help="the session folder (capture-calibration, or written by hand: see .calibrate)")
+    cal.add_argument("--board", required=True, help="inner corners, COLSxROWS, e.g. 9x6")
+    cal.add_argument("--square", type=float, required=True, help="the square side, METRES (e.g. 0.025)")
+    cal.add_argument("--ee-frame", required=True, help="the URDF link the end-effector poses are of")
+    cal.add_argument("--out", required=True, help="the calibration JSON to write")
+    cal.add_argument("--urdf", default=None, help="the arm's URDF, for sessions with joint readings")
+    cal.add_argument("--joints", default=None, help="comma-separated arm joints (default: the URDF chain)")
+    cal.add_argument("--joint-units", choices=("deg", "rad"), default="deg", help="the session's joint units (deg)")
+    cal.set_defaults(func=_cmd_calibrate)
+
     # listed for --help only: main() hands `remote ...` to .remote.main, which has its own options
     sub.add_parser("remote", help="serve lerobot-rollout --inference.type=remote (remote --help for its options)")
     return ap
@@ -161,7 +191,7 @@ def _prepare(args: argparse.Namespace, robot_args: Sequence[str]) -> Dict[str, A
     limits = safety_limits(args)
     calibration = load_calibration(args.calibration)
     from .bridge import inspect_robot
-    from .kinematics import ArmKinematics, check_urdf_joints, read_urdf
+    from .kinematics import check_urdf_joints, read_urdf
     from .robots import make_robot
     from .safety import GripperMapping
 
@@ -175,13 +205,7 @@ def _prepare(args: argparse.Namespace, robot_args: Sequence[str]) -> Dict[str, A
     if not urdf:
         raise BridgeInputError("urdf", f"missing: give --urdf FILE (robot type {robot.name!r} names none)")
     check_urdf_joints(read_urdf(str(urdf)), layout.joints, calibration.ee_frame)
-    kin = ArmKinematics(
-        str(urdf),
-        calibration.ee_frame,
-        layout.joints,
-        units=args.joint_units,
-        orientation_weight=args.ik_orientation_weight,
-    )
+    kin = arm_kinematics(args, str(urdf), calibration, layout.joints)
     return dict(robot=robot, calibration=calibration, layout=layout, limits=limits, gripper=gripper, kin=kin)
 
 
@@ -245,11 +269,7 @@ def _cmd_run(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
         raise BridgeInputError("task", "missing: give --task INSTRUCTION (the robot has no instruction of its own)")
     robot_id = args.robot_id or robot.id or robot.name
     recorder = _recorder(args, robot, p) if args.record else None
-    kw: Dict[str, Any] = {"retries": args.retries, "robot_id": robot_id}
-    if args.token:
-        kw["token"] = args.token
-    if args.tls_root_cert:
-        kw["tls_root_cert"] = args.tls_root_cert
+    kw: Dict[str, Any] = {"retries": args.retries, "robot_id": robot_id, **client_options(args)}
     # StartEpisode / EndEpisode / GetServerInfo wait up to --timeout; a step's call no longer than its deadline
     with PolicyClient(args.target, timeout_s=args.timeout, **kw) as client:
         with PolicyClient(args.target, timeout_s=args.step_deadline, **kw) as step_client:
@@ -324,6 +344,74 @@ def _ask_success(result: Any) -> bool:
     return answer.strip().lower() in ("y", "yes")
 
 
+def _cmd_capture(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
+    import time
+
+    import cv2
+    import numpy as np
+
+    from .calibrate import write_session
+    from .robots import make_robot
+
+    if args.views < 1:
+        raise BridgeInputError("views", f"must be >= 1, got {args.views}")
+    robot = make_robot(robot_args)
+    cams = [k for k, v in dict(robot.observation_features).items() if isinstance(v, tuple) and len(v) == 3]
+    if args.camera not in cams:
+        raise BridgeInputError("camera", f"the robot has no camera {args.camera!r}; its cameras: {cams or 'none'}")
+    os.makedirs(args.out, exist_ok=True)
+    views = []
+    robot.connect()
+    try:
+        for k in range(args.views):
+            if args.interval is None:
+                input(f"view {k + 1}/{args.views}: move the arm (the board in view), then Enter ")
+            elif k:
+                time.sleep(args.interval)
+            obs = robot.get_observation()
+            name = f"view_{k:03d}.png"
+            if not cv2.imwrite(
+                os.path.join(args.out, name), np.ascontiguousarray(np.asarray(obs[args.camera])[..., ::-1])
+            ):
+                raise OSError(f"cannot write {os.path.join(args.out, name)}")
+            joints = {key[: -len(".pos")]: float(v) for key, v in obs.items() if key.endswith(".pos")}
+            views.append({"image": name, "joints": joints})
+    finally:
+        robot.disconnect()
+    path = write_session(args.out, args.camera, views)
+    print(json.dumps({"session": os.path.abspath(path), "views": len(views)}))
+    return EXIT_OK
+
+
+def _cmd_calibrate(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
+    if robot_args:
+        raise BridgeInputError("robot", f"calibrate takes no --robot.* options, got {list(robot_args)}")
+    from .calibrate import Board, calibrate_session
+
+    board = Board.parse(args.board, args.square)
+    fk = None
+    if args.urdf:
+        from .kinematics import ArmKinematics, check_urdf_joints, read_urdf
+
+        model = read_urdf(args.urdf)
+        chosen = joint_list(args.joints)
+        joints = model.movable_chain(args.ee_frame) if chosen is None else chosen
+        check_urdf_joints(model, joints, args.ee_frame)
+        kin = ArmKinematics(args.urdf, args.ee_frame, joints, units=args.joint_units)
+
+        def fk(reading: Dict[str, float]) -> Any:
+            missing = [j for j in kin.joints if j not in reading]
+            if missing:
+                raise BridgeInputError("session.views", f"a view lacks the joints {missing}; it has {sorted(reading)}")
+            return kin.fk([reading[j] for j in kin.joints])
+
+    result = calibrate_session(args.session, board, ee_frame=args.ee_frame, out=args.out, fk=fk)
+    for w in result.warnings:
+        log.warning("%s", w)
+    print(json.dumps({"out": os.path.abspath(args.out), **result.to_json()}))
+    return EXIT_OK
+
+
 def _cmd_export(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
     if robot_args:
         raise BridgeInputError("robot", f"export-dataset takes no --robot.* options, got {list(robot_args)}")
@@ -351,14 +439,11 @@ def _cmd_import(args: argparse.Namespace, robot_args: Sequence[str]) -> int:
         if not (args.calibration and args.urdf):
             raise BridgeInputError("urdf" if args.calibration else "calibration", "a joint-space recording needs both")
         from .calibration import load_calibration
-        from .kinematics import ArmKinematics
         from .safety import GripperMapping
 
         cal = load_calibration(args.calibration)
         joints = chain_joints(args.urdf, cal, args.joints)
-        kin = ArmKinematics(
-            args.urdf, cal.ee_frame, joints, units=args.joint_units, orientation_weight=args.ik_orientation_weight
-        )
+        kin = arm_kinematics(args, args.urdf, cal, joints)
         grip = GripperMapping(f"{args.gripper}.pos", args.gripper_open, args.gripper_closed)
         source = JointSpaceSource(kin, cal, grip, depth_key=args.depth_key)
     doc = import_lerobot_dataset(
@@ -401,7 +486,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         return int(args.func(args, robot_args))
     except BridgeInputError as exc:
-        print(f"error: {exc} (no action was sent to the robot)", file=sys.stderr)
+        moves = args.cmd in ("run", "check", "capture-calibration")  # the commands with a robot
+        print(f"error: {exc}" + (" (no action was sent to the robot)" if moves else ""), file=sys.stderr)
         return EXIT_BAD_INPUT
     except (AtlasVLAClientError, OSError, ValueError, RuntimeError) as exc:
         print(f"error: {type(exc).__name__}: {exc}", file=sys.stderr)

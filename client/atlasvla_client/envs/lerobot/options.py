@@ -5,13 +5,22 @@ kinematics), the gripper, and the safety limits, with the functions that turn th
 from __future__ import annotations
 
 import argparse
-from typing import TYPE_CHECKING, List, Optional
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence
 
 if TYPE_CHECKING:
     from .calibration import CameraCalibration
+    from .kinematics import ArmKinematics
     from .safety import SafetyLimits
 
-__all__ = ["add_arm_options", "add_safety_options", "chain_joints", "joint_list", "safety_limits"]
+__all__ = [
+    "add_arm_options",
+    "add_safety_options",
+    "arm_kinematics",
+    "chain_joints",
+    "client_options",
+    "joint_list",
+    "safety_limits",
+]
 
 
 def add_arm_options(p: argparse.ArgumentParser, *, joints_default: str, units_of: str = "the robot's") -> None:
@@ -74,3 +83,29 @@ def chain_joints(urdf: str, calibration: "CameraCalibration", joints: Optional[s
     arm = model.movable_chain(calibration.ee_frame) if chosen is None else chosen
     check_urdf_joints(model, arm, calibration.ee_frame)
     return arm
+
+
+def arm_kinematics(
+    args: argparse.Namespace, urdf: str, calibration: "CameraCalibration", joints: Sequence[str]
+) -> "ArmKinematics":
+    """Forward / inverse kinematics of ``joints`` to the calibration's ``ee_frame``, in ``--joint-units``, with
+    ``--ik-orientation-weight`` (LeRobot's solver, made here)."""
+    from .kinematics import ArmKinematics
+
+    return ArmKinematics(
+        str(urdf),
+        calibration.ee_frame,
+        list(joints),
+        units=args.joint_units,
+        orientation_weight=args.ik_orientation_weight,
+    )
+
+
+def client_options(args: argparse.Namespace) -> Dict[str, Any]:
+    """The ``PolicyClient`` keywords of ``--token`` and ``--tls-root-cert`` (when given)."""
+    kw: Dict[str, Any] = {}
+    if args.token:
+        kw["token"] = args.token
+    if args.tls_root_cert:
+        kw["tls_root_cert"] = args.tls_root_cert
+    return kw

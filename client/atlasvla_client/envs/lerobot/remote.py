@@ -65,7 +65,7 @@ from atlasvla_client.requests import StepInput
 from .calibration import CameraCalibration
 from .errors import BridgeInputError
 from .kinematics import ArmKinematics
-from .options import add_arm_options, add_safety_options, chain_joints, safety_limits
+from .options import add_arm_options, add_safety_options, arm_kinematics, chain_joints, client_options, safety_limits
 from .safety import GripperMapping, SafetyEvents, SafetyLimits, limit_joint_step, safe_target_pose
 
 if TYPE_CHECKING:
@@ -619,14 +619,8 @@ def _serve(args: argparse.Namespace) -> int:
         zenoh_config.validate()
     except ValueError as exc:
         raise BridgeInputError("zenoh", str(exc)) from exc
-    kin = ArmKinematics(
-        args.urdf, calibration.ee_frame, joints, units=args.joint_units, orientation_weight=args.ik_orientation_weight
-    )
-    kw: Dict[str, Any] = {}
-    if args.token:
-        kw["token"] = args.token
-    if args.tls_root_cert:
-        kw["tls_root_cert"] = args.tls_root_cert
+    kin = arm_kinematics(args, args.urdf, calibration, joints)
+    kw = client_options(args)
     with PolicyClient(args.target, timeout_s=args.timeout, **kw) as client:
         with PolicyClient(args.target, timeout_s=args.step_deadline, **kw) as step_client:
             info = client.server_info()  # the service answers before any robot is admitted
