@@ -288,11 +288,7 @@ def _check_rigid_values(v: List[float], field: str, tol: float) -> None:
             a, b = cols[i], cols[j]
             dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2]  # (R^T R)_ij
             ortho_err = max(ortho_err, abs(dot - (1.0 if i == j else 0.0)))
-    det = (
-        v[0] * (v[5] * v[10] - v[6] * v[9])
-        - v[1] * (v[4] * v[10] - v[6] * v[8])
-        + v[2] * (v[4] * v[9] - v[5] * v[8])
-    )
+    det = v[0] * (v[5] * v[10] - v[6] * v[9]) - v[1] * (v[4] * v[10] - v[6] * v[8]) + v[2] * (v[4] * v[9] - v[5] * v[8])
     if det < 0:
         raise ContractError(field, f"rotation is a reflection (det {det:.6g}); expected det +1")
     if ortho_err > tol:
