@@ -13,7 +13,7 @@ from __future__ import annotations
 import os
 import subprocess
 from pathlib import Path
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, Iterator, List, Optional
 
 import numpy as np
 import pytest
@@ -157,3 +157,14 @@ class FakeArm:
         self.q = np.array([action[f"{j}.pos"] for j in FakeKinematics.joints])
         self.grip = action["gripper.pos"]
         return action
+
+
+@pytest.fixture(scope="module")
+def server(request: pytest.FixtureRequest) -> Iterator[Any]:
+    """A real ``atlasvla serve`` (bundled checkpoint, port 0, no metrics) for the module's tests."""
+    from tests.tooling import ServeProcess
+
+    srv = ServeProcess("--metrics-port", "-1", name=f"lerobot-{request.module.__name__.rsplit('.', 1)[-1]}")
+    srv.wait_ready()
+    yield srv
+    srv.stop()

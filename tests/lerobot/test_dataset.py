@@ -116,14 +116,6 @@ def test_an_import_without_depth_trains_through_the_depth_head(run_lerobot: Run,
 
 
 @pytest.fixture(scope="module")
-def server():
-    srv = ServeProcess("--metrics-port", "-1", name="lerobot-record-serve")
-    srv.wait_ready()
-    yield srv
-    srv.stop()
-
-
-@pytest.fixture(scope="module")
 def recording(run_lerobot: Run, server: ServeProcess, tmp_path_factory: pytest.TempPathFactory) -> Dict:
     """Two served episodes of the simulated Panda (64 x 64), recorded into one LeRobotDataset, then imported."""
     tmp = tmp_path_factory.mktemp("recording")

@@ -46,18 +46,11 @@ def sim_calibration(run_lerobot: Run, tmp_path_factory: pytest.TempPathFactory) 
     return path
 
 
-@pytest.fixture(scope="module")
-def server():
-    srv = ServeProcess("--metrics-port", "-1", name="lerobot-serve")
-    srv.wait_ready()
-    yield srv
-    srv.stop()
-
-
-def test_importing_the_bridge_imports_neither_lerobot_nor_torch(lerobot_python: str):
+def test_importing_the_bridge_and_its_commands_imports_neither_lerobot_nor_torch(lerobot_python: str):
+    modules = ("bridge", "cli", "remote", "dataset", "calibrate", "options")
     code = (
-        "import sys, atlasvla_client, atlasvla_client.envs.lerobot.bridge, atlasvla_client.envs.lerobot.cli\n"
-        "print(sorted(m for m in ('lerobot', 'torch', 'placo', 'draccus') if m in sys.modules))"
+        f"import sys, atlasvla_client\nfor m in {modules!r}: __import__('atlasvla_client.envs.lerobot.' + m)\n"
+        "print(sorted(m for m in ('lerobot', 'torch', 'placo', 'draccus', 'zenoh', 'msgpack') if m in sys.modules))"
     )
     proc = subprocess.run(
         [lerobot_python, "-c", code], capture_output=True, text=True, env=lerobot_env(), timeout=120, check=True

@@ -244,17 +244,6 @@ def front_end(
         fe.stop()
 
 
-def test_importing_the_front_end_imports_neither_lerobot_zenoh_nor_torch(lerobot_python: str):
-    code = (
-        "import sys, atlasvla_client.envs.lerobot.remote\n"
-        "print(sorted(m for m in ('lerobot', 'torch', 'zenoh', 'placo', 'msgpack') if m in sys.modules))"
-    )
-    proc = subprocess.run(
-        [lerobot_python, "-c", code], capture_output=True, text=True, env=lerobot_env(), timeout=120, check=True
-    )
-    assert proc.stdout.strip() == "[]"
-
-
 def test_the_front_end_refuses_joints_the_urdf_lacks_before_serving(
     lerobot_python: str, sim_files: Dict[str, str], tmp_path: Path
 ):
