@@ -261,12 +261,16 @@ async def echo_round(target: str, data: bytes, n: int, with_work: bool = False, 
 
 
 def spawn_port_printer(cmd: list[str]) -> tuple[subprocess.Popen[str], int]:
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    return port_of(subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True))
+
+
+def port_of(proc: subprocess.Popen[str]) -> tuple[subprocess.Popen[str], int]:
+    """``proc`` and the port it prints first (started beforehand: several start at once)."""
     assert proc.stdout is not None
     line = proc.stdout.readline()
     if not line.strip().isdigit():
         proc.kill()
-        raise RuntimeError(f"{cmd[0]} did not print its port (got {line!r})")
+        raise RuntimeError(f"{proc.args!r} did not print its port (got {line!r})")
     return proc, int(line)
 
 
@@ -416,13 +420,15 @@ def main(argv: Optional[list[str]] = None) -> int:
     result["work_ms"], result["reply_bytes"] = args.work_ms, reply
     me = [sys.executable, os.path.abspath(__file__), "--echo-server"]
 
-    def bare(work: float, reply_bytes: int, loop: str) -> tuple[subprocess.Popen[str], int]:
-        return spawn_port_printer([*me, str(work), "--reply-bytes", str(reply_bytes), "--loop", loop])
+    def bare(work: float, reply_bytes: int, loop: str) -> subprocess.Popen[str]:
+        cmd = [*me, str(work), "--reply-bytes", str(reply_bytes), "--loop", loop]
+        return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
 
-    servers = {"no_work": bare(0, reply, args.loop), "same_work": bare(args.work_ms, reply, args.loop)}
+    started = {"no_work": bare(0, reply, args.loop), "same_work": bare(args.work_ms, reply, args.loop)}
     if args.factors:
         for name, kind, loop in FACTORS:
-            servers[f"factor_{name}"] = bare(args.work_ms, -1 if kind == "echo" else reply, loop)
+            started[f"factor_{name}"] = bare(args.work_ms, -1 if kind == "echo" else reply, loop)
+    servers = {name: port_of(proc) for name, proc in started.items()}  # they start side by side
     openpi: Optional[subprocess.Popen[str]] = None
     openpi_w: Optional[subprocess.Popen[str]] = None
     openpi_port = openpi_w_port = 0
