@@ -68,6 +68,8 @@ class TrainConfig:
     save_every: int = 100  # optimizer steps between checkpoints
     resume: bool = False  # continue from `out` if it holds a train state
     init_from: str = ""  # warm start from this checkpoint folder ("" = from scratch)
+    start_step: int = 0  # with init_from: continue the LR schedule of `steps` from this step, after a new warmup
+    stop_after_minutes: float = 0.0  # end at the last save point that fits in this many minutes (0 = at `steps`)
     stats_from_data: bool = False  # a warm start's action normalisation from the data, not from its checkpoint
     max_episodes: int = 0  # at most this many episodes per dataset (0 = all)
     probe_episodes: int = 16  # episodes of the conditioning probe at each save (0 = off)
@@ -171,6 +173,21 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
         metavar="CKPT",
         help="warm start from a checkpoint folder: its config (plus --set / --ablate) and action "
         "normalisation, its weights; modules it lacks start fresh (new optimizer and schedule)",
+    )
+    p.add_argument(
+        "--start-step",
+        type=int,
+        default=d.start_step,
+        metavar="N",
+        help="with --init-from: go on with a run whose train state is lost from its weights at step N (e.g. "
+        "committed ones): the LR schedule of --steps from step N, reached by a new --warmup (a fresh optimizer)",
+    )
+    p.add_argument(
+        "--stop-after-minutes",
+        type=float,
+        default=d.stop_after_minutes,
+        metavar="M",
+        help="end at the last save point that fits in M minutes of this run (0: train to --steps); --resume goes on",
     )
     p.add_argument(
         "--stats-from-data",

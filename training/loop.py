@@ -69,6 +69,13 @@ def lr_at(step: int, total: int, base: float, warmup: int) -> float:
     return base * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * min(1.0, t))))
 
 
+def rewarmed_lr_at(step: int, start: int, total: int, base: float, warmup: int) -> float:
+    """The LR of a run continued at step `start` with a fresh optimizer: `lr_at`'s schedule, reached by a new
+    linear warmup over `warmup` steps from `start` (the step `start` itself at lr_at / warmup)."""
+    lr = lr_at(step, total, base, warmup)
+    return lr * min(1.0, (step - start + 1) / warmup) if warmup > 0 else lr
+
+
 def set_lr(opt: torch.optim.Optimizer, lr: float) -> None:
     """Every parameter group at `lr` times its "lr_mult" (1 if it has none)."""
     for g in opt.param_groups:

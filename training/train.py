@@ -29,7 +29,7 @@ from atlasvla.model.normalize import ActionStats
 
 from .clips import PreparedEpisode, clip_loss, collate_clips, conditioning_probe, param_groups, prepare_episode
 from .config import TrainConfig, add_train_arguments, parse_overrides
-from .loop import Progress, RunFolder, is_save_step, load_dataset, lr_at, progress_line, set_lr
+from .loop import Progress, RunFolder, is_save_step, load_dataset, lr_at, progress_line, rewarmed_lr_at, set_lr
 
 TRAIN_STATE = "train_state.pt"  # optimizer + progress (training/loop.py)
 
@@ -74,6 +74,10 @@ def train(tc: TrainConfig) -> dict[str, Any]:
     torch.set_num_threads(max(1, tc.threads))
     run_dir = RunFolder(Path(tc.out), TRAIN_STATE)
     resume = tc.resume and run_dir.can_resume()
+    if tc.start_step and not tc.init_from:
+        raise SystemExit("--start-step continues from the weights of --init-from: give --init-from")
+    if not 0 <= tc.start_step < tc.steps:
+        raise SystemExit(f"--start-step must be in [0, --steps) = [0, {tc.steps}), got {tc.start_step}")
 
     t_load = time.time()
     episodes = load_dataset(tc.data, tc.max_episodes)
@@ -96,11 +100,20 @@ def train(tc: TrainConfig) -> dict[str, Any]:
                 f"{sorted({n.split('.')[0] for n in fresh})}",
                 flush=True,
             )
+    restarted: dict[str, Any] = {}  # a continued run's (--start-step) restarted_at step and restarted_from folder
+    if tc.start_step and not resume:
+        restarted = {"restarted_at": tc.start_step, "restarted_from": tc.init_from}
+        earlier = Path(tc.init_from) / "losses.json"  # the losses of the steps before, when the folder has them
+        progress = Progress(
+            tc.start_step, json.loads(earlier.read_text())[: tc.start_step] if earlier.is_file() else []
+        )
     if resume:
         from atlasvla.model.checkpoint import load_weights
 
         load_weights(run_dir.path, model)
         progress = run_dir.resume(opt)
+        before = json.loads((run_dir.path / "meta.json").read_text())
+        restarted = {k: before[k] for k in ("restarted_at", "restarted_from") if k in before}
     start, losses = progress.step, progress.losses
     net: torch.nn.Module = model
     if distributed:
@@ -122,8 +135,12 @@ def train(tc: TrainConfig) -> dict[str, Any]:
     t_start = time.time()
     if rank == 0 and bar is None:
         print(progress_line("start", start, tc.steps, episodes=len(episodes), load_s=t_start - t_load), flush=True)
+    stopped = False
     for step in range(start, tc.steps):
-        lr = lr_at(step, tc.steps, tc.lr, tc.warmup)
+        if restarted:
+            lr = rewarmed_lr_at(step, int(restarted["restarted_at"]), tc.steps, tc.lr, tc.warmup)
+        else:
+            lr = lr_at(step, tc.steps, tc.lr, tc.warmup)
         set_lr(opt, lr)
         idx = rng.choice(len(prepared), size=min(tc.batch, len(prepared)), replace=False)
         T = max(prepared[i]["rgb"].shape[0] for i in idx)
@@ -148,7 +165,7 @@ def train(tc: TrainConfig) -> dict[str, Any]:
             bar.update(1)
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{lr:.1e}")
         if rank == 0 and is_save_step(step + 1, tc.save_every, tc.steps):
-            meta = _meta(tc, cfg.ablations(), progress, time.time() - t_start, len(episodes))
+            meta = _meta(tc, cfg.ablations(), progress, time.time() - t_start, len(episodes), restarted)
             run_dir.save(model, cfg, stats, meta, opt, progress)
             if bar is None:
                 elapsed = time.time() - t_start
@@ -174,12 +191,34 @@ def train(tc: TrainConfig) -> dict[str, Any]:
                     tc.probe_episodes,
                     bar.write if bar is not None else print,
                 )
+        if is_save_step(step + 1, tc.save_every, tc.steps) and step + 1 < tc.steps and tc.stop_after_minutes > 0:
+            stopped = _out_of_time(tc, start, step + 1, time.time() - t_start, distributed)
+            if stopped:
+                break
     if bar is not None:
         bar.close()
     if distributed:
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()
-    return {"steps": tc.steps, "final_loss": float(np.mean(losses[-20:])) if losses else None, "out": str(run_dir.path)}
+    return {
+        "steps": tc.steps,
+        "step": progress.step,
+        "stopped_for_time": stopped,
+        "final_loss": float(np.mean(losses[-20:])) if losses else None,
+        "out": str(run_dir.path),
+    }
+
+
+def _out_of_time(tc: TrainConfig, start: int, done: int, elapsed: float, distributed: bool) -> bool:
+    """At a save point: whether the next one would end past --stop-after-minutes, at this run's pace so far.
+    Every rank stops at the same step (the latest estimate of any rank decides)."""
+    nxt = min(tc.steps, (done // tc.save_every + 1) * tc.save_every) if tc.save_every > 0 else tc.steps
+    late = elapsed + elapsed / (done - start) * (nxt - done) > tc.stop_after_minutes * 60
+    if distributed:
+        flag = torch.tensor([1.0 if late else 0.0])
+        torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+        late = bool(flag.item())
+    return late
 
 
 def _probe(
@@ -220,8 +259,16 @@ def _command_line() -> str:
     return f"{launcher} atlasvla.training.train " + " ".join(argv)
 
 
-def _meta(tc: TrainConfig, ablations: list[str], progress: Progress, seconds: float, n_eps: int) -> dict[str, Any]:
-    """The checkpoint's meta.json: how it was trained."""
+def _meta(
+    tc: TrainConfig,
+    ablations: list[str],
+    progress: Progress,
+    seconds: float,
+    n_eps: int,
+    restarted: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """The checkpoint's meta.json: how it was trained (`restarted`: the step a run went on from weights
+    without their train state, with a new warmup, and that folder: --start-step)."""
     return {
         "command": _command_line(),
         "data": list(tc.data),
@@ -236,6 +283,7 @@ def _meta(tc: TrainConfig, ablations: list[str], progress: Progress, seconds: fl
         "final_loss": float(np.mean(progress.losses[-20:])),
         "train_seconds_this_run": round(seconds, 1),
         "world_size": int(os.environ.get("WORLD_SIZE", "1")),
+        **(restarted or {}),
     }
 
 

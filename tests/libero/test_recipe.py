@@ -1,6 +1,8 @@
-"""training/recipes/libero-object.sh end to end at smoke size: collect, train with and without the world memory
-(from scratch, then the action expert on cached conditions), serve each checkpoint (ONNX Runtime) and evaluate it by
-the LIBERO protocol through the service."""
+"""training/recipes/libero-object.sh (training/stages.py) at smoke size, the way the run goes across sessions: one
+working folder collects and trains the from-scratch stage, whose weights land in OUTPUTS (the repository, here a
+temporary one); a fresh working folder, as on the next session's machine, re-collects (the actions' hash checked
+against the record), trains the action expert on the committed weights, ships it, serves it (ONNX Runtime) and
+evaluates it by the LIBERO protocol through the service, then does the same without the world memory."""
 
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import h5py
 import pytest
 
 from .conftest import ROOT, libero_env
@@ -16,13 +19,9 @@ from .conftest import ROOT, libero_env
 pytestmark = pytest.mark.slow
 
 
-def test_the_libero_recipe_collects_trains_both_variants_and_evaluates_them_through_the_service(
-    libero_python: str, tmp_path: Path
-) -> None:
-    work = tmp_path / "run"
-    env = dict(libero_env(), SMOKE="1", LIBERO_PYTHON=libero_python, VENV=str(Path(sys.executable).parent.parent))
-    proc = subprocess.run(
-        ["bash", str(ROOT / "training/recipes/libero-object.sh"), str(work)],
+def _recipe(work: Path, stage: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        ["bash", str(ROOT / "training/recipes/libero-object.sh"), str(work), stage],
         capture_output=True,
         text=True,
         env=env,
@@ -30,21 +29,59 @@ def test_the_libero_recipe_collects_trains_both_variants_and_evaluates_them_thro
         timeout=900,
         cwd=ROOT,
     )
-    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    assert len(list((work / "data").glob("episode_*.h5"))) == 2
-    for variant in ("full", "noworld"):
-        scratch = json.loads((work / "runs" / f"{variant}-scratch" / "meta.json").read_text())
-        meta = json.loads((work / "runs" / variant / "meta.json").read_text())
-        assert scratch["step"] == 2 and meta["step"] == 2
-        assert meta["stage"] == "expert" and meta["parent"] == str(work / "runs" / f"{variant}-scratch")
-        cfg = json.loads((work / "runs" / variant / "config.json").read_text())
-        assert cfg["no_world"] is (variant == "noworld")
-        shipped = json.loads((work / "ship" / variant / "config.json").read_text())  # what the service sampled with
-        assert (shipped["cfg_scale"], shipped["noise_scale"]) == (1.0, 0.5) and cfg["cfg_scale"] == 1.5
-        # served as the service ships: ONNX Runtime over an export of the shipped checkpoint
-        onnx = json.loads((work / "onnx" / variant / "manifest.json").read_text())
-        assert onnx["checkpoint_id"] in (work / f"serve-{variant}.log").read_text()
-        assert "runtime onnx" in (work / f"serve-{variant}.log").read_text()
-        res = json.loads((work / f"eval-{variant}.json").read_text())
+
+
+def test_the_staged_libero_run_goes_on_in_a_fresh_working_folder_from_what_it_committed(
+    libero_python: str, tmp_path: Path
+) -> None:
+    outputs = tmp_path / "repo"
+    env = dict(
+        libero_env(),
+        SMOKE="1",
+        OUTPUTS=str(outputs),
+        LIBERO_PYTHON=libero_python,
+        VENV=str(Path(sys.executable).parent.parent),
+    )
+    first = _recipe(tmp_path / "session1", "train-full", env)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    record_path = outputs / "training/recipes/libero-object-stages/stages.json"
+    run = json.loads(record_path.read_text())["run"]
+    digest = run["data"]["actions_sha256"]
+    assert run["data"]["episodes"] == 2 and len(digest) == 64
+    train = run["stages"]["train-full"]
+    assert train["done"] and train["step"] == 2 and train["sessions"][0]["resumed_from"] == "fresh"
+    committed = outputs / "training/recipes/libero-object-stages/full-scratch"
+    assert json.loads((committed / "meta.json").read_text())["step"] == 2
+
+    second = _recipe(tmp_path / "session2", "all", env)  # nothing of session1's folder is used
+    assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
+    rec = json.loads(record_path.read_text())["run"]
+    assert rec["data"]["actions_sha256"] == digest  # the re-collection gave the same demonstrations
+    assert len(rec["stages"]["collect"]["sessions"]) == 2 and len(rec["stages"]["train-full"]["sessions"]) == 1
+    for variant, ship in (
+        ("full", "model/checkpoints/libero-object"),
+        ("noworld", "training/recipes/libero-object-stages/noworld"),
+    ):
+        meta = json.loads((outputs / ship / "meta.json").read_text())
+        assert meta["stage"] == "expert" and meta["step"] == 2
+        assert meta["parent"] == str(outputs / f"training/recipes/libero-object-stages/{variant}-scratch")
+        shipped = json.loads((outputs / ship / "config.json").read_text())  # what the service sampled with
+        assert (shipped["cfg_scale"], shipped["noise_scale"]) == (1.0, 0.5)
+        assert shipped["no_world"] is (variant == "noworld")
+        log = (tmp_path / "session2" / f"serve-{variant}.log").read_text()
+        onnx = json.loads((tmp_path / "session2" / "onnx" / variant / "manifest.json").read_text())
+        assert onnx["checkpoint_id"] in log and "runtime onnx" in log
+        res = json.loads((outputs / f"benchmarks/results/libero_object_{variant}.json").read_text())
         assert res["suite"] == "libero_object" and res["protocol"]["max_steps"] == 5
         assert [(e["task_id"], e["init_state"], e["steps"]) for e in res["episodes"]] == [(0, 0, 5)]
+        assert rec["stages"][f"eval-{variant}"]["done"] and rec["stages"][f"eval-{variant}"]["episodes"] == 1
+    status = _recipe(tmp_path / "session2", "status", env)
+    assert status.returncode == 0 and "todo" not in status.stdout and "done  eval-noworld" in status.stdout
+
+    # demonstrations that are not the recorded ones are refused before anything trains on them
+    episode = sorted((tmp_path / "session2" / "data").glob("episode_*.h5"))[0]
+    with h5py.File(episode, "r+") as f:
+        f["actions"][0, 0] += 0.01
+    (committed / "meta.json").write_text(json.dumps({"step": 1}))  # so that train-full has work left
+    tampered = _recipe(tmp_path / "session2", "train-full", env)
+    assert tampered.returncode != 0 and f"is not the recorded {digest}" in tampered.stderr

@@ -172,3 +172,50 @@ def test_a_warm_start_keeps_its_checkpoints_action_range_unless_told_to_take_the
     assert tc.stats_from_data
     taken = _model_config(tc, False, lambda: actions)[1]
     assert taken == ActionStats.from_actions(actions) and taken.q99[0] > 5 * kept.q99[0]
+
+
+def test_a_time_bound_run_ends_at_a_save_point_and_goes_on_from_its_exported_weights_with_a_new_warmup(
+    dataset, tmp_path
+):
+    """How a training stage spans sessions (training/stages.py): `--stop-after-minutes` ends at a save point, the
+    float16 export is all that is kept, and `--init-from EXPORT --start-step N` continues the schedule from it."""
+    first, export, second = tmp_path / "a", tmp_path / "kept", tmp_path / "b"
+    base = [sys.executable, "-m", "atlasvla.cli", "train"]
+    r = subprocess.run(
+        base + _train_args(dataset, first, 2, "--steps", "6", "--save-every", "2", "--stop-after-minutes", "0.001"),
+        check=True,
+        env=_env(),
+        timeout=300,
+        capture_output=True,
+        text=True,
+    )
+    summary = json.loads(r.stdout.strip().splitlines()[-1])
+    assert summary["stopped_for_time"] and summary["step"] == 2  # the first save point: the next one would be late
+    assert json.loads((first / "meta.json").read_text())["step"] == 2
+    subprocess.run([sys.executable, "-m", "atlasvla.cli", "export", str(first), str(export)], check=True, env=_env())
+    cont = _train_args(dataset, second, 2, "--steps", "6", "--save-every", "2", "--warmup", "2")
+    cont += ["--init-from", str(export), "--start-step", "2"]
+    subprocess.run(base + cont[:-4] + ["--steps", "4"] + cont[-4:], check=True, env=_env(), timeout=300)
+    meta = json.loads((second / "meta.json").read_text())
+    assert meta["step"] == 4 and meta["restarted_at"] == 2 and meta["restarted_from"] == str(export)
+    losses = json.loads((second / "losses.json").read_text())
+    assert losses[:2] == json.loads((first / "losses.json").read_text()) and len(losses) == 4
+    subprocess.run(base + cont + ["--resume"], check=True, env=_env(), timeout=300)  # its own train state now
+    meta = json.loads((second / "meta.json").read_text())
+    assert meta["step"] == 6 and meta["restarted_at"] == 2
+    with pytest.raises(subprocess.CalledProcessError):  # --start-step without weights to start from
+        subprocess.run(
+            base + _train_args(dataset, tmp_path / "c", 2, "--start-step", "2"),
+            check=True,
+            env=_env(),
+            capture_output=True,
+        )
+
+
+def test_a_continued_run_warms_up_to_the_schedule_it_left():
+    from atlasvla.training.loop import lr_at, rewarmed_lr_at
+
+    assert rewarmed_lr_at(50, 50, 100, 1.0, 10) == pytest.approx(lr_at(50, 100, 1.0, 10) / 10)
+    assert rewarmed_lr_at(54, 50, 100, 1.0, 10) == pytest.approx(lr_at(54, 100, 1.0, 10) / 2)
+    assert rewarmed_lr_at(59, 50, 100, 1.0, 10) == pytest.approx(lr_at(59, 100, 1.0, 10))
+    assert rewarmed_lr_at(80, 50, 100, 1.0, 10) == lr_at(80, 100, 1.0, 10)

@@ -14,11 +14,14 @@
 # then per variant ~2.3 h of training and at most ~1.7 h per 500-episode evaluation (less when episodes succeed
 # early): ~9 h for both variants.
 #
-#   training/recipes/libero-object.sh [WORK_DIR]        WORK_DIR default: ./libero-object-run
+#   training/recipes/libero-object.sh [WORK_DIR [STAGE [--minutes M]]]      WORK_DIR default: ./libero-object-run
 #
-# Every stage resumes: collection skips complete episodes, training resumes from its last save, evaluation
-# keeps the episodes its results JSON already holds. Run it in the background (nohup ... &); rerun after an
-# interruption. Needs the main venv (`make setup`) and the LIBERO venv (`make libero-venv`).
+# STAGE (training/stages.py): all (default: every stage not done, in order), status, collect, train-V, expert-V,
+# eval-V (V: full, noworld). Each stage resumes, ends at a save point or task boundary within --minutes, and leaves
+# its outputs in the repository (weights of each training stage in float16, the results JSON, stages.json) for a
+# commit, so the run goes on in the next session, on another machine: a stage that trains re-collects the
+# demonstrations first (seeded; their actions' sha256 is checked against the record). Run it in the background
+# (nohup ... &). Needs the main venv (`make setup`) and the LIBERO venv (`make libero-venv`).
 #
 # Environment:
 #   SCRATCH_STEPS  optimizer steps of `atlasvla train` from scratch, per variant (default 300)
@@ -31,85 +34,13 @@
 #              LIBERO evaluation; "--cfg-scale 1.5 --noise-scale 1" is the paper's)
 #   TASKS, PER_TASK, INIT_STATES, VARIANTS   a part of the run (defaults 0-9, 50, 0-49, "full noworld": the
 #              issue's experiment; anything less is not the official protocol: the results JSON lists what ran)
+#   OUTPUTS    where the committed outputs go (default: this repository); RECORD the record (default
+#              OUTPUTS/training/recipes/libero-object-stages/stages.json)
 #   SMOKE=1    every stage with tiny counts (1 task, 2 demonstrations, 2 steps, 1 short episode): checks the
-#              pipeline in a few minutes, results mean nothing
+#              pipeline in a few minutes, results mean nothing (give it OUTPUTS elsewhere)
 set -euo pipefail
 root="$(cd "$(dirname "$0")/../.." && pwd)"
 work="$(realpath -m "${1:-libero-object-run}")"
-venv="${VENV:-$root/.venv}"
-libero_py="${LIBERO_PYTHON:-$root/.venv-libero/bin/python}"
-SCRATCH_STEPS=${SCRATCH_STEPS:-300}
-EXPERT_STEPS=${EXPERT_STEPS:-4000}
-WORKERS=${WORKERS:-1}
-NPROC=${NPROC:-2}
-THREADS=${THREADS:-1}
-if ((8 % NPROC != 0)); then
-    echo "NPROC=$NPROC must divide the 8 episodes of a training step" >&2
-    exit 2
-fi
-read -r -a SAMPLING <<<"${SAMPLING:---cfg-scale 1 --noise-scale 0.5}"
-TASKS=${TASKS:-0-9}
-PER_TASK=${PER_TASK:-50}
-INIT_STATES=${INIT_STATES:-0-49}
-read -r -a VARIANTS <<<"${VARIANTS:-full noworld}"
-for variant in "${VARIANTS[@]}"; do  # checked before the first stage, not after the collection
-    [[ $variant == full || $variant == noworld ]] || { echo "VARIANTS: full and/or noworld, got $variant" >&2; exit 2; }
-done
-EVAL_EXTRA=()
-TRAIN_EXTRA=()
-if [[ ${SMOKE:-0} == 1 ]]; then
-    SCRATCH_STEPS=2
-    EXPERT_STEPS=2
-    TASKS=0
-    PER_TASK=2
-    INIT_STATES=0
-    EVAL_EXTRA=(--max-steps 5)
-    TRAIN_EXTRA=(--max-clip 8)
-fi
-mkdir -p "$work"
-export OMP_NUM_THREADS=$THREADS
-stage() { echo "== [$(date -u +%H:%M:%S)] $*"; }
-
-stage "demonstrations: LIBERO-Object tasks $TASKS x $PER_TASK, scripted expert, 128 x 128 wrist RGB-D"
-"$libero_py" -m atlasvla_client.envs.libero collect --suite libero_object --tasks "$TASKS" --per-task "$PER_TASK" \
-    --out "$work/data" --workers "$WORKERS" --resume
-
-for variant in "${VARIANTS[@]}"; do
-    ablate=()
-    [[ $variant == noworld ]] && ablate=(--ablate world)
-    stage "train tiny ($variant) from scratch for $SCRATCH_STEPS steps"
-    "$venv/bin/torchrun" --standalone --nproc-per-node "$NPROC" -m atlasvla.training.train --data "$work/data" \
-        --preset tiny --out "$work/runs/$variant-scratch" --steps "$SCRATCH_STEPS" --batch $((8 / NPROC)) \
-        --threads "$THREADS" --save-every 25 --seed 0 --resume --no-progress \
-        ${ablate[@]+"${ablate[@]}"} ${TRAIN_EXTRA[@]+"${TRAIN_EXTRA[@]}"}
-    stage "train the action expert of $variant for $EXPERT_STEPS steps (encoder frozen)"
-    "$venv/bin/atlasvla" train-expert --init-from "$work/runs/$variant-scratch" --data "$work/data" \
-        --out "$work/runs/$variant" --steps "$EXPERT_STEPS" --threads "$THREADS" --save-every 250 --seed 1 \
-        --resume --no-progress
-    stage "ship $variant: float16, sampled with ${SAMPLING[*]}"
-    "$venv/bin/atlasvla" export "$work/runs/$variant" "$work/ship/$variant" "${SAMPLING[@]}"
-
-    stage "evaluate $variant through the service: tasks $TASKS x initial states $INIT_STATES"
-    log="$work/serve-$variant.log"
-    # as the service ships: ONNX Runtime (exported into $work/onnx/$variant on first start), one thread per
-    # inference worker, as many workers as the cores hold
-    "$venv/bin/atlasvla" serve --host 127.0.0.1 --port 0 --metrics-port -1 --runtime onnx \
-        --onnx-dir "$work/onnx/$variant" --checkpoint "$work/ship/$variant" --threads 1 >"$log" 2>&1 &
-    server=$!
-    target=""
-    for _ in $(seq 1 1200); do  # up to 10 min: the first start exports the ONNX graphs
-        target=$(grep -o "listening on [^ ]*" "$log" | awk '{print $3}' | head -1 || true)
-        [[ -n $target ]] && grep -q "ready" "$log" && break
-        kill -0 "$server" 2>/dev/null || { echo "the server exited:"; tail -20 "$log"; exit 1; }
-        sleep 0.5
-    done
-    [[ -n $target ]] || { echo "the server was not ready"; kill "$server"; exit 1; }
-    rc=0
-    "$libero_py" -m atlasvla_client.envs.libero eval --target "$target" --suite libero_object --tasks "$TASKS" \
-        --init-states "$INIT_STATES" --workers "$WORKERS" --json "$work/eval-$variant.json" \
-        ${EVAL_EXTRA[@]+"${EVAL_EXTRA[@]}"} || rc=$?
-    kill -TERM "$server"
-    wait "$server" || true
-    [[ $rc == 0 ]] || exit "$rc"
-done
-stage "done: $(printf "%s.json " "${VARIANTS[@]/#/$work/eval-}")"
+stage="${2:-all}"
+shift $(($# > 2 ? 2 : $#))
+exec "${VENV:-$root/.venv}/bin/python" -m atlasvla.training.stages "$stage" --work "$work" "$@"

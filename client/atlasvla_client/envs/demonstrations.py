@@ -547,3 +547,19 @@ def load_index(directory: str) -> dict:
     if int(index.get("schema_version", -1)) != EPISODE_SCHEMA_VERSION:
         raise DatasetError(f"{path}: schema version {index.get('schema_version')!r}, expected {EPISODE_SCHEMA_VERSION}")
     return index
+
+
+def actions_sha256(directory: str) -> str:
+    """sha256 of every complete episode's ``actions`` (float32 bytes, C order), in episode order: the
+    fingerprint that says a re-collection (seeded) gave the same demonstrations, without their images."""
+    import hashlib
+
+    import h5py
+
+    digest = hashlib.sha256()
+    for path in list_episodes(directory):
+        with h5py.File(path, "r") as f:
+            if not bool(f.attrs.get("complete", False)):
+                continue
+            digest.update(np.ascontiguousarray(f["actions"][...], np.float32).tobytes())
+    return digest.hexdigest()
