@@ -2,7 +2,8 @@
 working folder collects and trains the from-scratch stage, whose weights land in OUTPUTS (the repository, here a
 temporary one); a fresh working folder, as on the next session's machine, re-collects (the actions' hash checked
 against the record), trains the action expert on the committed weights, ships it, serves it (ONNX Runtime) and
-evaluates it by the LIBERO protocol through the service, then does the same without the world memory."""
+evaluates it by the LIBERO protocol through the service. (The variant without the world memory runs the same stage
+functions with `--ablate world`: `test_the_staged_run_names_its_stages_and_outputs_per_variant`.)"""
 
 from __future__ import annotations
 
@@ -53,7 +54,7 @@ def test_the_staged_libero_run_goes_on_in_a_fresh_working_folder_from_what_it_co
     committed = outputs / "training/recipes/libero-object-stages/full-scratch"
     assert json.loads((committed / "meta.json").read_text())["step"] == 2
 
-    second = _recipe(tmp_path / "session2", "all", env)  # nothing of session1's folder is used
+    second = _recipe(tmp_path / "session2", "all", dict(env, VARIANTS="full"))  # nothing of session1's folder
     assert second.returncode == 0, second.stdout[-3000:] + second.stderr[-3000:]
     rec = json.loads(record_path.read_text())["run"]
     assert rec["data"]["actions_sha256"] == digest  # the re-collection gave the same demonstrations
@@ -75,8 +76,8 @@ def test_the_staged_libero_run_goes_on_in_a_fresh_working_folder_from_what_it_co
         assert res["suite"] == "libero_object" and res["protocol"]["max_steps"] == 5
         assert [(e["task_id"], e["init_state"], e["steps"]) for e in res["episodes"]] == [(0, 0, 5)]
         assert rec["stages"][f"eval-{variant}"]["done"] and rec["stages"][f"eval-{variant}"]["episodes"] == 1
-    status = _recipe(tmp_path / "session2", "status", env)
-    assert status.returncode == 0 and "todo" not in status.stdout and "done  eval-noworld" in status.stdout
+    status = _recipe(tmp_path / "session2", "status", dict(env, VARIANTS="full"))
+    assert status.returncode == 0 and "todo" not in status.stdout and "done  eval-full" in status.stdout
 
     # demonstrations that are not the recorded ones are refused before anything trains on them
     episode = sorted((tmp_path / "session2" / "data").glob("episode_*.h5"))[0]
@@ -85,3 +86,26 @@ def test_the_staged_libero_run_goes_on_in_a_fresh_working_folder_from_what_it_co
     (committed / "meta.json").write_text(json.dumps({"step": 1}))  # so that train-full has work left
     tampered = _recipe(tmp_path / "session2", "train-full", env)
     assert tampered.returncode != 0 and f"is not the recorded {digest}" in tampered.stderr
+
+
+def test_the_staged_run_names_its_stages_and_outputs_per_variant(tmp_path: Path) -> None:
+    from atlasvla.training.stages import Plan, run_stage
+
+    plan = Plan.from_env(tmp_path / "work", {"OUTPUTS": str(tmp_path / "repo")})
+    assert plan.stage_names() == [
+        "collect", "train-full", "expert-full", "eval-full", "train-noworld", "expert-noworld", "eval-noworld"
+    ]  # fmt: skip
+    assert (plan.scratch_steps, plan.expert_steps, plan.tasks, plan.per_task) == (300, 4000, list(range(10)), 50)
+    stages = tmp_path / "repo/training/recipes/libero-object-stages"
+    assert (
+        plan.scratch_commit("noworld") == stages / "noworld-scratch" and plan.shipped("noworld") == stages / "noworld"
+    )
+    assert plan.shipped("full") == tmp_path / "repo/model/checkpoints/libero-object"
+    assert plan.record == stages / "stages.json"
+    with pytest.raises(SystemExit, match="no stage 'train-other'"):
+        run_stage(plan, "train-other", None)
+    with pytest.raises(SystemExit, match="VARIANTS: full and/or noworld"):
+        Plan.from_env(tmp_path, {"VARIANTS": "full world"})
+    # a stage that needs an earlier one says which, before any work
+    with pytest.raises(SystemExit, match="train-noworld is not done"):
+        run_stage(plan, "expert-noworld", None)
