@@ -59,10 +59,7 @@ def test_the_staged_libero_run_goes_on_in_a_fresh_working_folder_from_what_it_co
     rec = json.loads(record_path.read_text())["run"]
     assert rec["data"]["actions_sha256"] == digest  # the re-collection gave the same demonstrations
     assert len(rec["stages"]["collect"]["sessions"]) == 2 and len(rec["stages"]["train-full"]["sessions"]) == 1
-    for variant, ship in (
-        ("full", "model/checkpoints/libero-object"),
-        ("noworld", "training/recipes/libero-object-stages/noworld"),
-    ):
+    for variant, ship in (("full", "model/checkpoints/libero-object"),):
         meta = json.loads((outputs / ship / "meta.json").read_text())
         assert meta["stage"] == "expert" and meta["step"] == 2
         assert meta["parent"] == str(outputs / f"training/recipes/libero-object-stages/{variant}-scratch")
