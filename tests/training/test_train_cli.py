@@ -48,21 +48,6 @@ def _train_args(dataset, out, loss_steps: int, *args: str) -> list[str]:
     ]
 
 
-def test_train_writes_a_loadable_checkpoint_and_resumes(dataset, tmp_path):
-    out = tmp_path / "ck"
-    cmd = [sys.executable, "-m", "atlasvla.cli", "train", *_train_args(dataset, out, 2, "--save-every", "2")]
-    subprocess.run(cmd + ["--steps", "2"], check=True, env=_env(), timeout=300)
-    meta = json.loads((out / "meta.json").read_text())
-    assert meta["step"] == 2 and np.isfinite(meta["final_loss"])
-    assert meta["command"].startswith("atlasvla train --data ")
-    assert (out / "loss_curve.png").stat().st_size > 1000
-    subprocess.run(cmd + ["--steps", "4", "--resume"], check=True, env=_env(), timeout=300)
-    assert json.loads((out / "meta.json").read_text())["step"] == 4
-    assert len(json.loads((out / "losses.json").read_text())) == 4
-    p = AtlasPolicy.from_checkpoint(out)
-    assert p.config.image_size == 64 and p.stats.q99[0] > p.stats.q01[0]
-
-
 def test_torchrun_with_two_processes_trains_and_its_checkpoint_loads(dataset, tmp_path):
     # patch 8 -> 64 tokens per frame: the world memory outgrows the threshold of the absorbed
     # retrieval attention (whose key biases get no gradient), which DDP must be told about.
@@ -174,11 +159,10 @@ def test_a_warm_start_keeps_its_checkpoints_action_range_unless_told_to_take_the
     assert taken == ActionStats.from_actions(actions) and taken.q99[0] > 5 * kept.q99[0]
 
 
-def test_a_time_bound_run_ends_at_a_save_point_and_goes_on_from_its_exported_weights_with_a_new_warmup(
-    dataset, tmp_path
-):
-    """How a training stage spans sessions (training/stages.py): `--stop-after-minutes` ends at a save point, the
-    float16 export is all that is kept, and `--init-from EXPORT --start-step N` continues the schedule from it."""
+def test_a_time_bound_run_ends_at_a_save_point_and_goes_on_from_its_exported_weights_then_resumes(dataset, tmp_path):
+    """`atlasvla train` writes a loadable checkpoint and resumes, also the way a training stage spans sessions
+    (training/stages.py): `--stop-after-minutes` ends at a save point, the float16 export is all that is kept,
+    `--init-from EXPORT --start-step N` continues the schedule from it, and `--resume` its own train state."""
     first, export, second = tmp_path / "a", tmp_path / "kept", tmp_path / "b"
     base = [sys.executable, "-m", "atlasvla.cli", "train"]
     r = subprocess.run(
@@ -191,7 +175,10 @@ def test_a_time_bound_run_ends_at_a_save_point_and_goes_on_from_its_exported_wei
     )
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     assert summary["stopped_for_time"] and summary["step"] == 2  # the first save point: the next one would be late
-    assert json.loads((first / "meta.json").read_text())["step"] == 2
+    meta = json.loads((first / "meta.json").read_text())
+    assert meta["step"] == 2 and np.isfinite(meta["final_loss"]) and "restarted_at" not in meta
+    assert meta["command"].startswith("atlasvla train --data ")
+    assert (first / "loss_curve.png").stat().st_size > 1000
     subprocess.run([sys.executable, "-m", "atlasvla.cli", "export", str(first), str(export)], check=True, env=_env())
     cont = _train_args(dataset, second, 2, "--steps", "6", "--save-every", "2", "--warmup", "2")
     cont += ["--init-from", str(export), "--start-step", "2"]
@@ -203,13 +190,19 @@ def test_a_time_bound_run_ends_at_a_save_point_and_goes_on_from_its_exported_wei
     subprocess.run(base + cont + ["--resume"], check=True, env=_env(), timeout=300)  # its own train state now
     meta = json.loads((second / "meta.json").read_text())
     assert meta["step"] == 6 and meta["restarted_at"] == 2
-    with pytest.raises(subprocess.CalledProcessError):  # --start-step without weights to start from
-        subprocess.run(
-            base + _train_args(dataset, tmp_path / "c", 2, "--start-step", "2"),
-            check=True,
-            env=_env(),
-            capture_output=True,
-        )
+    assert len(json.loads((second / "losses.json").read_text())) == 6
+    p = AtlasPolicy.from_checkpoint(second)
+    assert p.config.image_size == 64 and p.stats.q99[0] > p.stats.q01[0]
+
+
+def test_a_continuation_needs_weights_to_start_from_and_a_step_inside_the_run(tmp_path):
+    from atlasvla.training.config import TrainConfig
+    from atlasvla.training.train import train
+
+    with pytest.raises(SystemExit, match="give --init-from"):
+        train(TrainConfig(data=("d",), out=str(tmp_path / "o"), steps=6, start_step=2))
+    with pytest.raises(SystemExit, match=r"--start-step must be in \[0, --steps\)"):
+        train(TrainConfig(data=("d",), out=str(tmp_path / "o"), steps=6, start_step=6, init_from="ck"))
 
 
 def test_a_continued_run_warms_up_to_the_schedule_it_left():
