@@ -34,7 +34,9 @@ calls do, so "same work" is the like-for-like floor of a model-serving round tri
 
 Earlier versions echoed the whole request back (150 KB for a raw frame, where the service answers ~0.5 KB) on
 plain asyncio: ``--factors`` measures those choices side by side (reply size x event loop, work on a thread) so the
-two floors can be told apart.
+two floors can be told apart, and two more ways to hand the work over: the service's own (a SimpleQueue to a thread
+and ``call_soon_threadsafe`` back, instead of ``run_in_executor``) and the synchronous grpc server (the work on its
+handler thread, no hop).
 
 Target (issue 35): service overhead p50 <= 1.25 x gRPC's floor, raw and JPEG, stream and unary. Prints a table and
 a JSON document (also written to ``--json``).
@@ -66,9 +68,14 @@ from _common import SIZE, ee_pose, emit_json, start_request, summary, synthetic_
 ECHO_METHOD = "/bench.Echo/Stream"
 UNARY_METHOD = "/bench.Echo/Unary"
 #: --factors: the floor's choices side by side, (name, reply: "echo" = the request back | "service" = the
-#: service's response size, event loop of the bare server and the client)
-FACTORS = (("echo_asyncio", "echo", "asyncio"), ("echo_uvloop", "echo", "uvloop"),
-           ("small_asyncio", "service", "asyncio"), ("small_uvloop", "service", "uvloop"))  # fmt: skip
+#: service's response size, event loop of the bare server and the client, server: "aio" = grpc.aio awaiting
+#: run_in_executor | "aio-queue" = grpc.aio handing the work to its own thread by a SimpleQueue and back by
+#: call_soon_threadsafe, the service's own hand-off | "sync" = the synchronous grpc server, the work on its
+#: handler thread (no hop at all))
+FACTORS = (("echo_asyncio", "echo", "asyncio", "aio"), ("echo_uvloop", "echo", "uvloop", "aio"),
+           ("small_asyncio", "service", "asyncio", "aio"), ("small_uvloop", "service", "uvloop", "aio"),
+           ("small_uvloop_queue", "service", "uvloop", "aio-queue"),
+           ("small_sync", "service", "uvloop", "sync"))  # fmt: skip
 
 # The openpi side, run by --openpi-python: a no-work policy behind openpi's own server class (only `run` is
 # overridden, to bind port 0 and print the port), and openpi's own client timing `infer` round trips.
@@ -195,23 +202,47 @@ def busy(seconds: float) -> float:
     return time.perf_counter() - t0
 
 
-def run_echo_server(work_ms: float, reply_bytes: int, loop: str) -> None:
+def _reply(msg: bytes, took: float, reply_bytes: int) -> bytes:
+    head = np.float64(took).tobytes()
+    return head + (msg if reply_bytes < 0 else bytes(max(0, reply_bytes - len(head))))
+
+
+def run_echo_server(work_ms: float, reply_bytes: int, loop: str, server: str = "aio") -> None:
     """``--echo-server W``: a bare grpc.aio server (on ``loop``) with a bidi method and a unary one that answer
     each request with ``reply_bytes`` bytes (-1: the request's own bytes back); with W > 0 the handler first
-    awaits W ms of busy work on a one-thread executor (the service's hop to its inference worker). The reply
-    starts with the work's duration (float64 seconds)."""
+    awaits W ms of busy work on one worker thread (the service's hop to its inference worker): by
+    ``run_in_executor`` (``server`` "aio") or, as the service's batcher does, a SimpleQueue to a thread of its own
+    and ``call_soon_threadsafe`` back ("aio-queue"). ``server`` "sync": the synchronous grpc server instead, the
+    work done on its handler thread. The reply starts with the work's duration (float64 seconds)."""
     import concurrent.futures
+    import queue
+    import threading
 
     import grpc
 
+    if server == "sync":
+        return _run_sync_echo_server(work_ms, reply_bytes)
     pool = concurrent.futures.ThreadPoolExecutor(1)
+    jobs: queue.SimpleQueue[tuple[asyncio.AbstractEventLoop, asyncio.Future[float]]] = queue.SimpleQueue()
+
+    def worker() -> None:
+        while True:
+            lp, fut = jobs.get()
+            lp.call_soon_threadsafe(fut.set_result, busy(work_ms / 1000))
+
+    if server == "aio-queue":
+        threading.Thread(target=worker, daemon=True).start()
 
     async def answer(msg: bytes) -> bytes:
         took = 0.0
-        if work_ms > 0:
+        if work_ms > 0 and server == "aio-queue":
+            lp = asyncio.get_running_loop()
+            fut: asyncio.Future[float] = lp.create_future()
+            jobs.put((lp, fut))
+            took = await fut
+        elif work_ms > 0:
             took = await asyncio.get_running_loop().run_in_executor(pool, busy, work_ms / 1000)
-        head = np.float64(took).tobytes()
-        return head + (msg if reply_bytes < 0 else bytes(max(0, reply_bytes - len(head))))
+        return _reply(msg, took, reply_bytes)
 
     async def stream(request_iterator: Any, context: Any) -> Any:
         async for msg in request_iterator:
@@ -236,6 +267,36 @@ def run_echo_server(work_ms: float, reply_bytes: int, loop: str) -> None:
         await server.wait_for_termination()
 
     run_loop(loop, main())
+
+
+def _run_sync_echo_server(work_ms: float, reply_bytes: int) -> None:
+    """The synchronous grpc server's floor: the same methods, the work on the handler's own thread."""
+    import concurrent.futures
+
+    import grpc
+
+    def answer(msg: bytes) -> bytes:
+        return _reply(msg, busy(work_ms / 1000) if work_ms > 0 else 0.0, reply_bytes)
+
+    def stream(request_iterator: Any, context: Any) -> Any:
+        for msg in request_iterator:
+            yield answer(msg)
+
+    def unary(msg: bytes, context: Any) -> bytes:
+        return answer(msg)
+
+    server = grpc.server(
+        concurrent.futures.ThreadPoolExecutor(4), options=[("grpc.max_receive_message_length", 64 << 20)]
+    )
+    handler = grpc.method_handlers_generic_handler(
+        "bench.Echo",
+        {"Stream": grpc.stream_stream_rpc_method_handler(stream), "Unary": grpc.unary_unary_rpc_method_handler(unary)},
+    )
+    server.add_generic_rpc_handlers((handler,))
+    port = server.add_insecure_port("127.0.0.1:0")
+    server.start()
+    print(port, flush=True)
+    server.wait_for_termination()
 
 
 async def echo_round(target: str, data: bytes, n: int, with_work: bool = False, unary: bool = False) -> list[float]:
@@ -375,9 +436,10 @@ def main(argv: Optional[list[str]] = None) -> int:
     )
     ap.add_argument("--echo-server", type=float, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--reply-bytes", type=int, default=-1, help=argparse.SUPPRESS)
+    ap.add_argument("--echo-kind", default="aio", choices=("aio", "aio-queue", "sync"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.echo_server is not None:
-        run_echo_server(args.echo_server, args.reply_bytes, args.loop)
+        run_echo_server(args.echo_server, args.reply_bytes, args.loop, args.echo_kind)
         return 0
     transports = [t.strip() for t in args.transports.split(",") if t.strip()]
     if not transports or set(transports) - {"stream", "unary"}:
@@ -420,14 +482,14 @@ def main(argv: Optional[list[str]] = None) -> int:
     result["work_ms"], result["reply_bytes"] = args.work_ms, reply
     me = [sys.executable, os.path.abspath(__file__), "--echo-server"]
 
-    def bare(work: float, reply_bytes: int, loop: str) -> subprocess.Popen[str]:
-        cmd = [*me, str(work), "--reply-bytes", str(reply_bytes), "--loop", loop]
+    def bare(work: float, reply_bytes: int, loop: str, kind: str = "aio") -> subprocess.Popen[str]:
+        cmd = [*me, str(work), "--reply-bytes", str(reply_bytes), "--loop", loop, "--echo-kind", kind]
         return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
 
     started = {"no_work": bare(0, reply, args.loop), "same_work": bare(args.work_ms, reply, args.loop)}
     if args.factors:
-        for name, kind, loop in FACTORS:
-            started[f"factor_{name}"] = bare(args.work_ms, -1 if kind == "echo" else reply, loop)
+        for name, kind, loop, server in FACTORS:
+            started[f"factor_{name}"] = bare(args.work_ms, -1 if kind == "echo" else reply, loop, server)
     servers = {name: port_of(proc) for name, proc in started.items()}  # they start side by side
     openpi: Optional[subprocess.Popen[str]] = None
     openpi_w: Optional[subprocess.Popen[str]] = None
@@ -458,7 +520,7 @@ def main(argv: Optional[list[str]] = None) -> int:
                     for name, (_, port) in servers.items():
                         if name.startswith("factor_") and tr == "unary":
                             continue
-                        loop = next((lp for n, _, lp in FACTORS if name == f"factor_{n}"), args.loop)
+                        loop = next((lp for n, _, lp, _ in FACTORS if name == f"factor_{n}"), args.loop)
                         got = run_loop(
                             loop,
                             echo_round(
@@ -501,7 +563,7 @@ def main(argv: Optional[list[str]] = None) -> int:
             grpc_no_work_round_trip=summary(floors[(kind, tr)]["no_work"]),
             grpc_floor=summary(floors[(kind, tr)]["same_work"]),
         )
-        for name, _, _ in FACTORS:
+        for name, *_ in FACTORS:
             if floors[(kind, tr)].get(f"factor_{name}"):
                 row[f"floor_factor_{name}"] = summary(floors[(kind, tr)][f"factor_{name}"])
         row["overhead_over_grpc_floor_p50"] = row["overhead"]["p50_ms"] / row["grpc_floor"]["p50_ms"]
@@ -530,7 +592,7 @@ def main(argv: Optional[list[str]] = None) -> int:
         ("round_trip_minus_server_total", "  transport (rtt - server total)"),
         ("grpc_no_work_round_trip", "bare grpc.aio, no work"),
         ("grpc_floor", "gRPC floor: same work on a thread"),
-        *((f"floor_factor_{n}", f"  floor, reply {k}, {lp}") for n, k, lp in FACTORS),
+        *((f"floor_factor_{n}", f"  floor, reply {k}, {lp}, {sv}") for n, k, lp, sv in FACTORS),
         ("openpi_no_work_round_trip", "openpi websocket, no work"),
         ("openpi_same_work_overhead", "openpi, same work: rtt - infer"),
     ]

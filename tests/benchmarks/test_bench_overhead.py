@@ -40,9 +40,13 @@ def test_the_overhead_is_the_round_trip_less_the_model_and_grpcs_floor_is_measur
         ratio = row["overhead"]["p50_ms"] / row["grpc_floor"]["p50_ms"]
         assert row["overhead_over_grpc_floor_p50"] == pytest.approx(ratio)
         factors = [k for k in row if k.startswith("floor_factor_")]
-        assert len(factors) == (4 if cell.endswith("stream") else 0)  # the factor study runs on the stream
+        assert len(factors) == (6 if cell.endswith("stream") else 0)  # the factor study runs on the stream
+        if cell.endswith("stream"):  # the service's own hand-off and the synchronous server answered, work timed
+            for name in ("small_uvloop_queue", "small_sync"):
+                assert 0 < row[f"floor_factor_{name}"]["p50_ms"] < row["round_trip"]["p50_ms"]
     split = result["in_process_split_p50_ms"]
     assert split["raw"]["validate_decode_ms"] > 0 and split["jpeg"]["validate_decode_ms"] > 0
     assert split["common"]["thread_hop_round_trip_ms"] > 0
     assert "service overhead (rtt - model)" in proc.stdout and "gRPC floor: same work on a thread" in proc.stdout
     assert "overhead / gRPC floor (p50)" in proc.stdout and "openpi websocket" not in proc.stdout
+    assert "uvloop, sync" in proc.stdout and "uvloop, aio-queue" in proc.stdout
