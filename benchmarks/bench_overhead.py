@@ -597,7 +597,8 @@ def main(argv: Optional[list[str]] = None) -> int:
         ("openpi_same_work_overhead", "openpi, same work: rtt - infer"),
     ]
     cols = list(table)
-    print(f"{'':<36}" + "".join(f"{c:>18}" for c in cols))
+    w = max(len(label) for _, label in keys) + 2
+    print(f"{'':<{w}}" + "".join(f"{c:>18}" for c in cols))
     for key, label in keys:
         have = [c for c in cols if key in table[c]]
         if not have:
@@ -606,9 +607,9 @@ def main(argv: Optional[list[str]] = None) -> int:
             f"{table[c][key]['p50_ms']:>9.2f} /{table[c][key]['p99_ms']:>7.2f}" if key in table[c] else f"{'-':>18}"
             for c in cols
         )
-        print(f"{label:<36}{row_cells}")
+        print(f"{label:<{w}}{row_cells}")
     print(
-        f"{'overhead / gRPC floor (p50)':<36}"
+        f"{'overhead / gRPC floor (p50)':<{w}}"
         + "".join(f"{table[c]['overhead_over_grpc_floor_p50']:>17.2f}x" for c in cols)
         + "   target <= 1.25"
     )
