@@ -208,7 +208,15 @@ def ensure_data(plan: Plan) -> str:
 
 # ---- stages --------------------------------------------------------------------------------------------------------
 def collect(plan: Plan, minutes: float | None) -> bool:
-    ensure_data(plan)
+    if not stage_state(plan, "collect").get("done"):
+        from atlasvla_client.envs.demonstrations import list_episodes
+
+        before = len(list_episodes(str(plan.data)))
+        ensure_data(plan)
+        if before >= len(plan.tasks) * plan.per_task:  # collected earlier by the same command: say so
+            update_stage(plan, "collect", {"work": str(plan.work), "found_complete": before}, done=True)
+    else:
+        ensure_data(plan)
     return True
 
 
