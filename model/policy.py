@@ -171,31 +171,43 @@ def noise_for(seed: int, step: int, shape: tuple[int, ...]) -> torch.Tensor:
 
 def preprocess(cfg: AtlasConfig, state: PolicyState, obs: list[Observation], device: torch.device) -> StepBatch:
     """One observation per episode -> the network's input: each frame through `preprocess_frames`
-    (the function training uses too), then batched as tensors on `device`."""
+    (the function training uses too), then batched as tensors on `device`. Everything per episode is gathered
+    into numpy first and becomes a tensor by one `from_numpy` each: on the serving path this runs right after
+    the model has had the core (cold caches), where every torch call costs several times its hot-loop time."""
     S = cfg.image_size
     B = len(obs)
     imgs = np.empty((B, S, S, 3), np.uint8)
     depth = np.zeros((B, S, S), np.float32)
     has = np.zeros(B, bool)
-    Ks = state.K.clone()  # float64 [B, 3, 3]
+    Ks = state.K.numpy().copy()  # float64 [B, 3, 3], of the frames as sent
+    ee = np.empty((B, 4, 4), np.float32)
+    gripper = np.empty(B, np.float32)
+    step = np.empty(B, np.int64)
     for i, o in enumerate(obs):
-        f = preprocess_frames(o.rgb[None], None if o.depth is None else o.depth[None], Ks[i].numpy(), S)
+        f = preprocess_frames(o.rgb[None], None if o.depth is None else o.depth[None], Ks[i], S)
         imgs[i] = f.rgb[0]
         if f.depth is not None:
             depth[i] = f.depth[0]
             has[i] = True
-        Ks[i] = torch.from_numpy(f.K)
+        Ks[i] = f.K
+        ee[i] = o.ee_pose
+        gripper[i] = float(o.gripper)
+        step[i] = int(o.step)
+    on = (lambda a: torch.from_numpy(a)) if device.type == "cpu" else (lambda a: torch.from_numpy(a).to(device))
+    here = (lambda t: t) if device.type == "cpu" else (lambda t: t.to(device))  # the state's tensors: on device
+    # [0, 1] by float32 division (correctly rounded, as torch's div_); NHWC memory seen as [B, 3, S, S]
+    image = on(np.divide(imgs, np.float32(255.0), dtype=np.float32)).permute(0, 3, 1, 2)
     return StepBatch(
-        image=torch.from_numpy(imgs).to(device).permute(0, 3, 1, 2).float().div_(255.0),
-        depth=torch.from_numpy(depth).to(device),
-        has_depth=torch.from_numpy(has).to(device),
-        K=Ks.float().to(device),
-        hand_to_camera=state.hand_to_camera.to(device),
-        ee_pose=torch.from_numpy(np.stack([np.asarray(o.ee_pose, np.float32) for o in obs])).to(device),
-        gripper=torch.tensor([float(o.gripper) for o in obs], dtype=torch.float32, device=device),
-        step=torch.tensor([int(o.step) for o in obs], dtype=torch.long, device=device),
-        text_ids=state.text_ids.to(device),
-        text_mask=state.text_mask.to(device),
+        image=image,
+        depth=on(depth),
+        has_depth=on(has),
+        K=on(Ks.astype(np.float32)),
+        hand_to_camera=here(state.hand_to_camera),
+        ee_pose=on(ee),
+        gripper=on(gripper),
+        step=on(step),
+        text_ids=here(state.text_ids),
+        text_mask=here(state.text_mask),
     )
 
 
