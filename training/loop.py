@@ -1,6 +1,7 @@
 """What `atlasvla train` and `atlasvla train-expert` share around their optimizer steps.
 
-- `load_dataset`: the trainable episodes of dataset folders, as `EpisodeArrays`.
+- `trainable_files` / `episode_arrays` / `episode_actions`: the trainable episodes of dataset folders, one
+  `EpisodeArrays` at a time (`load_dataset`: all at once).
 - `lr_at` / `set_lr`: linear warmup, then a cosine decay to 10% of the base LR.
 - `progress_line`: the JSON line a run without a progress bar prints at its start and after each save.
 - `RunFolder`: the output folder of a run. `save` writes the checkpoint (model.safetensors, config,
@@ -28,37 +29,52 @@ from atlasvla.model.normalize import ActionStats
 from .clips import EpisodeArrays
 
 
-def load_dataset(folders: Sequence[str], max_episodes: int = 0) -> list[EpisodeArrays]:
-    """Every trainable episode (demonstrations and on-policy labelled ones, `dataset.trainable`) of
-    `folders`, at most `max_episodes` per folder (0 = all). SystemExit if there is none."""
-    from .dataset import list_episodes, read_episode
+def trainable_files(folders: Sequence[str], max_episodes: int = 0) -> list[str]:
+    """The files of every trainable episode (demonstrations and on-policy labelled ones, `dataset.trainable`)
+    of `folders`, at most `max_episodes` per folder (0 = all). SystemExit if there is none."""
+    from .dataset import list_episodes
 
-    eps = []
+    files: list[str] = []
     for folder in folders:
-        files = list_episodes(folder, trainable_only=True)
-        if max_episodes:
-            files = files[:max_episodes]
-        for f in files:
-            e = read_episode(f)
-            assert e.wrist_rgb is not None and e.ee_pose is not None  # read_episode loads every field by default
-            assert e.gripper is not None and e.actions is not None
-            i = e.intrinsics
-            eps.append(
-                EpisodeArrays(
-                    e.wrist_rgb,
-                    e.depth,
-                    e.ee_pose,
-                    e.gripper,
-                    e.actions,
-                    (i["fx"], i["fy"], i["cx"], i["cy"], int(i["width"]), int(i["height"])),
-                    e.hand_to_camera,
-                    e.instruction,
-                    e.action_chunks,
-                )
-            )
-    if not eps:
+        found = list_episodes(folder, trainable_only=True)
+        files += found[:max_episodes] if max_episodes else found
+    if not files:
         raise SystemExit(f"no successful (or on-policy labelled) episodes found in {list(folders)}")
-    return eps
+    return files
+
+
+def episode_arrays(path: str) -> EpisodeArrays:
+    """One episode file as the arrays training reads."""
+    from .dataset import read_episode
+
+    e = read_episode(path)
+    assert e.wrist_rgb is not None and e.ee_pose is not None  # read_episode loads every field by default
+    assert e.gripper is not None and e.actions is not None
+    i = e.intrinsics
+    return EpisodeArrays(
+        e.wrist_rgb,
+        e.depth,
+        e.ee_pose,
+        e.gripper,
+        e.actions,
+        (i["fx"], i["fy"], i["cx"], i["cy"], int(i["width"]), int(i["height"])),
+        e.hand_to_camera,
+        e.instruction,
+        e.action_chunks,
+    )
+
+
+def episode_actions(files: Sequence[str]) -> np.ndarray:
+    """The actions of these episodes, concatenated [sum T, 7], read without their frames (the statistics)."""
+    from .dataset import read_episode
+
+    return np.concatenate([np.asarray(read_episode(f, fields=["actions"]).actions) for f in files])
+
+
+def load_dataset(folders: Sequence[str], max_episodes: int = 0) -> list[EpisodeArrays]:
+    """Every trainable episode of `folders` (`trainable_files`), as `EpisodeArrays`, all in memory at once: for
+    a whole dataset that is all frames twice over once prepared; `atlasvla train` prepares file by file instead."""
+    return [episode_arrays(f) for f in trainable_files(folders, max_episodes)]
 
 
 def lr_at(step: int, total: int, base: float, warmup: int) -> float:

@@ -29,7 +29,18 @@ from atlasvla.model.normalize import ActionStats
 
 from .clips import PreparedEpisode, clip_loss, collate_clips, conditioning_probe, param_groups, prepare_episode
 from .config import TrainConfig, add_train_arguments, parse_overrides
-from .loop import Progress, RunFolder, is_save_step, load_dataset, lr_at, progress_line, rewarmed_lr_at, set_lr
+from .loop import (
+    Progress,
+    RunFolder,
+    episode_actions,
+    episode_arrays,
+    is_save_step,
+    lr_at,
+    progress_line,
+    rewarmed_lr_at,
+    set_lr,
+    trainable_files,
+)
 
 TRAIN_STATE = "train_state.pt"  # optimizer + progress (training/loop.py)
 
@@ -80,9 +91,11 @@ def train(tc: TrainConfig) -> dict[str, Any]:
         raise SystemExit(f"--start-step must be in [0, --steps) = [0, {tc.steps}), got {tc.start_step}")
 
     t_load = time.time()
-    episodes = load_dataset(tc.data, tc.max_episodes)
-    cfg, stats = _model_config(tc, resume, lambda: np.concatenate([e.actions for e in episodes]))
-    prepared = [prepare_episode(e, cfg, stats) for e in episodes]
+    files = trainable_files(tc.data, tc.max_episodes)
+    cfg, stats = _model_config(tc, resume, lambda: episode_actions(files))
+    # file by file: only the prepared frames stay (a whole dataset's raw frames beside them would double the
+    # memory: 500 LIBERO demonstrations are ~6 GB prepared, per process)
+    prepared = [prepare_episode(episode_arrays(f), cfg, stats) for f in files]
 
     torch.manual_seed(tc.seed)
     model = AtlasVLA(cfg).to(device).train()
@@ -134,7 +147,7 @@ def train(tc: TrainConfig) -> dict[str, Any]:
         bar = tqdm(total=tc.steps, initial=start, desc="train", dynamic_ncols=True)
     t_start = time.time()
     if rank == 0 and bar is None:
-        print(progress_line("start", start, tc.steps, episodes=len(episodes), load_s=t_start - t_load), flush=True)
+        print(progress_line("start", start, tc.steps, episodes=len(files), load_s=t_start - t_load), flush=True)
     stopped = False
     for step in range(start, tc.steps):
         if restarted:
@@ -165,7 +178,7 @@ def train(tc: TrainConfig) -> dict[str, Any]:
             bar.update(1)
             bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}", lr=f"{lr:.1e}")
         if rank == 0 and is_save_step(step + 1, tc.save_every, tc.steps):
-            meta = _meta(tc, cfg.ablations(), progress, time.time() - t_start, len(episodes), restarted)
+            meta = _meta(tc, cfg.ablations(), progress, time.time() - t_start, len(files), restarted)
             run_dir.save(model, cfg, stats, meta, opt, progress)
             if bar is None:
                 elapsed = time.time() - t_start

@@ -34,7 +34,7 @@ from atlasvla.model.network import AtlasVLA
 
 from .clips import PreparedEpisode, collate_clips, prepare_episode
 from .config import ExpertTrainConfig, add_expert_arguments
-from .loop import Progress, RunFolder, is_save_step, load_dataset, lr_at, progress_line, set_lr
+from .loop import Progress, RunFolder, episode_arrays, is_save_step, lr_at, progress_line, set_lr, trainable_files
 
 TRAIN_STATE = "expert_train_state.pt"  # optimizer + progress (training/loop.py)
 
@@ -156,8 +156,7 @@ def train_expert(tc: ExpertTrainConfig) -> dict[str, Any]:
 
     log = (lambda m: print(m, file=sys.stderr, flush=True)) if tc.progress else print
     t0 = time.time()
-    episodes = load_dataset(tc.data, tc.max_episodes)
-    prepared = [prepare_episode(e, cfg, stats) for e in episodes]
+    prepared = [prepare_episode(episode_arrays(f), cfg, stats) for f in trainable_files(tc.data, tc.max_episodes)]
     cache = cache_conditions(
         model,
         prepared,
