@@ -292,6 +292,7 @@ def expert(plan: Plan, variant: str, minutes: float | None) -> bool:
         sampling=" ".join(plan.sampling),
         weights=str(ship.relative_to(plan.outputs)),
     )
+    write_readme(plan, variant)
     return True
 
 
@@ -363,7 +364,72 @@ def evaluate(plan: Plan, variant: str, minutes: float | None) -> bool:
         episodes=len(doc["episodes"]),
         tasks_left=left,
     )
+    write_readme(plan, variant)
     return not left
+
+
+def write_readme(plan: Plan, variant: str) -> Path:
+    """The shipped checkpoint's README.md from the record: its data, stages, commands and figures so far."""
+    from atlasvla.training.evaluate import wilson_interval
+
+    run = load_record(plan.record).get("run", {})
+    stages, data = run.get("stages", {}), run.get("data", {})
+    train, exp, ev = (stages.get(f"{k}-{variant}", {}) for k in ("train", "expert", "eval"))
+    ship = plan.shipped(variant)
+    what = "with the world memory" if variant == "full" else "without the world memory (`--ablate world`)"
+    here = ship.relative_to(plan.outputs)
+    lines = [
+        f"# `tiny` on LIBERO-Object, {what}",
+        "",
+        "Wrist camera only (128 x 128 RGB-D), trained from scratch on scripted demonstrations and evaluated through",
+        f"the service by LIBERO's protocol. Serve it with `atlasvla serve --checkpoint {here}`;",
+        "evaluate it with `python -m atlasvla_client.envs.libero eval --target HOST:PORT` (docs/libero.md). Written by",
+        f"`training/stages.py` from `{plan.record.relative_to(plan.outputs)}`, which has every session's line.",
+        "",
+        "## Data",
+        "",
+        f"- {data.get('episodes', '?')} scripted demonstrations of suite `{data.get('suite', 'libero_object')}`, tasks "
+        f"{data.get('tasks', '?')}, {data.get('per_task', '?')} a task, on layouts other than the official initial "
+        "states (seeded: `training/recipes/libero-object.sh WORK_DIR collect` gives them again)",
+        f"- actions sha256 `{data.get('actions_sha256', '?')}`",
+        "",
+        "## Training",
+        "",
+        f"- `atlasvla train` from scratch: {train.get('step', '?')} of {train.get('steps', '?')} steps of 8 whole "
+        f"episodes, final loss {train.get('final_loss', '?')}, in {len(train.get('sessions', []))} session(s) "
+        f"(`{train.get('command', '')}`)",
+        f"- `atlasvla train-expert` on that frozen encoder: {exp.get('steps', '?')} steps, final loss "
+        f"{exp.get('final_loss', '?')} (`{exp.get('command', '')}`)",
+        f"- shipped in float16, sampled with `{exp.get('sampling', ' '.join(plan.sampling))}`",
+        "",
+        "## Result",
+        "",
+    ]
+    results = plan.results(variant)
+    if results.is_file():
+        doc = json.loads(results.read_text())
+        k, n = int(doc["successes"]), int(doc["num_episodes"])
+        lo, hi = wilson_interval(k, n)
+        done = "" if ev.get("done") else f" (tasks left: {ev.get('tasks_left')}; not yet the official protocol)"
+        lines += [
+            f"**{k} / {n}** ({100 * k / n:.1f} %, Wilson 95 % {100 * lo:.1f}-{100 * hi:.1f} %){done}, "
+            f"`{results.relative_to(plan.outputs)}` (`{ev.get('command', '')}`)",
+            "",
+            "| task | success | instruction |",
+            "| --- | --- | --- |",
+        ]
+        lines += [f"| {t['task_id']} | {t['successes']}/{t['episodes']} | {t['instruction']} |" for t in doc["tasks"]]
+    else:
+        lines.append(f"Not evaluated yet (`training/recipes/libero-object.sh WORK_DIR eval-{variant}`).")
+    lines += [
+        "",
+        "The paper reports 99.8 % on LIBERO-Object for AtlasVLA at its full size (OpenVLA-7B backbone, its own",
+        "training data and compute); this is the 4.7 M-parameter `tiny` preset trained on 2 CPU cores.",
+        "",
+    ]
+    path = ship / "README.md"
+    path.write_text("\n".join(lines))
+    return path
 
 
 STAGES = {"collect": collect, "train": train, "expert": expert, "eval": evaluate}

@@ -8,6 +8,7 @@ functions with `--ablate world`: `test_the_staged_run_names_its_stages_and_outpu
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -73,6 +74,9 @@ def test_the_staged_libero_run_goes_on_in_a_fresh_working_folder_from_what_it_co
         assert res["suite"] == "libero_object" and res["protocol"]["max_steps"] == 5
         assert [(e["task_id"], e["init_state"], e["steps"]) for e in res["episodes"]] == [(0, 0, 5)]
         assert rec["stages"][f"eval-{variant}"]["done"] and rec["stages"][f"eval-{variant}"]["episodes"] == 1
+    readme = (outputs / "model/checkpoints/libero-object/README.md").read_text()  # the shipped model's card
+    assert digest in readme and "benchmarks/results/libero_object_full.json" in readme
+    assert re.search(r"\*\*[01] / 1\*\* \(", readme) and "2 of 2 steps" in readme
     status = _recipe(tmp_path / "session2", "status", dict(env, VARIANTS="full"))
     assert status.returncode == 0 and "todo" not in status.stdout and "done  eval-full" in status.stdout
 
