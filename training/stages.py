@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from atlasvla_client.envs.libero.run import parse_range
+
 ROOT = Path(__file__).resolve().parents[1]
 STAGE_DIR = Path("training/recipes/libero-object-stages")  # under OUTPUTS
 VARIANT_NAMES = ("full", "noworld")
@@ -79,7 +81,7 @@ class Plan:
             nproc=int(e.get("NPROC", 2)),
             threads=int(e.get("THREADS", 1)),
             sampling=tuple(shlex.split(e.get("SAMPLING", "--cfg-scale 1 --noise-scale 0.5"))),
-            tasks=[0] if smoke else _range(e.get("TASKS", "0-9")),
+            tasks=[0] if smoke else parse_range(e.get("TASKS", "0-9")),
             per_task=2 if smoke else int(e.get("PER_TASK", 50)),
             init_states="0" if smoke else e.get("INIT_STATES", "0-49"),
             variants=tuple(e.get("VARIANTS", "full noworld").split()),
@@ -109,14 +111,6 @@ class Plan:
 
     def stage_names(self) -> list[str]:
         return ["collect"] + [f"{s}-{v}" for v in self.variants for s in ("train", "expert", "eval")]
-
-
-def _range(text: str) -> list[int]:
-    out: list[int] = []
-    for part in text.split(","):
-        a, _, b = part.partition("-")
-        out.extend(range(int(a), int(b or a) + 1))
-    return out
 
 
 # ---- the record -----------------------------------------------------------------------------------------------
@@ -326,7 +320,7 @@ def _done_episodes(path: Path) -> set[tuple[int, int]]:
 
 def evaluate(plan: Plan, variant: str, minutes: float | None) -> bool:
     """A task at a time, into the committed results JSON, while the next task fits in `minutes`."""
-    states = _range(plan.init_states)
+    states = parse_range(plan.init_states)
     out = plan.results(variant)
     todo = [t for t in plan.tasks if any((t, i) not in _done_episodes(out) for i in states)]
     if not todo:
