@@ -33,7 +33,15 @@ RUN torch="$(grep '^torch==' constraints.txt)" \
     && rm -rf "$site/torch/include" "$site/torch/test" "$site/torch/share/cmake" \
     && find "$site/torch/bin" -mindepth 1 -maxdepth 1 ! -name torch_shm_manager -exec rm -rf {} +
 
-# 2. The torch-free client (wire contract + generated stubs), then the server. `.` without extras: the training
+# 2. The dependencies the two projects declare (their pyproject.toml files, no extras), in a layer of their own:
+#    a change to the sources reinstalls only the projects themselves, not grpcio, onnxruntime, opencv and the rest.
+COPY client/pyproject.toml ./client/pyproject.toml
+COPY pyproject.toml ./
+RUN python -c "import tomllib; deps = [d for f in ('client/pyproject.toml', 'pyproject.toml') for d in tomllib.load(open(f, 'rb'))['project']['dependencies'] if not d.startswith('atlasvla')]; print(chr(10).join(deps))" > /tmp/requirements.txt \
+    && pip install --index-url "$PIP_INDEX_URL" -c constraints.txt -r /tmp/requirements.txt \
+    && rm /tmp/requirements.txt
+
+# 3. The torch-free client (wire contract + generated stubs), then the server. `.` without extras: the training
 #    tools' dependencies (the [train] extra: h5py, tqdm, matplotlib) stay out of the image.
 COPY client/ ./client/
 COPY pyproject.toml README.md ./

@@ -70,42 +70,49 @@ def consolidate(bank: EgoBank, z_new: torch.Tensor, step: torch.Tensor, active: 
     dev = z_new.device
     n = bank.filled()  # [B]
     t_new = step.to(bank.time.dtype)
-
-    # -- path 1: room left -> write at position n
     pos = torch.arange(L, device=dev)[None, :]  # [1, L]
-    at = pos == n[:, None]  # [B, L]
-    app_e = torch.where(at[:, :, None, None], z_new[:, None], bank.entries)
-    app_t = torch.where(at, t_new[:, None], bank.time)
-    app_c = torch.where(at, torch.ones_like(bank.count), bank.count)
+    full = n >= L  # [B]
+    # each path is computed only when some episode takes it (the same values as computing both and selecting)
+    any_full, all_full = bool(full.any()), B > 0 and bool(full.all())
 
-    # -- path 2: full -> L+1 entries, merge the most similar adjacent pair
-    ext_e = torch.cat([bank.entries, z_new[:, None]], 1)  # [B, L+1, N, D]
-    ext_t = torch.cat([bank.time, t_new[:, None]], 1)  # [B, L+1]
-    ext_c = torch.cat([bank.count, torch.ones_like(bank.count[:, :1])], 1)  # [B, L+1]
-    unit = F.normalize(ext_e.flatten(2), dim=-1)  # [B, L+1, N*D]
-    sim = (unit[:, :-1] * unit[:, 1:]).sum(-1)  # [B, L] pair (j, j+1)
-    k = sim.detach().argmax(1)  # [B]
-    src = pos + (pos > k[:, None]).long()  # [B, L] source index
-    gat_e = ext_e.gather(1, src[:, :, None, None].expand(-1, -1, *ext_e.shape[2:]))
-    gat_t, gat_c = ext_t.gather(1, src), ext_c.gather(1, src)
-    ck, ck1 = ext_c.gather(1, k[:, None]), ext_c.gather(1, k[:, None] + 1)  # [B, 1]
-    ek = ext_e.gather(1, k[:, None, None, None].expand(-1, 1, *ext_e.shape[2:]))[:, 0]
-    ek1 = ext_e.gather(1, (k + 1)[:, None, None, None].expand(-1, 1, *ext_e.shape[2:]))[:, 0]
-    tk, tk1 = ext_t.gather(1, k[:, None]), ext_t.gather(1, k[:, None] + 1)
-    csum = ck + ck1
-    merged_e = (ck[:, :, None] * ek + ck1[:, :, None] * ek1) / csum[:, :, None]  # [B, N, D]
-    merged_t = (ck * tk + ck1 * tk1) / csum
-    is_k = pos == k[:, None]
-    full_e = torch.where(is_k[:, :, None, None], merged_e[:, None], gat_e)
-    full_t = torch.where(is_k, merged_t, gat_t)
-    full_c = torch.where(is_k, csum, gat_c)
+    if not all_full:  # -- path 1: room left -> write at position n
+        at = pos == n[:, None]  # [B, L]
+        app_e = torch.where(at[:, :, None, None], z_new[:, None], bank.entries)
+        app_t = torch.where(at, t_new[:, None], bank.time)
+        app_c = torch.where(at, torch.ones_like(bank.count), bank.count)
 
-    full = n >= L
-    if active is None:
-        active = torch.ones(B, dtype=torch.bool, device=dev)
-    e = torch.where(full[:, None, None, None], full_e, app_e)
-    t = torch.where(full[:, None], full_t, app_t)
-    c = torch.where(full[:, None], full_c, app_c)
+    if any_full:  # -- path 2: full -> L+1 entries, merge the most similar adjacent pair
+        ext_e = torch.cat([bank.entries, z_new[:, None]], 1)  # [B, L+1, N, D]
+        ext_t = torch.cat([bank.time, t_new[:, None]], 1)  # [B, L+1]
+        ext_c = torch.cat([bank.count, torch.ones_like(bank.count[:, :1])], 1)  # [B, L+1]
+        unit = F.normalize(ext_e.flatten(2), dim=-1)  # [B, L+1, N*D]
+        sim = (unit[:, :-1] * unit[:, 1:]).sum(-1)  # [B, L] pair (j, j+1)
+        k = sim.detach().argmax(1)  # [B]
+        src = pos + (pos > k[:, None]).long()  # [B, L] source index
+        gat_e = ext_e.gather(1, src[:, :, None, None].expand(-1, -1, *ext_e.shape[2:]))
+        gat_t, gat_c = ext_t.gather(1, src), ext_c.gather(1, src)
+        ck, ck1 = ext_c.gather(1, k[:, None]), ext_c.gather(1, k[:, None] + 1)  # [B, 1]
+        ek = ext_e.gather(1, k[:, None, None, None].expand(-1, 1, *ext_e.shape[2:]))[:, 0]
+        ek1 = ext_e.gather(1, (k + 1)[:, None, None, None].expand(-1, 1, *ext_e.shape[2:]))[:, 0]
+        tk, tk1 = ext_t.gather(1, k[:, None]), ext_t.gather(1, k[:, None] + 1)
+        csum = ck + ck1
+        merged_e = (ck[:, :, None] * ek + ck1[:, :, None] * ek1) / csum[:, :, None]  # [B, N, D]
+        merged_t = (ck * tk + ck1 * tk1) / csum
+        is_k = pos == k[:, None]
+        full_e = torch.where(is_k[:, :, None, None], merged_e[:, None], gat_e)
+        full_t = torch.where(is_k, merged_t, gat_t)
+        full_c = torch.where(is_k, csum, gat_c)
+
+    if not any_full:
+        e, t, c = app_e, app_t, app_c
+    elif all_full:
+        e, t, c = full_e, full_t, full_c
+    else:
+        e = torch.where(full[:, None, None, None], full_e, app_e)
+        t = torch.where(full[:, None], full_t, app_t)
+        c = torch.where(full[:, None], full_c, app_c)
+    if active is None or bool(active.all()):
+        return EgoBank(entries=e, time=t, count=c)
     a = active
     return EgoBank(
         entries=torch.where(a[:, None, None, None], e, bank.entries),

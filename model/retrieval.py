@@ -19,12 +19,20 @@ def compact(memory: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, to
     """Move valid entries to the front and cut to the longest episode's count:
     memory [B, M, D], valid [B, M] -> [B, M', D], [B, M'] with M' = max valid count.
     Exact for masked attention (masked keys contribute nothing), and a large saving while the
-    2048-slot world memory is only partly filled."""
+    2048-slot world memory is only partly filled. Rows are copied whole (index_select), not gathered
+    element by element; one episode needs no sort (its valid entries are all there is)."""
+    B, M, D = memory.shape
+    if B == 1:
+        rows = valid[0].nonzero()[:, 0]  # [M'] valid slots, in slot order
+        if rows.shape[0] == M:
+            return memory, valid
+        return memory.index_select(1, rows), valid.new_ones(1, rows.shape[0])
     n = int(valid.sum(1).max()) if valid.numel() else 0
-    if n == valid.shape[1]:
+    if n == M:
         return memory, valid
     order = torch.argsort((~valid).to(torch.int8), dim=1, stable=True)[:, :n]  # valid first, in slot order
-    return memory.gather(1, order[:, :, None].expand(-1, -1, memory.shape[2])), valid.gather(1, order)
+    rows = (order + torch.arange(B, device=order.device)[:, None] * M).flatten()  # [B * n] into [B * M]
+    return memory.reshape(B * M, D).index_select(0, rows).view(B, n, D), valid.gather(1, order)
 
 
 class MemoryRetrieval(nn.Module):

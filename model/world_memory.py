@@ -28,6 +28,7 @@ KEY_BITS = 16  # bits per voxel axis: +-32768 voxels (+-819 m at 0.025 m)
 KEY_OFFSET = 1 << (KEY_BITS - 1)
 KEY_MASK = (1 << (3 * KEY_BITS)) - 1
 BATCH_SHIFT = 3 * KEY_BITS  # combined key = (episode << 48) | voxel key
+_KEY_PLACES = torch.tensor([1 << (2 * KEY_BITS), 1 << KEY_BITS, 1], dtype=torch.long)  # i, j, k
 
 
 @dataclass
@@ -79,13 +80,12 @@ def empty_world_memory(
 
 def voxel_keys(points: torch.Tensor, voxel_size: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Voxel hashing: points [..., 3] metres -> (key int64 [...], in_range bool [...]).
-    key packs (i, j, k) = floor(p / voxel_size) into 3 x 16 bits."""
+    key packs (i, j, k) = floor(p / voxel_size) into 3 x 16 bits. A non-finite coordinate fails both range
+    comparisons, so it is out of range (its key is that of ijk 0)."""
     ijk = torch.floor(points / voxel_size)
-    finite = torch.isfinite(ijk).all(-1)
-    ijk = torch.where(torch.isfinite(ijk), ijk, torch.zeros_like(ijk))
-    in_range = finite & (ijk >= -KEY_OFFSET).all(-1) & (ijk < KEY_OFFSET).all(-1)
-    q = ijk.clamp(-KEY_OFFSET, KEY_OFFSET - 1).long() + KEY_OFFSET
-    key = (q[..., 0] << (2 * KEY_BITS)) | (q[..., 1] << KEY_BITS) | q[..., 2]
+    in_range = ((ijk >= -KEY_OFFSET) & (ijk < KEY_OFFSET)).all(-1)
+    q = ijk.nan_to_num(0.0, 0.0, 0.0).clamp_(-KEY_OFFSET, KEY_OFFSET - 1).long() + KEY_OFFSET  # [..., 3] in [0, 2^16)
+    key = (q * _KEY_PLACES.to(q.device)).sum(-1)  # the three fields do not overlap: the sum is their bitwise or
     return key, in_range
 
 
@@ -117,6 +117,7 @@ def update_world_memory(
     B, C = mem.key.shape
     P, D = feats.shape[1], feats.shape[2]
     dev = feats.device
+    all_active = active is None or bool(active.all())
     if active is None:
         active = torch.ones(B, dtype=torch.bool, device=dev)
     bidx = torch.arange(B, device=dev)
@@ -129,12 +130,13 @@ def update_world_memory(
     else:
         vkey, in_range = voxel_keys(points, voxel_size)
     w = torch.where(in_range & torch.isfinite(conf), conf, torch.zeros_like(conf)).clamp_min(0)
-    w = w * active[:, None].to(w.dtype)
+    if not all_active:
+        w = w * active[:, None].to(w.dtype)
     sel = (w > 0).flatten().nonzero()[:, 0]  # [S] tokens that observe
-    comb = ((bidx[:, None] << BATCH_SHIFT) | vkey).flatten()[sel]  # [S]
-    w_s = w.flatten()[sel]  # [S]
-    f_s = feats.reshape(B * P, D)[sel]  # [S, D]
-    p_s = points.reshape(B * P, 3)[sel]  # [S, 3]
+    comb = (vkey if B == 1 else (bidx[:, None] << BATCH_SHIFT) | vkey).flatten().index_select(0, sel)  # [S]
+    w_s = w.flatten().index_select(0, sel)  # [S]
+    f_s = feats.reshape(B * P, D).index_select(0, sel)  # [S, D]
+    p_s = points.reshape(B * P, 3).index_select(0, sel)  # [S, 3]
 
     # ---- within-frame aggregation: one entry per (episode, voxel) -------------------------
     uniq, inv = torch.unique(comb, return_inverse=True)  # [U], [S]
@@ -142,7 +144,6 @@ def update_world_memory(
     w_u = torch.zeros(U, dtype=w.dtype, device=dev).index_add(0, inv, w_s)  # w_t(v)  [U]
     f_u = torch.zeros(U, D, dtype=feats.dtype, device=dev).index_add(0, inv, w_s[:, None] * f_s) / w_u[:, None]
     p_u = torch.zeros(U, 3, dtype=points.dtype, device=dev).index_add(0, inv, w_s[:, None] * p_s) / w_u[:, None]
-    b_u = uniq >> BATCH_SHIFT  # episode of each voxel
 
     # ---- match against existing slots (sort + searchsorted) --------------------------------
     key_f = mem.key.flatten()  # [B*C]
@@ -150,11 +151,15 @@ def update_world_memory(
     # per-slot views of the per-episode tensors [B] -> [B*C] (expanded, not gathered)
     act_slot = active[:, None].expand(B, C).reshape(B * C)
     step_slot = step[:, None].expand(B, C).reshape(B * C)
-    comb_mem = torch.where(occ_f.view(B, C), (bidx[:, None] << BATCH_SHIFT) | mem.key.clamp_min(0), -1).flatten()
+    if B == 1:  # free slots hold -1, occupied ones their key (episode 0 adds no bits)
+        comb_mem = key_f.clamp_min(-1)
+    else:
+        comb_mem = torch.where(occ_f.view(B, C), (bidx[:, None] << BATCH_SHIFT) | mem.key.clamp_min(0), -1).flatten()
     sorted_mem, order = torch.sort(comb_mem)
     pos = torch.searchsorted(sorted_mem, uniq).clamp_max(B * C - 1)
-    found = sorted_mem[pos] == uniq  # [U]
-    hit = order[pos[found]]  # flat slot index [H]
+    found = sorted_mem.index_select(0, pos) == uniq  # [U]
+    old, new = found.nonzero()[:, 0], (~found).nonzero()[:, 0]  # [H] voxels already in a slot, [U - H] new ones
+    hit = order.index_select(0, pos.index_select(0, old))  # flat slot index [H]
 
     # ---- Eq. 4-5 for observed voxels; decay for all ----------------------------------------
     # one copy of the features and centroids, written in place below (the input memory stays as it was;
@@ -162,14 +167,18 @@ def update_world_memory(
     feat_f = mem.feat.reshape(B * C, D).clone()
     cen_f = mem.centroid.reshape(B * C, 3).clone()
     W_prev = mem.weight.flatten()  # W_{t-1}  [B*C]
-    lam = torch.where(active, decay, 1.0).to(W_prev.dtype)  # [B]: inactive episodes keep their weights
-    weight_f = (mem.weight * lam[:, None]).flatten()  # lambda W_{t-1}
-    Wh, wh = W_prev[hit], w_u[found]
+    if all_active:
+        weight_f = W_prev * decay  # lambda W_{t-1}
+    else:
+        lam = torch.where(active, decay, 1.0).to(W_prev.dtype)  # [B]: inactive episodes keep their weights
+        weight_f = (mem.weight * lam[:, None]).flatten()  # lambda W_{t-1}
+    Wh, wh = W_prev.index_select(0, hit), w_u.index_select(0, old)
     denom = (Wh + wh)[:, None]
-    feat_f.index_copy_(0, hit, (Wh[:, None] * feat_f[hit] + wh[:, None] * f_u[found]) / denom)
-    cen_f.index_copy_(0, hit, (Wh[:, None] * cen_f[hit] + wh[:, None] * p_u[found]) / denom)
+    feat_h, cen_h = feat_f.index_select(0, hit), cen_f.index_select(0, hit)  # [H, D], [H, 3]
+    feat_f.index_copy_(0, hit, (Wh[:, None] * feat_h + wh[:, None] * f_u.index_select(0, old)) / denom)
+    cen_f.index_copy_(0, hit, (Wh[:, None] * cen_h + wh[:, None] * p_u.index_select(0, old)) / denom)
     weight_f = weight_f.index_copy(0, hit, decay * Wh + wh)  # W_t = lambda W_{t-1} + w_t
-    last_f = mem.last_seen.flatten().index_copy(0, hit, step_slot[hit])
+    last_f = mem.last_seen.flatten().index_copy(0, hit, step_slot.index_select(0, hit))
     anch_f = mem.anchored.flatten()
 
     # ---- sliding window: forget slots not seen for `window` steps (never anchored) ----------
@@ -180,10 +189,9 @@ def update_world_memory(
     free_f = key_f < 0
 
     # ---- insert new voxels into free / evictable slots --------------------------------------
-    new = ~found
-    nb, nk = b_u[new], uniq[new] & KEY_MASK
-    nw, nf, np_ = w_u[new], f_u[new], p_u[new]
-    if nb.numel() > 0:
+    if new.numel() > 0:
+        nb, nk = (uniq.index_select(0, new) >> BATCH_SHIFT), uniq.index_select(0, new) & KEY_MASK  # episode, key
+        nw, nf, np_ = w_u.index_select(0, new), f_u.index_select(0, new), p_u.index_select(0, new)
         protected = (~free_f & (anch_f | (last_f == step_slot))) | ~act_slot
         # candidate order per episode: free first, then oldest last_seen, then lowest weight
         big = torch.iinfo(torch.long).max
@@ -193,21 +201,26 @@ def update_world_memory(
         cand = idx_w.gather(1, idx_l)  # [B, C] slot order
         n_avail = (~protected).view(B, C).sum(1)  # [B]
         # rank new voxels inside their episode by weight, heaviest first
-        o1 = torch.argsort(-nw.detach(), stable=True)
-        o2 = torch.argsort(nb[o1], stable=True)
-        o = o1[o2]
-        nb_s = nb[o]
-        first = torch.searchsorted(nb_s, nb_s)  # start of each episode group
-        rank = torch.arange(nb_s.numel(), device=dev) - first
-        keep = rank < n_avail[nb_s]
-        o, nb_s, rank = o[keep], nb_s[keep], rank[keep]
-        slot = nb_s * C + cand[nb_s, rank]  # flat slot index [N]
-        key_f = key_f.index_copy(0, slot, nk[o])
-        feat_f.index_copy_(0, slot, nf[o])
-        cen_f.index_copy_(0, slot, np_[o])
-        weight_f = weight_f.index_copy(0, slot, nw[o])
-        last_f = last_f.index_copy(0, slot, step[nb_s])
-        anch_f = anch_f.index_copy(0, slot, step[nb_s] == 0)
+        o = torch.argsort(-nw.detach(), stable=True)
+        if B == 1:  # one episode: the heaviest n_avail new voxels take its first candidate slots
+            o = o[: int(n_avail[0])]
+            nb_s = nb.index_select(0, o)
+            slot = cand[0, : o.shape[0]]  # flat slot index [N]
+        else:
+            o = o.index_select(0, torch.argsort(nb.index_select(0, o), stable=True))
+            nb_s = nb.index_select(0, o)
+            first = torch.searchsorted(nb_s, nb_s)  # start of each episode group
+            rank = torch.arange(nb_s.numel(), device=dev) - first
+            keep = (rank < n_avail.index_select(0, nb_s)).nonzero()[:, 0]
+            o, nb_s, rank = o.index_select(0, keep), nb_s.index_select(0, keep), rank.index_select(0, keep)
+            slot = nb_s * C + cand[nb_s, rank]  # flat slot index [N]
+        step_n = step.index_select(0, nb_s)
+        key_f = key_f.index_copy(0, slot, nk.index_select(0, o))
+        feat_f.index_copy_(0, slot, nf.index_select(0, o))
+        cen_f.index_copy_(0, slot, np_.index_select(0, o))
+        weight_f = weight_f.index_copy(0, slot, nw.index_select(0, o))
+        last_f = last_f.index_copy(0, slot, step_n)
+        anch_f = anch_f.index_copy(0, slot, step_n == 0)
 
     return WorldMemory(
         key=key_f.view(B, C),

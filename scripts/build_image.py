@@ -9,7 +9,9 @@
    and ``.``, no extras) are downloaded with this host's pip into ``$ATLASVLA_CACHE_DIR/wheels`` (default
    ``/var/cache/atlasvla``, else ``~/.cache/atlasvla``); skipped while the requirements are unchanged.
 3. They are served as a PEP 503 index on 127.0.0.1 (see ``serve_index`` for the port) for the duration of
-   ``docker build --network host --build-arg TORCH_INDEX_URL=... --build-arg PIP_INDEX_URL=...``.
+   ``docker build --network host --build-arg TORCH_INDEX_URL=... --build-arg PIP_INDEX_URL=...``: first the build
+   stage alone, tagged ``TAG:build`` (``NAME:T-build`` for a tag ``NAME:T``) so that its cached layers survive
+   ``docker image prune``, then the image.
 
 Prints the build time and the image size. Needs a running dockerd; ``DOCKER_BUILDKIT=0`` (the classic builder) is
 used unless the environment sets it, since the buildx plugin may be missing.
@@ -129,6 +131,12 @@ def serve_index(index: Path) -> tuple[http.server.ThreadingHTTPServer, str]:
     return httpd, f"http://127.0.0.1:{httpd.server_address[1]}/simple"
 
 
+def build_stage_tag(tag: str) -> str:
+    """The build stage's tag beside the image's: atlasvla-server -> atlasvla-server:build, NAME:T -> NAME:T-build."""
+    name = tag.rsplit("/", 1)[-1]
+    return f"{tag}-build" if ":" in name else f"{tag}:build"
+
+
 def image_size_bytes(tag: str) -> int:
     out = subprocess.run(["docker", "image", "inspect", "-f", "{{.Size}}", tag], check=True, capture_output=True)
     return int(out.stdout.decode().strip())
@@ -157,13 +165,15 @@ def main(argv: list[str] | None = None) -> int:
     env = dict(os.environ)
     env.setdefault("DOCKER_BUILDKIT", "0")
     cmd = ["docker", "build", "--network", "host", "--build-arg", f"BASE_IMAGE={base}"]
-    cmd += ["--build-arg", f"TORCH_INDEX_URL={url}", "--build-arg", f"PIP_INDEX_URL={url}", "-t", args.tag]
+    cmd += ["--build-arg", f"TORCH_INDEX_URL={url}", "--build-arg", f"PIP_INDEX_URL={url}"]
     if args.no_cache:
         cmd.append("--no-cache")
-    cmd.append(str(ROOT))
     t1 = time.monotonic()
     try:
-        subprocess.run(cmd, check=True, env=env)
+        # the build stage under a tag of its own first, so that `docker image prune` keeps its layers (torch, the
+        # dependencies) as the next build's cache; the image itself then reuses them
+        subprocess.run([*cmd, "--target", "build", "-t", build_stage_tag(args.tag), str(ROOT)], check=True, env=env)
+        subprocess.run([*cmd, "-t", args.tag, str(ROOT)], check=True, env=env)
     finally:
         httpd.shutdown()
         httpd.server_close()

@@ -259,9 +259,11 @@ class Batcher:
         return w
 
     # -- submission ------------------------------------------------------------------------------
-    async def step(self, state: PolicyState, obs: Observation, key: str, sample: bool = True) -> InferenceResult:
-        """Step episode ``key`` (state of batch 1) with ``obs``; ``sample=False`` updates the memories only
-        and returns no actions."""
+    def submit(
+        self, state: PolicyState, obs: Observation, key: str, sample: bool = True
+    ) -> asyncio.Future[InferenceResult]:
+        """Queue a step of episode ``key`` (state of batch 1) with ``obs``: the future of its result, set on the
+        running loop. ``sample=False`` updates the memories only and returns no actions."""
         if self._stopped:
             raise BatcherStopped("inference worker stopped")
         loop = asyncio.get_running_loop()
@@ -269,7 +271,11 @@ class Batcher:
         with self._lock:
             w = self._route(key)
         w.q.put(_StepItem(state, obs, key, sample, loop, fut))
-        return await fut
+        return fut
+
+    async def step(self, state: PolicyState, obs: Observation, key: str, sample: bool = True) -> InferenceResult:
+        """`submit`, awaited."""
+        return await self.submit(state, obs, key, sample)
 
     async def call(self, fn: Callable[[AtlasPolicy], _T]) -> _T:
         """Run ``fn(policy)`` on the worker thread (between batches) and return its result."""

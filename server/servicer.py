@@ -239,7 +239,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
     @unary_rpc
     async def Step(self, request: policy_pb2.StepRequest, context: grpc.aio.ServicerContext) -> policy_pb2.StepResponse:
         t_recv = time.perf_counter()
-        return await self._step_shielded(request, self.identity(context), t_recv)
+        return await self._step(request, self.identity(context), t_recv)
 
     async def StreamSteps(
         self, request_iterator: AsyncIterator[policy_pb2.StepRequest], context: grpc.aio.ServicerContext
@@ -264,7 +264,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                     return
                 t_recv = time.perf_counter()
                 try:
-                    response = await self._step_shielded(request, identity, t_recv)
+                    response = await self._step(request, identity, t_recv)
                 except Exception as exc:
                     await self._fail(context, exc, "StreamSteps", request.episode_id)
                 await context.write(response)
@@ -333,19 +333,86 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         )
 
     # -- stepping ---------------------------------------------------------------------------------
-    async def _step_shielded(
-        self, request: policy_pb2.StepRequest, identity: str, t_recv: float
-    ) -> policy_pb2.StepResponse:
-        """Run the step in its own task: a cancelled call (client gone) still commits the step, so the
-        episode stays consistent and a retry of the same step_index gets the stored answer."""
-        task = asyncio.ensure_future(self._step(request, identity, t_recv))
+    async def _step(self, req: policy_pb2.StepRequest, identity: str, t_recv: float) -> policy_pb2.StepResponse:
+        """One step of an episode, under its lock. A call cancelled while the model runs (the client went away)
+        still commits the step: the batcher's future is shielded and a background task commits it and only then
+        frees the episode, so that a retry of the same step_index gets the stored answer."""
+        model = self._ready()
+        ep = self.store.get(req.episode_id, identity)
+        ep.busy += 1
         try:
-            return await asyncio.shield(task)
-        except asyncio.CancelledError:
-            if not task.done():
+            await ep.lock.acquire()
+        except BaseException:
+            self._leave(ep, locked=False)
+            raise
+        handed_off = False
+        try:
+            if ep.closed:  # ended (or reaped) while this call waited for the episode
+                raise ServiceError(grpc.StatusCode.NOT_FOUND, f"episode {ep.episode_id} has ended")
+            idx = int(req.step_index)
+            if idx == ep.next_step - 1 and ep.last_response is not None:
+                self.metrics.replays.inc()
+                replay = policy_pb2.StepResponse()
+                replay.CopyFrom(ep.last_response)
+                replay.replayed = True
+                return replay
+            if idx != ep.next_step:
+                if ep.next_step == 0:
+                    hint = "the first step_index must be 0"
+                else:
+                    hint = f"expected {ep.next_step} (or {ep.next_step - 1} to replay the last response)"
+                if ep.resumed_at is not None and idx > ep.next_step:
+                    hint += (
+                        f"; the server restarted and resumed this episode from its snapshot at step_index "
+                        f"{ep.resumed_at}: re-send the steps from {ep.next_step}"
+                    )
+                raise ServiceError(
+                    grpc.StatusCode.FAILED_PRECONDITION,
+                    f"step_index {idx} is out of order for episode {ep.episode_id}: {hint}",
+                )
+            check_message_size(req, self.settings.max_message_bytes)
+            with self.batcher.expecting(ep.episode_id):
+                obs = validate_step(req, ep.spec)
+            t_valid = time.perf_counter()
+            fut = self.batcher.submit(ep.state, obs, key=ep.episode_id, sample=not req.memory_only)
+            try:
+                res = await asyncio.shield(fut)
+            except asyncio.CancelledError:
+                handed_off = True
+                task = asyncio.ensure_future(self._commit_orphan(fut, model, ep, idx, t_recv, t_valid))
                 self._orphans.add(task)
                 task.add_done_callback(self._orphan_done)
-            raise
+                raise
+            resp = self._response(model, ep, idx, res, t_recv, t_valid)
+            self._commit(ep, idx, res, resp, t_recv, t_valid)
+            return resp
+        finally:
+            if not handed_off:
+                self._leave(ep, locked=True)
+
+    async def _commit_orphan(
+        self,
+        fut: asyncio.Future[InferenceResult],
+        model: ServedModel,
+        ep: LiveEpisode,
+        idx: int,
+        t_recv: float,
+        t_valid: float,
+    ) -> policy_pb2.StepResponse:
+        """The rest of a step whose call was cancelled: commit it when the model is done, then free the episode."""
+        try:
+            res = await fut
+            resp = self._response(model, ep, idx, res, t_recv, t_valid)
+            self._commit(ep, idx, res, resp, t_recv, t_valid)
+            return resp
+        finally:
+            self._leave(ep, locked=True)
+
+    def _leave(self, ep: LiveEpisode, locked: bool) -> None:
+        if locked:
+            ep.lock.release()
+        ep.busy -= 1
+        ep.last_seen = self.store.clock()
 
     def _orphan_done(self, task: asyncio.Task[policy_pb2.StepResponse]) -> None:
         self._orphans.discard(task)
@@ -354,47 +421,6 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         exc = task.exception()
         if exc is not None and not isinstance(exc, ServiceError):
             log.error("step of a disconnected caller failed", exc_info=exc)
-
-    async def _step(self, req: policy_pb2.StepRequest, identity: str, t_recv: float) -> policy_pb2.StepResponse:
-        model = self._ready()
-        ep = self.store.get(req.episode_id, identity)
-        ep.busy += 1
-        try:
-            async with ep.lock:
-                if ep.closed:  # ended (or reaped) while this call waited for the episode
-                    raise ServiceError(grpc.StatusCode.NOT_FOUND, f"episode {ep.episode_id} has ended")
-                idx = int(req.step_index)
-                if idx == ep.next_step - 1 and ep.last_response is not None:
-                    self.metrics.replays.inc()
-                    replay = policy_pb2.StepResponse()
-                    replay.CopyFrom(ep.last_response)
-                    replay.replayed = True
-                    return replay
-                if idx != ep.next_step:
-                    if ep.next_step == 0:
-                        hint = "the first step_index must be 0"
-                    else:
-                        hint = f"expected {ep.next_step} (or {ep.next_step - 1} to replay the last response)"
-                    if ep.resumed_at is not None and idx > ep.next_step:
-                        hint += (
-                            f"; the server restarted and resumed this episode from its snapshot at step_index "
-                            f"{ep.resumed_at}: re-send the steps from {ep.next_step}"
-                        )
-                    raise ServiceError(
-                        grpc.StatusCode.FAILED_PRECONDITION,
-                        f"step_index {idx} is out of order for episode {ep.episode_id}: {hint}",
-                    )
-                check_message_size(req, self.settings.max_message_bytes)
-                with self.batcher.expecting(ep.episode_id):
-                    obs = validate_step(req, ep.spec)
-                t_valid = time.perf_counter()
-                res = await self.batcher.step(ep.state, obs, key=ep.episode_id, sample=not req.memory_only)
-                resp = self._response(model, ep, idx, res, t_recv, t_valid)
-                self._commit(ep, idx, res, resp, t_recv, t_valid)
-                return resp
-        finally:
-            ep.busy -= 1
-            ep.last_seen = self.store.clock()
 
     def _commit(
         self,

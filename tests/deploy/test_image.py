@@ -114,6 +114,21 @@ def test_runs_as_non_root_without_training_extras(container: Container) -> None:
     assert written.returncode != 0 and "Read-only file system" in written.stderr, written
 
 
+def test_the_build_stage_keeps_a_tag_and_was_built_without_virtual_environments_or_staged_weights(
+    docker: str, image: str
+) -> None:
+    """A tagged build stage keeps torch's and the dependencies' layers through `docker image prune` (the next
+    build's cache); .dockerignore keeps the venvs (GBs) and the staged LIBERO run's weights out of the context."""
+    stage = f"{image}-build"
+    assert _docker(docker, "image", "inspect", stage, check=False).returncode == 0, f"no build stage tag {stage}"
+    listing = _docker(
+        docker, "run", "--rm", "--network", "host", "--entrypoint", "ls", stage, "-a", "/src", "/src/training/recipes"
+    )
+    names = set(listing.stdout.split())
+    assert {"model", "server", "client", "recipes"} <= names, listing.stdout
+    assert not {n for n in names if n.startswith(".venv") or n.endswith("-stages")}, listing.stdout
+
+
 def test_client_episode_and_metrics(container: Container) -> None:
     from atlasvla_client import PolicyClient
 

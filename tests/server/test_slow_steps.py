@@ -175,6 +175,10 @@ def test_a_client_deadline_shorter_than_a_step_names_timeout_s_and_how_to_raise_
             ep = client.start_episode("put the red cube in the bowl", intrinsics, np.eye(4))
             with pytest.raises(PolicyError) as unary:
                 client.step(ep.episode_id, 0, frame(5, 0), ee_pose=ee_pose(0), gripper=0.0)
+            # the timed-out step ran to the end and was committed: its retry waits for it and gets its answer
+            with PolicyClient(srv.target, timeout_s=120, retries=0) as patient:
+                again = patient.step(ep.episode_id, 0, frame(5, 0), ee_pose=ee_pose(0), gripper=0.0)
+            assert again.replayed and again.step_index == 0 and len(again.actions) == 16
             with client.stream(ep.episode_id) as stream, pytest.raises(PolicyError) as streamed:
                 stream.step(1, frame(5, 1), ee_pose=ee_pose(1), gripper=0.0)
         assert client_cli(["smoke", "--target", srv.target, "--timeout", "0.4", "--steps", "1", "--retries", "0"]) == 1
