@@ -75,7 +75,7 @@ class Plan:
             work=work.resolve(),
             outputs=outputs,
             record=Path(e.get("RECORD", str(outputs / STAGE_DIR / "stages.json"))),
-            scratch_steps=2 if smoke else int(e.get("SCRATCH_STEPS", 300)),
+            scratch_steps=2 if smoke else int(e.get("SCRATCH_STEPS", 600)),
             expert_steps=2 if smoke else int(e.get("EXPERT_STEPS", 4000)),
             workers=int(e.get("WORKERS", 1)),
             nproc=int(e.get("NPROC", 2)),

@@ -23,7 +23,7 @@ def _env():
     return env
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=52)
 def test_every_layout_trains_and_is_timed_against_the_first(tmp_path):
     data = tmp_path / "data"
     write_synthetic_dataset(data, 4, T=6)

@@ -19,7 +19,7 @@ from tests.tooling import free_port, missing
 
 from .conftest import ROOT, health_status, run_episode, wait_for
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
+pytestmark = [pytest.mark.slow(seconds=145), pytest.mark.timeout(1200)]
 
 TAG = "atlasvla-server:test"
 LOCAL_BASE = "atlasvla-base:bookworm-py311"
@@ -125,7 +125,7 @@ def test_the_build_stage_keeps_a_tag_and_was_built_without_virtual_environments_
         docker, "run", "--rm", "--network", "host", "--entrypoint", "ls", stage, "-a", "/src", "/src/training/recipes"
     )
     names = set(listing.stdout.split())
-    assert {"model", "server", "client", "recipes"} <= names, listing.stdout
+    assert {"model", "server", "client", "training", "libero-object.sh"} <= names, listing.stdout
     assert not {n for n in names if n.startswith(".venv") or n.endswith("-stages")}, listing.stdout
 
 

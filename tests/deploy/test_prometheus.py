@@ -21,7 +21,7 @@ from tests.tooling import free_port
 
 from .conftest import DEPLOY, ServeProcess, run_episode, wait_for
 
-pytestmark = [pytest.mark.slow, pytest.mark.timeout(600)]
+pytestmark = [pytest.mark.slow(seconds=39), pytest.mark.timeout(600)]
 
 DASHBOARD = DEPLOY / "grafana" / "dashboards" / "atlasvla.json"
 RULES = DEPLOY / "prometheus" / "alerts.yml"

@@ -22,7 +22,7 @@ def server():
     srv.stop()
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=29)
 def test_a_short_libero_object_episode_runs_through_the_service_and_resumes(run_libero, server, tmp_path: Path):
     out = tmp_path / "results.json"
     videos = tmp_path / "videos"

@@ -16,7 +16,7 @@ import pytest
 from atlasvla.training import dataset
 from tests.libero.conftest import ROOT, libero_env
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(seconds=31)
 
 #: Writes OUT/official.hdf5 (two demos of LIBERO-Object task 0) and OUT/truth.json with the raw simulator's
 #: intrinsics (robosuite's camera_utils) and robot base pose. Runs in the LIBERO venv. Like LIBERO's

@@ -13,7 +13,7 @@ import pytest
 
 from tests.libero.conftest import MOTION, ROOT, libero_env
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(seconds=34)
 
 
 def _lift(obs: Dict[str, np.ndarray], rows: np.ndarray, cols: np.ndarray, T_cam: np.ndarray) -> np.ndarray:

@@ -18,7 +18,7 @@ import pytest
 
 from .conftest import ROOT, libero_env
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(seconds=120)
 
 
 def _recipe(work: Path, stage: str, env: dict[str, str]) -> subprocess.CompletedProcess[str]:
@@ -96,7 +96,7 @@ def test_the_staged_run_names_its_stages_and_outputs_per_variant(tmp_path: Path)
     assert plan.stage_names() == [
         "collect", "train-full", "expert-full", "eval-full", "train-noworld", "expert-noworld", "eval-noworld"
     ]  # fmt: skip
-    assert (plan.scratch_steps, plan.expert_steps, plan.tasks, plan.per_task) == (300, 4000, list(range(10)), 50)
+    assert (plan.scratch_steps, plan.expert_steps, plan.tasks, plan.per_task) == (600, 4000, list(range(10)), 50)
     stages = tmp_path / "repo/training/recipes/libero-object-stages"
     assert (
         plan.scratch_commit("noworld") == stages / "noworld-scratch" and plan.shipped("noworld") == stages / "noworld"

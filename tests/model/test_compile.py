@@ -9,7 +9,7 @@ from atlasvla.model.policy import AtlasPolicy
 
 from .conftest import make_obs, make_spec
 
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(seconds=33)
 
 
 def _chunks(policy, steps=3):

@@ -22,6 +22,8 @@ from atlasvla.model.policy import DEFAULT_CHECKPOINT, AtlasPolicy
 
 from .conftest import make_obs, make_spec
 
+pytestmark = pytest.mark.slow(seconds=105)  # its measured seconds: tests/conftest.py starts the longest files first
+
 
 @pytest.fixture(scope="module")
 def policy():

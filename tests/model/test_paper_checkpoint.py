@@ -19,7 +19,7 @@ from atlasvla.model.safetensors_io import read_header, read_tensors
 from .conftest import make_obs, make_spec
 
 SIZES = dict(dino_blocks=2, siglip_blocks=2, llm_layers=1, vocab=32064)
-pytestmark = pytest.mark.slow
+pytestmark = pytest.mark.slow(seconds=103)
 
 
 @pytest.fixture(scope="module")
@@ -104,9 +104,13 @@ def test_a_saved_paper_checkpoint_is_sharded_and_loads_alone_with_the_same_actio
         small = export_checkpoint(ckpt, tmp_path / "shipped", shard_bytes=400_000_000)  # bfloat16, in shards
         shards = sorted(small.glob("model-*.safetensors"))
         assert len(shards) >= 3 and all(p.stat().st_size <= 400_000_000 + 1_000_000 for p in shards)
-        shipped = AtlasPolicy.from_checkpoint(small, precision="bfloat16")
-        s = shipped.model.state_dict()
-        assert all(torch.equal(a[k], s[k]) for k in a)  # already in the served dtypes: exported unchanged
+        seen = set()  # already in the served dtypes: exported unchanged, tensor by tensor (read from the shards)
+        for shard in shards:
+            header = read_header(shard)
+            for name, t in read_tensors(header, {k: None for k in header.entries}):
+                assert t.dtype == a[name].dtype and torch.equal(t, a[name]), name
+                seen.add(name)
+        assert seen == set(a)
     finally:
         shutil.move(str(moved), release)
 

@@ -16,6 +16,8 @@ from atlasvla_client._proto import policy_pb2 as pb
 
 from .server_helpers import actions_of, make_settings, run_stream, stub_for
 
+pytestmark = pytest.mark.slow(seconds=48)  # its measured seconds: tests/conftest.py starts the longest files first
+
 pytest.importorskip("onnxruntime")
 
 TINY = dict(preset="tiny", seed=0, metrics_port=-1)

@@ -13,6 +13,8 @@ torch = pytest.importorskip("torch")
 from atlasvla.model.policy import AtlasPolicy  # noqa: E402
 from atlasvla.training.evaluate import wilson_interval  # noqa: E402
 
+pytestmark = pytest.mark.slow(seconds=63)  # its measured seconds: tests/conftest.py starts the longest files first
+
 
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):

@@ -22,7 +22,7 @@ def _meta(folder: Path) -> dict:
     return json.loads((folder / "meta.json").read_text())
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=84)
 def test_the_recipe_runs_every_stage_and_exports_a_loadable_checkpoint(tmp_path):
     pytest.importorskip("pybullet")
     pytest.importorskip("h5py")

@@ -12,6 +12,8 @@ from atlasvla.model.policy import AtlasPolicy
 
 from .test_training import write_synthetic_dataset
 
+pytestmark = pytest.mark.slow(seconds=54)  # its measured seconds: tests/conftest.py starts the longest files first
+
 TINY = ["--set", "image_size=64", "--set", "world_capacity=256", "--set", "ego_len=4"]
 
 

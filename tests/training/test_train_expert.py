@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from atlasvla.model.checkpoint import save_checkpoint
@@ -18,6 +19,8 @@ from atlasvla.training.clips import prepare_episode
 from atlasvla.training.train_expert import cache_conditions, expert_loss, expert_parameters
 
 from .test_training import synthetic_episode, write_synthetic_dataset
+
+pytestmark = pytest.mark.slow(seconds=40)  # its measured seconds: tests/conftest.py starts the longest files first
 
 
 def _small():

@@ -92,7 +92,7 @@ def test_recorded_chunks_are_the_training_targets_in_place_of_the_next_actions()
     assert short.shape == (6, 5, 7) and np.all(short[:, 3:, :6] == 0) and np.all(short[:, 3:, 6] == plan[:, 2:3, 6])
 
 
-@pytest.mark.slow
+@pytest.mark.slow(seconds=32)
 def test_overfitting_a_tiny_sequence_drives_the_loss_down_and_every_path_learns():
     torch.manual_seed(0)
     cfg = get_preset("tiny", image_size=64, ego_len=4, world_capacity=256)  # clip of 12 > L = 4: the bank consolidates

@@ -11,8 +11,8 @@
 # with NPROC=2, THREADS=1, WORKERS=2 on 2 cores of this project's AMD EPYC (same section): collection 9.75
 # demonstrations a minute, from scratch 18.3 s a step over LIBERO's ~105-step demonstrations, caching ~80 steps/s,
 # the expert 0.55 s a step, evaluation ~25 s per failing 280-step episode per worker. So ~51 min of collection,
-# then per variant ~2.3 h of training and at most ~1.7 h per 500-episode evaluation (less when episodes succeed
-# early): ~9 h for both variants.
+# then per variant ~3.9 h of training and at most ~1.7 h per 500-episode evaluation (less when episodes succeed
+# early): ~12 h for both variants.
 #
 #   training/recipes/libero-object.sh [WORK_DIR [STAGE [--minutes M]]]      WORK_DIR default: ./libero-object-run
 #
@@ -24,7 +24,7 @@
 # (nohup ... &). Needs the main venv (`make setup`) and the LIBERO venv (`make libero-venv`).
 #
 # Environment:
-#   SCRATCH_STEPS  optimizer steps of `atlasvla train` from scratch, per variant (default 300)
+#   SCRATCH_STEPS  optimizer steps of `atlasvla train` from scratch, per variant (default 600: 480 episode passes a task)
 #   EXPERT_STEPS   optimizer steps of `atlasvla train-expert` after it, per variant (default 4000)
 #   WORKERS    simulator processes for collection and evaluation (default 1)
 #   NPROC      torchrun processes of `atlasvla train` (default 2; must divide 8, each draws 8 / NPROC episodes)
