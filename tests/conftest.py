@@ -29,3 +29,29 @@ def pytest_collection_modifyitems(session, config, items):
             seconds[item.path] = max(seconds.get(item.path, 0.0), float(mark.kwargs.get("seconds", 0.0)))
     # stable: the files stay whole and in order among equals
     items.sort(key=lambda item: (item.path not in seconds, -seconds.get(item.path, 0.0)))
+
+
+@pytest.fixture
+def make_env():
+    """Factory: ``make_env(task, **kwargs)`` -> PandaTabletopEnv (real pybullet), closed at teardown."""
+    pytest.importorskip("pybullet")
+    from atlasvla_client.envs.pybullet.env import PandaTabletopEnv
+
+    envs = []
+
+    def factory(task="pick-place", **kwargs):
+        env = PandaTabletopEnv(task, **kwargs)
+        envs.append(env)
+        return env
+
+    yield factory
+    for env in envs:
+        env.close()
+
+
+@pytest.fixture(scope="session")
+def fixture_writer():
+    """benchmarks/openvla_fixture.py as a module: the random-weight OpenVLA-7B folder writer (release layout)."""
+    from tests.tooling import openvla_fixture_writer
+
+    return openvla_fixture_writer()
