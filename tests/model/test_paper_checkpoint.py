@@ -89,13 +89,14 @@ def test_a_saved_paper_checkpoint_is_sharded_and_loads_alone_with_the_same_actio
     total = sum(x.nbytes for n in names for x in read_header(ckpt / n).entries.values())
     assert total == policy.weight_bytes  # every tensor, stored as served
 
+    want = _steps(policy)  # before the move: `policy` reads its tokenizer from the OpenVLA folder
     moved = tmp_path / "elsewhere"
     shutil.move(str(release), moved)  # the checkpoint must not need the OpenVLA folder
     try:
         again = AtlasPolicy.from_checkpoint(ckpt, precision="bfloat16")
         a, b = policy.model.state_dict(), again.model.state_dict()
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) and a[k].dtype == b[k].dtype for k in a)
-        for x, y in zip(_steps(policy), _steps(again)):
+        for x, y in zip(want, _steps(again)):
             np.testing.assert_array_equal(x.actions, y.actions)
         cfg, _ = read_config(ckpt)
         assert cfg.openvla_weights == str(ckpt / RECORD_DIR)
