@@ -111,7 +111,7 @@ def consolidate(bank: EgoBank, z_new: torch.Tensor, step: torch.Tensor, active: 
         e = torch.where(full[:, None, None, None], full_e, app_e)
         t = torch.where(full[:, None], full_t, app_t)
         c = torch.where(full[:, None], full_c, app_c)
-    if active is None or bool(active.all()):
+    if active is None:
         return EgoBank(entries=e, time=t, count=c)
     a = active
     return EgoBank(

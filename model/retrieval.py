@@ -20,13 +20,8 @@ def compact(memory: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, to
     memory [B, M, D], valid [B, M] -> [B, M', D], [B, M'] with M' = max valid count.
     Exact for masked attention (masked keys contribute nothing), and a large saving while the
     2048-slot world memory is only partly filled. Rows are copied whole (index_select), not gathered
-    element by element; one episode needs no sort (its valid entries are all there is)."""
+    element by element."""
     B, M, D = memory.shape
-    if B == 1:
-        rows = valid[0].nonzero()[:, 0]  # [M'] valid slots, in slot order
-        if rows.shape[0] == M:
-            return memory, valid
-        return memory.index_select(1, rows), valid.new_ones(1, rows.shape[0])
     n = int(valid.sum(1).max()) if valid.numel() else 0
     if n == M:
         return memory, valid

@@ -117,7 +117,6 @@ def update_world_memory(
     B, C = mem.key.shape
     P, D = feats.shape[1], feats.shape[2]
     dev = feats.device
-    all_active = active is None or bool(active.all())
     if active is None:
         active = torch.ones(B, dtype=torch.bool, device=dev)
     bidx = torch.arange(B, device=dev)
@@ -130,10 +129,9 @@ def update_world_memory(
     else:
         vkey, in_range = voxel_keys(points, voxel_size)
     w = torch.where(in_range & torch.isfinite(conf), conf, torch.zeros_like(conf)).clamp_min(0)
-    if not all_active:
-        w = w * active[:, None].to(w.dtype)
+    w = w * active[:, None].to(w.dtype)
     sel = (w > 0).flatten().nonzero()[:, 0]  # [S] tokens that observe
-    comb = (vkey if B == 1 else (bidx[:, None] << BATCH_SHIFT) | vkey).flatten().index_select(0, sel)  # [S]
+    comb = ((bidx[:, None] << BATCH_SHIFT) | vkey).flatten().index_select(0, sel)  # [S]
     w_s = w.flatten().index_select(0, sel)  # [S]
     f_s = feats.reshape(B * P, D).index_select(0, sel)  # [S, D]
     p_s = points.reshape(B * P, 3).index_select(0, sel)  # [S, 3]
@@ -151,10 +149,7 @@ def update_world_memory(
     # per-slot views of the per-episode tensors [B] -> [B*C] (expanded, not gathered)
     act_slot = active[:, None].expand(B, C).reshape(B * C)
     step_slot = step[:, None].expand(B, C).reshape(B * C)
-    if B == 1:  # free slots hold -1, occupied ones their key (episode 0 adds no bits)
-        comb_mem = key_f.clamp_min(-1)
-    else:
-        comb_mem = torch.where(occ_f.view(B, C), (bidx[:, None] << BATCH_SHIFT) | mem.key.clamp_min(0), -1).flatten()
+    comb_mem = torch.where(occ_f.view(B, C), (bidx[:, None] << BATCH_SHIFT) | mem.key.clamp_min(0), -1).flatten()
     sorted_mem, order = torch.sort(comb_mem)
     pos = torch.searchsorted(sorted_mem, uniq).clamp_max(B * C - 1)
     found = sorted_mem.index_select(0, pos) == uniq  # [U]
@@ -167,11 +162,8 @@ def update_world_memory(
     feat_f = mem.feat.reshape(B * C, D).clone()
     cen_f = mem.centroid.reshape(B * C, 3).clone()
     W_prev = mem.weight.flatten()  # W_{t-1}  [B*C]
-    if all_active:
-        weight_f = W_prev * decay  # lambda W_{t-1}
-    else:
-        lam = torch.where(active, decay, 1.0).to(W_prev.dtype)  # [B]: inactive episodes keep their weights
-        weight_f = (mem.weight * lam[:, None]).flatten()  # lambda W_{t-1}
+    lam = torch.where(active, decay, 1.0).to(W_prev.dtype)  # [B]: inactive episodes keep their weights
+    weight_f = (mem.weight * lam[:, None]).flatten()  # lambda W_{t-1}
     Wh, wh = W_prev.index_select(0, hit), w_u.index_select(0, old)
     denom = (Wh + wh)[:, None]
     feat_h, cen_h = feat_f.index_select(0, hit), cen_f.index_select(0, hit)  # [H, D], [H, 3]
@@ -202,18 +194,13 @@ def update_world_memory(
         n_avail = (~protected).view(B, C).sum(1)  # [B]
         # rank new voxels inside their episode by weight, heaviest first
         o = torch.argsort(-nw.detach(), stable=True)
-        if B == 1:  # one episode: the heaviest n_avail new voxels take its first candidate slots
-            o = o[: int(n_avail[0])]
-            nb_s = nb.index_select(0, o)
-            slot = cand[0, : o.shape[0]]  # flat slot index [N]
-        else:
-            o = o.index_select(0, torch.argsort(nb.index_select(0, o), stable=True))
-            nb_s = nb.index_select(0, o)
-            first = torch.searchsorted(nb_s, nb_s)  # start of each episode group
-            rank = torch.arange(nb_s.numel(), device=dev) - first
-            keep = (rank < n_avail.index_select(0, nb_s)).nonzero()[:, 0]
-            o, nb_s, rank = o.index_select(0, keep), nb_s.index_select(0, keep), rank.index_select(0, keep)
-            slot = nb_s * C + cand[nb_s, rank]  # flat slot index [N]
+        o = o.index_select(0, torch.argsort(nb.index_select(0, o), stable=True))
+        nb_s = nb.index_select(0, o)
+        first = torch.searchsorted(nb_s, nb_s)  # start of each episode group
+        rank = torch.arange(nb_s.numel(), device=dev) - first
+        keep = (rank < n_avail.index_select(0, nb_s)).nonzero()[:, 0]
+        o, nb_s, rank = o.index_select(0, keep), nb_s.index_select(0, keep), rank.index_select(0, keep)
+        slot = nb_s * C + cand[nb_s, rank]  # flat slot index [N]
         step_n = step.index_select(0, nb_s)
         key_f = key_f.index_copy(0, slot, nk.index_select(0, o))
         feat_f.index_copy_(0, slot, nf.index_select(0, o))

@@ -383,9 +383,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
                 self._orphans.add(task)
                 task.add_done_callback(self._orphan_done)
                 raise
-            resp = self._response(model, ep, idx, res, t_recv, t_valid)
-            self._commit(ep, idx, res, resp, t_recv, t_valid)
-            return resp
+            return self._commit(model, ep, idx, res, t_recv, t_valid)
         finally:
             if not handed_off:
                 self._leave(ep, locked=True)
@@ -401,10 +399,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
     ) -> policy_pb2.StepResponse:
         """The rest of a step whose call was cancelled: commit it when the model is done, then free the episode."""
         try:
-            res = await fut
-            resp = self._response(model, ep, idx, res, t_recv, t_valid)
-            self._commit(ep, idx, res, resp, t_recv, t_valid)
-            return resp
+            return self._commit(model, ep, idx, await fut, t_recv, t_valid)
         finally:
             self._leave(ep, locked=True)
 
@@ -424,14 +419,15 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
 
     def _commit(
         self,
+        model: ServedModel,
         ep: LiveEpisode,
         idx: int,
         res: InferenceResult,
-        resp: policy_pb2.StepResponse,
         t_recv: float,
         t_valid: float,
-    ) -> None:
-        """Make step ``idx`` the episode's last committed step and count it."""
+    ) -> policy_pb2.StepResponse:
+        """Make step ``idx`` the episode's last committed step, count it, and return its response."""
+        resp = self._response(model, ep, idx, res, t_recv, t_valid)
         ep.state = res.state
         ep.next_step = idx + 1
         ep.last_response = resp
@@ -447,6 +443,7 @@ class PolicyServicer(policy_pb2_grpc.PolicyServiceServicer):
         m.step_queue.observe(res.queue_s)
         m.step_model.observe(res.model_s)
         m.step_preprocess.observe(t_valid - t_recv)
+        return resp
 
     @staticmethod
     def _response(
