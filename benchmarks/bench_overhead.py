@@ -38,6 +38,10 @@ two floors can be told apart, and two more ways to hand the work over: the servi
 and ``call_soon_threadsafe`` back, instead of ``run_in_executor``) and the synchronous grpc server (the work on its
 handler thread, no hop).
 
+``--client-resize`` adds a third payload, ``jpeg_model``: the JPEG a ``PolicyClient(resize_to_model=True)`` sends,
+the frame brought to the model's input size on the client (``atlasvla_client.frames``), its episode started with
+the intrinsics of that size; the server then decodes the small frame and resizes nothing.
+
 Target (issue 35): service overhead p50 <= 1.25 x gRPC's floor, raw and JPEG, stream and unary. Prints a table and
 a JSON document (also written to ``--json``).
 """
@@ -60,7 +64,8 @@ import numpy as np
 from atlasvla.training.demo import start_server, stop_server
 from atlasvla_client._proto import policy_pb2 as pb
 from atlasvla_client._proto import policy_pb2_grpc as pbg
-from atlasvla_client.images import decode_image, encode_image
+from atlasvla_client.frames import resize_rgb
+from atlasvla_client.images import decode_image, encode_image, jpeg_size
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import SIZE, ee_pose, emit_json, start_request, summary, synthetic_frames  # noqa: E402
@@ -132,9 +137,25 @@ print(json.dumps(out))
 # --- payloads ---------------------------------------------------------------------------------------
 
 
-def payloads(quality: int) -> dict[str, pb.Image]:
+def payloads(quality: int, model_size: Optional[int] = None) -> dict[str, pb.Image]:
+    """The frame as raw and JPEG; with ``model_size`` also ``jpeg_model``: the JPEG a ``resize_to_model`` client
+    sends (the frame brought to the model's input size first, atlasvla_client.frames)."""
     frame = synthetic_frames(1)[0]
-    return {"raw": encode_image(frame, "raw"), "jpeg": encode_image(frame, "jpeg", quality=quality)}
+    out = {"raw": encode_image(frame, "raw"), "jpeg": encode_image(frame, "jpeg", quality=quality)}
+    if model_size is not None:
+        out["jpeg_model"] = encode_image(resize_rgb(frame, model_size), "jpeg", quality=quality)
+    return out
+
+
+def side_of(img: pb.Image) -> int:
+    """The frame's side in pixels (the payloads are square)."""
+    return int(img.raw.shape[0]) if img.WhichOneof("data") == "raw" else jpeg_size(img.jpeg, "jpeg")[0]
+
+
+def start_for(seed: int, img: pb.Image) -> pb.StartEpisodeRequest:
+    """The benchmarks' episode start, its camera scaled to the frame's side as a resizing client scales it."""
+    side = side_of(img)
+    return start_request(seed, size=side, focal_px=200.0 * side / SIZE)
 
 
 def image_bytes(img: pb.Image) -> bytes:
@@ -160,7 +181,7 @@ async def service_round(target: str, img: pb.Image, n: int, seed: int, unary: bo
     rows = []
     async with grpc.aio.insecure_channel(target) as ch:
         stub = pbg.PolicyServiceStub(ch)
-        eid = (await stub.StartEpisode(start_request(seed))).episode_id
+        eid = (await stub.StartEpisode(start_for(seed, img))).episode_id
         reqs = [step_request(img, eid, i) for i in range(n)]
         call = None if unary else stub.StreamSteps()
         for req in reqs:
@@ -350,12 +371,12 @@ def inprocess_split(imgs: dict[str, pb.Image], reps: int) -> dict[str, dict[str,
 
     policy = AtlasPolicy.default()
     S = policy.config.image_size
-    i = start_request(0).intrinsics
-    spec = EpisodeSpec("put the red cube in the bowl", i.fx, i.fy, i.cx, i.cy, SIZE, SIZE, np.eye(4), 0)
-    state = policy.new_state([spec])
     model = ServedModel.describe(policy, ServerSettings())
     out: dict[str, dict[str, float]] = {}
     for kind, img in imgs.items():
+        i, side = start_for(0, img).intrinsics, side_of(img)
+        spec = EpisodeSpec("put the red cube in the bowl", i.fx, i.fy, i.cx, i.cy, side, side, np.eye(4), 0)
+        state = policy.new_state([spec])
         req = step_request(img, "ep", 1)
         val, res = [], []
         obs = validate_step(req, spec)
@@ -425,6 +446,11 @@ def main(argv: Optional[list[str]] = None) -> int:
         "--loop", choices=("uvloop", "asyncio"), default="uvloop", help="the clients' and bare servers' loop"
     )
     ap.add_argument("--factors", action="store_true", help="also the floor's reply size x event loop, side by side")
+    ap.add_argument(
+        "--client-resize",
+        action="store_true",
+        help="also a JPEG payload at the model's input size, as a resize_to_model client sends it (jpeg_model)",
+    )
     ap.add_argument("--openpi-python", default=os.environ.get("OPENPI_PYTHON"), help="interpreter with openpi")
     ap.add_argument("--checkpoint", default=None, help="checkpoint folder (default: the bundled one)")
     ap.add_argument("--json", default=None, help="also write the JSON result here")
@@ -452,9 +478,14 @@ def main(argv: Optional[list[str]] = None) -> int:
         from atlasvla.model.policy import DEFAULT_CHECKPOINT
 
         args.checkpoint = str(DEFAULT_CHECKPOINT)
-    imgs = payloads(args.jpeg_quality)
+    model_size = None
+    if args.client_resize:
+        from atlasvla.model.checkpoint import read_config
+
+        model_size = read_config(args.checkpoint)[0].image_size
+    imgs = payloads(args.jpeg_quality, model_size)
     for img in imgs.values():  # the payloads decode as the server will decode them
-        decode_image(img, expected_hw=(SIZE, SIZE))
+        decode_image(img, expected_hw=(side_of(img), side_of(img)))
     per_round = max(1, args.steps // args.rounds)
     result: dict[str, Any] = dict(
         benchmark="bench_overhead",
@@ -578,7 +609,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     print()
     print(
         f"AtlasVLA serving overhead: {SIZE}x{SIZE} frames (raw {result['payload_bytes']['raw']} B, JPEG q"
-        f"{args.jpeg_quality} {result['payload_bytes']['jpeg']} B), {result['runtime']} runtime, loopback, "
+        f"{args.jpeg_quality} {result['payload_bytes']['jpeg']} B"
+        + (f", jpeg_model {model_size}x{model_size} {result['payload_bytes']['jpeg_model']} B" if model_size else "")
+        + f"), {result['runtime']} runtime, loopback, "
         f"{args.loop} clients, {result['steps']} steps each, {os.cpu_count()} CPUs; reply {reply} B, work "
         f"{args.work_ms:.1f} ms; p50 / p99 ms"
     )

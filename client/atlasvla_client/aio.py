@@ -61,9 +61,11 @@ class AsyncPolicyClient(ClientBase):
         self, instruction: str, intrinsics: Any, hand_to_camera: Any, robot_id: str = "", seed: int = 0
     ) -> Episode:
         """``StartEpisode``; returns an :class:`Episode` whose methods return awaitables."""
-        req = self.requests.start_episode(instruction, intrinsics, hand_to_camera, robot_id, seed)
+        if self.resize_to_model and self._model_size is None:
+            self._learn_model_size(await self.server_info())
+        req, camera = self._start_request(instruction, intrinsics, hand_to_camera, robot_id, seed)
         resp = await self._unary("StartEpisode", req)
-        self._remember_route(resp.episode_id, req.robot_id)
+        self._started(resp, req, camera)
         return Episode(resp.episode_id, resp.server, resp.idle_timeout_s, self, resp)
 
     async def step(self, episode_id: str, *args: Any, **kwargs: Any) -> StepResult:

@@ -122,6 +122,7 @@ class ClientBase:
         validate: bool = True,
         rigid_tol: float = DEFAULT_RIGID_TOL,
         robot_id: Optional[str] = None,
+        resize_to_model: bool = False,
     ) -> None:
         """
         Args:
@@ -150,6 +151,12 @@ class ClientBase:
                 the ``robot_id`` given to ``start_episode`` (per episode for its calls; the latest one for calls
                 of no known episode), else empty. A fleet proxy cannot keep calls with an empty key on one
                 replica, so clients behind one set either this option or ``start_episode(robot_id=...)``.
+            resize_to_model: bring numpy frames (RGB and depth) to the model's input size before encoding them,
+                with the service's own filters (:mod:`atlasvla_client.frames`), and start episodes with the
+                intrinsics of that size. The server then decodes a smaller frame and resizes nothing; the network
+                sees the same input (bit for bit for raw and PNG frames). The size comes from ``GetServerInfo``,
+                asked once, at the first ``start_episode``. Needs opencv (the ``jpeg`` extra). Frames given as
+                ready ``Image`` / ``Tensor`` messages are sent as they are, so must be of the model's size.
         """
         if not (timeout_s > 0 and math.isfinite(timeout_s)):
             raise ValueError(f"timeout_s must be finite and > 0, got {timeout_s}")
@@ -164,6 +171,8 @@ class ClientBase:
         self.max_message_bytes = int(max_message_bytes)
         self._metadata: Tuple[Tuple[str, str], ...] = (("authorization", f"Bearer {token}"),) if token else ()
         self.robot_id = robot_id
+        self.resize_to_model = bool(resize_to_model)
+        self._model_size: Optional[int] = None
         self._fixed_route = None if robot_id is None else robot_id_metadata_value(str(robot_id))
         self._latest_route = ""
         self._routes: Dict[str, str] = {}
@@ -222,3 +231,30 @@ class ClientBase:
         """After ``EndEpisode``: the episode is gone from the server."""
         with self._routes_lock:
             self._routes.pop(episode_id, None)
+        self.requests.forget(episode_id)
+
+    def _learn_model_size(self, info: policy_pb2.ServerInfo) -> int:
+        """The model's square input size from ``ServerInfo`` (``resize_to_model``), remembered."""
+        h, w = int(info.image_height), int(info.image_width)
+        if h <= 0 or h != w:
+            raise ContractError("image_height", f"resize_to_model needs a square model input, the server has {h}x{w}")
+        self._model_size = h
+        return h
+
+    def _start_request(
+        self, instruction: str, intrinsics: Any, hand_to_camera: Any, robot_id: str, seed: int
+    ) -> Tuple[policy_pb2.StartEpisodeRequest, Optional[Tuple[int, int]]]:
+        """The ``StartEpisodeRequest`` (``resize_to_model``: with the intrinsics at the model's size, which
+        :meth:`_learn_model_size` has set) and the camera's (height, width) when its frames are to be resized."""
+        size = self._model_size if self.resize_to_model else None
+        req = self.requests.start_episode(instruction, intrinsics, hand_to_camera, robot_id, seed)
+        camera = (int(req.intrinsics.height), int(req.intrinsics.width))
+        if size is None or camera == (size, size):
+            return req, None
+        return self.requests.start_episode(instruction, intrinsics, hand_to_camera, robot_id, seed, size), camera
+
+    def _started(self, resp: policy_pb2.StartEpisodeResponse, req: policy_pb2.StartEpisodeRequest, camera: Any) -> None:
+        """After ``StartEpisode``: its route, and the resize of its frames."""
+        self._remember_route(resp.episode_id, req.robot_id)
+        if camera is not None and self._model_size is not None:
+            self.requests.remember_resize(resp.episode_id, camera, self._model_size)

@@ -90,6 +90,7 @@ def _cmd_smoke(args: argparse.Namespace) -> int:
     rng = np.random.default_rng(args.seed)
     kw = _client_kwargs(args)
     kw["image_encoding"] = args.encoding
+    kw["resize_to_model"] = args.resize_to_model
     with PolicyClient(args.target, **kw) as client:
         info = client.server_info()
         print(
@@ -178,6 +179,9 @@ def _parser() -> argparse.ArgumentParser:
     mode.add_argument("--stream", dest="stream", action="store_true", default=True, help="use StreamSteps (default)")
     mode.add_argument("--unary", dest="stream", action="store_false", help="use unary Step")
     smoke.add_argument("--encoding", choices=("jpeg", "png", "raw"), default="jpeg")
+    smoke.add_argument(
+        "--resize-to-model", action="store_true", help="resize frames to the model's input size before sending"
+    )
     smoke.add_argument("--depth", action="store_true", help="also send synthetic float32 depth")
     smoke.add_argument("--seed", type=int, default=0)
     smoke.add_argument("--instruction", default="put the red cube in the bowl")

@@ -84,9 +84,11 @@ class PolicyClient(ClientBase):
     ) -> Episode:
         """``StartEpisode``; arguments as :meth:`RequestBuilder.start_episode
         <atlasvla_client.requests.RequestBuilder.start_episode>`. Returns an :class:`Episode`."""
-        req = self.requests.start_episode(instruction, intrinsics, hand_to_camera, robot_id, seed)
+        if self.resize_to_model and self._model_size is None:
+            self._learn_model_size(self.server_info())
+        req, camera = self._start_request(instruction, intrinsics, hand_to_camera, robot_id, seed)
         resp = self._unary("StartEpisode", req)
-        self._remember_route(resp.episode_id, req.robot_id)
+        self._started(resp, req, camera)
         return Episode(resp.episode_id, resp.server, resp.idle_timeout_s, self, resp)
 
     def step(self, episode_id: str, *args: Any, **kwargs: Any) -> StepResult:

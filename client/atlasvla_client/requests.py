@@ -7,19 +7,24 @@ images and validating poses client-side so malformed input fails before it is se
 
 from __future__ import annotations
 
+import threading
 import time
-from dataclasses import dataclass
-from typing import Any, Optional, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
 from atlasvla_client._proto import policy_pb2
 from atlasvla_client.contract import check_proprio, intrinsics_to_proto
 from atlasvla_client.errors import ContractError
+from atlasvla_client.frames import resize_depth, resize_rgb, scaled_intrinsics_fields
 from atlasvla_client.images import ENCODINGS, encode_image
 from atlasvla_client.tensors import DEFAULT_RIGID_TOL, check_rigid, matrix_to_proto, numpy_to_tensor
 
-__all__ = ["StepInput", "step_input", "RequestBuilder"]
+__all__ = ["StepInput", "step_input", "RequestBuilder", "MAX_REMEMBERED_EPISODES"]
+
+#: Episodes whose camera size a builder that resizes remembers at most (the oldest are forgotten first).
+MAX_REMEMBERED_EPISODES = 4096
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,7 +59,7 @@ def step_input(*args: Any, **kwargs: Any) -> StepInput:
     return StepInput(*args, **kwargs)
 
 
-def _depth_to_proto(depth: Any, out: policy_pb2.Tensor) -> None:
+def _depth_to_proto(depth: Any, out: policy_pb2.Tensor, resize: Optional[Tuple[int, int, int]] = None) -> None:
     if isinstance(depth, policy_pb2.Tensor):
         out.CopyFrom(depth)
         return
@@ -65,7 +70,17 @@ def _depth_to_proto(depth: Any, out: policy_pb2.Tensor) -> None:
         if d.dtype.kind not in "fiu":
             raise ContractError("depth", f"expected float metres or uint16 millimetres, got {d.dtype}")
         d = d.astype(np.float32, copy=False)
+    if resize is not None:
+        d = resize_depth(_camera_sized(d, resize, "depth"), resize[2])
     numpy_to_tensor(d, out=out)
+
+
+def _camera_sized(frame: np.ndarray, resize: Tuple[int, int, int], name: str) -> np.ndarray:
+    """``frame`` if it is of the camera size (H, W) the episode was started with, else a ContractError."""
+    if tuple(frame.shape[:2]) != resize[:2]:
+        h, w = frame.shape[:2]
+        raise ContractError(name, f"frame is {h}x{w} (HxW), the episode's intrinsics are {resize[0]}x{resize[1]}")
+    return frame
 
 
 @dataclass(frozen=True)
@@ -77,12 +92,19 @@ class RequestBuilder:
         jpeg_quality: 1..100, for ``image_encoding="jpeg"``.
         validate: check poses and gripper client-side (``ContractError`` before sending).
         rigid_tol: tolerance of the pose rigidity check (see ``check_rigid``).
+
+    Episodes started with ``start_episode(..., resize_to=S)`` and then :meth:`remember_resize` send their numpy
+    frames at S x S (:mod:`atlasvla_client.frames`, the service's own filters) and were started with the
+    intrinsics of that size; :meth:`forget` after ``EndEpisode``.
     """
 
     image_encoding: str = "jpeg"
     jpeg_quality: int = 90
     validate: bool = True
     rigid_tol: float = DEFAULT_RIGID_TOL
+    # episode id -> (camera height, camera width, S) of the episodes whose frames are resized before sending
+    _resized: Dict[str, Tuple[int, int, int]] = field(default_factory=dict, repr=False, compare=False)
+    _lock: Any = field(default_factory=threading.Lock, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.image_encoding not in ENCODINGS:
@@ -91,14 +113,27 @@ class RequestBuilder:
             raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
 
     def start_episode(
-        self, instruction: str, intrinsics: Any, hand_to_camera: Any, robot_id: str = "", seed: int = 0
+        self,
+        instruction: str,
+        intrinsics: Any,
+        hand_to_camera: Any,
+        robot_id: str = "",
+        seed: int = 0,
+        resize_to: Optional[int] = None,
     ) -> policy_pb2.StartEpisodeRequest:
         """A ``StartEpisodeRequest``. ``intrinsics``: a mapping or object with ``fx, fy, cx, cy``
         (pixels) and ``width, height`` (pixels), or an ``Intrinsics`` message; ``hand_to_camera``:
         the camera pose in the end-effector frame, rigid 4x4, metres; ``seed`` seeds the server's
-        action noise for the episode."""
+        action noise for the episode. ``resize_to``: the episode's frames will be sent at this square size
+        (the model's input size), so the request carries the intrinsics scaled to it."""
         req = policy_pb2.StartEpisodeRequest(instruction=instruction, robot_id=robot_id, seed=int(seed))
         intrinsics_to_proto(intrinsics, out=req.intrinsics)
+        if resize_to is not None:
+            k = req.intrinsics
+            scaled = scaled_intrinsics_fields(
+                dict(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width, height=k.height), int(resize_to)
+            )
+            intrinsics_to_proto(scaled, out=req.intrinsics)
         if self.validate:
             check_rigid(hand_to_camera, field="hand_to_camera", tol=self.rigid_tol)
         matrix_to_proto(hand_to_camera, out=req.hand_to_camera)
@@ -113,18 +148,37 @@ class RequestBuilder:
             timestamp=time.time() if inp.timestamp is None else float(inp.timestamp),
             memory_only=bool(memory_only),
         )
+        resize = self._resized.get(episode_id)
         if isinstance(inp.rgb, policy_pb2.Image):
-            req.wrist_rgb.CopyFrom(inp.rgb)
+            req.wrist_rgb.CopyFrom(inp.rgb)  # sent as it is: of the size the episode was started with
         else:
-            encode_image(inp.rgb, self.image_encoding, quality=self.jpeg_quality, out=req.wrist_rgb)
+            rgb = (
+                inp.rgb
+                if resize is None
+                else resize_rgb(_camera_sized(np.asarray(inp.rgb), resize, "wrist_rgb"), resize[2])
+            )
+            encode_image(rgb, self.image_encoding, quality=self.jpeg_quality, out=req.wrist_rgb)
         if inp.depth is not None:
-            _depth_to_proto(inp.depth, req.depth)
+            _depth_to_proto(inp.depth, req.depth, resize)
         matrix_to_proto(inp.ee_pose, out=req.proprio.ee_pose)
         req.proprio.gripper = float(inp.gripper)
         req.proprio.joint_positions.extend(float(q) for q in inp.joint_positions)
         if self.validate:
             check_proprio(req.proprio, tol=self.rigid_tol)
         return req
+
+    def remember_resize(self, episode_id: str, camera_hw: Tuple[int, int], size: int) -> None:
+        """After a ``StartEpisode`` built with ``resize_to=size``: the numpy frames of ``episode_id`` (of the
+        camera's ``camera_hw``) are resized to ``size`` x ``size`` before they are encoded."""
+        with self._lock:
+            self._resized[episode_id] = (int(camera_hw[0]), int(camera_hw[1]), int(size))
+            while len(self._resized) > MAX_REMEMBERED_EPISODES:
+                del self._resized[next(iter(self._resized))]
+
+    def forget(self, episode_id: str) -> None:
+        """After ``EndEpisode``."""
+        with self._lock:
+            self._resized.pop(episode_id, None)
 
     @staticmethod
     def end_episode(episode_id: str, success: Optional[bool] = None) -> policy_pb2.EndEpisodeRequest:

@@ -120,6 +120,11 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--open-loop-steps", type=int, default=None, help="default: ServerInfo.execute_steps")
     run.add_argument("--token", default=None, help="bearer token")
     run.add_argument("--tls-root-cert", default=None, help="PEM file of the CA (enables TLS)")
+    run.add_argument(
+        "--resize-to-model",
+        action="store_true",
+        help="resize frames to the model's input size before sending (the service's filters): less to send and decode",
+    )
     run.add_argument("--retries", type=int, default=0, help="retries of a call failing with UNAVAILABLE (0)")
     run.add_argument("--json", default=None, help="write the episode's result here")
     run.add_argument("--record", default=None, metavar="ROOT", help="record the episode into this LeRobotDataset")

@@ -102,8 +102,8 @@ def arm_kinematics(
 
 
 def client_options(args: argparse.Namespace) -> Dict[str, Any]:
-    """The ``PolicyClient`` keywords of ``--token`` and ``--tls-root-cert`` (when given)."""
-    kw: Dict[str, Any] = {}
+    """The ``PolicyClient`` keywords of ``--token``, ``--tls-root-cert`` (when given) and ``--resize-to-model``."""
+    kw: Dict[str, Any] = {"resize_to_model": bool(args.resize_to_model)}
     if args.token:
         kw["token"] = args.token
     if args.tls_root_cert:

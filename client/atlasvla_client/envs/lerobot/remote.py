@@ -571,6 +571,11 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--timeout", type=float, default=10.0, help="seconds GetServerInfo/Start/EndEpisode may take")
     ap.add_argument("--token", default=None, help="bearer token of the service")
     ap.add_argument("--tls-root-cert", default=None, help="PEM file of the service's CA (enables TLS)")
+    ap.add_argument(
+        "--resize-to-model",
+        action="store_true",
+        help="resize frames to the model's input size before sending (the service's filters): less to send and decode",
+    )
     ap.add_argument("--deployment", default=DEFAULT_DEPLOYMENT, help="--inference.deployment (atlasvla)")
     ap.add_argument("--semantics", default=DEFAULT_SEMANTICS, help=f"--inference.semantics ({DEFAULT_SEMANTICS})")
     ap.add_argument("--listen", action="append", default=None, help=f"Zenoh listen endpoint ({DEFAULT_LISTEN})")
