@@ -41,10 +41,18 @@ def _inputs(h: int, w: int, steps: int, depth: str) -> list[StepInput]:
     return out
 
 
-def _run(target: str, inputs: list[StepInput], camera: dict, **options) -> tuple[np.ndarray, PolicyClient, str]:
+def _run(
+    target: str, inputs: list[StepInput], camera: dict, stream: bool = False, **options
+) -> tuple[np.ndarray, PolicyClient, str]:
     with PolicyClient(target, **options) as client:
         ep = client.start_episode("put the red cube in the bowl", camera, H2C, seed=7)
-        actions = np.stack([client.step(ep.episode_id, inp).actions for inp in inputs])
+        if stream:
+            with client.stream(ep.episode_id) as s:
+                actions = np.stack([s.step(inp).actions for inp in inputs])
+        else:
+            actions = np.stack([client.step(ep.episode_id, inp).actions for inp in inputs])
+        if options.get("resize_to_model"):  # the episode's frames were resized from its camera's size
+            assert client.requests._resized[ep.episode_id] == (camera["height"], camera["width"], 128)
         client.end_episode(ep.episode_id)
     return actions, client, ep.episode_id
 
@@ -56,7 +64,9 @@ def test_frames_resized_by_the_client_get_the_actions_of_frames_resized_by_the_s
     inputs = _inputs(*hw, steps=3, depth=depth)
     camera = _camera(*hw)
     by_server, _, _ = _run(server.target, inputs, camera, image_encoding=encoding)
-    by_client, client, _ = _run(server.target, inputs, camera, image_encoding=encoding, resize_to_model=True)
+    by_client, client, _ = _run(
+        server.target, inputs, camera, stream=encoding == "png", image_encoding=encoding, resize_to_model=True
+    )
     assert client._model_size == 128  # from GetServerInfo: the tiny model's input
     np.testing.assert_array_equal(by_client, by_server)
 
