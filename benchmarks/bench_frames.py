@@ -10,8 +10,9 @@ For each camera size (HxW), one synthetic scene is sent as a JPEG (``--jpeg-qual
   (``atlasvla_client.frames.resize_rgb``) and encodes that; the server decodes a frame of the model's size and
   resizes nothing.
 
-Timed in process with the client's and the server's own functions, interleaved, one thread (the server's
-decode and resize run on its event loop and inference thread, a step at a time, per robot). Also the bytes on the
+Timed in process with the client's and the server's own functions, interleaved, with OpenCV's default threads as
+the server runs them (its decode and resize run on its event loop and inference thread, a step at a time, per
+robot). Also the bytes on the
 wire. Prints a table and a JSON document (also written to ``--json``).
 """
 
@@ -107,12 +108,9 @@ def main(argv: Optional[list[str]] = None) -> int:
     ap.add_argument("--rounds", type=int, default=3, help="the ways interleaved this many times")
     ap.add_argument("--json", default=None, help="also write the JSON result here")
     args = ap.parse_args(argv)
-    import cv2
-
     from atlasvla.model.checkpoint import read_config
     from atlasvla.model.policy import DEFAULT_CHECKPOINT
 
-    cv2.setNumThreads(1)
     size = read_config(args.checkpoint or DEFAULT_CHECKPOINT)[0].image_size
     rows = {f"{h}x{w}": measure(h, w, size, args.jpeg_quality, args.reps, args.rounds) for h, w in args.cameras}
     result = dict(
