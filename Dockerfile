@@ -41,19 +41,31 @@ RUN python -c "import tomllib; deps = [d for f in ('client/pyproject.toml', 'pyp
     && pip install --index-url "$PIP_INDEX_URL" -c constraints.txt -r /tmp/requirements.txt \
     && rm /tmp/requirements.txt
 
-# 3. The torch-free client (wire contract + generated stubs), then the server. `.` without extras: the training
-#    tools' dependencies (the [train] extra: h5py, tqdm, matplotlib) stay out of the image.
+# 3. The torch-free client (wire contract + generated stubs), then the ONNX Runtime exports of the bundled checkpoint
+#    (int8 perception, which `docker run` serves, and float32 for --precision float32). The exports need only the
+#    client and model/, imported from the source folder through a namespace path, so a change to the server, the
+#    CLI, the training tools or the README reinstalls those (step 4) without exporting again.
 COPY client/ ./client/
-COPY pyproject.toml README.md ./
+RUN pip install --index-url "$PIP_INDEX_URL" -c constraints.txt ./client
 COPY model/ ./model/
+RUN mkdir -p /tmp/ns/atlasvla && ln -s /src/model /tmp/ns/atlasvla/model \
+    && for precision in int8 float32; do \
+         out=/opt/atlasvla/onnx/bundled$([ "$precision" = int8 ] && echo -int8); \
+         PYTHONPATH=/tmp/ns OMP_NUM_THREADS=1 python -m atlasvla.model.onnx_export --out "$out" --precision "$precision" \
+         || exit 1; \
+       done \
+    && rm -rf /tmp/ns
+
+# 4. The server, the CLI and the training tools. `.` without extras: the training tools' dependencies (the [train]
+#    extra: h5py, tqdm, matplotlib) stay out of the image.
+COPY pyproject.toml README.md ./
 COPY server/ ./server/
 COPY training/ ./training/
 COPY cli/ ./cli/
-RUN pip install --index-url "$PIP_INDEX_URL" -c constraints.txt ./client . \
+RUN pip install --index-url "$PIP_INDEX_URL" -c constraints.txt . \
     && python -c "import atlasvla.cli, atlasvla.server.serve, atlasvla.model.policy, atlasvla_client" \
     && if python -c "import h5py" 2>/dev/null; then echo "training extra leaked into the image" >&2; exit 1; fi \
-    && OMP_NUM_THREADS=1 atlasvla export-onnx --out /opt/atlasvla/onnx/bundled-int8 --precision int8 \
-    && OMP_NUM_THREADS=1 atlasvla export-onnx --out /opt/atlasvla/onnx/bundled \
+    && python -c "from atlasvla.model.onnx_export import read_manifest as r; from atlasvla.model.policy import AtlasPolicy as P; ids = {r(f'/opt/atlasvla/onnx/{d}')['checkpoint_id'] for d in ('bundled', 'bundled-int8')}; assert ids == {P.default().checkpoint_id}, ids" \
     && pip uninstall --yes --quiet pip
 
 FROM ${BASE_IMAGE}
