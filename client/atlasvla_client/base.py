@@ -246,12 +246,9 @@ class ClientBase:
     ) -> Tuple[policy_pb2.StartEpisodeRequest, Optional[Tuple[int, int]]]:
         """The ``StartEpisodeRequest`` (``resize_to_model``: with the intrinsics at the model's size, which
         :meth:`_learn_model_size` has set) and the camera's (height, width) when its frames are to be resized."""
-        size = self._model_size if self.resize_to_model else None
         req = self.requests.start_episode(instruction, intrinsics, hand_to_camera, robot_id, seed)
-        camera = (int(req.intrinsics.height), int(req.intrinsics.width))
-        if size is None or camera == (size, size):
-            return req, None
-        return self.requests.start_episode(instruction, intrinsics, hand_to_camera, robot_id, seed, size), camera
+        size = self._model_size if self.resize_to_model else None
+        return req, None if size is None else self.requests.resize_start(req, size)
 
     def _started(self, resp: policy_pb2.StartEpisodeResponse, req: policy_pb2.StartEpisodeRequest, camera: Any) -> None:
         """After ``StartEpisode``: its route, and the resize of its frames."""

@@ -93,7 +93,7 @@ class RequestBuilder:
         validate: check poses and gripper client-side (``ContractError`` before sending).
         rigid_tol: tolerance of the pose rigidity check (see ``check_rigid``).
 
-    Episodes started with ``start_episode(..., resize_to=S)`` and then :meth:`remember_resize` send their numpy
+    Episodes whose start request went through :meth:`resize_start` and then :meth:`remember_resize` send their numpy
     frames at S x S (:mod:`atlasvla_client.frames`, the service's own filters) and were started with the
     intrinsics of that size; :meth:`forget` after ``EndEpisode``.
     """
@@ -113,27 +113,14 @@ class RequestBuilder:
             raise ValueError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
 
     def start_episode(
-        self,
-        instruction: str,
-        intrinsics: Any,
-        hand_to_camera: Any,
-        robot_id: str = "",
-        seed: int = 0,
-        resize_to: Optional[int] = None,
+        self, instruction: str, intrinsics: Any, hand_to_camera: Any, robot_id: str = "", seed: int = 0
     ) -> policy_pb2.StartEpisodeRequest:
         """A ``StartEpisodeRequest``. ``intrinsics``: a mapping or object with ``fx, fy, cx, cy``
         (pixels) and ``width, height`` (pixels), or an ``Intrinsics`` message; ``hand_to_camera``:
         the camera pose in the end-effector frame, rigid 4x4, metres; ``seed`` seeds the server's
-        action noise for the episode. ``resize_to``: the episode's frames will be sent at this square size
-        (the model's input size), so the request carries the intrinsics scaled to it."""
+        action noise for the episode."""
         req = policy_pb2.StartEpisodeRequest(instruction=instruction, robot_id=robot_id, seed=int(seed))
         intrinsics_to_proto(intrinsics, out=req.intrinsics)
-        if resize_to is not None:
-            k = req.intrinsics
-            scaled = scaled_intrinsics_fields(
-                dict(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width, height=k.height), int(resize_to)
-            )
-            intrinsics_to_proto(scaled, out=req.intrinsics)
         if self.validate:
             check_rigid(hand_to_camera, field="hand_to_camera", tol=self.rigid_tol)
         matrix_to_proto(hand_to_camera, out=req.hand_to_camera)
@@ -167,8 +154,20 @@ class RequestBuilder:
             check_proprio(req.proprio, tol=self.rigid_tol)
         return req
 
+    @staticmethod
+    def resize_start(req: policy_pb2.StartEpisodeRequest, size: int) -> Optional[Tuple[int, int]]:
+        """The episode of ``req`` will send its frames at ``size`` x ``size``: its intrinsics are scaled to that size
+        in place. Returns the camera's (height, width), or None when the camera is of that size already."""
+        k = req.intrinsics
+        camera = (int(k.height), int(k.width))
+        if camera == (size, size):
+            return None
+        fields = dict(fx=k.fx, fy=k.fy, cx=k.cx, cy=k.cy, width=k.width, height=k.height)
+        intrinsics_to_proto(scaled_intrinsics_fields(fields, int(size)), out=k)
+        return camera
+
     def remember_resize(self, episode_id: str, camera_hw: Tuple[int, int], size: int) -> None:
-        """After a ``StartEpisode`` built with ``resize_to=size``: the numpy frames of ``episode_id`` (of the
+        """After a ``StartEpisode`` resized by :meth:`resize_start`: the numpy frames of ``episode_id`` (of the
         camera's ``camera_hw``) are resized to ``size`` x ``size`` before they are encoded."""
         with self._lock:
             self._resized[episode_id] = (int(camera_hw[0]), int(camera_hw[1]), int(size))

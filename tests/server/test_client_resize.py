@@ -84,7 +84,9 @@ def test_a_resizing_client_sends_model_size_frames_and_intrinsics(server):
         plain = PolicyClient(server.target).requests.step(ep.episode_id, inp)
         assert req.ByteSize() < plain.ByteSize() / 3
         assert client.step(ep.episode_id, inp).actions.shape == (16, 7)
-        start = client.requests.start_episode("x", camera, H2C, resize_to=128).intrinsics
+        start = client.requests.start_episode("x", camera, H2C)
+        assert client.requests.resize_start(start, 128) == (240, 320)
+        start = start.intrinsics
         assert (start.width, start.height) == (128, 128)
         assert start.fx == pytest.approx(camera["fx"] * 128 / 320) and start.cy == pytest.approx(
             camera["cy"] * 128 / 240
