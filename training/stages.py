@@ -82,7 +82,7 @@ class Plan:
             threads=int(e.get("THREADS", 1)),
             sampling=tuple(shlex.split(e.get("SAMPLING", "--cfg-scale 1 --noise-scale 0.5"))),
             tasks=[0] if smoke else parse_range(e.get("TASKS", "0-9")),
-            per_task=2 if smoke else int(e.get("PER_TASK", 50)),
+            per_task=1 if smoke else int(e.get("PER_TASK", 50)),
             init_states="0" if smoke else e.get("INIT_STATES", "0-49"),
             variants=tuple(e.get("VARIANTS", "full noworld").split()),
             smoke=smoke,

@@ -40,6 +40,7 @@ def test_the_staged_libero_run_goes_on_in_a_fresh_working_folder_from_what_it_co
     env = dict(
         libero_env(),
         SMOKE="1",
+        NPROC="1",  # one training process: the other test worker has the other core (DDP: tests/training)
         OUTPUTS=str(outputs),
         LIBERO_PYTHON=libero_python,
         VENV=str(Path(sys.executable).parent.parent),
@@ -49,7 +50,7 @@ def test_the_staged_libero_run_goes_on_in_a_fresh_working_folder_from_what_it_co
     record_path = outputs / "training/recipes/libero-object-stages/stages.json"
     run = json.loads(record_path.read_text())["run"]
     digest = run["data"]["actions_sha256"]
-    assert run["data"]["episodes"] == 2 and len(digest) == 64
+    assert run["data"]["episodes"] == 1 and len(digest) == 64
     train = run["stages"]["train-full"]
     assert train["done"] and train["step"] == 2 and train["sessions"][0]["resumed_from"] == "fresh"
     committed = outputs / "training/recipes/libero-object-stages/full-scratch"

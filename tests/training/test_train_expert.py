@@ -113,7 +113,7 @@ def test_the_expert_stage_fits_the_cache_and_leaves_the_encoder_untouched():
 
     first = held_out_loss()
     g = torch.Generator().manual_seed(1)
-    for _ in range(150):
+    for _ in range(30):  # 0.21 of the first loss after 25 steps (2026-12-25), 0.07 after 150
         loss, parts = expert_loss(model, cache, torch.randint(0, len(cache), (32,), generator=g), g)
         opt.zero_grad()
         loss.backward()

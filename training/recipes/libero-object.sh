@@ -36,7 +36,7 @@
 #              issue's experiment; anything less is not the official protocol: the results JSON lists what ran)
 #   OUTPUTS    where the committed outputs go (default: this repository); RECORD the record (default
 #              OUTPUTS/training/recipes/libero-object-stages/stages.json)
-#   SMOKE=1    every stage with tiny counts (1 task, 2 demonstrations, 2 steps, 1 short episode): checks the
+#   SMOKE=1    every stage with tiny counts (1 task, 1 demonstration, 2 steps, 1 short episode): checks the
 #              pipeline in a few minutes, results mean nothing (give it OUTPUTS elsewhere)
 set -euo pipefail
 root="$(cd "$(dirname "$0")/../.." && pwd)"
