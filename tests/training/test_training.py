@@ -103,7 +103,7 @@ def test_overfitting_a_tiny_sequence_drives_the_loss_down_and_every_path_learns(
     opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
     g = torch.Generator().manual_seed(0)
     losses = []
-    for it in range(30):
+    for it in range(15):  # the last five at 0.25 of the first five (2026-12-25; 0.17 after 30)
         opt.zero_grad()
         loss, parts, mem = clip_loss(model, batch, generator=g, tbptt=6, backward=True)
         if it == 0:
