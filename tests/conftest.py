@@ -55,3 +55,50 @@ def fixture_writer():
     from tests.tooling import openvla_fixture_writer
 
     return openvla_fixture_writer()
+
+
+OPENVLA_SIZES = dict(dino_blocks=2, siglip_blocks=2, llm_layers=1, vocab=32064)  # full width, reduced depth
+OPENVLA_SHARD_BYTES = 300e6  # > the largest tensor (the 263 MB embedding), < the folder: 5 shards
+
+
+def _run_folder(factory: pytest.TempPathFactory):
+    """A folder every process of this pytest run shares: a pytest-xdist worker's basetemp is a child of the
+    controller's, a plain run's is its own."""
+    base = factory.getbasetemp()
+    return (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "shared"
+
+
+@pytest.fixture(scope="session")
+def openvla_release(fixture_writer, tmp_path_factory):
+    """(folder, the writer's summary): one reduced OpenVLA-7B release (`OPENVLA_SIZES`, seed 0, ~1.2 GB of bfloat16
+    in 5 shards) for the whole run, written by the first process that asks (the others wait on its lock) and removed
+    when the run ends (`pytest_sessionfinish`). Read-only: a test that moves or edits it takes `linked_copy` of it."""
+    import fcntl
+    import json
+    import shutil
+
+    shared = _run_folder(tmp_path_factory)
+    shared.mkdir(exist_ok=True)
+    folder, summary = shared / "openvla-7b", shared / "openvla-7b.json"
+    with open(shared / "openvla-7b.lock", "a") as lock:
+        fcntl.flock(lock.fileno(), fcntl.LOCK_EX)
+        if not summary.exists():
+            partial = shared / "openvla-7b.partial"
+            shutil.rmtree(partial, ignore_errors=True)  # a process killed mid-write left it
+            kwargs = dict(seed=0, max_shard_bytes=OPENVLA_SHARD_BYTES, log=None, **OPENVLA_SIZES)
+            written = fixture_writer.write_openvla_folder(partial, **kwargs)
+            partial.rename(folder)
+            summary.write_text(json.dumps(dict(written, folder=str(folder))))
+    return folder, json.loads(summary.read_text())
+
+
+def pytest_sessionfinish(session):
+    """The run's shared folder goes when the run ends: in a plain run here, under pytest-xdist in the controller
+    (after every worker), not in a worker."""
+    import shutil
+
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    factory = getattr(session.config, "_tmp_path_factory", None)  # pytest's own, as pytest-xdist reads it
+    if factory is not None:
+        shutil.rmtree(_run_folder(factory), ignore_errors=True)

@@ -104,3 +104,17 @@ def openvla_fixture_writer():
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def linked_copy(src, dst):
+    """A copy of the folder `src` at `dst` made of hard links (instant, no disk): `dst` can be moved or deleted
+    without touching `src`; its files must not be written in place."""
+    from pathlib import Path
+
+    src, dst = Path(src), Path(dst)
+    dst.mkdir(parents=True)
+    for path in src.iterdir():
+        if not path.is_file():
+            raise ValueError(f"linked_copy copies a flat folder of files; {path} is not a file")
+        os.link(path, dst / path.name)
+    return dst

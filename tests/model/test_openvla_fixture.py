@@ -1,7 +1,7 @@
 """The benchmark fixture writer (benchmarks/openvla_fixture.py): a random-weight OpenVLA-7B folder in the release's
 layout. Written here at reduced depth (2 blocks per tower, 1 LLaMA layer) but full widths and the full vocabulary,
-in shards of at most 300 MB (~1.2 GB on tmp_path, removed after); the full-size layout is checked from its plan
-(names, shapes, shard cuts, index and headers) without writing 15 GB."""
+in shards of at most 300 MB (~1.2 GB, written once a run by tests/conftest.py and removed after it); the full-size
+layout is checked from its plan (names, shapes, shard cuts, index and headers) without writing 15 GB."""
 
 import hashlib
 import json
@@ -20,10 +20,10 @@ from atlasvla.model.config import get_preset
 from atlasvla.model.hf_adapters import AdapterError
 from atlasvla.model.openvla import INDEX, read_folder
 from atlasvla.model.tokenizer import LlamaTokenizer, tokenizer_for
+from tests.conftest import OPENVLA_SHARD_BYTES as MAX_SHARD  # 5 shards of the reduced release
+from tests.conftest import OPENVLA_SIZES as SIZES
 
 ROOT = Path(__file__).resolve().parents[2]
-SIZES = dict(dino_blocks=2, siglip_blocks=2, llm_layers=1, vocab=32064)
-MAX_SHARD = 300e6  # > the largest tensor (the 263 MB embedding), < the folder: 5 shards
 PROMPT = "In: What action should the robot take to put the red cube in the tray?\nOut:"
 
 # sha256 of the release's files (ModelCloud/GPTQModel gptqmodel/models/ports/openvla/PROVENANCE.json): the index and
@@ -50,11 +50,10 @@ def fx(fixture_writer):
 
 
 @pytest.fixture(scope="module")
-def written(fx, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("fixture") / "openvla-7b"
-    summary = fx.write_openvla_folder(folder, seed=0, max_shard_bytes=MAX_SHARD, log=None, **SIZES)
-    yield folder, summary
-    shutil.rmtree(folder, ignore_errors=True)  # ~1.2 GB: not left for pytest's kept tmp dirs
+def written(openvla_release):
+    """(folder, summary) of `write_openvla_folder(seed=0, max_shard_bytes=MAX_SHARD, **SIZES)`: the run's reduced
+    release, which tests/conftest.py writes once for these tests and the paper-size ones."""
+    return openvla_release
 
 
 def shard_headers(folder: Path) -> dict[str, dict]:

@@ -1,7 +1,8 @@
 """The `paper` preset at full width and reduced depth, on the product path: OpenVLA's release layout with 2 blocks
-per tower and 1 LLaMA layer (benchmarks/openvla_fixture.py, ~1.2 GB of bfloat16 on tmp_path), built on the meta
-device and loaded shard by shard into bfloat16, saved as a standalone sharded checkpoint, exported, and loaded
-again without the OpenVLA folder. The full-size run is benchmarks/bench_paper_cpu.py (docs/research-log.md)."""
+per tower and 1 LLaMA layer (benchmarks/openvla_fixture.py, ~1.2 GB of bfloat16, written once a run by
+tests/conftest.py), built on the meta device and loaded shard by shard into bfloat16, saved as a standalone sharded
+checkpoint, exported, and loaded again without the OpenVLA folder. The full-size run is
+benchmarks/bench_paper_cpu.py (docs/research-log.md)."""
 
 import json
 import shutil
@@ -15,17 +16,17 @@ from atlasvla.model.network import COMPUTE_MODULES
 from atlasvla.model.openvla import RECORD, our_name
 from atlasvla.model.policy import AtlasPolicy
 from atlasvla.model.safetensors_io import read_header, read_tensors
+from tests.tooling import linked_copy
 
 from .conftest import make_obs, make_spec
 
-SIZES = dict(dino_blocks=2, siglip_blocks=2, llm_layers=1, vocab=32064)
 pytestmark = pytest.mark.slow(seconds=103)
 
 
 @pytest.fixture(scope="module")
-def release(fixture_writer, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("paper") / "openvla-7b"
-    fixture_writer.write_openvla_folder(folder, seed=0, max_shard_bytes=500e6, log=None, **SIZES)
+def release(openvla_release, tmp_path_factory):
+    """The run's reduced release (tests/conftest.py), as links of our own: a test below moves it."""
+    folder = linked_copy(openvla_release[0], tmp_path_factory.mktemp("paper") / "openvla-7b")
     yield folder
     shutil.rmtree(folder, ignore_errors=True)
 

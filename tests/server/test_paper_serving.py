@@ -1,11 +1,11 @@
 """`atlasvla serve --preset paper --openvla-weights DIR --precision bfloat16` end to end on a reduced release (the
 published layout with 2 blocks per tower and 1 LLaMA layer, full widths: ~1.2 GB written by
-benchmarks/openvla_fixture.py), driven by benchmarks/bench_paper_cpu.py, the script of the full-size run: a real
-server process, a real client, /proc memory, a drain with its snapshot, and a second server resuming the episode."""
+benchmarks/openvla_fixture.py once a run, tests/conftest.py), driven by benchmarks/bench_paper_cpu.py, the script of
+the full-size run: a real server process, a real client, /proc memory, a drain with its snapshot, and a second
+server resuming the episode."""
 
 import importlib.util
 import json
-import shutil
 from pathlib import Path
 
 import pytest
@@ -23,15 +23,13 @@ def bench():
     return module
 
 
-def test_a_paper_episode_is_served_snapshotted_on_drain_and_resumed_by_the_next_server(fixture_writer, bench, tmp_path):
-    folder = tmp_path / "openvla-7b"
-    fixture_writer.write_openvla_folder(folder, dino_blocks=2, siglip_blocks=2, llm_layers=1, vocab=32064, log=None)
+def test_a_paper_episode_is_served_snapshotted_on_drain_and_resumed_by_the_next_server(
+    openvla_release, bench, tmp_path
+):
+    folder = openvla_release[0]  # the run's reduced release (tests/conftest.py), read only
     out = tmp_path / "result.json"
     args = ["--openvla", str(folder), "--steps", "2", "--resume", "--threads", "1", "--state-dir", str(tmp_path / "s")]
-    try:
-        code = bench.main(args + ["--drain-grace-s", "120", "--json", str(out)])
-    finally:
-        shutil.rmtree(folder, ignore_errors=True)
+    code = bench.main(args + ["--drain-grace-s", "120", "--json", str(out)])
     r = json.loads(out.read_text())
     assert r["time_to_serving_s"] > r["load_s"] > 0
     steps = r["one_episode"]
